@@ -1,0 +1,1 @@
+"""ESPADA pipeline stages: pure, typed functions over paths (one subpackage per stage)."""

@@ -1,0 +1,31 @@
+# ESPADA pipeline parameters: one section per stage, named like the stage (dvc.yaml lists each
+# stage's own section). Parsed into frozen models in tasks/params.py; unknown keys are errors.
+sample:
+  task: transfer_cube
+  episodes: 50
+  seed: 0
+  jitter: 0.3
+  render: none
+
+tracks:
+  backend: oracle
+
+relations:
+  source: world
+  z_scale: 1.0
+
+seed_labels:
+  backend: rules
+  seed_episode: 0
+
+propagate:
+  rho: 0.08          # band half-width b = floor(rho * max(T0, Tk)); or "auto"
+  snap_window: 12    # W: boundary snapping window, frames
+  seed_episodes: [0]
+  workers: 2
+
+compile:
+  factors:
+    precision: 2
+    casual: 4
+  chunk_size: 100    # K: the policy's original chunk horizon (ACT default)

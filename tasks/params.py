@@ -25,7 +25,16 @@ class SampleParams(_Section):
     episodes: int = Field(50, ge=1, le=100_000)
     seed: int = 0
     jitter: float = Field(0.3, ge=0.0, lt=1.0)
+    """Tempo jitter: every waypoint interval is scaled by a factor drawn from [1 - jitter, 1 + jitter]."""
     render: Literal["none", "top"] = "none"
+    pose_noise: float = Field(0.02, ge=0.0, le=0.1)
+    """Waypoint position noise in metres per unit of jitter: at most ``jitter * pose_noise`` per axis
+    (6 mm at the default jitter 0.3; none at jitter 0, which reproduces ACT's nominal schedule)."""
+    image_height: int = Field(480, ge=16, le=480)
+    """Rendered ``top`` camera size (only with ``render: top``); MuJoCo's offscreen buffer is 480x640."""
+    image_width: int = Field(640, ge=16, le=640)
+    workers: int = Field(2, ge=1, le=64)
+    """Simulation processes (each attempt is seeded on its own, so results do not depend on this)."""
 
 
 class EntityPrompt(_Section):
@@ -44,7 +53,10 @@ class TracksParams(_Section):
         EntityPrompt(name="left_gripper", prompt="left robot gripper", role="gripper"),
         EntityPrompt(name="right_gripper", prompt="right robot gripper", role="gripper"),
         EntityPrompt(name="cube", prompt="red cube", role="object"),
+        EntityPrompt(name="peg", prompt="red peg", role="object"),
+        EntityPrompt(name="socket", prompt="blue socket", role="object"),
     )
+    """Entities to track; backends track those present in the scene (ALOHA: cube, or peg and socket)."""
     cameras: tuple[str, ...] = ("observation.images.top",)
     keyframes: str | None = None
     """Optional YAML/JSON file of user boxes or points at chosen frames (seeding and correction)."""
@@ -59,21 +71,49 @@ class RelationsParams(_Section):
     preferred_cameras: tuple[str, ...] = ("observation.images.top", "observation.images.cam_high")
     intrinsics: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] | None = None
     """Camera matrix K; when absent it comes from ``sim/cameras.json`` or the dataset."""
+    grippers: tuple[str, ...] = ("left_gripper", "right_gripper")
+    """Entities that are grippers (the g of r_t(g, o)); every other entity is an object."""
+    objects: tuple[str, ...] | None = None
+    """Objects to relate to the grippers; ``None``: every non-gripper entity present."""
 
 
 class RulesParams(_Section):
-    """Thresholds of the deterministic segmenter; the paper's policy hints, as numbers."""
+    """Thresholds of the deterministic ``rules`` segmenter: the paper's policy hints, as numbers.
+
+    Distances are in scene units (metres for the simulator and for metric depth; relative depth needs
+    ``relations.z_scale``); speeds are in scene units per second. See :mod:`tasks.seed_labels.rules`.
+    """
 
     near_contact: float = Field(0.05, gt=0.0)
-    """Gripper–object distance (scene units, metres in simulation) below which a gripper is 'near'."""
-    near_relative: float = Field(0.15, gt=0.0, le=1.0)
-    """Scale-free alternative: 'near' below this fraction of the episode's distance range."""
+    """r_t below this: the gripper touches or holds the object (a near-contact plateau when r_t is flat)."""
+    near_zone: float = Field(0.10, gt=0.0)
+    """r_t below this and closing: a fine approach (precision)."""
+    plateau_speed: float = Field(0.02, gt=0.0)
+    """|dr/dt| below this: r_t is flat (a plateau); above: the pair is closing or separating."""
+    transit_speed: float = Field(0.30, gt=0.0)
+    """Closing faster than this is transit, not a fine approach."""
+    separate_speed: float = Field(0.05, gt=0.0)
+    """r_t growing faster than this outside contact: a retreat (casual)."""
+    static_speed: float = Field(0.01, ge=0.0)
+    """Gripper speed below this: static, no evidence either way (the previous intent continues)."""
+    slow_speed: float = Field(0.08, gt=0.0)
+    """Gripper speed below this (and above ``static_speed``): a micro-adjustment; above: transit."""
+    steady_accel: float = Field(0.1, gt=0.0)
+    """|d speed/dt| below this: steady, low-variance motion (a micro-adjustment, not a speed-up or slow-down)."""
+    smoothing: int = Field(5, ge=1)
+    """Window (frames) of the moving average applied to r_t and positions before differentiating."""
     l_min: int = Field(8, ge=1)
     g_min: int = Field(5, ge=0)
     hysteresis: int = Field(3, ge=1)
     l_micro: int = Field(6, ge=0)
-    max_segments: int = Field(4, ge=2)
-    smoothing: int = Field(5, ge=1)
+    max_segments: int = Field(4, ge=1)
+    """Parsimony: segments beyond this many are merged away unless their evidence is strong."""
+    strong_evidence: int = Field(15, ge=0)
+    """Frames of a segment's own-label evidence that make it 'strong' (kept against parsimony)."""
+    proprio_slow: float = Field(0.35, gt=0.0, le=1.0)
+    """Proprioception fallback: joint speed below this fraction of the episode's 90th percentile is slow."""
+    event_context: int = Field(15, ge=0)
+    """Proprioception fallback: frames around a gripper-event window where slow motion means precision."""
 
 
 class SeedLabelsParams(_Section):
@@ -83,6 +123,10 @@ class SeedLabelsParams(_Section):
     seed_episode: int = Field(0, ge=0)
     rules: RulesParams = RulesParams()
     llm_fallback: Literal["fail", "rules"] = "rules"
+    """When the requested backend is unavailable: fail, or segment with ``rules`` and record it."""
+    force_gripper: bool = False
+    """Apply gripper-event precision forcing (paper §C) to the seed labels themselves. Off by default:
+    forcing goes on top of the final labels downstream, and ALOHA's gripper opens during the approach."""
 
 
 class GripperParams(_Section):
@@ -110,7 +154,11 @@ class PropagateParams(_Section):
         "norms",
         "angles",
     )
-    seed_episodes: tuple[int, ...] = (0,)
+    seed_episodes: tuple[int, ...] | None = None
+    """Which labelled episodes of the seed-labels input act as seeds; ``None``: every one."""
+    auto_rho_tol: float = Field(0.02, gt=0.0, lt=1.0)
+    """``rho: auto``: keep widening the band while the normalised cost falls by at least this fraction."""
+    auto_rho_max: float = Field(0.4, gt=0.05, le=1.0)
     workers: int = Field(2, ge=1)
     gripper: GripperParams = GripperParams()
 
@@ -126,10 +174,21 @@ class CompileParams(_Section):
     """compile stage: replicate-before-downsample and geometric consistency (paper §C)."""
 
     factors: dict[Literal["casual", "precision"], int] = {"precision": 2, "casual": 4}
+    """RBD downsampling factor per label (the paper's settings: 2/4, 1/3, 4/6 as precision/casual)."""
     chunk_size: int = Field(100, ge=1)
     """Original chunk horizon K (ACT's default 100)."""
     write_dataset: bool = True
+    """False: write only ``replicas.parquet`` and ``compile.json`` (no LeRobot dataset; streams)."""
     video: bool = True
+    """Re-encode the source's video cameras into the compiled dataset (False: state-only output)."""
+    require_video: bool = False
+    """Fail when a camera's source video is missing, instead of leaving that camera out with a warning."""
+    min_replica_frames: int = Field(2, ge=1)
+    """Replicas keeping fewer frames than this are not written (only very short episodes have them)."""
+    writer: Literal["bulk", "add_frame"] = "bulk"
+    """How episodes go through lerobot's API: whole columns at once, or lerobot's per-frame loop."""
+    vcodec: str = "libsvtav1"
+    """Video codec for re-encoded cameras (lerobot's choices: libsvtav1, h264, hevc, ...)."""
 
     @field_validator("factors")
     @classmethod

@@ -218,6 +218,32 @@ def atomic_path(path: Path) -> Iterator[Path]:
             tmp.unlink()
 
 
+@contextmanager
+def atomic_dir(path: Path) -> Iterator[Path]:
+    """Yield a temporary folder beside ``path``; on success it replaces ``path`` whole, else it is removed.
+
+    A stage that writes several files builds them all in the temporary folder, so a killed run never
+    leaves a folder mixing old and new outputs.
+    """
+    import shutil
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
 def write_table(data: pa.Table | pl.DataFrame | Mapping[str, Any], path: Path, schema: str) -> pa.Table:
     """Validate ``data`` against the named schema and write it atomically to ``path``."""
     table = _as_arrow(data, SCHEMAS[schema], str(path))

@@ -1,0 +1,167 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tasks.params import GripperParams, PropagateParams
+from tasks.propagate.dtw import dtw_path
+from tasks.propagate.seeds import read_seed_labels
+from tasks.propagate.stage import Seed, propagate_episode
+from tasks.propagate.transfer import index_map, mapped_codes, transfer_segments
+from tasks.segments import Segment, SegmentError, check_cover, codes_to_segments, segments_to_codes
+
+
+def _warp(x: np.ndarray, rates: list[tuple[int, float]]) -> np.ndarray:
+    """Resample x with piecewise tempo: each (n_src_frames, speed) block plays at 1/speed."""
+    t = []
+    pos = 0.0
+    for n, speed in rates:
+        end = pos + n
+        while pos < end:
+            t.append(pos)
+            pos += speed
+    t = np.clip(np.asarray(t), 0, len(x) - 1)
+    idx = np.arange(len(x))
+    return np.stack([np.interp(t, idx, x[:, d]) for d in range(x.shape[1])], 1), t
+
+
+def _trajectory(n: int = 300, d: int = 6, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    # Smooth, non-repeating signal: cumulative random walk, lightly smoothed.
+    x = np.cumsum(rng.normal(size=(n, d)), 0)
+    k = np.ones(9) / 9
+    return np.stack([np.convolve(x[:, j], k, mode="same") for j in range(d)], 1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 60), st.integers(2, 60), st.integers(0, 2**31 - 1))
+def test_index_map_is_monotone_and_in_range(t0: int, tk: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    res = dtw_path(rng.normal(size=(t0, 3)), rng.normal(size=(tk, 3)), rho=0.3)
+    m = index_map(res.path, t0, tk)
+    assert m.shape == (t0,)
+    assert (np.diff(m) >= 0).all()
+    assert m[0] == 0 and m[-1] == tk - 1
+    assert m.min() >= 0 and m.max() <= tk - 1
+
+
+def test_transfer_follows_a_known_time_warp() -> None:
+    x0 = _trajectory()
+    seed_segs = [Segment(0, 80, "casual"), Segment(80, 150, "precision"), Segment(150, 300, "casual")]
+    # target: first 80 seed frames played 1.5x slower, the rest 1.25x faster
+    xk, t = _warp(x0, [(80, 1 / 1.5), (220, 1.25)])
+    res = dtw_path(x0, xk, rho=0.1)
+    m = index_map(res.path, len(x0), len(xk))
+    segs = transfer_segments(seed_segs, m, x0, xk, window=12, pool=5)
+    true_b1 = int(np.searchsorted(t, 80))
+    true_b2 = int(np.searchsorted(t, 150))
+    assert [s.label for s in segs] == ["casual", "precision", "casual"]
+    assert abs(segs[0].end - true_b1) <= 2 and abs(segs[1].end - true_b2) <= 2
+    codes = mapped_codes(segs, len(xk))
+    check_cover(codes_to_segments(codes), len(xk))
+
+
+def test_collapsed_segment_is_dropped_and_gap_is_precision() -> None:
+    x = _trajectory(60, 3)
+    m = np.array([0] * 30 + list(range(1, 31)))  # seed frames 0..29 all map to target frame 0
+    segs = transfer_segments(
+        [Segment(0, 20, "casual"), Segment(20, 40, "casual"), Segment(40, 60, "casual")], m, x, x[:31], window=0
+    )
+    assert [(s.start, s.end) for s in segs] == [(0, 11), (11, 31)]
+    segs2 = [s for s in segs if s.start > 0]
+    codes = mapped_codes(segs2, 31)
+    assert (codes[:11] == 1).all() and (codes[11:] == 0).all()
+
+
+def test_seed_keeps_its_labels_and_forcing_overrides() -> None:
+    x = _trajectory(100, 4)
+    segs = [Segment(0, 50, "casual"), Segment(50, 100, "casual")]
+    g = np.zeros(100)
+    g[70:] = 1.0  # a gripper closing at frame ~70
+    params = PropagateParams()
+    r = propagate_episode([Seed(3, x, segs)], x, 3, g, params)
+    assert r.seed == 3 and r.cost == 0.0
+    assert r.forced[64:72].all() and not r.forced[:60].any()
+    assert (r.codes[r.forced] == 1).all() and (r.codes[~r.forced] == 0).all()
+
+
+def test_target_takes_the_best_aligned_seed() -> None:
+    a, b = _trajectory(200, 4, seed=1), _trajectory(200, 4, seed=2)
+    target, _ = _warp(b, [(200, 0.9)])
+    seeds = [Seed(0, a, [Segment(0, 200, "casual")]), Seed(1, b, [Segment(0, 200, "precision")])]
+    r = propagate_episode(seeds, target, 7, np.zeros(len(target)), PropagateParams(gripper=GripperParams()))
+    assert r.seed == 1 and (r.codes == 1).all()
+
+
+def test_auto_rho_widens_when_the_band_clips_the_alignment() -> None:
+    x0 = _trajectory(400, 4)
+    # a phase played 2.5x slower: the true path leaves a 5 % band
+    xk, _ = _warp(x0, [(60, 1 / 2.5), (340, 1.0)])
+    fixed = propagate_episode([Seed(0, x0, [Segment(0, 400, "casual")])], xk, 1, np.zeros(len(xk)), PropagateParams(rho=0.05))
+    auto = propagate_episode([Seed(0, x0, [Segment(0, 400, "casual")])], xk, 1, np.zeros(len(xk)), PropagateParams(rho="auto"))
+    assert auto.rho is not None and auto.rho > 0.05
+    assert auto.cost < fixed.cost
+
+
+# -- seed label files -----------------------------------------------------------------------------------
+SEGS = [
+    {"episode_index": 2, "start": 0, "end": 40, "label": "casual"},
+    {"episode_index": 2, "start": 40, "end": 100, "label": "precision"},
+]
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "csv", "json", "json-wrapped", "dir"])
+def test_seed_labels_in_every_format(tmp_path: Path, fmt: str) -> None:
+    df = pl.DataFrame(SEGS)
+    if fmt == "parquet":
+        path = tmp_path / "s.parquet"
+        df.write_parquet(path)
+    elif fmt == "csv":
+        path = tmp_path / "s.csv"
+        df.write_csv(path)
+    elif fmt == "json":
+        path = tmp_path / "s.json"
+        path.write_text(json.dumps(SEGS))
+    elif fmt == "json-wrapped":
+        path = tmp_path / "s.json"
+        path.write_text(json.dumps({"segments": SEGS}))
+    else:
+        path = tmp_path / "seed"
+        path.mkdir()
+        df.write_parquet(path / "segments.parquet")
+    out = read_seed_labels(path, {0: 80, 2: 100})
+    assert out == {2: [Segment(0, 40, "casual"), Segment(40, 100, "precision")]}
+
+
+@pytest.mark.parametrize(
+    ("rows", "message"),
+    [
+        (SEGS[:1], r"episode 2: gap, frames \[40, 100\) are not covered"),
+        (SEGS + [{"episode_index": 2, "start": 90, "end": 100, "label": "casual"}], "overlap"),
+        ([{**SEGS[0], "label": "fast"}, SEGS[1]], r"'label' has value\(s\) \['fast'\]"),
+        ([{**r, "episode_index": 9} for r in SEGS], "seed episode 9 is not in the dataset"),
+    ],
+)
+def test_bad_seed_labels(tmp_path: Path, rows: list[dict[str, object]], message: str) -> None:
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(rows))
+    with pytest.raises(SegmentError, match=message):
+        read_seed_labels(path, {0: 80, 2: 100})
+
+
+def test_seed_labels_missing_column(tmp_path: Path) -> None:
+    path = tmp_path / "s.csv"
+    pl.DataFrame(SEGS).drop("label").write_csv(path)
+    with pytest.raises(SegmentError, match=r"missing column\(s\) \['label'\]"):
+        read_seed_labels(path, {2: 100})
+
+
+def test_codes_roundtrip() -> None:
+    segs = [Segment(0, 5, "casual"), Segment(5, 9, "precision")]
+    assert codes_to_segments(segments_to_codes(segs, 9)) == segs

@@ -86,19 +86,19 @@ class RulesParams(_Section):
 
     near_contact: float = Field(0.05, gt=0.0)
     """r_t below this: the gripper touches or holds the object (a near-contact plateau when r_t is flat)."""
-    near_zone: float = Field(0.10, gt=0.0)
+    near_zone: float = Field(0.14, gt=0.0)
     """r_t below this and closing: a fine approach (precision)."""
     plateau_speed: float = Field(0.02, gt=0.0)
     """|dr/dt| below this: r_t is flat (a plateau); above: the pair is closing or separating."""
-    transit_speed: float = Field(0.30, gt=0.0)
+    transit_speed: float = Field(0.20, gt=0.0)
     """Closing faster than this is transit, not a fine approach."""
     separate_speed: float = Field(0.05, gt=0.0)
-    """r_t growing faster than this outside contact: a retreat (casual)."""
+    """r_t growing faster than this, the gripper itself moving away at least as fast: a retreat (casual)."""
     static_speed: float = Field(0.01, ge=0.0)
     """Gripper speed below this: static, no evidence either way (the previous intent continues)."""
     slow_speed: float = Field(0.08, gt=0.0)
     """Gripper speed below this (and above ``static_speed``): a micro-adjustment; above: transit."""
-    steady_accel: float = Field(0.1, gt=0.0)
+    steady_accel: float = Field(0.2, gt=0.0)
     """|d speed/dt| below this: steady, low-variance motion (a micro-adjustment, not a speed-up or slow-down)."""
     smoothing: int = Field(5, ge=1)
     """Window (frames) of the moving average applied to r_t and positions before differentiating."""

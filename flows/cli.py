@@ -66,6 +66,39 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False) -> 
     warnings.simplefilter("default")
 
 
+@sample_app.command("aloha")
+def sample_aloha(
+    out: OutOpt,
+    task: Annotated[str, typer.Option(help="transfer_cube or insertion.")] = "transfer_cube",
+    episodes: Annotated[int, typer.Option(help="Successful episodes to keep.")] = 50,
+    seed: Annotated[int, typer.Option(help="Seed of object poses, tempo and waypoint noise.")] = 0,
+    render: Annotated[str, typer.Option(help="none (state only) or top (camera video + masks).")] = "none",
+    jitter: Annotated[float, typer.Option(help="Tempo jitter j: waypoint intervals scaled by U[1-j, 1+j].")] = 0.3,
+    workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
+    overwrite: Annotated[bool, typer.Option(help="Replace a non-empty --out.")] = False,
+    params: ParamsOpt = None,
+) -> None:
+    """Scripted ALOHA demonstrations (ACT's recipe) as a LeRobot v3.0 data set with ground truth in sim/."""
+    from pydantic import ValidationError
+
+    from tasks.params import SampleParams
+    from tasks.sample.aloha import generate_aloha
+
+    base = load(params).sample if params is not None else SampleParams()
+    try:
+        sp = SampleParams.model_validate({**base.model_dump(), "task": task, "episodes": episodes, "seed": seed,
+                                          "render": render, "jitter": jitter, "workers": workers})
+    except ValidationError as exc:
+        fail(ValueError("; ".join(f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
+                                  for e in exc.errors())))
+    man = run_guarded(generate_aloha, out, sp, progress=True, overwrite=overwrite)
+    m = man.metrics
+    console.print(
+        f"sample aloha {sp.task}: {m['episodes']} episodes from {m['attempts']} attempts "
+        f"(success {m['success_rate']:.0%}) in {m['wall_seconds']:.1f} s -> {out}"
+    )
+
+
 @app.command()
 def info(
     path: Annotated[Path, typer.Argument(help="LeRobot dataset root.")],

@@ -314,3 +314,27 @@ def gripper_forcing_windows(g: np.ndarray, params: GripperParams) -> list[tuple[
     g = np.asarray(g)
     frames = gripper_event_frames(g, params.lookahead, params.threshold)
     return gripper_event_windows(frames, g.shape[0], params.eps, params.min_samples, params.pad)
+
+
+def gripper_groups(info: DatasetInfo, dims: Sequence[int]) -> list[list[int]]:
+    """Positions in ``dims`` grouped by hand: one group per side (``left`` / ``right`` in the names).
+
+    A parallel gripper (ALOHA) is one dimension per side, so each group has one member. A dexterous
+    hand (the G1's Inspire hands: six finger joints per side) is one group per side, and its gripper
+    command is the mean of its normalised finger commands: a grasp closes all fingers together, while
+    single-finger jitter in teleoperation would otherwise trigger spurious events. Dimensions without a
+    side in their name stay alone.
+    """
+    names = info.names(ACTION) or ()
+    groups: dict[str, list[int]] = {}
+    for pos, d in enumerate(dims):
+        name = names[d].lower() if d < len(names) else ""
+        side = "left" if "left" in name else "right" if "right" in name else f"dim{d}"
+        groups.setdefault(side, []).append(pos)
+    return list(groups.values())
+
+
+def hand_signal(g: np.ndarray, groups: Sequence[Sequence[int]]) -> np.ndarray:
+    """Per-hand gripper command ``(T, len(groups))``: the mean of each group's normalised columns."""
+    g = np.asarray(g, dtype=np.float64)
+    return np.stack([g[:, list(grp)].mean(axis=1) for grp in groups], axis=1)

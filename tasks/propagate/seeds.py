@@ -38,11 +38,13 @@ def _read_any(path: Path) -> pl.DataFrame:
             if isinstance(data, Mapping):
                 data = data.get("segments")
             if not isinstance(data, list):
-                raise SegmentError(f"{path}: expected a list of segments or {{\"segments\": [...]}}")
+                raise SegmentError(f'{path}: expected a list of segments or {{"segments": [...]}}')
             return pl.DataFrame(data)
     except (pl.exceptions.PolarsError, json.JSONDecodeError, OSError) as exc:
         raise SegmentError(f"{path}: cannot read seed labels ({exc})") from exc
-    raise SegmentError(f"{path}: seed labels must be .parquet, .csv or .json (or a folder with segments.parquet)")
+    raise SegmentError(
+        f"{path}: seed labels must be .parquet, .csv or .json (or a folder with segments.parquet)"
+    )
 
 
 def read_seed_labels(path: Path, lengths: Mapping[int, int]) -> dict[int, list[Segment]]:

@@ -50,9 +50,10 @@ from tasks.segments import (
     codes_to_segments,
     force_precision,
     gripper_forcing_windows,
+    gripper_groups,
     gripper_range,
+    hand_signal,
     normalise_gripper,
-    segments_to_codes,
 )
 
 log = logging.getLogger(__name__)
@@ -134,7 +135,9 @@ def propagate_episode(
         assert best is not None
         _, seed, res, rho = best
         m = index_map(res.path, seed.features.shape[0], tk)
-        segs = transfer_segments(seed.segments, m, seed.features, features, params.snap_window, params.snap_pool)
+        segs = transfer_segments(
+            seed.segments, m, seed.features, features, params.snap_window, params.snap_pool
+        )
         best_seed, cost = seed.episode, float(res.cost)
     codes = mapped_codes(segs, tk)
     windows = gripper_forcing_windows(gripper, params.gripper)
@@ -231,10 +234,11 @@ def propagate_labels(
     ]
     dims = gripper_dims(reader.info, params.gripper.dims)
     g_range = gripper_range(reader, dims)
+    hands = gripper_groups(reader.info, dims)
 
     def work(ep: Episode) -> EpisodeResult:
         x = stats.apply(_features(ep, params))
-        g = normalise_gripper(ep.action[:, list(dims)], *g_range)
+        g = hand_signal(normalise_gripper(ep.action[:, list(dims)], *g_range), hands)
         return propagate_episode(seeds, x, ep.index, g, params)
 
     costs: list[float] = []
@@ -244,7 +248,9 @@ def propagate_labels(
         seg_w = TableWriter(tmp / "segments.parquet", "segments")
         lab_w = TableWriter(tmp / "frame_labels.parquet", "frame_labels")
         with seg_w, lab_w:
-            for r in _run_ordered(work, reader.iter_episodes(targets), params.workers, len(targets), progress):
+            for r in _run_ordered(
+                work, reader.iter_episodes(targets), params.workers, len(targets), progress
+            ):
                 seg, lab = _episode_tables(r)
                 seg_w.write(seg)
                 lab_w.write(lab)
@@ -271,8 +277,15 @@ def propagate_labels(
             [tmp / "segments.parquet", tmp / "frame_labels.parquet"],
             params,
             code_version(),
-            inputs=[input_ref("dataset", Path(dataset) / "meta" / "info.json"), input_ref("seed_labels", Path(seed_labels))],
-            backend={"aligner": "banded_dtw", "seed_episodes": sorted(seed_segments), "gripper_dims": list(dims)},
+            inputs=[
+                input_ref("dataset", Path(dataset) / "meta" / "info.json"),
+                input_ref("seed_labels", Path(seed_labels)),
+            ],
+            backend={
+                "aligner": "banded_dtw",
+                "seed_episodes": sorted(seed_segments),
+                "gripper_dims": list(dims),
+            },
             metrics=metrics,
             started=started,
         )

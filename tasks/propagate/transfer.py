@@ -45,8 +45,15 @@ def _summaries(x: np.ndarray, pool: int) -> tuple[np.ndarray, np.ndarray]:
     return before, after
 
 
-def snap_boundary(seed_before: np.ndarray, seed_after: np.ndarray, tgt_before: np.ndarray, tgt_after: np.ndarray,
-                  guess: int, window: int, tk: int) -> int:
+def snap_boundary(
+    seed_before: np.ndarray,
+    seed_after: np.ndarray,
+    tgt_before: np.ndarray,
+    tgt_after: np.ndarray,
+    guess: int,
+    window: int,
+    tk: int,
+) -> int:
     """The boundary in ``[guess - window, guess + window] ∩ [1, tk - 1]`` whose summary is closest to the seed's.
 
     Ties go to the candidate nearest ``guess``. Boundaries at the episode's ends are not moved.
@@ -106,7 +113,9 @@ def transfer_segments(
         start = max(s.start, cursor)
         if s.end <= start:
             continue  # collapsed by the mapping or fully overlapped: drop this segment only
-        trimmed.append(MappedSegment(start, s.end, s.label, s.snap_start, s.snap_end, s.seed_start, s.seed_end))
+        trimmed.append(
+            MappedSegment(start, s.end, s.label, s.snap_start, s.snap_end, s.seed_start, s.seed_end)
+        )
         cursor = s.end
     return trimmed
 

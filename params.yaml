@@ -23,6 +23,9 @@ propagate:
   snap_window: 12    # W: boundary snapping window, frames
   seed_episodes: [0]
   workers: 2
+  gripper:           # gripper-event precision forcing (paper §C); seed_labels reads it too
+    lookahead: 4
+    threshold: 0.03
 
 compile:
   factors:

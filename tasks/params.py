@@ -140,6 +140,10 @@ class GripperParams(_Section):
     """DBSCAN neighbourhood in frames."""
     min_samples: int = Field(1, ge=1)
     pad: int = Field(2, ge=0)
+    max_event_s: float | None = Field(1.2, gt=0.0)
+    """A cluster of candidate frames lasting longer than this (seconds) is a slow, continuous gripper
+    motion (a scripted gripper opening all along an approach, a hand drifting), not a grasp or release:
+    it is not forced. ``None`` applies the paper's rule literally."""
 
 
 class PropagateParams(_Section):

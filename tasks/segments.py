@@ -309,11 +309,19 @@ def force_precision(codes: np.ndarray, windows: Iterable[tuple[int, int]]) -> tu
     return out, forced
 
 
-def gripper_forcing_windows(g: np.ndarray, params: GripperParams) -> list[tuple[int, int]]:
-    """Event windows of one episode's normalised gripper command under ``params`` (paper §C)."""
+def gripper_forcing_windows(g: np.ndarray, params: GripperParams, fps: float | None = None) -> list[tuple[int, int]]:
+    """Event windows of one episode's normalised gripper command under ``params`` (paper §C).
+
+    With ``fps`` and ``params.max_event_s`` set, windows whose cluster (before padding) lasts longer
+    than ``max_event_s`` are dropped: see :class:`tasks.params.GripperParams`.
+    """
     g = np.asarray(g)
     frames = gripper_event_frames(g, params.lookahead, params.threshold)
-    return gripper_event_windows(frames, g.shape[0], params.eps, params.min_samples, params.pad)
+    windows = gripper_event_windows(frames, g.shape[0], params.eps, params.min_samples, params.pad)
+    if fps is not None and params.max_event_s is not None:
+        limit = params.max_event_s * fps
+        windows = [(a, b) for a, b in windows if (b - a) - 2 * params.pad <= limit]
+    return windows
 
 
 def gripper_groups(info: DatasetInfo, dims: Sequence[int]) -> list[list[int]]:

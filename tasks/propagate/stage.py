@@ -115,6 +115,7 @@ def propagate_episode(
     episode: int,
     gripper: np.ndarray,
     params: PropagateParams,
+    fps: float | None = None,
 ) -> EpisodeResult:
     """Labels of one target episode from the best-aligned seed, then gripper-event forcing."""
     tk = features.shape[0]
@@ -140,7 +141,7 @@ def propagate_episode(
         )
         best_seed, cost = seed.episode, float(res.cost)
     codes = mapped_codes(segs, tk)
-    windows = gripper_forcing_windows(gripper, params.gripper)
+    windows = gripper_forcing_windows(gripper, params.gripper, fps)
     codes, forced = force_precision(codes, windows)
     return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, forced)
 
@@ -239,7 +240,7 @@ def propagate_labels(
     def work(ep: Episode) -> EpisodeResult:
         x = stats.apply(_features(ep, params))
         g = hand_signal(normalise_gripper(ep.action[:, list(dims)], *g_range), hands)
-        return propagate_episode(seeds, x, ep.index, g, params)
+        return propagate_episode(seeds, x, ep.index, g, params, reader.info.fps)
 
     costs: list[float] = []
     precision_frames = frames = forced_frames = 0

@@ -176,3 +176,112 @@ def test_seed_labels_missing_column(tmp_path: Path) -> None:
 def test_codes_roundtrip() -> None:
     segs = [Segment(0, 5, "casual"), Segment(5, 9, "precision")]
     assert codes_to_segments(segments_to_codes(segs, 9)) == segs
+
+
+# -- the stage, end to end --------------------------------------------------------------------------------
+HAND_LABELS = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_hand_labels.csv"
+
+
+def test_stage_on_real_g1_from_one_hand_labelled_episode(tmp_path: Path, g1_root: Path) -> None:
+    from tasks.manifest import read_manifest
+    from tasks.propagate.stage import propagate_labels
+    from tasks.schemas import read_frame
+
+    seed = tmp_path / "seed.csv"
+    pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 1).write_csv(seed)
+    out = tmp_path / "labels"
+    man = propagate_labels(g1_root, seed, out, PropagateParams(), progress=False)
+    labels = read_frame(out / "frame_labels.parquet", "frame_labels")
+    segs = read_frame(out / "segments.parquet", "segments")
+    assert labels.height == 35_965
+    per_ep = labels.group_by("episode_index").agg(pl.len(), pl.col("frame_index").max()).sort("episode_index")
+    assert per_ep.height == 100 and (per_ep["len"] == per_ep["frame_index"] + 1).all()
+    # segments and frame labels agree, and every episode is covered exactly
+    from tasks.dataset.reader import DatasetReader
+    from tasks.segments import validate_segments
+
+    lengths = {i: m.length for i, m in DatasetReader(g1_root).episodes.items()}
+    validate_segments(segs.to_arrow(), lengths)
+    ep1 = segs.filter(pl.col("episode_index") == 1)
+    assert ep1["seed_episode"].unique().to_list() == [1]
+    # the seed keeps its hand labels where gripper forcing did not override them
+    hand = pl.read_csv(seed)
+    lab1 = labels.filter(pl.col("episode_index") == 1)
+    expected = np.concatenate([[r[3]] * (r[2] - r[1]) for r in hand.iter_rows()])
+    unforced = ~lab1["forced"].to_numpy()
+    assert (lab1["label"].to_numpy()[unforced] == expected[unforced]).all()
+    assert man.stage == "propagate" and read_manifest(out).outputs[0].rows == segs.height
+    assert 0.2 < man.metrics["precision_fraction"] < 0.8
+    assert {o.path for o in man.outputs} == {"segments.parquet", "frame_labels.parquet"}
+
+
+def test_stage_fails_cleanly_and_publishes_nothing(tmp_path: Path, g1_root: Path) -> None:
+    from tasks.propagate.stage import propagate_labels
+
+    seed = tmp_path / "seed.csv"
+    pl.DataFrame(SEGS[:1]).write_csv(seed)  # does not cover episode 2
+    out = tmp_path / "labels"
+    with pytest.raises(SegmentError, match="episode 2: gap"):
+        propagate_labels(g1_root, seed, out, PropagateParams(), progress=False)
+    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == ["seed.csv"]
+
+
+def test_stage_rejects_unknown_seed_episode_choice(tmp_path: Path, g1_root: Path) -> None:
+    from tasks.propagate.stage import propagate_labels
+
+    seed = tmp_path / "seed.csv"
+    pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 1).write_csv(seed)
+    with pytest.raises(ValueError, match=r"propagate\.seed_episodes lists \[4\], which have no labels"):
+        propagate_labels(g1_root, seed, tmp_path / "o", PropagateParams(seed_episodes=(4,)), progress=False)
+
+
+def test_short_target_is_precision_throughout() -> None:
+    x = _trajectory(100, 4)
+    r = propagate_episode([Seed(0, x, [Segment(0, 100, "casual")])], x[:6], 5, np.zeros(6), PropagateParams())
+    assert (r.codes == 1).all() and np.isnan(r.cost)
+
+
+def test_cli_propagate_on_a_subset(tmp_path: Path, g1_root: Path) -> None:
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    seed = tmp_path / "seed.json"
+    seed.write_text(
+        json.dumps({"segments": pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 2).to_dicts()})
+    )
+    res = CliRunner().invoke(
+        app,
+        [
+            "stage",
+            "propagate",
+            "--dataset",
+            str(g1_root),
+            "--seed-labels",
+            str(seed),
+            "--out",
+            str(tmp_path / "o"),
+            "--episodes",
+            "0,3,7",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    import polars as pl2
+
+    assert sorted(
+        pl2.read_parquet(tmp_path / "o" / "segments.parquet")["episode_index"].unique().to_list()
+    ) == [0, 3, 7]
+    bad = CliRunner().invoke(
+        app,
+        [
+            "stage",
+            "propagate",
+            "--dataset",
+            str(g1_root),
+            "--seed-labels",
+            str(tmp_path / "nope.csv"),
+            "--out",
+            str(tmp_path / "p"),
+        ],
+    )
+    assert bad.exit_code == 2 and "nope.csv" in bad.output

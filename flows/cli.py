@@ -125,3 +125,108 @@ def info(
     out.print(f"cameras: {', '.join(summary['cameras']) or '(none)'}")
     for cam, eps in summary["missing_videos"].items():
         out.print(f"[yellow]missing videos[/] {cam}: {len(eps)} of {summary['episodes']} episodes")
+
+
+# -- tracks, relations, seed labels; evaluate / plot segments ------------------------------------------
+def _episode_list(spec: str | None) -> list[int] | None:
+    """``"0,2,5-7"`` -> ``[0, 2, 5, 6, 7]``; ``None`` stays ``None``."""
+    if spec is None:
+        return None
+    out: list[int] = []
+    try:
+        for part in spec.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                out.extend(range(int(a), int(b) + 1))
+            elif part:
+                out.append(int(part))
+    except ValueError:
+        fail(ValueError(f"--episodes {spec!r}: expected comma-separated indices or ranges such as 0,2,5-7"))
+    return out
+
+
+@stage_app.command("tracks")
+def stage_tracks(dataset: DatasetOpt, out: OutOpt, params: ParamsOpt = None) -> None:
+    """Per-frame entity detections per camera (backend from params: oracle = the simulator's masks)."""
+    from tasks.tracks.build import build_tracks
+
+    p = load(params)
+    man = run_guarded(build_tracks, dataset, out, p.tracks)
+    console.print(f"tracks: {man.metrics['rows']} rows ({man.metrics['detected_fraction']:.1%} detected) -> {out}")
+
+
+@stage_app.command("relations")
+def stage_relations(
+    dataset: DatasetOpt,
+    out: OutOpt,
+    tracks: Annotated[Path | None, typer.Option("--tracks", help="tracks stage folder (relations.source: camera).")] = None,
+    params: ParamsOpt = None,
+) -> None:
+    """center_3d per entity (Eq. 1) and gripper-object distances r_t (Eq. 2), per frame and camera."""
+    from tasks.relations.compute import compute_relations
+
+    p = load(params)
+    man = run_guarded(compute_relations, dataset, tracks, out, p.relations)
+    console.print(f"relations ({p.relations.source}): {man.metrics['episodes']} episodes -> {out}")
+
+
+@stage_app.command("seed_labels")
+def stage_seed_labels(
+    dataset: DatasetOpt,
+    out: OutOpt,
+    relations: Annotated[
+        Path | None, typer.Option("--relations", help="relations stage folder; omit for proprioception only.")
+    ] = None,
+    params: ParamsOpt = None,
+    episodes: Annotated[
+        str | None, typer.Option(help="Label these episodes, each on its own (e.g. 0-19); default: the seed episode.")
+    ] = None,
+) -> None:
+    """Casual/precision segments of the seed episode by the deterministic rules backend."""
+    from tasks.seed_labels.stage import segment_seed
+
+    p = load(params)
+    man = run_guarded(segment_seed, dataset, relations, out, p.seed_labels, p.propagate.gripper,
+                      episodes=_episode_list(episodes))
+    eps = man.metrics["episodes"]
+    console.print(f"seed_labels ({man.backend['name']}, from {man.backend['input']}): "
+                  f"{sum(v['segments'] for v in eps.values())} segments over {len(eps)} episode(s) -> {out}")
+
+
+@evaluate_app.command("segments")
+def evaluate_segments_cmd(
+    pred: Annotated[Path, typer.Option("--pred", help="Predicted segments: .parquet, stage folder or dataset.")],
+    truth: Annotated[Path, typer.Option("--truth", help="Truth segments: .parquet, stage folder or sample dataset.")],
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Frame accuracy, macro segment IoU, segment F1@0.5, boundary MAE and segment counts."""
+    from tasks.evaluate.segments import evaluate_segments
+
+    report = run_guarded(evaluate_segments, pred, truth)
+    if as_json:
+        sys.stdout.write(json.dumps(report, indent=2) + "\n")
+        return
+    table = Table("episode", "frame acc", "seg IoU", "seg F1@.5", "boundary MAE", "#pred/#true")
+    rows = [*report["episodes"].items(), ("overall", report["overall"])]
+    for ep, m in rows:
+        mae = "-" if m["boundary_mae"] is None else f"{m['boundary_mae']:.1f}"
+        counts = f"{m['n_pred']:g}/{m['n_true']:g}"
+        table.add_row(ep, f"{m['frame_accuracy']:.3f}", f"{m['segment_iou']:.3f}", f"{m['segment_f1']:.3f}", mae,
+                      counts)
+    Console().print(table)
+
+
+@plot_app.command("segments")
+def plot_segments_cmd(
+    segments: Annotated[Path, typer.Option("--segments", help="Segments to draw: .parquet or stage folder.")],
+    out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
+    truth: Annotated[Path | None, typer.Option("--truth", help="Truth segments (file, folder or dataset).")] = None,
+    relations: Annotated[Path | None, typer.Option("--relations", help="relations folder: r_t curves.")] = None,
+    episodes: Annotated[str | None, typer.Option(help="Episodes to draw, e.g. 0,1,2 (default: first 3).")] = None,
+) -> None:
+    """Timeline PNG: one row per episode with truth, prediction and r_t underneath."""
+    from tasks.evaluate.segments_plot import plot_segments
+
+    path = run_guarded(plot_segments, segments, out, truth, relations, _episode_list(episodes))
+    console.print(f"plot: {path}")

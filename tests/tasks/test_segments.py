@@ -30,7 +30,7 @@ from tasks.segments import (
     table_segments,
     validate_segments,
 )
-from tests.factories import make_v3_dataset
+from tests.tasks.sim_fixtures import write_v3_dataset
 
 C, P = "casual", "precision"
 
@@ -98,7 +98,7 @@ def test_normalise_gripper_keeps_unit_range_and_scales_others() -> None:
 
 
 def test_gripper_range_from_v3_stats_and_by_scan(tmp_path: Path) -> None:
-    root = make_v3_dataset(tmp_path / "ds", lengths=[20, 25], dim=4)
+    root = write_v3_dataset(tmp_path / "ds", lengths=[20, 25], dim=4)
     reader = DatasetReader(root)
     lo, hi = gripper_range(reader, (3,))
     acts = np.concatenate([e.action[:, 3] for e in reader.iter_episodes()])
@@ -111,7 +111,7 @@ def test_gripper_range_from_v3_stats_and_by_scan(tmp_path: Path) -> None:
 
 
 def test_gripper_dims_out_of_range(tmp_path: Path) -> None:
-    reader = DatasetReader(make_v3_dataset(tmp_path / "ds", lengths=[10], dim=4))
+    reader = DatasetReader(write_v3_dataset(tmp_path / "ds", lengths=[10], dim=4))
     with pytest.raises(DatasetError, match=r"gripper dimension\(s\) \[7\] out of range; column 'action' has 4"):
         gripper_signal(reader, 0, GripperParams(dims=(7,)))
 

@@ -1,0 +1,290 @@
+"""relations stage: ``center_3d`` of every entity (paper Eq. 1) and gripper–object distances (Eq. 2).
+
+    compute_relations(dataset, tracks, out_dir, RelationsParams(...)) -> StageManifest
+    # writes OUT/centers.parquet (schema centers) and OUT/relations.parquet (schema relations)
+
+Sources (``params.source``):
+
+* ``camera`` — back-project each tracked centroid with its depth, ``p = Z K^{-1} [u, v, 1]^T`` with
+  ``Z = z_scale * depth``, in that camera's frame (no extrinsics: the paper relies on the temporal
+  trend of ``r_t``, not on a shared frame). ``K`` is ``params.intrinsics`` for every camera, else the
+  camera's entry in ``DATASET/sim/cameras.json``. Needs ``tracks`` (the tracks stage's folder).
+* ``world`` — the simulator's own 3D positions (``camera == "world"`` rows of
+  ``DATASET/sim/oracle.parquet``); one pseudo-camera ``world``.
+
+``r_t(g, o) = ||p_t^(g) - p_t^(o)||_2`` for every gripper ``g`` (``params.grippers``) and every object
+``o`` (``params.objects``, or every other entity present), per frame and camera. Every
+(frame, camera, entity) and (frame, camera, gripper, object) seen anywhere in the episode gets a row;
+an entity that was not detected, or has no positive finite depth, has null coordinates, and every
+distance involving it is null: invalid is never written as zero.
+
+Camera selection (``selected``): at each frame exactly one camera is selected — the first of
+``params.preferred_cameras`` that is present and has at least one valid relation at that frame;
+otherwise the camera with the most valid relations at that frame (ties: preferred order, then name);
+when no camera has a valid relation, the first camera in that order (its distances are null).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
+from tasks.params import RelationsParams
+from tasks.schemas import WORLD_CAMERA, TableWriter, read_table
+from tasks.tracks.build import ORACLE_FILE, TRACKS_FILE, camera_matches
+
+STAGE = "relations"
+CENTERS_FILE = "centers.parquet"
+RELATIONS_FILE = "relations.parquet"
+CAMERAS_FILE = Path("sim") / "cameras.json"
+
+
+# -- Eq. 1 ------------------------------------------------------------------------------------------------
+def back_project(u: np.ndarray, v: np.ndarray, depth: np.ndarray, K: np.ndarray, z_scale: float = 1.0) -> np.ndarray:
+    """``p = Z K^{-1} [u, v, 1]^T`` for arrays of pixels; ``(N, 3)``, NaN where the input is invalid.
+
+    A pixel is invalid when ``u``, ``v`` or ``depth`` is NaN/inf, or ``depth <= 0``.
+    """
+    u, v = np.asarray(u, float), np.asarray(v, float)
+    z = np.asarray(depth, float) * float(z_scale)
+    rays = np.linalg.solve(np.asarray(K, float), np.stack([u, v, np.ones_like(u)]))  # (3, N)
+    p = (rays * z).T
+    bad = ~(np.isfinite(u) & np.isfinite(v) & np.isfinite(z) & (z > 0))
+    p[bad] = np.nan
+    return p
+
+
+def _as_matrix(entry: Any, where: str) -> np.ndarray:
+    """A 3x3 camera matrix from one ``cameras.json`` entry (``K``/``intrinsics``/``fx..cy``/``fovy``)."""
+    if isinstance(entry, dict):
+        for key in ("K", "intrinsics", "camera_matrix"):
+            if key in entry:
+                return _as_matrix(entry[key], f"{where}.{key}")
+        if {"fx", "fy", "cx", "cy"} <= set(entry):
+            return np.array([[entry["fx"], 0, entry["cx"]], [0, entry["fy"], entry["cy"]], [0, 0, 1]], float)
+        if "fovy" in entry and {"width", "height"} <= set(entry):
+            f = 0.5 * float(entry["height"]) / np.tan(np.deg2rad(float(entry["fovy"])) / 2)
+            return np.array([[f, 0, (float(entry["width"]) - 1) / 2], [0, f, (float(entry["height"]) - 1) / 2],
+                             [0, 0, 1]])
+        raise ValueError(f"{where}: no camera matrix; expected 'K' (3x3), 'fx/fy/cx/cy' or 'fovy' with width/height")
+    K = np.asarray(entry, float)
+    if K.shape == (9,):
+        K = K.reshape(3, 3)
+    if K.shape != (3, 3) or not np.isfinite(K).all() or abs(np.linalg.det(K)) < 1e-12:
+        raise ValueError(f"{where}: camera matrix must be an invertible 3x3 of finite numbers, got {K.tolist()}")
+    return K
+
+
+def camera_matrices(dataset: Path, cameras: list[str], params: RelationsParams) -> dict[str, np.ndarray]:
+    """``K`` per camera: ``params.intrinsics`` for all, else each camera's entry in ``sim/cameras.json``."""
+    if params.intrinsics is not None:
+        K = _as_matrix(params.intrinsics, "params.yaml relations.intrinsics")
+        return dict.fromkeys(cameras, K)
+    path = Path(dataset) / CAMERAS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no camera intrinsics for cameras {cameras}; set relations.intrinsics in params.yaml "
+            "or provide sim/cameras.json"
+        )
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    entries: dict[str, Any] = {}
+    body = raw.get("cameras", raw) if isinstance(raw, dict) else raw
+    if isinstance(body, list):
+        entries = {str(e.get("name", e.get("camera"))): e for e in body if isinstance(e, dict)}
+    elif isinstance(body, dict):
+        entries = dict(body)
+    out = {}
+    for cam in cameras:
+        key = next((k for k in entries if camera_matches(cam, k)), None)
+        if key is None:
+            raise ValueError(f"{path}: no entry for camera {cam!r}; entries: {sorted(entries)}")
+        out[cam] = _as_matrix(entries[key], f"{path}:{key}")
+    return out
+
+
+# -- per-episode geometry ------------------------------------------------------------------------------
+def camera_order(cameras: list[str], preferred: tuple[str, ...]) -> list[str]:
+    """Cameras with the preferred ones first (``preferred`` order), then the rest by name."""
+    ranked = []
+    for p in preferred:
+        ranked += [c for c in sorted(cameras) if camera_matches(c, p) and c not in ranked]
+    return ranked + [c for c in sorted(cameras) if c not in ranked]
+
+
+def select_camera(valid: np.ndarray, n_preferred: int) -> np.ndarray:
+    """Index of the selected camera per frame from ``valid`` ``(C, F)`` counts, cameras in preference order.
+
+    The first of the ``n_preferred`` leading cameras with any valid relation wins; otherwise the most
+    valid relations (first in order on ties); with none valid anywhere, camera 0.
+    """
+    F = valid.shape[1]
+    choice = np.argmax(valid, axis=0)  # first maximum = preference order on ties
+    pref_ok = valid[:n_preferred] > 0 if n_preferred else np.zeros((0, F), bool)
+    if n_preferred:
+        has = pref_ok.any(axis=0)
+        choice = np.where(has, np.argmax(pref_ok, axis=0), choice)
+    return choice
+
+
+def _episode_rows(
+    ep: int, frames: np.ndarray, cameras: list[str], entities: list[str], xyz: np.ndarray,
+    grippers: list[str], objects: list[str], n_preferred: int,
+) -> tuple[dict[str, Any], dict[str, Any], int]:
+    """centers and relations columns for one episode; ``xyz`` is ``(C, F, E, 3)`` with NaN for invalid."""
+    C, F, E = len(cameras), frames.size, len(entities)
+    gi = [entities.index(g) for g in grippers]
+    oi = [entities.index(o) for o in objects]
+    pg, po = xyz[:, :, gi, None, :], xyz[:, :, None, oi, :]
+    dist = np.linalg.norm(pg - po, axis=-1)  # (C, F, G, O), NaN propagates
+    valid = np.isfinite(dist).reshape(C, F, -1).sum(axis=2)
+    chosen = select_camera(valid, n_preferred)
+    selected = np.arange(C)[:, None] == chosen[None, :]  # (C, F)
+    cam_idx, f_idx, e_idx = np.meshgrid(np.arange(C), np.arange(F), np.arange(E), indexing="ij")
+    flat = xyz.reshape(-1, 3)
+    ok = np.isfinite(flat).all(axis=1)
+    centers = {
+        "episode_index": np.full(cam_idx.size, ep, np.int64),
+        "frame_index": frames[f_idx.ravel()],
+        "camera": pa.array(np.asarray(cameras, object)[cam_idx.ravel()], pa.string()),
+        "entity": pa.array(np.asarray(entities, object)[e_idx.ravel()], pa.string()),
+        **{k: pa.array(flat[:, j], pa.float64(), mask=~ok) for j, k in enumerate("xyz")},
+    }
+    n_g, n_o = len(gi), len(oi)
+    c2, f2, g2, o2 = np.meshgrid(np.arange(C), np.arange(F), np.arange(n_g), np.arange(n_o), indexing="ij")
+    d = dist.ravel()
+    relations = {
+        "episode_index": np.full(d.size, ep, np.int64),
+        "frame_index": frames[f2.ravel()],
+        "camera": pa.array(np.asarray(cameras, object)[c2.ravel()], pa.string()),
+        "gripper": pa.array(np.asarray(grippers, object)[g2.ravel()], pa.string()),
+        "object": pa.array(np.asarray(objects, object)[o2.ravel()], pa.string()),
+        "distance": pa.array(d, pa.float64(), mask=~np.isfinite(d)),
+        "selected": selected[c2.ravel(), f2.ravel()],
+    }
+    return centers, relations, int(np.isfinite(dist).any(axis=(0, 2, 3)).sum())
+
+
+def _positions(
+    table: pa.Table, ep_rows: np.ndarray, cameras: list[str], entities: list[str],
+    cols: tuple[str, str, str],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of the episode and a ``(C, F, E, 3)`` array of the given columns (NaN for null)."""
+    sub = table.take(pa.array(ep_rows))
+    fr = sub.column("frame_index").to_numpy()
+    frames = np.unique(fr)
+    cam = np.array([cameras.index(c) for c in sub.column("camera").to_pylist()])
+    ent_names = sub.column("entity").to_pylist()
+    keep = np.array([e in entities for e in ent_names], bool)
+    ent = np.array([entities.index(e) if e in entities else -1 for e in ent_names])
+    fi = np.searchsorted(frames, fr)
+    vals = np.stack([sub.column(c).to_numpy(zero_copy_only=False).astype(float) for c in cols], axis=1)
+    out = np.full((len(cameras), frames.size, len(entities), 3), np.nan)
+    out[cam[keep], fi[keep], ent[keep]] = vals[keep]
+    return frames, out
+
+
+def _entities(present: set[str], params: RelationsParams, where: str) -> tuple[list[str], list[str]]:
+    grippers = [g for g in params.grippers if g in present]
+    if not grippers:
+        raise ValueError(
+            f"{where}: none of the gripper entities {list(params.grippers)} (relations.grippers) is present; "
+            f"entities: {sorted(present)}"
+        )
+    if params.objects is not None:
+        missing = [o for o in params.objects if o not in present]
+        if missing:
+            raise ValueError(f"{where}: object(s) {missing} (relations.objects) absent; entities: {sorted(present)}")
+        objects = list(params.objects)
+    else:
+        objects = sorted(present - set(params.grippers))
+    if not objects:
+        raise ValueError(f"{where}: no object entity besides the grippers; entities: {sorted(present)}")
+    return grippers, objects
+
+
+def compute_relations(dataset: Path, tracks: Path | None, out_dir: Path, params: RelationsParams) -> StageManifest:
+    """Run the relations stage (see the module docstring); returns the stage manifest."""
+    started = time.time()
+    dataset, out_dir = Path(dataset), Path(out_dir)
+    inputs = []
+    if params.source == "world":
+        src = dataset / ORACLE_FILE
+        table = read_table(src, "oracle")
+        table = table.filter(pc.equal(table.column("camera"), WORLD_CAMERA))
+        if table.num_rows == 0:
+            raise ValueError(f"{src}: no camera='world' rows; relations.source: world needs simulator positions")
+        inputs.append(input_ref("oracle", src))
+        cols = ("x", "y", "z")
+    else:
+        if tracks is None:
+            raise ValueError("relations.source is 'camera' but no tracks were given (--tracks DIR of the tracks stage)")
+        tracks = Path(tracks)
+        src = tracks / TRACKS_FILE if tracks.is_dir() else tracks
+        table = read_table(src, "tracks")
+        if table.num_rows == 0:
+            raise ValueError(f"{src}: the tracks table is empty")
+        inputs.append(input_ref("tracks", tracks))
+        cols = ("centroid_u", "centroid_v", "depth")
+    where = str(src)
+    present = set(table.column("entity").to_pylist())
+    grippers, objects = _entities(present, params, where)
+    entities = grippers + objects
+    cameras = camera_order(sorted(set(table.column("camera").to_pylist())), params.preferred_cameras)
+    n_pref = sum(any(camera_matches(c, p) for p in params.preferred_cameras) for c in cameras)
+    K = camera_matrices(dataset, cameras, params) if params.source == "camera" else {}
+    if params.source == "camera" and params.intrinsics is None:
+        inputs.append(input_ref("cameras", dataset / CAMERAS_FILE))
+
+    eps = table.column("episode_index").to_numpy()
+    order = np.argsort(eps, kind="stable")
+    bounds = np.flatnonzero(np.diff(eps[order])) + 1
+    groups = np.split(order, bounds)
+    valid_frames: dict[int, int] = {}
+    n_frames: dict[int, int] = {}
+    with TableWriter(out_dir / CENTERS_FILE, "centers") as wc, TableWriter(out_dir / RELATIONS_FILE, "relations") as wr:
+        for rows in groups:
+            ep = int(eps[rows[0]])
+            frames, vals = _positions(table, rows, cameras, entities, cols)
+            if params.source == "camera":
+                xyz = np.full_like(vals, np.nan)
+                for ci, cam in enumerate(cameras):
+                    v = vals[ci].reshape(-1, 3)
+                    xyz[ci] = back_project(v[:, 0], v[:, 1], v[:, 2], K[cam], params.z_scale).reshape(vals[ci].shape)
+            else:
+                xyz = np.where(np.isfinite(vals).all(axis=-1, keepdims=True), vals, np.nan)
+            centers, relations, n_valid = _episode_rows(ep, frames, cameras, entities, xyz, grippers, objects, n_pref)
+            wc.write(centers)
+            wr.write(relations)
+            valid_frames[ep], n_frames[ep] = n_valid, int(frames.size)
+        if not any(valid_frames.values()):
+            # Raised inside the writers' context, so neither table is published.
+            raise ValueError(
+                f"{where}: no frame of any episode has a valid gripper–object distance (grippers {grippers}, "
+                f"objects {objects}); every detection or depth is missing"
+            )
+    return write_manifest(
+        out_dir,
+        STAGE,
+        [out_dir / CENTERS_FILE, out_dir / RELATIONS_FILE],
+        params,
+        code_sha256(Path(__file__).parent),
+        inputs=inputs,
+        backend={"source": params.source, "cameras": cameras, "grippers": grippers, "objects": objects,
+                 "units": "metres" if params.source == "world" else f"camera depth x z_scale={params.z_scale}"},
+        metrics={
+            "episodes": len(valid_frames),
+            "valid_frame_fraction": {str(e): valid_frames[e] / max(n_frames[e], 1) for e in sorted(valid_frames)},
+            "episodes_without_valid_relations": sorted(e for e, n in valid_frames.items() if n == 0),
+        },
+        started=started,
+    )

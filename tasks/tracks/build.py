@@ -1,0 +1,152 @@
+"""tracks stage: per-frame 2D detections of every task entity, per camera (paper §A, object tracking).
+
+    build_tracks(dataset, out_dir, TracksParams(...)) -> StageManifest   # writes OUT/tracks.parquet
+
+The backend is chosen by ``params.backend``:
+
+* ``oracle`` — the simulator's own masks: the camera rows of ``DATASET/sim/oracle.parquet`` (written
+  by ``espada sample aloha --render top``) become tracks with ``score = 1`` and ``source = "oracle"``.
+  Frames where an entity is not visible keep their row, with null bbox/centroid/area/depth/score.
+* ``grounded_sam2`` — open-vocabulary tracking from the entity prompts; not part of this build, so
+  asking for it is a :class:`ValueError` naming the backend (it lands with its own issue).
+
+Entities are the ``params.entities`` present in the source; declared entities that are absent are
+recorded in the manifest (``backend.missing_entities``), and an error is raised when none is found.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
+from tasks.params import TracksParams
+from tasks.schemas import TRACKS, WORLD_CAMERA, TableWriter, read_table
+
+STAGE = "tracks"
+TRACKS_FILE = "tracks.parquet"
+ORACLE_FILE = Path("sim") / "oracle.parquet"
+
+
+def camera_matches(name: str, wanted: str) -> bool:
+    """``observation.images.top`` and ``top`` name the same camera (LeRobot key vs simulator name)."""
+    return name == wanted or name.rsplit(".", 1)[-1] == wanted.rsplit(".", 1)[-1]
+
+
+def select_cameras(available: list[str], wanted: tuple[str, ...], where: str) -> list[str]:
+    """The available cameras matching ``wanted`` (all when ``wanted`` is empty), in ``available`` order."""
+    if not wanted:
+        return list(available)
+    chosen = [c for c in available if any(camera_matches(c, w) for w in wanted)]
+    if not chosen:
+        raise ValueError(
+            f"{where}: none of the cameras {list(wanted)} (tracks.cameras in params.yaml) is present; "
+            f"available cameras: {available or '(none)'}"
+        )
+    return chosen
+
+
+def _oracle_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict[str, Any]]:
+    path = Path(dataset) / ORACLE_FILE
+    oracle = read_table(path, "oracle")
+    cams = oracle.column("camera")
+    camera_rows = oracle.filter(pc.not_equal(cams, WORLD_CAMERA))
+    if camera_rows.num_rows == 0:
+        raise ValueError(
+            f"{path}: has only camera='world' rows, no per-camera masks; generate the sample with "
+            "'--render top', or use relations.source: world (no tracks needed)"
+        )
+    available = sorted(set(camera_rows.column("camera").to_pylist()))
+    chosen = select_cameras(available, params.cameras, str(path))
+    camera_rows = camera_rows.filter(pc.is_in(camera_rows.column("camera"), pa.array(chosen)))
+    present = set(camera_rows.column("entity").to_pylist())
+    declared = [e.name for e in params.entities]
+    found = [n for n in declared if n in present]
+    if not found:
+        raise ValueError(
+            f"{path}: none of the entities {declared} (tracks.entities in params.yaml) has camera rows; "
+            f"entities present: {sorted(present)}"
+        )
+    rows = camera_rows.filter(pc.is_in(camera_rows.column("entity"), pa.array(found)))
+    ids = {n: i for i, n in enumerate(declared)}
+    entity = rows.column("entity").to_pylist()
+    seen = pc.and_(pc.is_valid(rows.column("centroid_u")), pc.is_valid(rows.column("centroid_v")))
+    score = pc.if_else(seen, pa.scalar(1.0, pa.float32()), pa.scalar(None, pa.float32()))
+    table = pa.table(
+        {
+            "episode_index": rows.column("episode_index"),
+            "frame_index": rows.column("frame_index"),
+            "camera": rows.column("camera"),
+            "entity": rows.column("entity"),
+            "track_id": pa.array([ids[e] for e in entity], pa.int32()),
+            **{c: rows.column(c) for c in ("bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1",
+                                          "centroid_u", "centroid_v", "area", "depth")},
+            "score": score,
+            "source": pa.array(["oracle"] * rows.num_rows, pa.string()),
+        }
+    )
+    info = {
+        "name": "oracle",
+        "source_file": str(path),
+        "cameras": chosen,
+        "entities": found,
+        "missing_entities": [n for n in declared if n not in present],
+    }
+    return table, info
+
+
+def _grounded_sam2_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict[str, Any]]:
+    raise ValueError(
+        "tracks backend 'grounded_sam2' is not available in this build (it needs the Grounded-SAM2 "
+        "models and lands with its own issue); set tracks.backend: oracle in params.yaml for simulated data"
+    )
+
+
+BACKENDS: dict[str, Callable[[Path, TracksParams], tuple[pa.Table, dict[str, Any]]]] = {
+    "oracle": _oracle_backend,
+    "grounded_sam2": _grounded_sam2_backend,
+}
+
+
+def build_tracks(dataset: Path, out_dir: Path, params: TracksParams) -> StageManifest:
+    """Run the tracks stage: ``OUT/tracks.parquet`` (schema ``tracks``), one row group per episode."""
+    started = time.time()
+    dataset, out_dir = Path(dataset), Path(out_dir)
+    backend = BACKENDS.get(params.backend)
+    if backend is None:
+        raise ValueError(f"tracks backend {params.backend!r} is unknown; available: {sorted(BACKENDS)}")
+    table, info = backend(dataset, params)
+    order = pc.sort_indices(
+        table, sort_keys=[("episode_index", "ascending"), ("frame_index", "ascending"),
+                          ("camera", "ascending"), ("track_id", "ascending")]
+    )
+    table = table.take(order)
+    out = out_dir / TRACKS_FILE
+    eps = table.column("episode_index").to_numpy()
+    with TableWriter(out, "tracks") as w:
+        bounds = np.flatnonzero(np.diff(eps)) + 1
+        for a, b in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [eps.size]]), strict=True):
+            w.write(table.slice(int(a), int(b - a)))
+    valid = pc.sum(pc.is_valid(table.column("score"))).as_py() or 0
+    return write_manifest(
+        out_dir,
+        STAGE,
+        [out],
+        params,
+        code_sha256(Path(__file__).parent),
+        inputs=[input_ref("oracle", dataset / ORACLE_FILE)] if params.backend == "oracle" else [],
+        backend=info,
+        metrics={"rows": table.num_rows, "detected_rows": int(valid),
+                 "detected_fraction": float(valid / table.num_rows) if table.num_rows else 0.0,
+                 "episodes": len(set(eps.tolist()))},
+        started=started,
+    )
+
+
+__all__ = ["BACKENDS", "TRACKS", "TRACKS_FILE", "build_tracks", "camera_matches", "select_cameras"]

@@ -19,9 +19,8 @@ seed_labels:
   seed_episode: 0
 
 propagate:
-  rho: 0.08          # band half-width b = floor(rho * max(T0, Tk)); or "auto"
+  rho: auto          # band half-width b = floor(rho * max(T0, Tk)); a number (paper: 0.08) or "auto"
   snap_window: 12    # W: boundary snapping window, frames
-  seed_episodes: [0]
   workers: 2
   gripper:           # gripper-event precision forcing (paper §C); seed_labels reads it too
     lookahead: 4

@@ -149,7 +149,11 @@ class GripperParams(_Section):
 class PropagateParams(_Section):
     """propagate stage: banded DTW label transfer from seed episode(s) (paper §B)."""
 
-    rho: float | Literal["auto"] = 0.08
+    rho: float | Literal["auto"] = "auto"
+    """Band half-width ``b = floor(rho * max(T0, Tk))``; the paper's default is 0.08. ``auto`` (the project
+    default) widens the band from 0.05 while the alignment cost still improves materially: demonstrations
+    differ in the tempo of each phase, not only overall, and a fixed 0.08 can clip the true alignment
+    (see ``benchmarks/sim_propagation.py`` and ``benchmarks/g1_propagation.py``)."""
     snap_window: int = Field(12, ge=0)
     snap_pool: int = Field(5, ge=1)
     features: tuple[Literal["action", "kinematics", "norms", "angles"], ...] = (

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_project_params_yaml_is_valid() -> None:
     p = load_params(ROOT / "params.yaml")
-    assert p.propagate.rho == 0.08
+    assert p.propagate.rho == "auto"
     assert p.compile.factors == {"precision": 2, "casual": 4}
 
 

@@ -94,7 +94,10 @@ OBJECT_GEOMS = {
 }
 GRIPPERS = ("left_gripper", "right_gripper")
 GRIPPER_GEOMS = {
-    g: (f"vx300s_{g.split('_')[0]}/10_left_gripper_finger", f"vx300s_{g.split('_')[0]}/10_right_gripper_finger")
+    g: (
+        f"vx300s_{g.split('_')[0]}/10_left_gripper_finger",
+        f"vx300s_{g.split('_')[0]}/10_right_gripper_finger",
+    )
     for g in GRIPPERS
 }
 """A gripper's camera mask is its two fingers (what is near the object), not the wrist."""
@@ -230,8 +233,14 @@ def _environment(task: Task, kind: str) -> control.Environment:
     if kind == "ee":
         welds = physics.model.eq_type == mujoco.mjtEq.mjEQ_WELD
         physics.model.eq_data[welds, 10] = WELD_TORQUESCALE  # [anchor 3, relpose 7, torquescale 1]
-    return control.Environment(physics, _TASK_CLASSES[(task, kind)](), time_limit=float("inf"),
-                               control_timestep=DT, n_sub_steps=None, flat_observation=False)
+    return control.Environment(
+        physics,
+        _TASK_CLASSES[(task, kind)](),
+        time_limit=float("inf"),
+        control_timestep=DT,
+        n_sub_steps=None,
+        flat_observation=False,
+    )
 
 
 # -- one episode ----------------------------------------------------------------------------------
@@ -305,8 +314,15 @@ def simulate_episode(job: EpisodeJob) -> EpisodeRecord:
     ee.task.object_pose = pose
     ts = ee.reset()
     obs = ts.observation
-    schedule = make_schedule(job.task, key_times, obs["mocap_pose_left"], obs["mocap_pose_right"],
-                             obs["env_state"], rngs.pose, job.pose_noise * job.jitter)
+    schedule = make_schedule(
+        job.task,
+        key_times,
+        obs["mocap_pose_left"],
+        obs["mocap_pose_right"],
+        obs["env_state"],
+        rngs.pose,
+        job.pose_noise * job.jitter,
+    )
     policy = ScriptedPolicy(schedule)
     joint_traj = np.empty((T + 1, 14))
 
@@ -323,8 +339,7 @@ def simulate_episode(job: EpisodeJob) -> EpisodeRecord:
         record_joint(ts.observation, t + 1)
     ee_reward = int(ts.reward)
     t1 = time.perf_counter()
-    rec = EpisodeRecord(job.attempt, False, ee_reward, 0, 0, key_times, pose,
-                        seconds={"ee": t1 - t0})
+    rec = EpisodeRecord(job.attempt, False, ee_reward, 0, 0, key_times, pose, seconds={"ee": t1 - t0})
     if ee_reward != 4:
         return rec
 
@@ -368,7 +383,9 @@ def simulate_episode(job: EpisodeJob) -> EpisodeRecord:
 
 
 # -- attempts, in order, optionally in worker processes --------------------------------------------
-def _attempts(make_job: Callable[[int], EpisodeJob], workers: int, max_attempts: int) -> Iterator[EpisodeRecord]:
+def _attempts(
+    make_job: Callable[[int], EpisodeJob], workers: int, max_attempts: int
+) -> Iterator[EpisodeRecord]:
     """Simulate attempts 0, 1, ... and yield them in order; at most ``workers`` results wait in memory.
 
     Each attempt draws from its own seeded streams (:func:`policies.episode_rngs`), so the results do not
@@ -435,12 +452,14 @@ def _oracle_table(rec: EpisodeRecord, episode_index: int, task: Task) -> pa.Tabl
     cam_table = pa.table(cam)
     # Same columns in both parts: fill the other part's columns with nulls before concatenating.
     full = [c for c in (*cols, *MASK_FIELDS)]
+
     def pad(t: pa.Table) -> pa.Table:
         for c in full:
             if c not in t.column_names:
                 typ = pa.float64() if c in ("x", "y", "z") else pa.float32()
                 t = t.append_column(c, pa.nulls(t.num_rows, typ))
         return t.select(full)
+
     return pa.concat_tables([pad(table), pad(cam_table)])
 
 
@@ -465,8 +484,9 @@ def _cameras(task: Task, params: SampleParams) -> dict[str, Any]:
     env = _environment(task, "joint")
     physics = env.physics
     mujoco.mj_forward(physics.model.ptr, physics.data.ptr)
-    cam: CameraModel = camera_model(physics.model.ptr, physics.data.ptr, CAMERA, params.image_height,
-                                    params.image_width, name=CAMERA_KEY)
+    cam: CameraModel = camera_model(
+        physics.model.ptr, physics.data.ptr, CAMERA, params.image_height, params.image_width, name=CAMERA_KEY
+    )
     return {
         "convention": (
             "OpenCV camera frame: x right, y down, z forward (optical axis). Pixel (u, v) = (column, row) "
@@ -481,8 +501,10 @@ def _cameras(task: Task, params: SampleParams) -> dict[str, Any]:
 # -- the stage ------------------------------------------------------------------------------------
 def _prepare_out(out_dir: Path, overwrite: bool) -> None:
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
-        raise SampleError(f"{out_dir}: already exists and is not empty; remove it, pass --overwrite, "
-                          "or choose another --out")
+        raise SampleError(
+            f"{out_dir}: already exists and is not empty; remove it, pass --overwrite, "
+            "or choose another --out"
+        )
     out_dir.parent.mkdir(parents=True, exist_ok=True)
 
 
@@ -494,8 +516,9 @@ def _publish(root: Path, out_dir: Path, tmp: Path) -> None:
     os.replace(root, out_dir)
 
 
-def generate_aloha(out_dir: Path, params: SampleParams, progress: bool = True,
-                   overwrite: bool = False) -> StageManifest:
+def generate_aloha(
+    out_dir: Path, params: SampleParams, progress: bool = True, overwrite: bool = False
+) -> StageManifest:
     """Generate ``params.episodes`` successful scripted episodes of ``params.task`` into ``out_dir``.
 
     Raises :class:`SampleError` when ``out_dir`` exists and is not empty (unless ``overwrite``) and
@@ -516,21 +539,33 @@ def generate_aloha(out_dir: Path, params: SampleParams, progress: bool = True,
     files = [out_dir / "meta" / "info.json", out_dir / "meta", out_dir / "data"]
     if (out_dir / "videos").exists():
         files.append(out_dir / "videos")
-    files += [out_dir / "sim" / f for f in ("phases.parquet", "oracle.parquet", "cameras.json", "episodes.json")]
+    files += [
+        out_dir / "sim" / f for f in ("phases.parquet", "oracle.parquet", "cameras.json", "episodes.json")
+    ]
     attempts = run["attempts"]
     import gym_aloha
     import lerobot
 
     return write_manifest(
-        out_dir, "sample", files=files, params=params,
+        out_dir,
+        "sample",
+        files=files,
+        params=params,
         code=code_sha256(policies, camera_mod, Path(__file__)),
-        backend={"simulator": f"mujoco {mujoco.__version__}", "gym_aloha": getattr(gym_aloha, "__version__", "0.1.5"),
-                 "lerobot": lerobot.__version__, "workers": run["workers"]},
-        metrics={"episodes": len(run["kept"]), "attempts": len(attempts),
-                 "success_rate": len(run["kept"]) / len(attempts),
-                 "ee_success_rate": sum(a["ee_reward"] == 4 for a in attempts) / len(attempts),
-                 "seconds": {k: round(v, 2) for k, v in run["seconds"].items()},
-                 "wall_seconds": round(time.time() - started, 2)},
+        backend={
+            "simulator": f"mujoco {mujoco.__version__}",
+            "gym_aloha": getattr(gym_aloha, "__version__", "0.1.5"),
+            "lerobot": lerobot.__version__,
+            "workers": run["workers"],
+        },
+        metrics={
+            "episodes": len(run["kept"]),
+            "attempts": len(attempts),
+            "success_rate": len(run["kept"]) / len(attempts),
+            "ee_success_rate": sum(a["ee_reward"] == 4 for a in attempts) / len(attempts),
+            "seconds": {k: round(v, 2) for k, v in run["seconds"].items()},
+            "wall_seconds": round(time.time() - started, 2),
+        },
         started=started,
     )
 
@@ -545,12 +580,26 @@ def _record(root: Path, params: SampleParams, progress: bool) -> dict[str, Any]:
     workers = max(1, min(params.workers, n, os.cpu_count() or 1))
 
     def make_job(attempt: int) -> EpisodeJob:
-        return EpisodeJob(task, params.seed, attempt, params.jitter, params.pose_noise, render,
-                          params.image_height, params.image_width)
+        return EpisodeJob(
+            task,
+            params.seed,
+            attempt,
+            params.jitter,
+            params.pose_noise,
+            render,
+            params.image_height,
+            params.image_width,
+        )
 
     ds = LeRobotDataset.create(
-        repo_id=REPO_ID[task], fps=FPS, features=_features(task, params), root=root, robot_type="aloha",
-        use_videos=render, video_backend="pyav", image_writer_threads=4 if render else 0,
+        repo_id=REPO_ID[task],
+        fps=FPS,
+        features=_features(task, params),
+        root=root,
+        robot_type="aloha",
+        use_videos=render,
+        video_backend="pyav",
+        image_writer_threads=4 if render else 0,
     )
     sim_dir = root / "sim"
     sim_dir.mkdir()
@@ -558,21 +607,36 @@ def _record(root: Path, params: SampleParams, progress: bool) -> dict[str, Any]:
     kept: list[dict[str, Any]] = []
     segments: dict[str, list[Any]] = {}
     seconds = {"ee": 0.0, "replay": 0.0, "render": 0.0, "write": 0.0}
-    with TableWriter(sim_dir / "oracle.parquet", "oracle") as oracle, _progress(progress, n, task) as bar:
+    with TableWriter(sim_dir / "oracle.parquet", "oracle") as oracle, _Progress(progress, n, task) as bar:
         for rec in _attempts(make_job, workers, MAX_ATTEMPTS(n)):
             for k, v in rec.seconds.items():
                 seconds[k] += v
-            attempts.append({"attempt": rec.attempt, "ee_reward": rec.ee_reward, "reward": rec.reward,
-                             "max_reward": rec.max_reward, "success": rec.success})
+            attempts.append(
+                {
+                    "attempt": rec.attempt,
+                    "ee_reward": rec.ee_reward,
+                    "reward": rec.reward,
+                    "max_reward": rec.max_reward,
+                    "success": rec.success,
+                }
+            )
             if rec.success:
                 w0 = time.perf_counter()
                 ep = len(kept)  # kept episodes are renumbered 0..N-1
                 _write_episode(ds, rec, task)
                 oracle.write(_oracle_table(rec, ep, task))
-                for k, v in _segment_rows(rec, ep, task).items():
-                    segments.setdefault(k, []).extend(v)
-                kept.append({"episode_index": ep, "attempt": rec.attempt, "object_pose": rec.object_pose.tolist(),
-                             "key_times": rec.key_times, "reward": rec.reward, "ee_reward": rec.ee_reward})
+                for column, values in _segment_rows(rec, ep, task).items():
+                    segments.setdefault(column, []).extend(values)
+                kept.append(
+                    {
+                        "episode_index": ep,
+                        "attempt": rec.attempt,
+                        "object_pose": rec.object_pose.tolist(),
+                        "key_times": rec.key_times,
+                        "reward": rec.reward,
+                        "ee_reward": rec.ee_reward,
+                    }
+                )
                 seconds["write"] += time.perf_counter() - w0
             bar(len(kept), len(attempts))
             if len(kept) == n:
@@ -585,11 +649,21 @@ def _record(root: Path, params: SampleParams, progress: bool) -> dict[str, Any]:
             )
     write_table(segments, sim_dir / "phases.parquet", "segments")
     (sim_dir / "cameras.json").write_text(json.dumps(_cameras(task, params), indent=2))
-    (sim_dir / "episodes.json").write_text(json.dumps({
-        "task": task, "seed": params.seed, "jitter": params.jitter, "episode_length": EPISODE_LEN,
-        "entities": list(entities(task)), "tool_point_in_gripper_link": TOOL_POINT.tolist(),
-        "episodes": kept, "attempts": attempts,
-    }, indent=1))
+    (sim_dir / "episodes.json").write_text(
+        json.dumps(
+            {
+                "task": task,
+                "seed": params.seed,
+                "jitter": params.jitter,
+                "episode_length": EPISODE_LEN,
+                "entities": list(entities(task)),
+                "tool_point_in_gripper_link": TOOL_POINT.tolist(),
+                "episodes": kept,
+                "attempts": attempts,
+            },
+            indent=1,
+        )
+    )
     return {"kept": kept, "attempts": attempts, "seconds": seconds, "workers": workers}
 
 
@@ -625,7 +699,7 @@ class _QuietDatasets:
             datasets.enable_progress_bars()
 
 
-class _progress:
+class _Progress:
     """A rich progress bar over kept episodes (or nothing); call it with (kept, attempts)."""
 
     def __init__(self, enabled: bool, total: int, task: str) -> None:
@@ -637,16 +711,24 @@ class _progress:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-            self._bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TimeElapsedColumn(), console=Console(stderr=True))
+            self._bar = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                console=Console(stderr=True),
+            )
             self._bar.start()
             self._id = self._bar.add_task(f"sample {self.task}", total=self.total)
         return self._update
 
     def _update(self, kept: int, attempts: int) -> None:
         if self._bar is not None:
-            self._bar.update(self._id, completed=kept,
-                             description=f"sample {self.task} (attempts {attempts}, ok {kept / attempts:.0%})")
+            self._bar.update(
+                self._id,
+                completed=kept,
+                description=f"sample {self.task} (attempts {attempts}, ok {kept / attempts:.0%})",
+            )
 
     def __exit__(self, *exc: Any) -> None:
         if self._bar is not None:

@@ -44,8 +44,9 @@ class CameraModel:
         }
 
 
-def camera_model(model: mujoco.MjModel, data: mujoco.MjData, camera: str, height: int, width: int,
-                 name: str | None = None) -> CameraModel:
+def camera_model(
+    model: mujoco.MjModel, data: mujoco.MjData, camera: str, height: int, width: int, name: str | None = None
+) -> CameraModel:
     """Pinhole model of a MuJoCo camera at its current pose (call after ``mj_forward``)."""
     cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
     if cam_id < 0:
@@ -78,8 +79,15 @@ class SceneCamera:
     quarters of the frame time, and the shadow map shows blotchy artefacts on the table there anyway.
     """
 
-    def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int, shadows: bool = False,
-                 multisample: bool = False) -> None:
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        camera: str,
+        height: int,
+        width: int,
+        shadows: bool = False,
+        multisample: bool = False,
+    ) -> None:
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
             raise ValueError(
                 f"image size {height}x{width} exceeds the model's offscreen buffer "
@@ -114,8 +122,9 @@ class SceneCamera:
     def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """RGB (H,W,3) uint8, depth (H,W) float32 in metres (NaN on the background), seg (H,W,2) int32."""
         self._ctx.make_current()
-        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL,
-                               self._scene)
+        mujoco.mjv_updateScene(
+            self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+        )
         rgb = np.empty((self.height, self.width, 3), np.uint8)
         zbuf = np.empty((self.height, self.width), np.float32)
         mujoco.mjr_render(self._rect, self._scene, self._mjr)
@@ -144,7 +153,11 @@ class SceneCamera:
         return depth
 
     def _segmentation(self, ids: np.ndarray) -> np.ndarray:
-        code = ids[..., 0].astype(np.int64) + ids[..., 1].astype(np.int64) * 256 + ids[..., 2].astype(np.int64) * 65536
+        code = (
+            ids[..., 0].astype(np.int64)
+            + ids[..., 1].astype(np.int64) * 256
+            + ids[..., 2].astype(np.int64) * 65536
+        )
         n = self._scene.ngeom
         table = np.full((n + 1, 2), -1, np.int32)
         for g in self._scene.geoms[:n]:
@@ -172,8 +185,9 @@ def mask_stats(seg: np.ndarray, depth: np.ndarray, geom_ids: Iterable[int]) -> d
     return entity_mask_stats(seg, depth, [list(geom_ids)])[0]
 
 
-def entity_mask_stats(seg: np.ndarray, depth: np.ndarray,
-                      groups: Sequence[Sequence[int]]) -> list[dict[str, float | None]]:
+def entity_mask_stats(
+    seg: np.ndarray, depth: np.ndarray, groups: Sequence[Sequence[int]]
+) -> list[dict[str, float | None]]:
     """:func:`mask_stats` for several entities (each a group of geom ids) from one labelling pass."""
     lut = np.full(max((max(g) for g in groups if g), default=0) + 2, -1, np.int32)
     for e, group in enumerate(groups):
@@ -189,16 +203,18 @@ def entity_mask_stats(seg: np.ndarray, depth: np.ndarray,
             continue
         d = depth[rows, cols]
         d = d[np.isfinite(d)]
-        out.append({
-            "centroid_u": float(cols.mean()),
-            "centroid_v": float(rows.mean()),
-            "bbox_x0": float(cols.min()),
-            "bbox_y0": float(rows.min()),
-            "bbox_x1": float(cols.max() + 1),
-            "bbox_y1": float(rows.max() + 1),
-            "area": float(rows.size),
-            "depth": float(np.median(d)) if d.size else None,
-        })
+        out.append(
+            {
+                "centroid_u": float(cols.mean()),
+                "centroid_v": float(rows.mean()),
+                "bbox_x0": float(cols.min()),
+                "bbox_y0": float(rows.min()),
+                "bbox_x1": float(cols.max() + 1),
+                "bbox_y1": float(rows.max() + 1),
+                "area": float(rows.size),
+                "depth": float(np.median(d)) if d.size else None,
+            }
+        )
     return out
 
 

@@ -189,10 +189,9 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_axis_angle(axis: Sequence[float], degrees: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=float)
-    axis = axis / np.linalg.norm(axis)
+    a = np.asarray(axis, dtype=float)
     half = np.deg2rad(degrees) / 2
-    return np.concatenate([[np.cos(half)], np.sin(half) * axis])
+    return np.concatenate([[np.cos(half)], np.sin(half) * a / np.linalg.norm(a)])
 
 
 # -- schedules ---------------------------------------------------------------------------------------
@@ -227,6 +226,8 @@ def make_schedule(
     k = dict(key_times)
     n = lambda amp=pose_noise, dims=3: _noise(rng, amp, dims)  # noqa: E731
     L0, R0 = np.asarray(init_left, float), np.asarray(init_right, float)
+    left: tuple[Waypoint, ...]
+    right: tuple[Waypoint, ...]
     if task == "transfer_cube":
         cube = np.asarray(env_state[:3], float)
         pick_quat = quat_mul(R0[3:], quat_axis_angle([0, 1, 0], -60))

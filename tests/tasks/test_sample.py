@@ -21,10 +21,24 @@ from tasks.schemas import read_frame
 T = policies.EPISODE_LEN
 # The labelling rules of the brief, written out independently of the code under test.
 EXPECTED_LABELS = {
-    "transfer_cube": {"approach": "casual", "descend": "precision", "grasp": "precision", "lift_carry": "casual",
-                      "meet": "precision", "handover": "precision", "retreat": "casual", "rest": "casual"},
-    "insertion": {"approach": "casual", "descend": "precision", "grasp": "precision", "lift_carry": "casual",
-                  "insert": "precision", "hold": "precision"},
+    "transfer_cube": {
+        "approach": "casual",
+        "descend": "precision",
+        "grasp": "precision",
+        "lift_carry": "casual",
+        "meet": "precision",
+        "handover": "precision",
+        "retreat": "casual",
+        "rest": "casual",
+    },
+    "insertion": {
+        "approach": "casual",
+        "descend": "precision",
+        "grasp": "precision",
+        "lift_carry": "casual",
+        "insert": "precision",
+        "hold": "precision",
+    },
 }
 
 
@@ -47,8 +61,9 @@ def insertion(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _generate(tmp_path_factory, task="transfer_cube", episodes=1, render="top", image_height=120,
-                     image_width=160)
+    return _generate(
+        tmp_path_factory, task="transfer_cube", episodes=1, render="top", image_height=120, image_width=160
+    )
 
 
 def _episodes(root: Path) -> dict:
@@ -80,10 +95,17 @@ def test_project_reader_reads_v3_output(transfer: Path) -> None:
     eps = list(reader.iter_episodes())
     assert [e.index for e in eps] == [0, 1, 2]
     for e in eps:
-        assert len(e) == T and e.action.shape == (T, 14) and e.env_state is not None and e.env_state.shape == (T, 7)
+        assert (
+            len(e) == T
+            and e.action.shape == (T, 14)
+            and e.env_state is not None
+            and e.env_state.shape == (T, 7)
+        )
         np.testing.assert_allclose(np.diff(e.timestamp), 1 / 50, atol=1e-6)
         # the recorded object pose at frame 0 is the sampled initial pose of that attempt
-        np.testing.assert_allclose(e.env_state[0], _episodes(transfer)["episodes"][e.index]["object_pose"], atol=1e-6)
+        np.testing.assert_allclose(
+            e.env_state[0], _episodes(transfer)["episodes"][e.index]["object_pose"], atol=1e-6
+        )
 
 
 def test_manifest_lists_outputs(transfer: Path) -> None:
@@ -155,10 +177,26 @@ def test_kept_episodes_succeed_and_are_renumbered(insertion: Path) -> None:
     assert all(e["reward"] == 4 for e in kept)
 
 
+def test_attempts_are_reproducible_regardless_of_order(transfer: Path) -> None:
+    """An attempt depends only on (seed, attempt): re-simulating one later, in a reused environment,
+    reproduces the stored episode exactly (so worker count and order do not matter)."""
+    meta = _episodes(transfer)
+    ep = meta["episodes"][1]
+    rec = aloha.simulate_episode(
+        aloha.EpisodeJob("transfer_cube", meta["seed"], ep["attempt"], meta["jitter"], 0.02)
+    )
+    stored = DatasetReader(transfer).read_episode(1)
+    assert rec.success and rec.key_times == ep["key_times"]
+    np.testing.assert_array_equal(rec.state, stored.state)
+    np.testing.assert_array_equal(rec.action, stored.action)
+
+
 # -- oracle ------------------------------------------------------------------------------------------
 def _world(root: Path, entity: str, episode: int) -> np.ndarray:
     o = read_frame(root / "sim" / "oracle.parquet", "oracle")
-    rows = o.filter((pl.col("camera") == "world") & (pl.col("entity") == entity) & (pl.col("episode_index") == episode))
+    rows = o.filter(
+        (pl.col("camera") == "world") & (pl.col("entity") == entity) & (pl.col("episode_index") == episode)
+    )
     rows = rows.sort("frame_index")
     assert rows["frame_index"].to_list() == list(range(T))
     return rows.select("x", "y", "z").to_numpy()
@@ -203,11 +241,16 @@ def test_render_camera_rows_back_project_onto_world(rendered: Path) -> None:
     assert DatasetReader(rendered).missing_videos() == {}
 
     spec = json.loads((rendered / "sim" / "cameras.json").read_text())["cameras"]["observation.images.top"]
-    cam = CameraModel("top", spec["width"], spec["height"], np.array(spec["K"]), np.array(spec["world_to_camera"]))
+    cam = CameraModel(
+        "top", spec["width"], spec["height"], np.array(spec["K"]), np.array(spec["world_to_camera"])
+    )
     o = read_frame(rendered / "sim" / "oracle.parquet", "oracle")
     world = o.filter(pl.col("camera") == "world").select("frame_index", "entity", "x", "y", "z")
-    rows = o.filter(pl.col("camera") == "observation.images.top").drop("x", "y", "z").join(
-        world, on=["frame_index", "entity"])
+    rows = (
+        o.filter(pl.col("camera") == "observation.images.top")
+        .drop("x", "y", "z")
+        .join(world, on=["frame_index", "entity"])
+    )
     assert set(rows["entity"]) == {"left_gripper", "right_gripper", "cube"}
     assert rows.height == T * 3
     vis = rows.drop_nulls(["centroid_u", "depth"])
@@ -217,8 +260,12 @@ def test_render_camera_rows_back_project_onto_world(rendered: Path) -> None:
     assert cube.sum() > 0.9 * T
     # the mask's median depth is the cube's visible top face, 2 cm above its centre
     assert np.median(err[cube]) < 0.03
-    p_center = back_project(vis["centroid_u"].to_numpy()[cube], vis["centroid_v"].to_numpy()[cube],
-                            vis["depth"].to_numpy()[cube] + 0.02, cam)
+    p_center = back_project(
+        vis["centroid_u"].to_numpy()[cube],
+        vis["centroid_v"].to_numpy()[cube],
+        vis["depth"].to_numpy()[cube] + 0.02,
+        cam,
+    )
     assert np.median(np.linalg.norm(p_center - vis.select("x", "y", "z").to_numpy()[cube], axis=1)) < 0.01
     # gripper masks are the fingers, whose visible surface lies a few cm from the tool point
     assert np.median(err[~cube]) < 0.08
@@ -228,8 +275,9 @@ def test_render_camera_rows_back_project_onto_world(rendered: Path) -> None:
 
 
 # -- publishing and errors ---------------------------------------------------------------------------
-def test_existing_output_is_refused_and_failures_publish_nothing(tmp_path: Path,
-                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_existing_output_is_refused_and_failures_publish_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "keep.txt").write_text("x")

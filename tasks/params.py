@@ -113,7 +113,8 @@ class RulesParams(_Section):
     proprio_slow: float = Field(0.35, gt=0.0, le=1.0)
     """Proprioception fallback: joint speed below this fraction of the episode's 90th percentile is slow."""
     event_context: int = Field(15, ge=0)
-    """Proprioception fallback: frames around a gripper-event window where slow motion means precision."""
+    """Proprioception fallback: frames around a gripper-event window where slow motion means precision;
+    farther from every event is casual."""
 
 
 class SeedLabelsParams(_Section):

@@ -38,10 +38,12 @@
    static) frames vote for the *preceding* segment — a plateau continues the intent that led into it.
    Ties extend the preceding segment. A gap at either end of the episode extends its only neighbour.
 
-Proprioception only (:func:`proprio_evidence`, when there are no relations): precision where a
-gripper-event window (paper §C) is, and where the arm is slow (joint speed below ``proprio_slow`` x the
-episode's 90th percentile) within ``event_context`` frames of one; casual where the arm is fast outside
-those; neutral elsewhere. The same stability, parsimony and gap rules follow.
+Proprioception only (:func:`proprio_evidence`, when there are no relations): the gripper events stand
+in for contact. Precision inside a gripper-event window (paper §C; ``gripper.max_event_s`` drops slow
+continuous drifts) and where the arm is slow (joint speed below ``proprio_slow`` x the episode's 90th
+percentile) within ``event_context`` frames of one; casual farther than ``event_context`` from every
+event (reaching, carrying, resting: no interaction); neutral otherwise (fast motion next to an event).
+The same stability, parsimony and gap rules follow.
 
 An episode shorter than ``l_min`` frames is one precision segment (the conservative label: precision
 spans are accelerated least), with a note saying why.
@@ -200,14 +202,14 @@ def proprio_evidence(ev: EpisodeEvidence, rules: RulesParams, gripper: GripperPa
     near_event = np.zeros(T, bool)
     in_event = np.zeros(T, bool)
     if ev.gripper_command is not None:
-        for a, b in gripper_forcing_windows(ev.gripper_command, gripper):
+        for a, b in gripper_forcing_windows(ev.gripper_command, gripper, ev.fps):
             in_event[a:b] = True
             near_event[max(0, a - rules.event_context): min(T, b + rules.event_context)] = True
+    codes[~near_event] = CASUAL
     if ev.joint_speed is not None and np.isfinite(ev.joint_speed).any():
         s = moving_average(ev.joint_speed, rules.smoothing)
         ref = np.nanpercentile(s, 90)
         slow = s < rules.proprio_slow * ref if ref > 0 else np.ones(T, bool)
-        codes[~slow & ~near_event] = CASUAL
         codes[slow & near_event] = PRECISION
     codes[in_event] = PRECISION
     return codes

@@ -36,7 +36,9 @@ from tasks.segments import (
     codes_to_segments,
     force_precision,
     gripper_forcing_windows,
+    gripper_groups,
     gripper_range,
+    hand_signal,
     normalise_gripper,
     segments_table,
     segments_to_codes,
@@ -117,11 +119,15 @@ def proprioception(
     reader: DatasetReader, episode: int, gripper: GripperParams,
     value_range: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Joint speed of the non-gripper state dims (``(T,)``, units/s) and the normalised gripper command."""
+    """Joint speed of the non-gripper state dims (``(T,)``, units/s) and the normalised gripper command.
+
+    The command is one column per hand (:func:`tasks.segments.hand_signal`): ALOHA's parallel grippers
+    as they are, a dexterous hand's finger joints averaged, as the propagate stage does.
+    """
     dims = gripper_dims(reader.info, gripper.dims)
     ep = reader.read_episode(episode)
     lo, hi = value_range if value_range is not None else gripper_range(reader, dims)
-    command = normalise_gripper(ep.action[:, list(dims)], lo, hi)
+    command = hand_signal(normalise_gripper(ep.action[:, list(dims)], lo, hi), gripper_groups(reader.info, dims))
     arm = [d for d in range(ep.state.shape[1]) if d not in dims]
     q = ep.state[:, arm].astype(float)
     speed = np.zeros(len(ep))
@@ -173,7 +179,7 @@ def label_episode(
     note = seg.note
     segments = seg.segments
     if params.force_gripper and ev.gripper_command is not None:
-        windows = gripper_forcing_windows(ev.gripper_command, gripper)
+        windows = gripper_forcing_windows(ev.gripper_command, gripper, ev.fps)
         codes, _ = force_precision(segments_to_codes(segments, ev.length), windows)
         segments = codes_to_segments(codes)
         note += f"; gripper-event forcing over {len(windows)} window(s)"

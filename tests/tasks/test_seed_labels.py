@@ -272,3 +272,17 @@ def test_cli_stages_tracks_relations_seed_labels(synthetic: Path, tmp_path: Path
     res = runner.invoke(app, ["stage", "relations", "--dataset", str(synthetic), "--out", str(tmp_path / "y"),
                               "--params", str(params)])
     assert res.exit_code == 2 and "no tracks were given" in " ".join(res.output.split())
+
+
+def test_g1_proprioception_fallback_against_hand_labels(g1_root: Path, tmp_path: Path) -> None:
+    """The no-perception fallback on the real G1 episodes that have hand labels (benchmarks/data)."""
+    from tasks.evaluate.segments import evaluate_segments
+
+    labels = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_hand_labels.csv"
+    if not labels.is_file():
+        pytest.skip(f"{labels}: hand labels not in this checkout")
+    truth = pl.read_csv(labels).with_columns(pl.lit("manual").alias("source"))
+    write_table(truth, tmp_path / "truth.parquet", "segments")
+    segment_seed(g1_root, None, tmp_path / "seed", SeedLabelsParams(), GripperParams(), episodes=[1, 2, 4, 5])
+    overall = evaluate_segments(tmp_path / "seed", tmp_path / "truth.parquet")["overall"]
+    assert overall["frame_accuracy"] >= 0.70  # measured 0.79 when written

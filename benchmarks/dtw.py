@@ -12,7 +12,7 @@ Costs and paths are therefore compared only on equal-length pairs, where the thr
 
 The batch aligns one seed with targets of 1,000 to 1,500 frames on every core (tasks.propagate.dtw.dtw_many)
 and reports wall time, peak traced memory (tracemalloc: NumPy arrays, the returned paths) and the
-process's peak RSS.
+process's peak RSS (measured before dtaidistance and tslearn are imported).
 """
 
 from __future__ import annotations
@@ -172,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         f"banded DTW benchmark: D={DIM}, rho={DEFAULT_RHO}, {os.cpu_count()} CPUs, "
         f"load average {os.getloadavg()[0]:.2f}, {'quick' if args.quick else 'full'} run"
     )
+    # The batch runs first, so that its peak RSS is not tslearn's (it imports torch).
+    bt = _batch(n_targets, 1250, args.workers, np.random.default_rng(args.seed + 1))
     print(f"\ncost + path, median of {repeats} round-robin repeats after warm-up (min in brackets)")
     hdr = f"{'pair':>10} {'b':>4} {'cells':>8} | {'espada ms':>15} {'dtaidistance ms':>17} {'tslearn ms':>15} | {'dtai/espada':>11} {'tslearn/espada':>14}"
     print(hdr)
@@ -197,7 +199,6 @@ def main(argv: list[str] | None = None) -> int:
             f"tslearn: rel.diff {r['tslearn_rel']:.1e}, same path {r['tslearn_path']}"
         )
 
-    bt = _batch(n_targets, 1250, args.workers, rng)
     print(
         f"\nbatch: 1 seed ({bt['seed_len']} frames) x {bt['targets']} targets (1000-1500 frames), "
         f"{bt['workers']} workers"

@@ -127,9 +127,13 @@ def _first_nonfinite(x: np.ndarray) -> tuple[int, int]:  # pragma: no cover - co
     return -1, -1
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+# Reassociation lets these reductions vectorise (a serial add chain is 4x slower); NaN and inf still
+# propagate, which the finiteness check relies on.
+_REDUCE = {"reassoc", "contract"}
+
+
+@njit(cache=True, nogil=True, fastmath=_REDUCE)
 def _sq_norms(x: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
-    # fastmath only lets the reduction vectorise; these norms only feed the norm trick.
     out = np.empty(x.shape[0])
     for i in range(x.shape[0]):
         s = 0.0
@@ -173,19 +177,38 @@ def _run(
     return left
 
 
+@njit(cache=True, nogil=True, fastmath=_REDUCE)
+def _path_cost(x0: np.ndarray, xk: np.ndarray, path: np.ndarray) -> float:  # pragma: no cover - compiled
+    """sqrt(sum of squared Euclidean distances along ``path``), from direct differences."""
+    total = 0.0
+    for n in range(path.shape[0]):
+        i = path[n, 0]
+        j = path[n, 1]
+        s = 0.0
+        for d in range(x0.shape[1]):
+            e = x0[i, d] - xk[j, d]
+            s += e * e
+        total += s
+    return math.sqrt(total)
+
+
 @njit(cache=True, nogil=True)
 def _banded_dtw(
-    x0: np.ndarray, xk: np.ndarray, lo: np.ndarray, hi: np.ndarray, block_rows: int
+    x0: np.ndarray,
+    xk: np.ndarray,
+    n0: np.ndarray,
+    nk: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    block_rows: int,
 ) -> tuple[float, np.ndarray]:  # pragma: no cover - compiled
     """Accumulated-cost DP over the band [lo, hi] and backtracking; returns (cost, path).
 
-    ``block_rows`` must be a multiple of ``_STRIP``.
+    ``n0``, ``nk`` are the rows' squared norms; ``block_rows`` must be a multiple of ``_STRIP``.
     """
-    t0, dim = x0.shape
+    t0 = x0.shape[0]
     tk = xk.shape[0]
     inf = np.inf
-    n0 = _sq_norms(x0)
-    nk = _sq_norms(xk)
 
     offs = np.empty(t0 + 1, np.int64)  # row i's back-pointers are dirs[offs[i] : offs[i + 1]]
     offs[0] = 0
@@ -246,16 +269,10 @@ def _banded_dtw(
     n = 0
     i = t0 - 1
     j = tk - 1
-    total = 0.0
     while True:
         path[n, 0] = i
         path[n, 1] = j
         n += 1
-        s = 0.0
-        for d in range(dim):
-            e = x0[i, d] - xk[j, d]
-            s += e * e
-        total += s
         if i == 0 and j == 0:
             break
         k = dirs[offs[i] + j - lo[i]]
@@ -266,7 +283,8 @@ def _banded_dtw(
             i -= 1
         else:
             j -= 1
-    return math.sqrt(total), path[:n][::-1].copy()
+    path = path[:n][::-1].copy()
+    return _path_cost(x0, xk, path), path
 
 
 @njit(cache=True, nogil=True)
@@ -364,7 +382,8 @@ def _check_rho(rho: float) -> None:
         raise ValueError(f"rho must be in (0, 1] (the paper uses 0.05 to 0.10), got {rho!r}")
 
 
-def _as_sequence(x: np.ndarray, name: str) -> np.ndarray:
+def _as_sequence(x: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validated float64 C-contiguous ``(T, D)`` copy-if-needed of ``x`` and its rows' squared norms."""
     arr = np.asarray(x)
     if arr.ndim == 1:
         arr = arr[:, None]
@@ -379,10 +398,17 @@ def _as_sequence(x: np.ndarray, name: str) -> np.ndarray:
     if arr.shape[1] == 0:
         raise ValueError(f"{name}: has zero feature columns (shape {arr.shape})")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    i, d = _first_nonfinite(arr)
-    if i >= 0:
-        raise ValueError(f"{name}: non-finite value {arr[i, d]} at frame {i}, feature column {d}")
-    return arr
+    norms = _sq_norms(arr)
+    if not np.isfinite(norms).all():  # a NaN or inf anywhere reaches its row's norm: scan only then
+        i, d = _first_nonfinite(arr)
+        if i >= 0:
+            raise ValueError(f"{name}: non-finite value {arr[i, d]} at frame {i}, feature column {d}")
+        i = int(np.argmax(~np.isfinite(norms)))
+        raise ValueError(
+            f"{name}: squared norm of frame {i} overflows float64 (max |value| {np.abs(arr[i]).max():.3g}); "
+            "z-score or rescale the features"
+        )
+    return arr, norms
 
 
 def _resolve_band(t0: int, tk: int, rho: float, band: int | None) -> int:
@@ -393,14 +419,22 @@ def _resolve_band(t0: int, tk: int, rho: float, band: int | None) -> int:
     return int(band)
 
 
-def _align(x0: np.ndarray, xk: np.ndarray, rho: float, band: int | None, name: str) -> DTWResult:
+def _align(
+    seed: tuple[np.ndarray, np.ndarray],
+    target: tuple[np.ndarray, np.ndarray],
+    rho: float,
+    band: int | None,
+    name: str,
+) -> DTWResult:
+    """Align validated ``(array, squared norms)`` pairs; ``name`` labels the target in errors."""
+    (x0, n0), (xk, nk) = seed, target
     if x0.shape[1] != xk.shape[1]:
         raise ValueError(
             f"feature dims differ: seed has D={x0.shape[1]}, {name} has D={xk.shape[1]} (shape {xk.shape})"
         )
     b = _resolve_band(x0.shape[0], xk.shape[0], rho, band)
     lo, hi = band_limits(x0.shape[0], xk.shape[0], b)
-    cost, path = _banded_dtw(x0, xk, lo, hi, BLOCK_ROWS)
+    cost, path = _banded_dtw(x0, xk, n0, nk, lo, hi, BLOCK_ROWS)
     return DTWResult(cost=float(cost), path=path, band=b)
 
 

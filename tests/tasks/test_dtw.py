@@ -223,6 +223,13 @@ def test_errors(x0: np.ndarray, xk: np.ndarray, kwargs: dict, match: str) -> Non
         dtw_path(x0, xk, **kwargs)
 
 
+def test_overflowing_norms_are_reported() -> None:
+    x = np.zeros((5, 2))
+    x[3, 1] = 1e200  # finite, but its square is not
+    with pytest.raises(ValueError, match=r"seed \(x0\): squared norm of frame 3 overflows float64"):
+        dtw_path(x, np.zeros((5, 2)))
+
+
 def test_non_numeric_input_is_a_type_error() -> None:
     with pytest.raises(TypeError, match="real numeric"):
         dtw_path(np.array([["a", "b"], ["c", "d"]]), np.zeros((2, 2)))

@@ -230,3 +230,32 @@ def plot_segments_cmd(
 
     path = run_guarded(plot_segments, segments, out, truth, relations, _episode_list(episodes))
     console.print(f"plot: {path}")
+
+
+@stage_app.command("compile")
+def stage_compile(
+    dataset: DatasetOpt,
+    out: OutOpt,
+    labels: Annotated[
+        Path,
+        typer.Option(
+            "--labels",
+            help="propagate output folder (frame_labels.parquet or segments.parquet), or one such Parquet file, "
+            "e.g. DIR/sim/phases.parquet.",
+        ),
+    ],
+    params: ParamsOpt = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar over episodes.")] = True,
+) -> None:
+    """Compile the accelerated LeRobot dataset: RBD replicas, stride-end actions, Eq. 4 chunk horizon."""
+    from tasks.compile import compile_dataset
+
+    p = load(params)
+    man = run_guarded(compile_dataset, dataset, labels, out, p.compile, progress=progress)
+    summary = json.loads((out / "compile.json").read_text())
+    console.print(
+        f"compile: {summary['source_episodes']} episodes, {summary['frames_in']} frames -> "
+        f"{summary['replicas']} replicas, {summary['frames_out']} frames, mean speed-up "
+        f"{summary['mean_speedup']:.2f}x, K' = {man.metrics['chunk_horizon']} -> {out}"
+    )
+    console.print(f"train with: {summary['lerobot_train']['command']}", soft_wrap=True)

@@ -1,0 +1,530 @@
+"""The compile stage: casual/precision labels + a LeRobot dataset -> an accelerated LeRobot dataset.
+
+    from tasks.compile import compile_dataset
+    man = compile_dataset(Path("data/raw"), Path("data/propagate"), Path("data/compiled"), params.compile)
+
+or ``espada stage compile --dataset DIR --labels DIR|FILE --out DIR [--params params.yaml]``.
+
+Per source episode, in order and one at a time (bounded memory): labels -> maximal label runs -> RBD
+replicas (:func:`tasks.compile.rbd.plan_replicas`) -> one compiled episode per replica, whose frame ``i``
+is the source observation at the ``i``-th kept frame with the action that reaches the next kept frame
+(:func:`~tasks.compile.rbd.action_frames`) and the Eq. 4 chunk horizon ``K'``
+(:func:`~tasks.compile.rbd.chunk_horizons`). The compiled dataset keeps the source's frame rate: the
+policy trained on it runs at the same control rate and so moves faster.
+
+Outputs in ``out_dir``, built in a hidden folder beside it and renamed into place on success:
+
+* the LeRobot v3.0 dataset (``meta/``, ``data/``, ``videos/``), unless ``write_dataset`` is false;
+* ``replicas.parquet`` (schema ``replicas``): one row per compiled frame, mapping it to its source;
+* ``compile.json``: counts, speed-up, the recommended ``K'`` and the ``lerobot-train`` flags using it;
+* ``manifest.json`` (written last, once the folder is in place).
+
+Memory
+    One source episode at a time (the reader holds one data file's numeric columns). With cameras, the
+    frames the replicas need are decoded once per episode and camera and held as ``(T, H, W, 3)``
+    uint8 (about 370 MB for 400 frames at 480x640), plus lerobot's encoder queue of one replica.
+
+Geometry for Eq. 4
+    The paper measures displacement on end-effector positions. The datasets handled here do not carry
+    them, so ``x`` is the joint-space ``observation.state`` (all dimensions, grippers included);
+    ``compile.json`` records which signal was used.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+from rich.console import Console
+from rich.progress import track
+
+from tasks.compile.labels import LabelsError, load_frame_codes
+from tasks.compile.rbd import (
+    Replica,
+    action_frames,
+    chunk_horizons,
+    plan_replicas,
+    recommend_horizon,
+    replica_count,
+)
+from tasks.compile.video import decode_episode_frames
+from tasks.compile.writer import CompiledDatasetWriter
+from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
+from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
+from tasks.params import CompileParams
+from tasks.schemas import LABELS, TableWriter
+
+log = logging.getLogger(__name__)
+
+STAGE = "compile"
+REPLICAS_FILE = "replicas.parquet"
+COMPILE_JSON = "compile.json"
+GEOMETRY = STATE
+
+
+class MissingCameraWarning(UserWarning):
+    """A camera is left out of the compiled dataset because its source videos are missing."""
+
+
+@contextmanager
+def staged_dir(out_dir: Path) -> Iterator[Path]:
+    """Yield a not-yet-existing hidden path beside ``out_dir``; on success it replaces ``out_dir``.
+
+    The path does not exist on entry because ``LeRobotDataset.create`` insists on creating its root.
+    On failure whatever was built there is removed and ``out_dir`` is left as it was.
+    """
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        yield tmp
+        if not tmp.is_dir():
+            raise RuntimeError(f"{tmp}: the stage wrote nothing")
+        if out_dir.exists():
+            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+            os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def compiled_features(info: DatasetInfo, cameras: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """lerobot feature spec of the compiled dataset: the source's state, action, env state and cameras."""
+    out: dict[str, dict[str, Any]] = {}
+    for key in (STATE, ACTION, ENV_STATE):
+        if key in info.features:
+            f = info.features[key]
+            names = list(f.names) if f.names and len(f.names) == info.dim(key) else None
+            out[key] = {"dtype": "float32", "shape": tuple(f.shape), "names": names}
+    for cam in cameras:
+        out[cam] = {
+            "dtype": "video",
+            "shape": tuple(info.features[cam].shape),
+            "names": ["height", "width", "channels"],
+        }
+    return out
+
+
+def select_cameras(reader: DatasetReader, params: CompileParams) -> tuple[tuple[str, ...], dict[str, str]]:
+    """Cameras to re-encode, and the ones left out with the reason.
+
+    A camera is left out (with a :class:`MissingCameraWarning`) when any episode's video of it is absent
+    on disk, since every compiled episode needs every camera; with ``require_video`` that is an error.
+    ``image``-dtype cameras (frames inside Parquet) are not re-encoded.
+    """
+    info = reader.info
+    skipped: dict[str, str] = {}
+    if not params.write_dataset:
+        return (), {cam: "write_dataset is false" for cam in info.cameras}
+    if not params.video:
+        return (), {cam: "compile.video is false" for cam in info.cameras}
+    keep = []
+    for cam in info.cameras:
+        if info.features[cam].dtype != "video":
+            reason = "image-dtype camera (frames stored in Parquet) is not supported by compile"
+        else:
+            missing = [
+                i for i, m in reader.episodes.items() if cam not in m.videos or not m.videos[cam].exists
+            ]
+            if not missing:
+                keep.append(cam)
+                continue
+            ex = reader.episodes[missing[0]].videos.get(cam)
+            reason = (
+                f"source video missing for {len(missing)} of {len(reader.episodes)} episodes "
+                f"(first: episode {missing[0]}, {ex.path if ex else 'not listed in the episode metadata'})"
+            )
+        if params.require_video:
+            raise DatasetError(f"{reader.root}: camera {cam!r}: {reason}; compile.require_video is true")
+        skipped[cam] = reason
+        warnings.warn(
+            f"{reader.root}: camera {cam!r} left out of the compiled dataset: {reason}. Set "
+            "compile.require_video: true to fail instead.",
+            MissingCameraWarning,
+            stacklevel=3,
+        )
+    return tuple(keep), skipped
+
+
+_LABEL_NAMES = pa.array(LABELS, pa.string())
+
+
+def replica_rows(replica_episode: int, source_episode: int, cr: CompiledReplica) -> pa.Table:
+    """Rows of ``replicas.parquet`` for one compiled episode (undefined ``K'`` is null)."""
+    rep, kh = cr.replica, cr.chunk_horizon
+    n = rep.frames.size
+    return pa.table(
+        {
+            "replica_episode": pa.array(np.full(n, replica_episode, dtype=np.int64)),
+            "replica_frame": pa.array(np.arange(n, dtype=np.int64)),
+            "source_episode": pa.array(np.full(n, source_episode, dtype=np.int64)),
+            "source_frame": pa.array(rep.frames),
+            "action_frame": pa.array(cr.action_frames),
+            "replica": pa.array(np.full(n, rep.m, dtype=np.int32)),
+            "label": _LABEL_NAMES.take(pa.array(cr.codes.astype(np.int64))),
+            "factor": pa.array(rep.factors),
+            "chunk_horizon": pa.array(kh, mask=kh < 0),
+        }
+    )
+
+
+def _episode_task(tasks: tuple[str, ...], episode: int) -> str:
+    if not tasks:
+        return "unspecified task"
+    if len(tasks) > 1:
+        log.warning(
+            "episode %d lists %d tasks; its compiled replicas carry the first, %r",
+            episode,
+            len(tasks),
+            tasks[0],
+        )
+    return tasks[0]
+
+
+def _horizon_summary(hist: np.ndarray, chunk_size: int) -> dict[str, Any]:
+    total = int(hist.sum())
+    if total == 0:
+        return {"frames": 0, "median": None, "mean": None, "p10": None, "p90": None}
+    cum = np.cumsum(hist)
+
+    def q(p: float) -> int:
+        return int(np.searchsorted(cum, max(1, int(np.ceil(p * total)))))
+
+    return {
+        "frames": total,
+        "median": recommend_horizon(hist, chunk_size),
+        "mean": round(float((np.arange(hist.size) * hist).sum() / total), 3),
+        "p10": q(0.10),
+        "p90": q(0.90),
+    }
+
+
+@dataclass(frozen=True)
+class CompiledReplica:
+    """One compiled episode before writing: which source frames, which actions, and ``K'`` per frame."""
+
+    replica: Replica
+    action_frames: np.ndarray
+    chunk_horizon: np.ndarray
+    """``K'`` per kept frame; ``-1`` where undefined (no motion over the original horizon)."""
+    codes: np.ndarray
+    """Label code per kept frame."""
+
+
+def plan_episode(
+    codes: np.ndarray, state: np.ndarray, factor_of: dict[int, int], params: CompileParams
+) -> tuple[list[CompiledReplica], int, int]:
+    """Compiled replicas of one source episode, with the counts of replicas left out.
+
+    Returns ``(replicas, empty_or_duplicate, too_short)``: RBD replicas that keep at least
+    ``params.min_replica_frames`` frames, each with its stride-end action frames and Eq. 4 ``K'``.
+    """
+    n = codes.size
+    planned = plan_replicas(codes, factor_of)
+    skipped = replica_count(codes, factor_of) - len(planned)
+    out, short = [], 0
+    for rep in planned:
+        if rep.frames.size < params.min_replica_frames:
+            short += 1
+            continue
+        out.append(
+            CompiledReplica(
+                rep,
+                action_frames(rep.frames, n),
+                chunk_horizons(state, rep.frames, params.chunk_size),
+                codes[rep.frames],
+            )
+        )
+    return out, skipped, short
+
+
+@dataclass
+class _Tally:
+    """Counts and ``K'`` histograms over the whole run (bounded: one bin per possible ``K'``)."""
+
+    chunk_size: int
+    counts: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys(
+            (
+                "source_episodes",
+                "frames_in",
+                "frames_out",
+                "replicas",
+                "replicas_empty_or_duplicate",
+                "replicas_too_short",
+                "frames_uncovered",
+            ),
+            0,
+        )
+    )
+    label_in: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LABELS, 0))
+    label_out: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LABELS, 0))
+    undefined: int = 0
+    speedup_sum: float = 0.0
+    hist: np.ndarray = field(init=False)
+    hist_by_label: dict[str, np.ndarray] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.hist = np.zeros(self.chunk_size + 1, dtype=np.int64)
+        self.hist_by_label = {lab: np.zeros(self.chunk_size + 1, dtype=np.int64) for lab in LABELS}
+
+    def add_episode(
+        self, codes: np.ndarray, compiled: list[CompiledReplica], skipped: int, short: int
+    ) -> None:
+        n = codes.size
+        covered = np.zeros(n, dtype=bool)
+        for cr in compiled:
+            covered[cr.replica.frames] = True
+        self.counts["source_episodes"] += 1
+        self.counts["frames_in"] += n
+        self.counts["replicas_empty_or_duplicate"] += skipped
+        self.counts["replicas_too_short"] += short
+        self.counts["frames_uncovered"] += int(n - covered.sum())
+        for code, lab in enumerate(LABELS):
+            self.label_in[lab] += int((codes == code).sum())
+        for cr in compiled:
+            kh, ok = cr.chunk_horizon, cr.chunk_horizon > 0
+            self.hist += np.bincount(kh[ok], minlength=self.chunk_size + 1)
+            for code, lab in enumerate(LABELS):
+                mine = cr.codes == code
+                self.hist_by_label[lab] += np.bincount(kh[ok & mine], minlength=self.chunk_size + 1)
+                self.label_out[lab] += int(mine.sum())
+            self.undefined += int((~ok).sum())
+            self.counts["replicas"] += 1
+            self.counts["frames_out"] += int(cr.replica.frames.size)
+            self.speedup_sum += n / cr.replica.frames.size
+
+    def summary(self) -> dict[str, Any]:
+        reps = self.counts["replicas"]
+        return {
+            **self.counts,
+            "label_frames_in": self.label_in,
+            "label_frames_out": self.label_out,
+            "mean_speedup": round(self.speedup_sum / reps, 4) if reps else None,
+            "chunk_horizon": {
+                "recommended": recommend_horizon(self.hist, self.chunk_size),
+                "rule": "median of the per-frame K' of all compiled frames, rounded, clipped to [1, chunk_size]",
+                "undefined_frames": self.undefined,
+                **_horizon_summary(self.hist, self.chunk_size),
+                "by_label": {
+                    lab: _horizon_summary(h, self.chunk_size) for lab, h in self.hist_by_label.items()
+                },
+            },
+        }
+
+
+def compile_dataset(
+    dataset: Path, labels: Path, out_dir: Path, params: CompileParams, progress: bool = True
+) -> StageManifest:
+    """Compile an accelerated LeRobot dataset from ``dataset`` and its casual/precision ``labels``.
+
+    ``labels`` is a propagate output folder (``frame_labels.parquet`` preferred, else
+    ``segments.parquet``) or one Parquet file of either schema. Every dataset episode must be labelled
+    on every frame. Returns the stage manifest written to ``out_dir/manifest.json``.
+    """
+    started = time.time()
+    dataset, labels, out_dir = Path(dataset), Path(labels), Path(out_dir)
+    bad = {k: v for k, v in params.factors.items() if v < 1}
+    if bad:
+        raise ValueError(f"compile.factors: {bad} must be >= 1")
+    if out_dir.resolve() == dataset.resolve() or dataset.resolve().is_relative_to(out_dir.resolve()):
+        raise ValueError(f"{out_dir}: the compile output would replace its input dataset {dataset}")
+    reader = DatasetReader(dataset)
+    info = reader.info
+    if float(info.fps) != int(info.fps):
+        raise DatasetError(f"{dataset}/meta/info.json: fps {info.fps} is not an integer; LeRobot needs one")
+    fps = int(info.fps)
+    lengths = {i: m.length for i, m in reader.episodes.items()}
+    codes, labels_path, labels_schema = load_frame_codes(labels, lengths)
+    factor_of = {LABELS.index(k): int(v) for k, v in params.factors.items()}
+    cameras, skipped_cameras = select_cameras(reader, params)
+    features = compiled_features(info, cameras)
+    repo_id = f"espada/{out_dir.name}"
+    tally = _Tally(params.chunk_size)
+    seconds = dict.fromkeys(("read", "plan", "decode", "write", "finalize"), 0.0)
+
+    with staged_dir(out_dir) as tmp:
+        writer = None
+        if params.write_dataset:
+            writer = CompiledDatasetWriter(
+                tmp,
+                repo_id,
+                fps,
+                features,
+                robot_type=info.robot_type,
+                mode=params.writer,
+                vcodec=params.vcodec,
+                max_episode_frames=max(lengths.values()),
+            )
+        else:
+            tmp.mkdir()
+        with writer or nullcontext(), TableWriter(tmp / REPLICAS_FILE, "replicas") as rows:
+            episodes = _timed(reader.iter_episodes(), seconds, "read")
+            for ep in track(
+                episodes,
+                description="compile",
+                total=len(lengths),
+                disable=not progress,
+                console=Console(stderr=True),
+                transient=True,
+            ):
+                t0 = time.perf_counter()
+                c = codes[ep.index]
+                if c.size != len(ep) or not np.array_equal(ep.frame_index, np.arange(len(ep))):
+                    raise LabelsError(
+                        f"{dataset}: episode {ep.index} has {len(ep)} rows (frame_index "
+                        f"{int(ep.frame_index[0])}..{int(ep.frame_index[-1])}) but its metadata length, which "
+                        f"the labels were checked against, is {c.size}; expected frame_index 0..{c.size - 1}"
+                    )
+                compiled, skipped, short = plan_episode(c, ep.state, factor_of, params)
+                first = tally.counts["replicas"]
+                tally.add_episode(c, compiled, skipped, short)
+                if compiled:  # one row group per source episode
+                    rows.write(
+                        pa.concat_tables(
+                            [replica_rows(first + i, ep.index, cr) for i, cr in enumerate(compiled)]
+                        )
+                    )
+                seconds["plan"] += time.perf_counter() - t0
+                if writer is None or not compiled:
+                    continue
+
+                t0 = time.perf_counter()
+                needed = np.unique(np.concatenate([cr.replica.frames for cr in compiled]))
+                images = {
+                    cam: decode_episode_frames(
+                        reader.video(ep.index, cam), info.fps, len(ep), needed, info.features[cam].shape
+                    )
+                    for cam in cameras
+                }
+                seconds["decode"] += time.perf_counter() - t0
+
+                t0 = time.perf_counter()
+                task = _episode_task(ep.meta.tasks, ep.index)
+                for cr in compiled:
+                    kept = cr.replica.frames
+                    columns = {STATE: ep.state[kept], ACTION: ep.action[cr.action_frames]}
+                    if ENV_STATE in features:
+                        assert ep.env_state is not None
+                        columns[ENV_STATE] = ep.env_state[kept]
+                    writer.write_episode(task, columns, {cam: images[cam][kept] for cam in cameras})
+                del images
+                seconds["write"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+        seconds["finalize"] = time.perf_counter() - t0
+        if tally.counts["replicas"] == 0:
+            raise LabelsError(
+                f"{dataset}: no replica keeps at least compile.min_replica_frames={params.min_replica_frames} "
+                "frames; nothing to compile"
+            )
+        summary = _summary(
+            dataset,
+            labels_path,
+            labels_schema,
+            out_dir,
+            repo_id,
+            params,
+            fps,
+            tally,
+            cameras,
+            skipped_cameras,
+            seconds,
+        )
+        (tmp / COMPILE_JSON).write_text(json.dumps(summary, indent=2) + "\n")
+
+    files = [out_dir / REPLICAS_FILE, out_dir / COMPILE_JSON]
+    if params.write_dataset:
+        files += [p for p in (out_dir / "meta", out_dir / "data", out_dir / "videos") if p.exists()]
+    import lerobot
+
+    return write_manifest(
+        out_dir,
+        STAGE,
+        files,
+        params,
+        code_sha256(Path(__file__).parent),
+        inputs=[input_ref("dataset", dataset), input_ref("labels", labels_path)],
+        backend={
+            "lerobot": lerobot.__version__,
+            "writer": params.writer if params.write_dataset else None,
+            "vcodec": params.vcodec if cameras else None,
+        },
+        metrics={
+            key: summary[key]
+            for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
+        }
+        | {"chunk_horizon": summary["chunk_horizon"]["recommended"]},
+        started=started,
+    )
+
+
+def _timed(it: Iterator[Any], seconds: dict[str, float], key: str) -> Iterator[Any]:
+    """Yield from ``it``, adding the time spent producing each item to ``seconds[key]``."""
+    while True:
+        t0 = time.perf_counter()
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        finally:
+            seconds[key] += time.perf_counter() - t0
+        yield item
+
+
+def _summary(
+    dataset: Path,
+    labels_path: Path,
+    labels_schema: str,
+    out_dir: Path,
+    repo_id: str,
+    params: CompileParams,
+    fps: int,
+    tally: _Tally,
+    cameras: tuple[str, ...],
+    skipped_cameras: dict[str, str],
+    seconds: dict[str, float],
+) -> dict[str, Any]:
+    body = tally.summary()
+    recommended = body["chunk_horizon"]["recommended"]
+    k = recommended if recommended is not None else params.chunk_size
+    # Flag names checked against lerobot 0.4.4: DatasetConfig.repo_id / root, ACTConfig.chunk_size /
+    # n_action_steps (n_action_steps <= chunk_size is enforced by ACTConfig).
+    flags = [
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={out_dir.resolve()}",
+        "--policy.type=act",
+        f"--policy.chunk_size={k}",
+        f"--policy.n_action_steps={k}",
+    ]
+    return {
+        "source": str(dataset),
+        "labels": str(labels_path),
+        "labels_schema": labels_schema,
+        "fps": fps,
+        "factors": dict(params.factors),
+        "chunk_size": params.chunk_size,
+        **body,
+        "geometry": f"{GEOMETRY} (joint space; no end-effector positions in the dataset)",
+        "dataset_written": params.write_dataset,
+        "repo_id": repo_id if params.write_dataset else None,
+        "cameras": list(cameras),
+        "cameras_skipped": skipped_cameras,
+        "lerobot_train": {"flags": flags, "command": "lerobot-train " + " ".join(flags)},
+        "seconds": {key: round(v, 3) for key, v in seconds.items()},
+    }

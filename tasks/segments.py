@@ -87,7 +87,11 @@ def codes_to_segments(codes: np.ndarray) -> list[Segment]:
     change = np.flatnonzero(np.diff(codes)) + 1
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [codes.size]])
-    return [Segment(int(a), int(b), LABELS[int(codes[a])]) for a, b in zip(starts, ends, strict=True) if codes[a] >= 0]
+    return [
+        Segment(int(a), int(b), LABELS[int(codes[a])])
+        for a, b in zip(starts, ends, strict=True)
+        if codes[a] >= 0
+    ]
 
 
 def merge_adjacent(segments: Sequence[Segment]) -> list[Segment]:
@@ -101,12 +105,16 @@ def merge_adjacent(segments: Sequence[Segment]) -> list[Segment]:
     return out
 
 
-def check_cover(segments: Sequence[Segment], length: int, episode: int | str = "?", where: str = "segments") -> None:
+def check_cover(
+    segments: Sequence[Segment], length: int, episode: int | str = "?", where: str = "segments"
+) -> None:
     """Raise :class:`SegmentError` unless ``segments`` cover ``[0, length)`` exactly, without overlap."""
     if length <= 0:
         raise SegmentError(f"{where}: episode {episode} has length {length}; expected at least one frame")
     if not segments:
-        raise SegmentError(f"{where}: episode {episode} has no segments; expected a cover of frames [0, {length})")
+        raise SegmentError(
+            f"{where}: episode {episode} has no segments; expected a cover of frames [0, {length})"
+        )
     segs = sorted(segments, key=lambda s: (s.start, s.end))
     for s in segs:
         if s.end <= s.start:
@@ -182,7 +190,9 @@ def validate_segments(table: pa.Table, lengths: Mapping[int, int], where: str = 
         raise SegmentError(f"{where}: episode(s) {extra} have segments but are not in the dataset")
     for ep in sorted(lengths):
         if ep not in by_ep:
-            raise SegmentError(f"{where}: episode {ep} has no segments; expected a cover of [0, {lengths[ep]})")
+            raise SegmentError(
+                f"{where}: episode {ep} has no segments; expected a cover of [0, {lengths[ep]})"
+            )
         check_cover(by_ep[ep], int(lengths[ep]), ep, where)
 
 
@@ -240,7 +250,10 @@ def normalise_gripper(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
 
 
 def gripper_signal(
-    reader: DatasetReader, episode: int, params: GripperParams, value_range: tuple[np.ndarray, np.ndarray] | None = None
+    reader: DatasetReader,
+    episode: int,
+    params: GripperParams,
+    value_range: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """The normalised gripper command ``g_t`` of one episode, shape ``(T, len(dims))`` (see module doc)."""
     dims = gripper_dims(reader.info, params.dims)
@@ -254,7 +267,9 @@ def check_gripper_dims(info: DatasetInfo, dims: Sequence[int] | None) -> tuple[i
     try:
         return gripper_dims(info, dims)
     except DatasetError as exc:
-        raise DatasetError(f"{exc} (params.yaml: gripper.dims = {list(dims) if dims is not None else None})") from None
+        raise DatasetError(
+            f"{exc} (params.yaml: gripper.dims = {list(dims) if dims is not None else None})"
+        ) from None
 
 
 def gripper_event_frames(g: np.ndarray, lookahead: int = 4, threshold: float = 0.03) -> np.ndarray:
@@ -309,7 +324,9 @@ def force_precision(codes: np.ndarray, windows: Iterable[tuple[int, int]]) -> tu
     return out, forced
 
 
-def gripper_forcing_windows(g: np.ndarray, params: GripperParams, fps: float | None = None) -> list[tuple[int, int]]:
+def gripper_forcing_windows(
+    g: np.ndarray, params: GripperParams, fps: float | None = None
+) -> list[tuple[int, int]]:
     """Event windows of one episode's normalised gripper command under ``params`` (paper §C).
 
     With ``fps`` and ``params.max_event_s`` set, windows whose cluster (before padding) lasts longer

@@ -145,7 +145,9 @@ def evaluate_segments(pred: Path, truth: Path) -> dict[str, Any]:
         raise ValueError(f"{pred_path}: the predicted segments table is empty")
     missing = sorted(set(p_by) - set(t_by))
     if missing:
-        raise ValueError(f"{truth_path}: no truth for predicted episode(s) {missing}; truth has {sorted(t_by)}")
+        raise ValueError(
+            f"{truth_path}: no truth for predicted episode(s) {missing}; truth has {sorted(t_by)}"
+        )
     episodes: dict[str, dict[str, Any]] = {}
     for ep in sorted(p_by):
         truth_segs = t_by[ep]

@@ -27,8 +27,13 @@ COLOURS = {"casual": "#9ecae1", "precision": "#e6550d"}
 def _bars(ax: Any, rows: list[tuple[str, list[Segment]]]) -> None:
     for y, (_, segs) in enumerate(rows):
         for s in segs:
-            ax.broken_barh([(s.start, s.end - s.start)], (y + 0.1, 0.8), facecolors=COLOURS[s.label],
-                           edgecolor="black", linewidth=0.4)
+            ax.broken_barh(
+                [(s.start, s.end - s.start)],
+                (y + 0.1, 0.8),
+                facecolors=COLOURS[s.label],
+                edgecolor="black",
+                linewidth=0.4,
+            )
     ax.set_yticks([y + 0.5 for y in range(len(rows))], [name for name, _ in rows])
     ax.set_ylim(0, len(rows))
     ax.invert_yaxis()
@@ -57,11 +62,14 @@ def plot_segments(
     eps = list(episodes) if episodes is not None else sorted(pred)[:3]
     missing = [e for e in eps if e not in pred]
     if missing:
-        raise ValueError(f"{resolve_segments(segments)}: no segments for episode(s) {missing}; has {sorted(pred)}")
+        raise ValueError(
+            f"{resolve_segments(segments)}: no segments for episode(s) {missing}; has {sorted(pred)}"
+        )
     per = 3 if rel is not None else 1
     fig = plt.figure(figsize=(11, (1.2 + (1.8 if rel is not None else 0)) * len(eps) + 0.6))
-    gs = fig.add_gridspec(len(eps) * per, 1, height_ratios=([1, 2, 0.35] if rel is not None else [1]) * len(eps),
-                          hspace=0.15)
+    gs = fig.add_gridspec(
+        len(eps) * per, 1, height_ratios=([1, 2, 0.35] if rel is not None else [1]) * len(eps), hspace=0.15
+    )
     for k, ep in enumerate(eps):
         rows = ([("truth", true[ep])] if ep in true else []) + [("pred", pred[ep])]
         length = max(s.end for _, segs in rows for s in segs)
@@ -85,7 +93,9 @@ def plot_segments(
             fig.add_subplot(gs[k * per + 2]).axis("off")
         else:
             ax.set_xlabel("frame")
-    fig.legend(handles=[Patch(color=c, label=n) for n, c in COLOURS.items()], loc="upper right", ncol=2, fontsize=8)
+    fig.legend(
+        handles=[Patch(color=c, label=n) for n, c in COLOURS.items()], loc="upper right", ncol=2, fontsize=8
+    )
     out = Path(out)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")

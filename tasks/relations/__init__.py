@@ -9,4 +9,11 @@ from tasks.relations.compute import (
     select_camera,
 )
 
-__all__ = ["CENTERS_FILE", "RELATIONS_FILE", "back_project", "camera_matrices", "compute_relations", "select_camera"]
+__all__ = [
+    "CENTERS_FILE",
+    "RELATIONS_FILE",
+    "back_project",
+    "camera_matrices",
+    "compute_relations",
+    "select_camera",
+]

@@ -47,7 +47,9 @@ CAMERAS_FILE = Path("sim") / "cameras.json"
 
 
 # -- Eq. 1 ------------------------------------------------------------------------------------------------
-def back_project(u: np.ndarray, v: np.ndarray, depth: np.ndarray, K: np.ndarray, z_scale: float = 1.0) -> np.ndarray:
+def back_project(
+    u: np.ndarray, v: np.ndarray, depth: np.ndarray, K: np.ndarray, z_scale: float = 1.0
+) -> np.ndarray:
     """``p = Z K^{-1} [u, v, 1]^T`` for arrays of pixels; ``(N, 3)``, NaN where the input is invalid.
 
     A pixel is invalid when ``u``, ``v`` or ``depth`` is NaN/inf, or ``depth <= 0``.
@@ -71,14 +73,19 @@ def _as_matrix(entry: Any, where: str) -> np.ndarray:
             return np.array([[entry["fx"], 0, entry["cx"]], [0, entry["fy"], entry["cy"]], [0, 0, 1]], float)
         if "fovy" in entry and {"width", "height"} <= set(entry):
             f = 0.5 * float(entry["height"]) / np.tan(np.deg2rad(float(entry["fovy"])) / 2)
-            return np.array([[f, 0, (float(entry["width"]) - 1) / 2], [0, f, (float(entry["height"]) - 1) / 2],
-                             [0, 0, 1]])
-        raise ValueError(f"{where}: no camera matrix; expected 'K' (3x3), 'fx/fy/cx/cy' or 'fovy' with width/height")
+            return np.array(
+                [[f, 0, (float(entry["width"]) - 1) / 2], [0, f, (float(entry["height"]) - 1) / 2], [0, 0, 1]]
+            )
+        raise ValueError(
+            f"{where}: no camera matrix; expected 'K' (3x3), 'fx/fy/cx/cy' or 'fovy' with width/height"
+        )
     K = np.asarray(entry, float)
     if K.shape == (9,):
         K = K.reshape(3, 3)
     if K.shape != (3, 3) or not np.isfinite(K).all() or abs(np.linalg.det(K)) < 1e-12:
-        raise ValueError(f"{where}: camera matrix must be an invertible 3x3 of finite numbers, got {K.tolist()}")
+        raise ValueError(
+            f"{where}: camera matrix must be an invertible 3x3 of finite numbers, got {K.tolist()}"
+        )
     return K
 
 
@@ -137,8 +144,14 @@ def select_camera(valid: np.ndarray, n_preferred: int) -> np.ndarray:
 
 
 def _episode_rows(
-    ep: int, frames: np.ndarray, cameras: list[str], entities: list[str], xyz: np.ndarray,
-    grippers: list[str], objects: list[str], n_preferred: int,
+    ep: int,
+    frames: np.ndarray,
+    cameras: list[str],
+    entities: list[str],
+    xyz: np.ndarray,
+    grippers: list[str],
+    objects: list[str],
+    n_preferred: int,
 ) -> tuple[dict[str, Any], dict[str, Any], int]:
     """centers and relations columns for one episode; ``xyz`` is ``(C, F, E, 3)`` with NaN for invalid."""
     C, F, E = len(cameras), frames.size, len(entities)
@@ -175,7 +188,10 @@ def _episode_rows(
 
 
 def _positions(
-    table: pa.Table, ep_rows: np.ndarray, cameras: list[str], entities: list[str],
+    table: pa.Table,
+    ep_rows: np.ndarray,
+    cameras: list[str],
+    entities: list[str],
     cols: tuple[str, str, str],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Frames of the episode and a ``(C, F, E, 3)`` array of the given columns (NaN for null)."""
@@ -203,7 +219,9 @@ def _entities(present: set[str], params: RelationsParams, where: str) -> tuple[l
     if params.objects is not None:
         missing = [o for o in params.objects if o not in present]
         if missing:
-            raise ValueError(f"{where}: object(s) {missing} (relations.objects) absent; entities: {sorted(present)}")
+            raise ValueError(
+                f"{where}: object(s) {missing} (relations.objects) absent; entities: {sorted(present)}"
+            )
         objects = list(params.objects)
     else:
         objects = sorted(present - set(params.grippers))
@@ -212,7 +230,9 @@ def _entities(present: set[str], params: RelationsParams, where: str) -> tuple[l
     return grippers, objects
 
 
-def compute_relations(dataset: Path, tracks: Path | None, out_dir: Path, params: RelationsParams) -> StageManifest:
+def compute_relations(
+    dataset: Path, tracks: Path | None, out_dir: Path, params: RelationsParams
+) -> StageManifest:
     """Run the relations stage (see the module docstring); returns the stage manifest."""
     started = time.time()
     dataset, out_dir = Path(dataset), Path(out_dir)
@@ -222,12 +242,16 @@ def compute_relations(dataset: Path, tracks: Path | None, out_dir: Path, params:
         table = read_table(src, "oracle")
         table = table.filter(pc.equal(table.column("camera"), WORLD_CAMERA))
         if table.num_rows == 0:
-            raise ValueError(f"{src}: no camera='world' rows; relations.source: world needs simulator positions")
+            raise ValueError(
+                f"{src}: no camera='world' rows; relations.source: world needs simulator positions"
+            )
         inputs.append(input_ref("oracle", src))
         cols = ("x", "y", "z")
     else:
         if tracks is None:
-            raise ValueError("relations.source is 'camera' but no tracks were given (--tracks DIR of the tracks stage)")
+            raise ValueError(
+                "relations.source is 'camera' but no tracks were given (--tracks DIR of the tracks stage)"
+            )
         tracks = Path(tracks)
         src = tracks / TRACKS_FILE if tracks.is_dir() else tracks
         table = read_table(src, "tracks")
@@ -251,7 +275,10 @@ def compute_relations(dataset: Path, tracks: Path | None, out_dir: Path, params:
     groups = np.split(order, bounds)
     valid_frames: dict[int, int] = {}
     n_frames: dict[int, int] = {}
-    with TableWriter(out_dir / CENTERS_FILE, "centers") as wc, TableWriter(out_dir / RELATIONS_FILE, "relations") as wr:
+    with (
+        TableWriter(out_dir / CENTERS_FILE, "centers") as wc,
+        TableWriter(out_dir / RELATIONS_FILE, "relations") as wr,
+    ):
         for rows in groups:
             ep = int(eps[rows[0]])
             frames, vals = _positions(table, rows, cameras, entities, cols)
@@ -259,10 +286,14 @@ def compute_relations(dataset: Path, tracks: Path | None, out_dir: Path, params:
                 xyz = np.full_like(vals, np.nan)
                 for ci, cam in enumerate(cameras):
                     v = vals[ci].reshape(-1, 3)
-                    xyz[ci] = back_project(v[:, 0], v[:, 1], v[:, 2], K[cam], params.z_scale).reshape(vals[ci].shape)
+                    xyz[ci] = back_project(v[:, 0], v[:, 1], v[:, 2], K[cam], params.z_scale).reshape(
+                        vals[ci].shape
+                    )
             else:
                 xyz = np.where(np.isfinite(vals).all(axis=-1, keepdims=True), vals, np.nan)
-            centers, relations, n_valid = _episode_rows(ep, frames, cameras, entities, xyz, grippers, objects, n_pref)
+            centers, relations, n_valid = _episode_rows(
+                ep, frames, cameras, entities, xyz, grippers, objects, n_pref
+            )
             wc.write(centers)
             wr.write(relations)
             valid_frames[ep], n_frames[ep] = n_valid, int(frames.size)
@@ -279,11 +310,18 @@ def compute_relations(dataset: Path, tracks: Path | None, out_dir: Path, params:
         params,
         code_sha256(Path(__file__).parent),
         inputs=inputs,
-        backend={"source": params.source, "cameras": cameras, "grippers": grippers, "objects": objects,
-                 "units": "metres" if params.source == "world" else f"camera depth x z_scale={params.z_scale}"},
+        backend={
+            "source": params.source,
+            "cameras": cameras,
+            "grippers": grippers,
+            "objects": objects,
+            "units": "metres" if params.source == "world" else f"camera depth x z_scale={params.z_scale}",
+        },
         metrics={
             "episodes": len(valid_frames),
-            "valid_frame_fraction": {str(e): valid_frames[e] / max(n_frames[e], 1) for e in sorted(valid_frames)},
+            "valid_frame_fraction": {
+                str(e): valid_frames[e] / max(n_frames[e], 1) for e in sorted(valid_frames)
+            },
             "episodes_without_valid_relations": sorted(e for e, n in valid_frames.items() if n == 0),
         },
         started=started,

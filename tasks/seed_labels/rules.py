@@ -173,7 +173,9 @@ def relation_evidence(ev: EpisodeEvidence, rules: RulesParams) -> np.ndarray:
         transit = np.zeros(T, bool)
     with np.errstate(invalid="ignore"):
         closing = -dr
-        fine_approach = (r < rules.near_zone) & (closing > rules.plateau_speed) & (closing < rules.transit_speed)
+        fine_approach = (
+            (r < rules.near_zone) & (closing > rules.plateau_speed) & (closing < rules.transit_speed)
+        )
         plateau = (r < rules.near_contact) & (np.abs(dr) < rules.plateau_speed)
         steady = (speed >= rules.static_speed) & (speed < rules.slow_speed) & (accel < rules.steady_accel)
         # Micro-adjustments: holding (a flat near-contact r_t), moving slowly and steadily, while another
@@ -204,7 +206,7 @@ def proprio_evidence(ev: EpisodeEvidence, rules: RulesParams, gripper: GripperPa
     if ev.gripper_command is not None:
         for a, b in gripper_forcing_windows(ev.gripper_command, gripper, ev.fps):
             in_event[a:b] = True
-            near_event[max(0, a - rules.event_context): min(T, b + rules.event_context)] = True
+            near_event[max(0, a - rules.event_context) : min(T, b + rules.event_context)] = True
     codes[~near_event] = CASUAL
     if ev.joint_speed is not None and np.isfinite(ev.joint_speed).any():
         s = moving_average(ev.joint_speed, rules.smoothing)
@@ -285,8 +287,8 @@ def fill_gaps(codes: np.ndarray, gap_votes: np.ndarray | None = None) -> np.ndar
         to_right_cost = np.concatenate([np.cumsum(wrong_right[::-1])[::-1], [0]])
         cost = to_left_cost + to_right_cost
         k = int(np.flatnonzero(cost == cost.min())[-1])  # ties extend the preceding segment
-        out[a: a + k] = left
-        out[a + k: b] = right
+        out[a : a + k] = left
+        out[a + k : b] = right
     return out
 
 
@@ -376,7 +378,9 @@ def segment_codes(
     return codes, steps
 
 
-def segment_episode(ev: EpisodeEvidence, rules: RulesParams, gripper: GripperParams | None = None) -> Segmentation:
+def segment_episode(
+    ev: EpisodeEvidence, rules: RulesParams, gripper: GripperParams | None = None
+) -> Segmentation:
     """Segment one episode (pure): relations when it has any valid one, else proprioception."""
     n = ev.length
     if n <= 0:
@@ -394,7 +398,10 @@ def segment_episode(ev: EpisodeEvidence, rules: RulesParams, gripper: GripperPar
             raise ValueError("segment_episode: no valid relation and no proprioception to segment from")
         evidence = proprio_evidence(ev, rules, gripper or GripperParams())
         votes = evidence
-        source, note = "proprioception", "rules on proprioception only (gripper events, speed profile); no relations"
+        source, note = (
+            "proprioception",
+            "rules on proprioception only (gripper events, speed profile); no relations",
+        )
     codes, steps = segment_codes(evidence, rules, votes)
     segments = codes_to_segments(codes)
     return Segmentation(segments, evidence, source, note, steps)

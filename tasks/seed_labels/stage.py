@@ -84,8 +84,10 @@ class RelationsTables:
         dist = np.full((length, len(pairs)), np.nan)
         index = {p: j for j, p in enumerate(pairs)}
         f = sel["frame_index"].to_numpy()
-        j = np.array([index[(g, o)] for g, o in zip(sel["gripper"].to_list(), sel["object"].to_list(), strict=True)],
-                     dtype=np.int64)
+        j = np.array(
+            [index[(g, o)] for g, o in zip(sel["gripper"].to_list(), sel["object"].to_list(), strict=True)],
+            dtype=np.int64,
+        )
         d = sel["distance"].to_numpy().astype(float)  # nulls become NaN
         dist[f, j] = d
         if not np.isfinite(dist).any():
@@ -95,28 +97,50 @@ class RelationsTables:
                 "--relations to segment from proprioception only"
             )
         cam_of_frame = dict(
-            zip(*sel.select(["frame_index", "camera"]).unique(subset="frame_index").to_dict(as_series=False).values(),
-                strict=True)
+            zip(
+                *sel.select(["frame_index", "camera"])
+                .unique(subset="frame_index")
+                .to_dict(as_series=False)
+                .values(),
+                strict=True,
+            )
         )
         cams = [cam_of_frame.get(t) for t in range(length)]
-        switch = np.array([t > 0 and cams[t] is not None and cams[t - 1] is not None and cams[t] != cams[t - 1]
-                           for t in range(length)])
+        switch = np.array(
+            [
+                t > 0 and cams[t] is not None and cams[t - 1] is not None and cams[t] != cams[t - 1]
+                for t in range(length)
+            ]
+        )
         entities = tuple(sorted({g for g, _ in pairs})) + tuple(sorted({o for _, o in pairs}))
         pos = np.full((length, len(entities), 3), np.nan)
         if self.centers is not None:
-            c = self.centers.filter((pl.col("episode_index") == episode) & pl.col("entity").is_in(list(entities)))
+            c = self.centers.filter(
+                (pl.col("episode_index") == episode) & pl.col("entity").is_in(list(entities))
+            )
             # center_3d on the camera selected at each frame, like the distances
-            c = c.join(sel.select(["frame_index", "camera"]).unique(), on=["frame_index", "camera"], how="inner")
+            c = c.join(
+                sel.select(["frame_index", "camera"]).unique(), on=["frame_index", "camera"], how="inner"
+            )
             if c.height:
                 ei = np.array([entities.index(e) for e in c["entity"].to_list()])
                 fr = c["frame_index"].to_numpy()
                 pos[fr, ei] = c.select(["x", "y", "z"]).to_numpy().astype(float)
-        return EpisodeEvidence(length, fps, tuple(pairs), dist, entities, pos if self.centers is not None else None,
-                               camera_switch=switch)
+        return EpisodeEvidence(
+            length,
+            fps,
+            tuple(pairs),
+            dist,
+            entities,
+            pos if self.centers is not None else None,
+            camera_switch=switch,
+        )
 
 
 def proprioception(
-    reader: DatasetReader, episode: int, gripper: GripperParams,
+    reader: DatasetReader,
+    episode: int,
+    gripper: GripperParams,
     value_range: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Joint speed of the non-gripper state dims (``(T,)``, units/s) and the normalised gripper command.
@@ -127,7 +151,9 @@ def proprioception(
     dims = gripper_dims(reader.info, gripper.dims)
     ep = reader.read_episode(episode)
     lo, hi = value_range if value_range is not None else gripper_range(reader, dims)
-    command = hand_signal(normalise_gripper(ep.action[:, list(dims)], lo, hi), gripper_groups(reader.info, dims))
+    command = hand_signal(
+        normalise_gripper(ep.action[:, list(dims)], lo, hi), gripper_groups(reader.info, dims)
+    )
     arm = [d for d in range(ep.state.shape[1]) if d not in dims]
     q = ep.state[:, arm].astype(float)
     speed = np.zeros(len(ep))
@@ -138,8 +164,12 @@ def proprioception(
 
 
 def load_evidence(
-    dataset: Path, relations: Path | RelationsTables | None, episode: int, gripper: GripperParams,
-    reader: DatasetReader | None = None, value_range: tuple[np.ndarray, np.ndarray] | None = None,
+    dataset: Path,
+    relations: Path | RelationsTables | None,
+    episode: int,
+    gripper: GripperParams,
+    reader: DatasetReader | None = None,
+    value_range: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> EpisodeEvidence:
     """Everything :func:`segment_episode` needs for one episode (relations when given, proprioception always)."""
     reader = reader or DatasetReader(Path(dataset))
@@ -153,8 +183,15 @@ def load_evidence(
     tables = relations if isinstance(relations, RelationsTables) else RelationsTables(Path(relations))
     ev = tables.episode(episode, length, reader.info.fps)
     return EpisodeEvidence(
-        ev.length, ev.fps, ev.pairs, ev.distances, ev.entities, ev.positions,
-        joint_speed=speed, gripper_command=command, camera_switch=ev.camera_switch,
+        ev.length,
+        ev.fps,
+        ev.pairs,
+        ev.distances,
+        ev.entities,
+        ev.positions,
+        joint_speed=speed,
+        gripper_command=command,
+        camera_switch=ev.camera_switch,
     )
 
 
@@ -162,9 +199,14 @@ def _backend(params: SeedLabelsParams) -> dict[str, Any]:
     if params.backend == "rules":
         return {"name": "rules"}
     if params.llm_fallback == "rules":
-        log.warning("seed_labels backend %r is not available in this build; segmenting with 'rules'", params.backend)
-        return {"name": "rules", "requested": params.backend,
-                "reason": f"backend {params.backend!r} not available in this build (seed_labels.llm_fallback: rules)"}
+        log.warning(
+            "seed_labels backend %r is not available in this build; segmenting with 'rules'", params.backend
+        )
+        return {
+            "name": "rules",
+            "requested": params.backend,
+            "reason": f"backend {params.backend!r} not available in this build (seed_labels.llm_fallback: rules)",
+        }
     raise ValueError(
         f"seed_labels backend {params.backend!r} is not available in this build; set seed_labels.backend: rules "
         "or seed_labels.llm_fallback: rules in params.yaml"
@@ -206,7 +248,9 @@ def segment_seed(
     try:
         dims = gripper_dims(reader.info, gripper.dims)
     except DatasetError as exc:
-        raise DatasetError(f"{exc} (gripper dims for seed_labels; params.yaml propagate.gripper.dims)") from None
+        raise DatasetError(
+            f"{exc} (gripper dims for seed_labels; params.yaml propagate.gripper.dims)"
+        ) from None
     value_range = gripper_range(reader, dims)
     tables = RelationsTables(Path(relations)) if relations is not None else None
     inputs = [input_ref("dataset_meta", dataset / "meta")]
@@ -220,15 +264,22 @@ def segment_seed(
             w.write(rows)
             per_episode[str(ep)] = {"segments": rows.num_rows, "input": seg.source, "steps": seg.steps}
     sources = sorted({v["input"] for v in per_episode.values()})
-    backend.update({
-        "input": sources[0] if len(sources) == 1 else sources,
-        "proprioception_only": tables is None,
-        "gripper_dims": list(dims),
-        "force_gripper": params.force_gripper,
-    })
+    backend.update(
+        {
+            "input": sources[0] if len(sources) == 1 else sources,
+            "proprioception_only": tables is None,
+            "gripper_dims": list(dims),
+            "force_gripper": params.force_gripper,
+        }
+    )
     return write_manifest(
-        out_dir, STAGE, [out_dir / SEGMENTS_FILE],
+        out_dir,
+        STAGE,
+        [out_dir / SEGMENTS_FILE],
         {"seed_labels": params.model_dump(mode="json"), "gripper": gripper.model_dump(mode="json")},
         code_sha256(Path(__file__).parent, Path(__file__).parents[1] / "segments.py"),
-        inputs=inputs, backend=backend, metrics={"episodes": per_episode}, started=started,
+        inputs=inputs,
+        backend=backend,
+        metrics={"episodes": per_episode},
+        started=started,
     )

@@ -85,8 +85,19 @@ def _oracle_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict
             "camera": rows.column("camera"),
             "entity": rows.column("entity"),
             "track_id": pa.array([ids[e] for e in entity], pa.int32()),
-            **{c: rows.column(c) for c in ("bbox_x0", "bbox_y0", "bbox_x1", "bbox_y1",
-                                          "centroid_u", "centroid_v", "area", "depth")},
+            **{
+                c: rows.column(c)
+                for c in (
+                    "bbox_x0",
+                    "bbox_y0",
+                    "bbox_x1",
+                    "bbox_y1",
+                    "centroid_u",
+                    "centroid_v",
+                    "area",
+                    "depth",
+                )
+            },
             "score": score,
             "source": pa.array(["oracle"] * rows.num_rows, pa.string()),
         }
@@ -123,8 +134,13 @@ def build_tracks(dataset: Path, out_dir: Path, params: TracksParams) -> StageMan
         raise ValueError(f"tracks backend {params.backend!r} is unknown; available: {sorted(BACKENDS)}")
     table, info = backend(dataset, params)
     order = pc.sort_indices(
-        table, sort_keys=[("episode_index", "ascending"), ("frame_index", "ascending"),
-                          ("camera", "ascending"), ("track_id", "ascending")]
+        table,
+        sort_keys=[
+            ("episode_index", "ascending"),
+            ("frame_index", "ascending"),
+            ("camera", "ascending"),
+            ("track_id", "ascending"),
+        ],
     )
     table = table.take(order)
     out = out_dir / TRACKS_FILE
@@ -142,9 +158,12 @@ def build_tracks(dataset: Path, out_dir: Path, params: TracksParams) -> StageMan
         code_sha256(Path(__file__).parent),
         inputs=[input_ref("oracle", dataset / ORACLE_FILE)] if params.backend == "oracle" else [],
         backend=info,
-        metrics={"rows": table.num_rows, "detected_rows": int(valid),
-                 "detected_fraction": float(valid / table.num_rows) if table.num_rows else 0.0,
-                 "episodes": len(set(eps.tolist()))},
+        metrics={
+            "rows": table.num_rows,
+            "detected_rows": int(valid),
+            "detected_fraction": float(valid / table.num_rows) if table.num_rows else 0.0,
+            "episodes": len(set(eps.tolist())),
+        },
         started=started,
     )
 

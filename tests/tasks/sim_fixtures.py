@@ -25,10 +25,14 @@ def scripted_world(length: int = 120) -> dict[str, np.ndarray]:
     cube0 = np.array([0.0, 0.0, 1.0])
     gripper = np.zeros((length, 3))
     above = cube0 - np.array([0.0, 0.0, 0.10])
-    start = above + np.array([0.24, -0.12, -0.30])  # mostly along the camera axis: r_t closes about as fast as it moves
+    start = above + np.array(
+        [0.24, -0.12, -0.30]
+    )  # mostly along the camera axis: r_t closes about as fast as it moves
     gripper[:a] = start + (above - start) * (t[:a, None] / a)  # long approach
     gripper[a:b] = above + np.array([0, 0, 0.09]) * ((t[a:b, None] - a) / (b - a))  # slow descent
-    lift = above + np.array([0, 0, 0.09]) + np.array([0.3, 0.1, -0.1]) * ((t[b:c, None] - b) / (c - b))  # fast carry
+    lift = (
+        above + np.array([0, 0, 0.09]) + np.array([0.3, 0.1, -0.1]) * ((t[b:c, None] - b) / (c - b))
+    )  # fast carry
     gripper[b:c] = lift
     gripper[c:] = lift[-1]
     cube = np.tile(cube0, (length, 1))
@@ -55,9 +59,26 @@ def write_oracle(
     World rows hold the same (camera-frame) coordinates, so both sources must agree.
     """
     world = scripted_world(length)
-    rows: dict[str, list] = {k: [] for k in ("episode_index", "frame_index", "camera", "entity", "x", "y", "z",
-                                             "centroid_u", "centroid_v", "bbox_x0", "bbox_y0", "bbox_x1",
-                                             "bbox_y1", "area", "depth")}
+    rows: dict[str, list] = {
+        k: []
+        for k in (
+            "episode_index",
+            "frame_index",
+            "camera",
+            "entity",
+            "x",
+            "y",
+            "z",
+            "centroid_u",
+            "centroid_v",
+            "bbox_x0",
+            "bbox_y0",
+            "bbox_x1",
+            "bbox_y1",
+            "area",
+            "depth",
+        )
+    }
     for ep in range(episodes):
         for name, p in world.items():
             u, v, z = project(p)
@@ -72,14 +93,23 @@ def write_oracle(
                     seen = not (lo <= f < hi)
                     for k, val in zip("xyz", p[f], strict=True):
                         rows[k].append(float(val) if is_world else None)
-                    cam_vals = {"centroid_u": u[f], "centroid_v": v[f], "bbox_x0": u[f] - 5, "bbox_y0": v[f] - 5,
-                                "bbox_x1": u[f] + 5, "bbox_y1": v[f] + 5, "area": 100.0, "depth": z[f]}
+                    cam_vals = {
+                        "centroid_u": u[f],
+                        "centroid_v": v[f],
+                        "bbox_x0": u[f] - 5,
+                        "bbox_y0": v[f] - 5,
+                        "bbox_x1": u[f] + 5,
+                        "bbox_y1": v[f] + 5,
+                        "area": 100.0,
+                        "depth": z[f],
+                    }
                     for k, val in cam_vals.items():
                         rows[k].append(float(val) if (not is_world and seen) else None)
     write_table(pa.table(rows), root / "sim" / "oracle.parquet", "oracle")
     if cameras_json:
-        (root / "sim" / "cameras.json").write_text(json.dumps({"cameras": {CAMERA: {"K": K.tolist(),
-                                                                                     "width": 320, "height": 240}}}))
+        (root / "sim" / "cameras.json").write_text(
+            json.dumps({"cameras": {CAMERA: {"K": K.tolist(), "width": 320, "height": 240}}})
+        )
     return world
 
 
@@ -109,16 +139,40 @@ def write_v3_dataset(
         "episode_index": {"dtype": "int64", "shape": [1], "names": None},
         "index": {"dtype": "int64", "shape": [1], "names": None},
     }
-    info = {"codebase_version": "v3.0", "robot_type": "synthetic", "fps": fps, "total_episodes": len(lengths),
-            "total_frames": int(sum(lengths)), "features": feats, "chunks_size": 1000,
-            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None}
+    info = {
+        "codebase_version": "v3.0",
+        "robot_type": "synthetic",
+        "fps": fps,
+        "total_episodes": len(lengths),
+        "total_frames": int(sum(lengths)),
+        "features": feats,
+        "chunks_size": 1000,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": None,
+    }
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
     (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
     (root / "meta" / "info.json").write_text(json.dumps(info))
-    cols: dict[str, list] = {"episode_index": [], "frame_index": [], "timestamp": [], "index": [], "action": [],
-                             "observation.state": []}
-    eps: dict[str, list] = {k: [] for k in ("episode_index", "length", "tasks", "data/chunk_index",
-                                            "data/file_index", "dataset_from_index", "dataset_to_index")}
+    cols: dict[str, list] = {
+        "episode_index": [],
+        "frame_index": [],
+        "timestamp": [],
+        "index": [],
+        "action": [],
+        "observation.state": [],
+    }
+    eps: dict[str, list] = {
+        k: []
+        for k in (
+            "episode_index",
+            "length",
+            "tasks",
+            "data/chunk_index",
+            "data/file_index",
+            "dataset_from_index",
+            "dataset_to_index",
+        )
+    }
     start = 0
     all_actions = []
     for ep, n in enumerate(lengths):
@@ -132,23 +186,33 @@ def write_v3_dataset(
         cols["index"] += list(range(start, start + n))
         cols["action"] += act.tolist()
         cols["observation.state"] += q[:n].astype(np.float32).tolist()
-        for k, v in (("episode_index", ep), ("length", n), ("tasks", ["synthetic task"]), ("data/chunk_index", 0),
-                     ("data/file_index", 0), ("dataset_from_index", start), ("dataset_to_index", start + n)):
+        for k, v in (
+            ("episode_index", ep),
+            ("length", n),
+            ("tasks", ["synthetic task"]),
+            ("data/chunk_index", 0),
+            ("data/file_index", 0),
+            ("dataset_from_index", start),
+            ("dataset_to_index", start + n),
+        ):
             eps[k].append(v)
         start += n
     vec = pa.list_(pa.float32(), dim)
-    table = pa.table({
-        "episode_index": pa.array(cols["episode_index"], pa.int64()),
-        "frame_index": pa.array(cols["frame_index"], pa.int64()),
-        "timestamp": pa.array(cols["timestamp"], pa.float32()),
-        "index": pa.array(cols["index"], pa.int64()),
-        "action": pa.array(cols["action"], vec),
-        "observation.state": pa.array(cols["observation.state"], vec),
-    })
+    table = pa.table(
+        {
+            "episode_index": pa.array(cols["episode_index"], pa.int64()),
+            "frame_index": pa.array(cols["frame_index"], pa.int64()),
+            "timestamp": pa.array(cols["timestamp"], pa.float32()),
+            "index": pa.array(cols["index"], pa.int64()),
+            "action": pa.array(cols["action"], vec),
+            "observation.state": pa.array(cols["observation.state"], vec),
+        }
+    )
     pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet")
     pq.write_table(pa.table(eps), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
     if stats:
         a = np.concatenate(all_actions)
-        (root / "meta" / "stats.json").write_text(json.dumps({"action": {"min": a.min(0).tolist(),
-                                                                          "max": a.max(0).tolist()}}))
+        (root / "meta" / "stats.json").write_text(
+            json.dumps({"action": {"min": a.min(0).tolist(), "max": a.max(0).tolist()}})
+        )
     return root

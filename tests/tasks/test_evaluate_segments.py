@@ -68,9 +68,14 @@ def _write(path: Path, by_ep: dict[int, list[Segment]], source: str) -> Path:
 
 
 def test_evaluate_tables_and_pooling(tmp_path: Path) -> None:
-    truth = _write(tmp_path / "truth.parquet", {0: TRUTH, 1: [Segment(0, 10, C), Segment(10, 70, P)]}, "truth")
-    pred = _write(tmp_path / "pred.parquet", {0: [Segment(0, 30, C)], 1: [Segment(0, 10, C), Segment(10, 70, P)]},
-                  "rules")
+    truth = _write(
+        tmp_path / "truth.parquet", {0: TRUTH, 1: [Segment(0, 10, C), Segment(10, 70, P)]}, "truth"
+    )
+    pred = _write(
+        tmp_path / "pred.parquet",
+        {0: [Segment(0, 30, C)], 1: [Segment(0, 10, C), Segment(10, 70, P)]},
+        "rules",
+    )
     r = evaluate_segments(pred, truth)
     assert r["episodes"]["1"]["frame_accuracy"] == 1.0
     assert r["overall"]["frame_accuracy"] == pytest.approx((20 + 70) / 100)  # pooled over frames
@@ -82,7 +87,9 @@ def test_evaluate_tables_and_pooling(tmp_path: Path) -> None:
 def test_bad_segment_tables(tmp_path: Path) -> None:
     truth = _write(tmp_path / "truth.parquet", {0: TRUTH}, "truth")
     overlap = _write(tmp_path / "o.parquet", {0: [Segment(0, 15, C), Segment(12, 30, P)]}, "rules")
-    with pytest.raises(SegmentError, match=r"o.parquet: episode 0: segments \[0, 15\) and \[12, 30\) overlap"):
+    with pytest.raises(
+        SegmentError, match=r"o.parquet: episode 0: segments \[0, 15\) and \[12, 30\) overlap"
+    ):
         evaluate_segments(overlap, truth)
     gap = _write(tmp_path / "g.parquet", {0: [Segment(0, 15, C), Segment(18, 30, P)]}, "rules")
     with pytest.raises(SegmentError, match=r"g.parquet: episode 0: gap, frames \[15, 18\)"):
@@ -97,22 +104,43 @@ def test_bad_segment_tables(tmp_path: Path) -> None:
 def test_cli_evaluate_and_plot(tmp_path: Path) -> None:
     truth = _write(tmp_path / "truth.parquet", {0: TRUTH}, "truth")
     (tmp_path / "seed").mkdir()
-    _write(tmp_path / "seed" / "segments.parquet", {0: [Segment(0, 12, C), Segment(12, 20, P), Segment(20, 30, C)]},
-           "rules")
+    _write(
+        tmp_path / "seed" / "segments.parquet",
+        {0: [Segment(0, 12, C), Segment(12, 20, P), Segment(20, 30, C)]},
+        "rules",
+    )
     runner = CliRunner()
-    res = runner.invoke(app, ["evaluate", "segments", "--pred", str(tmp_path / "seed"), "--truth", str(truth), "--json"])
+    res = runner.invoke(
+        app, ["evaluate", "segments", "--pred", str(tmp_path / "seed"), "--truth", str(truth), "--json"]
+    )
     assert res.exit_code == 0, res.output
     report = json.loads(res.stdout)
     assert report["overall"]["frame_accuracy"] == pytest.approx(28 / 30)
-    res = runner.invoke(app, ["evaluate", "segments", "--pred", str(tmp_path / "nope"), "--truth", str(truth)])
+    res = runner.invoke(
+        app, ["evaluate", "segments", "--pred", str(tmp_path / "nope"), "--truth", str(truth)]
+    )
     assert res.exit_code == 2 and "no segments table" in " ".join(res.output.split())
     png = tmp_path / "seg.png"
-    res = runner.invoke(app, ["plot", "segments", "--segments", str(tmp_path / "seed"), "--truth", str(truth),
-                              "--out", str(png), "--episodes", "0"])
+    res = runner.invoke(
+        app,
+        [
+            "plot",
+            "segments",
+            "--segments",
+            str(tmp_path / "seed"),
+            "--truth",
+            str(truth),
+            "--out",
+            str(png),
+            "--episodes",
+            "0",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    res = runner.invoke(app, ["plot", "segments", "--segments", str(tmp_path / "seed"), "--out", str(png),
-                              "--episodes", "3"])
+    res = runner.invoke(
+        app, ["plot", "segments", "--segments", str(tmp_path / "seed"), "--out", str(png), "--episodes", "3"]
+    )
     assert res.exit_code == 2 and "no segments for episode(s) [3]" in " ".join(res.output.split())
 
 
@@ -123,11 +151,23 @@ def test_end_to_end_generated_sample_to_seed_label_metrics(tmp_path: Path) -> No
     from tasks.params import SampleParams
 
     data = tmp_path / "raw"
-    aloha.generate_aloha(data, SampleParams(task="transfer_cube", episodes=1, seed=0, jitter=0.3), progress=False)
+    aloha.generate_aloha(
+        data, SampleParams(task="transfer_cube", episodes=1, seed=0, jitter=0.3), progress=False
+    )
     runner = CliRunner()
-    for args in (["stage", "relations", "--dataset", str(data), "--out", str(tmp_path / "rel")],
-                 ["stage", "seed_labels", "--dataset", str(data), "--relations", str(tmp_path / "rel"),
-                  "--out", str(tmp_path / "seed")]):
+    for args in (
+        ["stage", "relations", "--dataset", str(data), "--out", str(tmp_path / "rel")],
+        [
+            "stage",
+            "seed_labels",
+            "--dataset",
+            str(data),
+            "--relations",
+            str(tmp_path / "rel"),
+            "--out",
+            str(tmp_path / "seed"),
+        ],
+    ):
         res = runner.invoke(app, args)
         assert res.exit_code == 0, res.output
     report = evaluate_segments(tmp_path / "seed", data)

@@ -84,14 +84,20 @@ def test_parsimony_merges_weak_segments_but_keeps_strong_evidence() -> None:
     evidence[60:70] = N  # the short casual segment has no evidence of its own
     out = enforce_parsimony(codes, evidence, max_segments=4, strong=15)
     # weakest first: [60, 70) (0 frames of support), then [130, 140) (10 frames); then 3 <= 4 segments
-    assert codes_to_segments(out) == [Segment(0, 30, "casual"), Segment(30, 100, "precision"),
-                                      Segment(100, 170, "casual")]
+    assert codes_to_segments(out) == [
+        Segment(0, 30, "casual"),
+        Segment(30, 100, "precision"),
+        Segment(100, 170, "casual"),
+    ]
     # strong evidence wins over parsimony: six well-supported segments stay six
     strong = seq((C, 30), (P, 30), (C, 30), (P, 30), (C, 30), (P, 30))
     assert np.array_equal(enforce_parsimony(strong, strong, max_segments=4, strong=15), strong)
     # with every segment weak, merging the weakest (earliest on ties) joins it with both neighbours
     assert codes_to_segments(enforce_parsimony(strong, strong, max_segments=4, strong=31)) == [
-        Segment(0, 120, "precision"), Segment(120, 150, "casual"), Segment(150, 180, "precision")]
+        Segment(0, 120, "precision"),
+        Segment(120, 150, "casual"),
+        Segment(150, 180, "precision"),
+    ]
 
 
 def test_relation_evidence_reads_intent_from_r_t() -> None:
@@ -124,13 +130,24 @@ def test_relation_evidence_reads_intent_from_r_t() -> None:
 @settings(max_examples=80, deadline=None)
 @given(
     st.lists(st.sampled_from([C, P, N, U]), min_size=1, max_size=150),
-    st.integers(1, 6), st.integers(0, 8), st.integers(0, 10), st.integers(1, 12), st.integers(1, 6),
+    st.integers(1, 6),
+    st.integers(0, 8),
+    st.integers(0, 10),
+    st.integers(1, 12),
+    st.integers(1, 6),
     st.integers(0, 40),
 )
-def test_segment_codes_always_cover_the_episode(codes: list[int], k: int, g_min: int, l_micro: int, l_min: int,
-                                                max_segments: int, strong: int) -> None:
-    rules = RulesParams(hysteresis=k, g_min=g_min, l_micro=l_micro, l_min=l_min, max_segments=max_segments,
-                        strong_evidence=strong)
+def test_segment_codes_always_cover_the_episode(
+    codes: list[int], k: int, g_min: int, l_micro: int, l_min: int, max_segments: int, strong: int
+) -> None:
+    rules = RulesParams(
+        hysteresis=k,
+        g_min=g_min,
+        l_micro=l_micro,
+        l_min=l_min,
+        max_segments=max_segments,
+        strong_evidence=strong,
+    )
     out, _ = segment_codes(np.array(codes, np.int8), rules)
     assert out.shape == (len(codes),) and (out >= 0).all()
     check_cover(codes_to_segments(out), len(codes))
@@ -141,7 +158,9 @@ def test_segment_codes_always_cover_the_episode(codes: list[int], k: int, g_min:
 def test_segment_episode_covers_random_relations(length: int, seed: int, missing: float) -> None:
     rng = np.random.default_rng(seed)
     pos = np.cumsum(rng.normal(scale=0.01, size=(length, 3, 3)), axis=0)
-    d = np.stack([np.linalg.norm(pos[:, 0] - pos[:, 2], axis=1), np.linalg.norm(pos[:, 1] - pos[:, 2], axis=1)], 1)
+    d = np.stack(
+        [np.linalg.norm(pos[:, 0] - pos[:, 2], axis=1), np.linalg.norm(pos[:, 1] - pos[:, 2], axis=1)], 1
+    )
     d[rng.random(d.shape) < missing] = np.nan
     d[0, 0] = 0.1  # at least one valid distance
     ev = EpisodeEvidence(length, 50.0, (("a", "o"), ("b", "o")), d, ("a", "b", "o"), pos)
@@ -218,17 +237,25 @@ def test_bad_seed_inputs(synthetic: Path, tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match=r"gripper dimension\(s\) \[9\] out of range"):
         segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(), GripperParams(dims=(9,)))
     with pytest.raises(ValueError, match="backend 'llm' is not available"):
-        segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(backend="llm", llm_fallback="fail"),
-                     GripperParams())
+        segment_seed(
+            synthetic,
+            rel,
+            tmp_path / "s",
+            SeedLabelsParams(backend="llm", llm_fallback="fail"),
+            GripperParams(),
+        )
     man = segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(backend="llm"), GripperParams())
     assert man.backend["name"] == "rules" and man.backend["requested"] == "llm"
     # relations whose distances are all null for the seed episode
     bad = tmp_path / "badrel"
     shutil.copytree(rel, bad)
     df = read_frame(bad / "relations.parquet", "relations").with_columns(
-        pl.when(pl.col("episode_index") == 0).then(None).otherwise(pl.col("distance")).alias("distance"))
+        pl.when(pl.col("episode_index") == 0).then(None).otherwise(pl.col("distance")).alias("distance")
+    )
     write_table(df, bad / "relations.parquet", "relations")
-    with pytest.raises(ValueError, match=r"relations.parquet: episode 0 has no valid gripper–object distance"):
+    with pytest.raises(
+        ValueError, match=r"relations.parquet: episode 0 has no valid gripper–object distance"
+    ):
         segment_seed(synthetic, bad, tmp_path / "s2", SeedLabelsParams(), GripperParams())
     assert not (tmp_path / "s2" / "segments.parquet").exists()
     with pytest.raises(FileNotFoundError, match=r"relations\.parquet: expected a relations table"):
@@ -255,22 +282,75 @@ def test_cli_stages_tracks_relations_seed_labels(synthetic: Path, tmp_path: Path
     )
     runner = CliRunner()
     steps = [
-        ["stage", "tracks", "--dataset", str(synthetic), "--out", str(tmp_path / "tracks"), "--params", str(params)],
-        ["stage", "relations", "--dataset", str(synthetic), "--tracks", str(tmp_path / "tracks"),
-         "--out", str(tmp_path / "rel"), "--params", str(params)],
-        ["stage", "seed_labels", "--dataset", str(synthetic), "--relations", str(tmp_path / "rel"),
-         "--out", str(tmp_path / "seed"), "--params", str(params), "--episodes", "0-1"],
+        [
+            "stage",
+            "tracks",
+            "--dataset",
+            str(synthetic),
+            "--out",
+            str(tmp_path / "tracks"),
+            "--params",
+            str(params),
+        ],
+        [
+            "stage",
+            "relations",
+            "--dataset",
+            str(synthetic),
+            "--tracks",
+            str(tmp_path / "tracks"),
+            "--out",
+            str(tmp_path / "rel"),
+            "--params",
+            str(params),
+        ],
+        [
+            "stage",
+            "seed_labels",
+            "--dataset",
+            str(synthetic),
+            "--relations",
+            str(tmp_path / "rel"),
+            "--out",
+            str(tmp_path / "seed"),
+            "--params",
+            str(params),
+            "--episodes",
+            "0-1",
+        ],
     ]
     for args in steps:
         res = runner.invoke(app, args)
         assert res.exit_code == 0, res.output
     segs = table_segments(read_table(tmp_path / "seed" / "segments.parquet", "segments"))
     assert sorted(segs) == [0, 1] and [s.label for s in segs[0]] == ["casual", "precision", "casual"]
-    res = runner.invoke(app, ["stage", "seed_labels", "--dataset", str(synthetic), "--out", str(tmp_path / "x"),
-                              "--episodes", "9"])
+    res = runner.invoke(
+        app,
+        [
+            "stage",
+            "seed_labels",
+            "--dataset",
+            str(synthetic),
+            "--out",
+            str(tmp_path / "x"),
+            "--episodes",
+            "9",
+        ],
+    )
     assert res.exit_code == 2 and "episode 9 does not exist" in " ".join(res.output.split())
-    res = runner.invoke(app, ["stage", "relations", "--dataset", str(synthetic), "--out", str(tmp_path / "y"),
-                              "--params", str(params)])
+    res = runner.invoke(
+        app,
+        [
+            "stage",
+            "relations",
+            "--dataset",
+            str(synthetic),
+            "--out",
+            str(tmp_path / "y"),
+            "--params",
+            str(params),
+        ],
+    )
     assert res.exit_code == 2 and "no tracks were given" in " ".join(res.output.split())
 
 

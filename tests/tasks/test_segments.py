@@ -50,12 +50,21 @@ def test_merge_adjacent_joins_only_touching_same_label() -> None:
 @pytest.mark.parametrize(
     ("segs", "message"),
     [
-        ([Segment(0, 5, C), Segment(4, 10, P)], r"episode 3: segments \[0, 5\) and \[4, 10\) overlap on frames \[4, 5\)"),
+        (
+            [Segment(0, 5, C), Segment(4, 10, P)],
+            r"episode 3: segments \[0, 5\) and \[4, 10\) overlap on frames \[4, 5\)",
+        ),
         ([Segment(0, 4, C), Segment(6, 10, P)], r"episode 3: gap, frames \[4, 6\) are not covered"),
         ([Segment(2, 10, C)], r"episode 3: gap, frames \[0, 2\) are not covered"),
         ([Segment(0, 8, C)], r"episode 3: gap, frames \[8, 10\) are not covered"),
-        ([Segment(0, 12, C)], r"episode 3: segment \[0, 12\) is out of range; the episode has frames \[0, 10\)"),
-        ([Segment(0, 5, C), Segment(5, 5, P), Segment(5, 10, C)], r"episode 3: empty or reversed segment \[5, 5\)"),
+        (
+            [Segment(0, 12, C)],
+            r"episode 3: segment \[0, 12\) is out of range; the episode has frames \[0, 10\)",
+        ),
+        (
+            [Segment(0, 5, C), Segment(5, 5, P), Segment(5, 10, C)],
+            r"episode 3: empty or reversed segment \[5, 5\)",
+        ),
         ([], r"episode 3 has no segments"),
     ],
 )
@@ -112,7 +121,9 @@ def test_gripper_range_from_v3_stats_and_by_scan(tmp_path: Path) -> None:
 
 def test_gripper_dims_out_of_range(tmp_path: Path) -> None:
     reader = DatasetReader(write_v3_dataset(tmp_path / "ds", lengths=[10], dim=4))
-    with pytest.raises(DatasetError, match=r"gripper dimension\(s\) \[7\] out of range; column 'action' has 4"):
+    with pytest.raises(
+        DatasetError, match=r"gripper dimension\(s\) \[7\] out of range; column 'action' has 4"
+    ):
         gripper_signal(reader, 0, GripperParams(dims=(7,)))
 
 
@@ -139,7 +150,12 @@ def test_dbscan_clusters_in_time_and_pads() -> None:
     frames = np.array([10, 11, 12, 14, 40, 41, 97])
     assert gripper_event_windows(frames, 100, eps=3, min_samples=1, pad=2) == [(8, 17), (38, 44), (95, 100)]
     # eps 1: 12 and 14 are no longer neighbours
-    assert gripper_event_windows(frames, 100, eps=1, min_samples=1, pad=0) == [(10, 13), (14, 15), (40, 42), (97, 98)]
+    assert gripper_event_windows(frames, 100, eps=1, min_samples=1, pad=0) == [
+        (10, 13),
+        (14, 15),
+        (40, 42),
+        (97, 98),
+    ]
     # min_samples 2: the lone frames are noise and force nothing
     assert gripper_event_windows(frames, 100, eps=3, min_samples=2, pad=0) == [(10, 15), (40, 42)]
     assert gripper_event_windows(np.array([], int), 100) == []

@@ -365,11 +365,17 @@ class DatasetReader:
             return
         table = pq.read_table(path, columns=cols)
         ep_col = table.column("episode_index").to_numpy()
+        contiguous = bool(ep_col.size == 0 or (np.diff(ep_col) >= 0).all())
         for meta in metas:
-            rows = np.flatnonzero(ep_col == meta.episode_index)
-            if rows.size == 0:
+            if contiguous:  # lerobot writes episodes in order: zero-copy slices
+                lo = int(np.searchsorted(ep_col, meta.episode_index, side="left"))
+                hi = int(np.searchsorted(ep_col, meta.episode_index, side="right"))
+                part = table.slice(lo, hi - lo)
+            else:
+                part = table.take(pa.array(np.flatnonzero(ep_col == meta.episode_index)))
+            if part.num_rows == 0:
                 raise DatasetError(f"{path}: episode {meta.episode_index} is listed here but has no rows")
-            yield self._episode_from(table.take(pa.array(rows)), meta, path)
+            yield self._episode_from(part, meta, path)
 
     def _array(self, table: pa.Table, name: str, meta: EpisodeMeta, path: Path) -> np.ndarray:
         col = table.column(name).combine_chunks()

@@ -37,6 +37,8 @@ from tasks.propagate.dtw import (
 )
 
 DIM = 60
+REFERENCE_DTAI_MS = {"1000x1100": 5.7, "2000x2300": 27.7}
+"""dtaidistance on these pairs on a quiet machine (shared/REFERENCE.md, "DTW anchors")."""
 
 
 def _ours(x: np.ndarray, y: np.ndarray, b: int) -> tuple[float, np.ndarray]:
@@ -124,8 +126,10 @@ def _batch(n_targets: int, seed_len: int, workers: int, rng: np.random.Generator
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     tracemalloc.start()
     t = time.perf_counter()
+    cpu = time.process_time()
     results = dtw_many(seed, targets(), rho=DEFAULT_RHO, workers=workers)
     wall = time.perf_counter() - t
+    cpu = time.process_time() - cpu
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -143,6 +147,7 @@ def _batch(n_targets: int, seed_len: int, workers: int, rng: np.random.Generator
         "seed_len": seed_len,
         "workers": workers,
         "wall_s": wall,
+        "cpu_s": cpu,
         "per_target_ms": 1e3 * wall / n_targets,
         "one_worker_s_est": one_worker,
         "traced_peak_mb": peak / 2**20,
@@ -187,6 +192,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['tslearn_ms']:>7.2f} ({r['tslearn_min_ms']:>5.2f}) | "
             f"{r['dtaidistance_ms'] / r['espada_ms']:>10.1f}x {r['tslearn_ms'] / r['espada_ms']:>13.1f}x"
         )
+    for r in rows:
+        if r["pair"] in REFERENCE_DTAI_MS:
+            ref = REFERENCE_DTAI_MS[r["pair"]]
+            print(
+                f"  {r['pair']}: against the quiet-machine anchor of dtaidistance ({ref} ms, REFERENCE.md) "
+                f"espada is {ref / r['espada_ms']:.1f}x faster (median) / {ref / r['espada_min_ms']:.1f}x (min)"
+            )
     print("  (unequal lengths: dtaidistance/tslearn bands are widened by |T0-Tk|, so they fill more cells;")
     print("   costs are compared only on the equal-length pairs below)")
 
@@ -204,7 +216,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{bt['workers']} workers"
     )
     print(
-        f"  wall {bt['wall_s']:.3f} s ({bt['per_target_ms']:.2f} ms/target; one worker ~{bt['one_worker_s_est']:.2f} s)"
+        f"  wall {bt['wall_s']:.3f} s ({bt['per_target_ms']:.2f} ms/target; one worker ~{bt['one_worker_s_est']:.2f} s); "
+        f"CPU {bt['cpu_s']:.3f} s, i.e. {bt['cpu_s'] / bt['wall_s']:.2f} cores busy on average "
+        "(below the worker count when other processes hold the CPUs)"
     )
     print(
         f"  peak traced memory {bt['traced_peak_mb']:.1f} MiB (returned paths {bt['path_mb']:.1f} MiB); "

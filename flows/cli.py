@@ -259,3 +259,43 @@ def stage_compile(
         f"{summary['mean_speedup']:.2f}x, K' = {man.metrics['chunk_horizon']} -> {out}"
     )
     console.print(f"train with: {summary['lerobot_train']['command']}", soft_wrap=True)
+
+
+@evaluate_app.command("policy")
+def evaluate_policy_cmd(
+    out: OutOpt,
+    task: Annotated[str, typer.Option(help="transfer_cube or insertion.")] = "transfer_cube",
+    conditions: Annotated[
+        str, typer.Option(help="Comma-separated subset of original,uniform2x,entropy,espada.")
+    ] = "original,uniform2x,entropy,espada",
+    profile: Annotated[
+        str | None, typer.Option(help="cpu (state ACT, reduced width) or gpu (image ACT + DP, top camera).")
+    ] = None,
+    rollouts: Annotated[int | None, typer.Option(help="Rollouts per condition (fixed seeds).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Training steps per policy.")] = None,
+    dataset: Annotated[
+        Path | None, typer.Option("--dataset", help="Existing sample (espada sample aloha); default: generate one.")
+    ] = None,
+    episodes: Annotated[int | None, typer.Option(help="Episodes to generate when --dataset is omitted.")] = None,
+    workers: Annotated[int, typer.Option(help="Conditions trained in parallel (one torch thread each).")] = 2,
+    params: ParamsOpt = None,
+) -> None:
+    """Train one policy per condition on the simulated sample and roll each out in gym-aloha."""
+    from pydantic import ValidationError
+
+    from tasks.evaluate.policy import evaluate_policy
+
+    p = load(params)
+    update = {k: v for k, v in {"profile": profile, "rollouts": rollouts, "steps": steps}.items() if v is not None}
+    try:
+        ev = type(p.evaluate).model_validate({**p.evaluate.model_dump(), **update})
+    except ValidationError as exc:
+        fail(ValueError("; ".join(f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
+                                  for e in exc.errors())))
+    if task not in ("transfer_cube", "insertion"):
+        fail(ValueError(f"--task {task!r}: expected transfer_cube or insertion"))
+    p = p.model_copy(update={"evaluate": ev})
+    conds = [c.strip() for c in conditions.split(",") if c.strip()]
+    man = run_guarded(evaluate_policy, task, conds, out, p, dataset=dataset, workers=workers, episodes=episodes)
+    Console().print((out / "results.md").read_text())
+    console.print(f"evaluate policy: {len(man.metrics)} policies -> {out}")

@@ -64,7 +64,7 @@ def label_entropy(entropy: np.ndarray, min_cluster_size: int = 5) -> np.ndarray:
         return codes
     ze = zscore(entropy)
     feats = np.stack([zscore(np.arange(n, dtype=np.float64)), ze], axis=1)
-    clusters = HDBSCAN(min_cluster_size=min_cluster_size).fit_predict(feats)
+    clusters = HDBSCAN(min_cluster_size=min_cluster_size, copy=True).fit_predict(feats)
     for c in np.unique(clusters):
         if c < 0:
             continue
@@ -75,8 +75,9 @@ def label_entropy(entropy: np.ndarray, min_cluster_size: int = 5) -> np.ndarray:
 
 
 @torch.no_grad()
-def sample_prior_chunks(trained: TrainedPolicy, state: np.ndarray, env_state: np.ndarray, samples: int,
-                        batch_frames: int = 64) -> np.ndarray:
+def sample_prior_chunks(
+    trained: TrainedPolicy, state: np.ndarray, env_state: np.ndarray, samples: int, batch_frames: int = 64
+) -> np.ndarray:
     """``(T, samples, K, A)`` normalised action chunks with latents from ACT's prior ``N(0, I)``.
 
     ACT feeds its latent through ``encoder_latent_input_proj``; a forward pre-hook replaces the zeros ACT
@@ -114,8 +115,9 @@ def pooled_entropy(chunks: np.ndarray, pool: int, bandwidth: float) -> np.ndarra
     return out
 
 
-def action_entropy(trained: TrainedPolicy, data: TrainingData, samples: int, pool: int,
-                   bandwidth: float) -> list[np.ndarray]:
+def action_entropy(
+    trained: TrainedPolicy, data: TrainingData, samples: int, pool: int, bandwidth: float
+) -> list[np.ndarray]:
     """Per episode of ``data``, the per-frame action entropy under the proxy policy (not z-scored)."""
     return [
         pooled_entropy(sample_prior_chunks(trained, s, e, samples), pool, bandwidth)
@@ -123,8 +125,9 @@ def action_entropy(trained: TrainedPolicy, data: TrainingData, samples: int, poo
     ]
 
 
-def write_entropy_labels(entropy: list[np.ndarray], out_dir: Path, min_cluster_size: int,
-                         episode_indices: list[int] | None = None) -> dict[str, Any]:
+def write_entropy_labels(
+    entropy: list[np.ndarray], out_dir: Path, min_cluster_size: int, episode_indices: list[int] | None = None
+) -> dict[str, Any]:
     """``frame_labels.parquet`` (the compile stage's input) and ``entropy.parquet`` in ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -104,7 +104,9 @@ def espada_labels(dataset: Path, out: Path, p: Params) -> Path:
     return prop
 
 
-def compile_condition(dataset: Path, labels: Path, out: Path, compile_params: CompileParams) -> dict[str, Any]:
+def compile_condition(
+    dataset: Path, labels: Path, out: Path, compile_params: CompileParams
+) -> dict[str, Any]:
     from tasks.compile import compile_dataset
 
     if not (out / "manifest.json").is_file():
@@ -114,7 +116,12 @@ def compile_condition(dataset: Path, labels: Path, out: Path, compile_params: Co
 
 def _compile_params(p: Params, ev: EvaluateParams, factors: dict[str, int]) -> CompileParams:
     return p.compile.model_copy(
-        update={"factors": factors, "chunk_size": ev.chunk_size, "video": ev.profile == "gpu", "write_dataset": True}
+        update={
+            "factors": factors,
+            "chunk_size": ev.chunk_size,
+            "video": ev.profile == "gpu",
+            "write_dataset": True,
+        }
     )
 
 
@@ -146,15 +153,16 @@ def run_condition(job: Job) -> dict[str, Any]:
     info: dict[str, Any] = {"condition": cond, "inputs": []}
     gpu = ev.profile == "gpu"
     cams = ("observation.images.top",) if gpu else ()
-    size = tuple(ev.image_size) if gpu else None
-    factors = dict(p.compile.factors)
+    size: tuple[int, int] | None = (ev.image_size[0], ev.image_size[1]) if gpu else None
+    factors: dict[str, int] = {str(k): v for k, v in p.compile.factors.items()}
     if cond == "original":
         train_root, horizon = dataset, ev.chunk_size
         info["inputs"].append(("dataset:original", dataset))
     elif cond == "uniform2x":
         labels = espada_labels(dataset, out / "labels" / "espada", p)  # any cover; one factor everywhere
-        summary = compile_condition(dataset, labels, out / "compiled" / cond,
-                                    _compile_params(p, ev, {"precision": 2, "casual": 2}))
+        summary = compile_condition(
+            dataset, labels, out / "compiled" / cond, _compile_params(p, ev, {"precision": 2, "casual": 2})
+        )
         train_root, horizon = out / "compiled" / cond, max(1, ev.chunk_size // 2)
         info.update(compile=summary)
         info["inputs"].append((f"dataset:{cond}", train_root))
@@ -168,7 +176,9 @@ def run_condition(job: Job) -> dict[str, Any]:
     elif cond == "entropy":
         proxy_file = out / "policies" / f"act_{BASELINE}.pt"
         if not proxy_file.is_file():
-            raise FileNotFoundError(f"{proxy_file}: the entropy baseline needs the trained original ACT first")
+            raise FileNotFoundError(
+                f"{proxy_file}: the entropy baseline needs the trained original ACT first"
+            )
         lab_dir = out / "labels" / cond
         if not (lab_dir / "frame_labels.parquet").is_file():
             raw = load_training_data(dataset, cams, size)
@@ -178,12 +188,17 @@ def run_condition(job: Job) -> dict[str, Any]:
             stats = write_entropy_labels(ent, lab_dir, ev.min_cluster_size)
             stats["seconds"] = round(time.perf_counter() - te, 1)
             (lab_dir / "entropy.json").write_text(json.dumps(stats, indent=2))
-        summary = compile_condition(dataset, lab_dir, out / "compiled" / cond, _compile_params(p, ev, factors))
+        summary = compile_condition(
+            dataset, lab_dir, out / "compiled" / cond, _compile_params(p, ev, factors)
+        )
         train_root = out / "compiled" / cond
         horizon = summary["chunk_horizon"]["recommended"] or ev.chunk_size
         info.update(compile=summary)
-        info["inputs"] += [(f"labels:{cond}", lab_dir), ("proxy:act_original", proxy_file),
-                           (f"dataset:{cond}", train_root)]
+        info["inputs"] += [
+            (f"labels:{cond}", lab_dir),
+            ("proxy:act_original", proxy_file),
+            (f"dataset:{cond}", train_root),
+        ]
     else:
         raise ValueError(f"condition {cond!r}: expected one of {CONDITIONS}")
     info["prepare_seconds"] = round(time.perf_counter() - t0, 1)
@@ -194,23 +209,44 @@ def run_condition(job: Job) -> dict[str, Any]:
     for spec in policy_specs(ev, int(horizon)):
         trained = train_policy(data, spec, ev, name=f"{spec.kind}/{cond}", log_every=max(1, ev.steps // 10))
         save_trained(out / "policies" / f"{spec.kind}_{cond}.pt", trained)
-        trains.append({"policy": spec.kind, "condition": cond, "chunk_size": spec.chunk_size,
-                       "n_action_steps": spec.n_action_steps, "train_frames": data.frames,
-                       "train_episodes": len(data.action), "train_steps": trained.steps,
-                       "train_seconds": round(trained.seconds, 1),
-                       "final_loss": float(np.mean(trained.losses[-max(1, len(trained.losses) // 20):])),
-                       "losses": trained.losses})
+        trains.append(
+            {
+                "policy": spec.kind,
+                "condition": cond,
+                "chunk_size": spec.chunk_size,
+                "n_action_steps": spec.n_action_steps,
+                "train_frames": data.frames,
+                "train_episodes": len(data.action),
+                "train_steps": trained.steps,
+                "train_seconds": round(trained.seconds, 1),
+                "final_loss": float(np.mean(trained.losses[-max(1, len(trained.losses) // 20) :])),
+                "losses": trained.losses,
+            }
+        )
         with torch.no_grad():
             for i in range(job.rollouts):
                 r = rollout(env, trained.act, trained.reset, ev.eval_seed + i)
-                records.append({"policy": spec.kind, "condition": cond, "rollout": i, "seed": r.seed,
-                                "success": r.success, "length": r.length, "max_reward": r.max_reward,
-                                "seconds": round(r.seconds, 3)})
+                records.append(
+                    {
+                        "policy": spec.kind,
+                        "condition": cond,
+                        "rollout": i,
+                        "seed": r.seed,
+                        "success": r.success,
+                        "length": r.length,
+                        "max_reward": r.max_reward,
+                        "seconds": round(r.seconds, 3),
+                    }
+                )
         rate = np.mean([r["success"] for r in records if r["policy"] == spec.kind])
         log.info("%s/%s: success %.2f over %d rollouts", spec.kind, cond, rate, job.rollouts)
     env.close()
-    info.update(records=records, trains=trains, seconds=round(time.perf_counter() - t0, 1),
-                inputs=[(n, str(pth)) for n, pth in info["inputs"]])
+    info.update(
+        records=records,
+        trains=trains,
+        seconds=round(time.perf_counter() - t0, 1),
+        inputs=[(n, str(pth)) for n, pth in info["inputs"]],
+    )
     return info
 
 
@@ -219,8 +255,16 @@ def save_trained(path: Path, trained: Any) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save({"state_dict": trained.policy.state_dict(), "spec": trained.spec.__dict__,
-                "shift": trained.norm.shift, "scale": trained.norm.scale, "steps": trained.steps}, tmp)
+    torch.save(
+        {
+            "state_dict": trained.policy.state_dict(),
+            "spec": trained.spec.__dict__,
+            "shift": trained.norm.shift,
+            "scale": trained.norm.scale,
+            "steps": trained.steps,
+        },
+        tmp,
+    )
     os.replace(tmp, path)
 
 
@@ -239,8 +283,15 @@ def load_trained(path: Path, data: Any, ev: EvaluateParams) -> Any:
 
 
 # -- the whole comparison ---------------------------------------------------------------------------
-def evaluate_policy(task: str, conditions: list[str], out_dir: Path, params: Params,
-                    dataset: Path | None = None, workers: int = 2, episodes: int | None = None) -> StageManifest:
+def evaluate_policy(
+    task: str,
+    conditions: list[str],
+    out_dir: Path,
+    params: Params,
+    dataset: Path | None = None,
+    workers: int = 2,
+    episodes: int | None = None,
+) -> StageManifest:
     """Run the comparison (see the module doc); returns the manifest written to ``out_dir``."""
     started = time.time()
     out_dir = Path(out_dir)
@@ -256,11 +307,14 @@ def evaluate_policy(task: str, conditions: list[str], out_dir: Path, params: Par
         if not (dataset / "manifest.json").is_file():
             from tasks.sample.aloha import generate_aloha
 
-            sp = params.sample.model_copy(update={
-                "task": task, "render": "top" if ev.profile == "gpu" else "none",
-                **({"episodes": episodes} if episodes else {}),
-                **({"image_height": 480, "image_width": 640} if ev.profile == "gpu" else {}),
-            })
+            sp = params.sample.model_copy(
+                update={
+                    "task": task,
+                    "render": "top" if ev.profile == "gpu" else "none",
+                    **({"episodes": episodes} if episodes else {}),
+                    **({"image_height": 480, "image_width": 640} if ev.profile == "gpu" else {}),
+                }
+            )
             SampleParams.model_validate(sp.model_dump())
             generate_aloha(dataset, sp, progress=False, overwrite=True)
     dataset = Path(dataset)
@@ -287,14 +341,15 @@ def evaluate_policy(task: str, conditions: list[str], out_dir: Path, params: Par
                     todo.remove(c)
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for f in done:
-                    c = running.pop(f)
-                    results[c] = f.result()
-                    log.info("condition %s done in %.0f s", c, results[c]["seconds"])
+                    finished = running.pop(f)
+                    results[finished] = f.result()
+                    log.info("condition %s done in %.0f s", finished, results[finished]["seconds"])
     return write_results(out_dir, task, [results[c] for c in conditions], dataset, params, started)
 
 
-def write_results(out_dir: Path, task: str, results: list[dict[str, Any]], dataset: Path, params: Params,
-                  started: float) -> StageManifest:
+def write_results(
+    out_dir: Path, task: str, results: list[dict[str, Any]], dataset: Path, params: Params, started: float
+) -> StageManifest:
     ev = params.evaluate
     records = [r for res in results for r in res["records"]]
     trains = [t for res in results for t in res["trains"]]
@@ -302,16 +357,48 @@ def write_results(out_dir: Path, task: str, results: list[dict[str, Any]], datas
     tinfo = {(t["policy"], t["condition"]): t for t in trains}
     for row in rows:
         t = tinfo[(row["policy"], row["condition"])]
-        row.update({k: t[k] for k in ("chunk_size", "n_action_steps", "train_episodes", "train_frames",
-                                      "train_steps", "train_seconds", "final_loss")})
-    cols = ["policy", "condition", "rollouts", "successes", "success_rate", "mean_length", "speedup",
-            "throughput", "chunk_size", "n_action_steps", "train_episodes", "train_frames", "train_steps",
-            "train_seconds", "final_loss"]
+        row.update(
+            {
+                k: t[k]
+                for k in (
+                    "chunk_size",
+                    "n_action_steps",
+                    "train_episodes",
+                    "train_frames",
+                    "train_steps",
+                    "train_seconds",
+                    "final_loss",
+                )
+            }
+        )
+    cols = [
+        "policy",
+        "condition",
+        "rollouts",
+        "successes",
+        "success_rate",
+        "mean_length",
+        "speedup",
+        "throughput",
+        "chunk_size",
+        "n_action_steps",
+        "train_episodes",
+        "train_frames",
+        "train_steps",
+        "train_seconds",
+        "final_loss",
+    ]
     _write_csv(out_dir / "results.csv", rows, cols)
     _write_csv(out_dir / "rollouts.csv", records, list(records[0]))
-    _write_csv(out_dir / "train.csv",
-               [{"policy": t["policy"], "condition": t["condition"], "step": i + 1, "loss": v}
-                for t in trains for i, v in enumerate(t["losses"])], ["policy", "condition", "step", "loss"])
+    _write_csv(
+        out_dir / "train.csv",
+        [
+            {"policy": t["policy"], "condition": t["condition"], "step": i + 1, "loss": v}
+            for t in trains
+            for i, v in enumerate(t["losses"])
+        ],
+        ["policy", "condition", "step", "loss"],
+    )
     compiles = {res["condition"]: res.get("compile") for res in results}
     entropy_json = out_dir / "labels" / "entropy" / "entropy.json"
     ent = json.loads(entropy_json.read_text()) if entropy_json.is_file() else None
@@ -328,20 +415,44 @@ def write_results(out_dir: Path, task: str, results: list[dict[str, Any]], datas
                 seen.add(pth)
     files = [out_dir / f for f in ("results.csv", "results.md", "results.png", "rollouts.csv", "train.csv")]
     files += sorted((out_dir / "policies").glob("*.pt"))
-    metrics = {f"{r['policy']}/{r['condition']}": {k: _num(r[k]) for k in ("success_rate", "mean_length",
-                                                                               "speedup", "throughput")}
-               for r in rows}
+    metrics = {
+        f"{r['policy']}/{r['condition']}": {
+            k: _num(r[k]) for k in ("success_rate", "mean_length", "speedup", "throughput")
+        }
+        for r in rows
+    }
     import lerobot
 
     return write_manifest(
-        out_dir, STAGE, files, {"task": task, "evaluate": ev.model_dump(mode="json"),
-                                "compile": params.compile.model_dump(mode="json")},
-        code_sha256(*(Path(__file__).parent / f for f in
-                      ("policy.py", "policy_train.py", "policy_rollout.py", "policy_metrics.py",
-                       "entropy_labels.py", "policy_plot.py"))),
-        inputs=inputs, backend={"lerobot": getattr(lerobot, "__version__", "0.4.4"), "torch_threads": 1,
-                                "seconds": {res["condition"]: res["seconds"] for res in results}},
-        metrics=metrics, started=started,
+        out_dir,
+        STAGE,
+        files,
+        {
+            "task": task,
+            "evaluate": ev.model_dump(mode="json"),
+            "compile": params.compile.model_dump(mode="json"),
+        },
+        code_sha256(
+            *(
+                Path(__file__).parent / f
+                for f in (
+                    "policy.py",
+                    "policy_train.py",
+                    "policy_rollout.py",
+                    "policy_metrics.py",
+                    "entropy_labels.py",
+                    "policy_plot.py",
+                )
+            )
+        ),
+        inputs=inputs,
+        backend={
+            "lerobot": getattr(lerobot, "__version__", "0.4.4"),
+            "torch_threads": 1,
+            "seconds": {res["condition"]: res["seconds"] for res in results},
+        },
+        metrics=metrics,
+        started=started,
     )
 
 
@@ -355,7 +466,9 @@ def _write_csv(path: Path, rows: list[dict[str, Any]], cols: list[str]) -> None:
         w = csv.DictWriter(fh, cols, extrasaction="ignore")
         w.writeheader()
         for r in rows:
-            w.writerow({k: ("" if isinstance(r.get(k), float) and math.isnan(r[k]) else r.get(k)) for k in cols})
+            w.writerow(
+                {k: ("" if isinstance(r.get(k), float) and math.isnan(r[k]) else r.get(k)) for k in cols}
+            )
     os.replace(tmp, path)
 
 
@@ -363,8 +476,13 @@ def _fmt(x: Any, spec: str) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
 
-def results_markdown(task: str, rows: list[dict[str, Any]], compiles: dict[str, Any], ev: EvaluateParams,
-                     entropy: dict[str, Any] | None) -> str:
+def results_markdown(
+    task: str,
+    rows: list[dict[str, Any]],
+    compiles: dict[str, Any],
+    ev: EvaluateParams,
+    entropy: dict[str, Any] | None,
+) -> str:
     lines = [
         f"# Policy evaluation: {task} ({ev.profile} profile)",
         "",
@@ -403,13 +521,18 @@ def results_markdown(task: str, rows: list[dict[str, Any]], compiles: dict[str, 
         if not c:
             continue
         f = ", ".join(f"{k} {v}" for k, v in sorted(c["factors"].items()))
-        lines.append(f"| {cond} | {f} | {c['replicas']} | {c['frames_in']} -> {c['frames_out']} | "
-                     f"{c['mean_speedup']:.2f}x | {c['chunk_horizon']['recommended']} |")
+        lines.append(
+            f"| {cond} | {f} | {c['replicas']} | {c['frames_in']} -> {c['frames_out']} | "
+            f"{c['mean_speedup']:.2f}x | {c['chunk_horizon']['recommended']} |"
+        )
     if entropy:
-        lines += ["", f"Entropy baseline labels: precision fraction {entropy['precision_fraction']:.3f} over "
-                  f"{entropy['frames']} frames ({entropy['episodes']} episodes), {ev.entropy_samples} prior "
-                  f"samples x {ev.entropy_pool} pooled chunk starts per frame, KDE bandwidth "
-                  f"{ev.entropy_bandwidth:g}, HDBSCAN min_cluster_size {ev.min_cluster_size}."]
+        lines += [
+            "",
+            f"Entropy baseline labels: precision fraction {entropy['precision_fraction']:.3f} over "
+            f"{entropy['frames']} frames ({entropy['episodes']} episodes), {ev.entropy_samples} prior "
+            f"samples x {ev.entropy_pool} pooled chunk starts per frame, KDE bandwidth "
+            f"{ev.entropy_bandwidth:g}, HDBSCAN min_cluster_size {ev.min_cluster_size}.",
+        ]
     lines += [
         "",
         "## Environment",

@@ -54,7 +54,7 @@ def summarise(rollouts: Iterable[Mapping[str, Any]], baseline: str = BASELINE) -
     groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     for r in rollouts:
         groups.setdefault((str(r["policy"]), str(r["condition"])), []).append(r)
-    rows = []
+    rows: list[dict[str, Any]] = []
     for (pol, cond), rs in groups.items():
         m = condition_metrics([bool(r["success"]) for r in rs], [int(r["length"]) for r in rs])
         rows.append({"policy": pol, "condition": cond, **m})

@@ -50,9 +50,15 @@ def make_env(task: str, max_steps: int, image_size: tuple[int, int] | None = Non
     if task not in ENV_IDS:
         raise ValueError(f"task {task!r}: expected one of {sorted(ENV_IDS)}")
     h, w = image_size or (480, 640)
-    env = gym.make(ENV_IDS[task], obs_type="pixels_agent_pos", max_episode_steps=max_steps,
-                   observation_height=h, observation_width=w, disable_env_checker=True)
-    inner = env.unwrapped
+    env = gym.make(
+        ENV_IDS[task],
+        obs_type="pixels_agent_pos",
+        max_episode_steps=max_steps,
+        observation_height=h,
+        observation_width=w,
+        disable_env_checker=True,
+    )
+    inner: Any = env.unwrapped
     dm_task = inner._env.task
 
     def get_observation(physics: Any) -> dict[str, Any]:
@@ -62,7 +68,10 @@ def make_env(task: str, max_steps: int, image_size: tuple[int, int] | None = Non
         return obs
 
     def format_obs(raw: dict[str, Any]) -> dict[str, Any]:
-        out = {"state": np.asarray(raw["qpos"], np.float64), "env_state": np.asarray(raw["env_state"], np.float64)}
+        out = {
+            "state": np.asarray(raw["qpos"], np.float64),
+            "env_state": np.asarray(raw["env_state"], np.float64),
+        }
         if image_size is not None:
             out["top"] = raw["images"]["top"].copy()
         return out
@@ -72,8 +81,9 @@ def make_env(task: str, max_steps: int, image_size: tuple[int, int] | None = Non
     return env
 
 
-def rollout(env: Any, act: Callable[[dict[str, np.ndarray]], np.ndarray], reset: Callable[[], None],
-            seed: int) -> RolloutResult:
+def rollout(
+    env: Any, act: Callable[[dict[str, np.ndarray]], np.ndarray], reset: Callable[[], None], seed: int
+) -> RolloutResult:
     """Run one episode from ``env.reset(seed=seed)`` until success or the env's step limit."""
     t0 = time.perf_counter()
     reset()

@@ -53,8 +53,9 @@ class TrainingData:
         return sum(len(a) for a in self.action)
 
 
-def load_training_data(root: Path, cameras: tuple[str, ...] = (), image_size: tuple[int, int] | None = None
-                       ) -> TrainingData:
+def load_training_data(
+    root: Path, cameras: tuple[str, ...] = (), image_size: tuple[int, int] | None = None
+) -> TrainingData:
     """Read every episode of a LeRobot data set (v2.1 or v3.0) into memory."""
     reader = DatasetReader(Path(root))
     if ENV_STATE not in reader.info.features:
@@ -105,8 +106,10 @@ class Normalizer:
             px = np.concatenate([im[:: max(1, len(im) // 20)] for im in data.images]).astype(np.float64) / 255
             shift[TOP] = px.mean((0, 1, 2)).reshape(3, 1, 1)
             scale[TOP] = np.maximum(px.std((0, 1, 2)), 1e-2).reshape(3, 1, 1)
-        return cls({k: v.astype(np.float32) for k, v in shift.items()},
-                   {k: v.astype(np.float32) for k, v in scale.items()})
+        return cls(
+            {k: v.astype(np.float32) for k, v in shift.items()},
+            {k: v.astype(np.float32) for k, v in scale.items()},
+        )
 
     def __call__(self, key: str, x: np.ndarray) -> np.ndarray:
         if key == TOP:  # (..., H, W, 3) uint8 -> (..., 3, H, W) float
@@ -152,10 +155,16 @@ def build_policy(data: TrainingData, spec: PolicySpec, params: EvaluateParams) -
         from lerobot.policies.act.modeling_act import ACTPolicy
 
         cfg = ACTConfig(
-            input_features=inputs, output_features=outputs, device="cpu",
-            chunk_size=spec.chunk_size, n_action_steps=spec.n_action_steps,
-            dim_model=params.dim_model, n_heads=params.n_heads, dim_feedforward=params.dim_feedforward,
-            n_encoder_layers=params.n_encoder_layers, n_decoder_layers=params.n_decoder_layers,
+            input_features=inputs,
+            output_features=outputs,
+            device="cpu",
+            chunk_size=spec.chunk_size,
+            n_action_steps=spec.n_action_steps,
+            dim_model=params.dim_model,
+            n_heads=params.n_heads,
+            dim_feedforward=params.dim_feedforward,
+            n_encoder_layers=params.n_encoder_layers,
+            n_decoder_layers=params.n_decoder_layers,
             pretrained_backbone_weights=weights if spec.image else None,
             optimizer_lr=params.lr,
         )
@@ -164,10 +173,15 @@ def build_policy(data: TrainingData, spec: PolicySpec, params: EvaluateParams) -
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
     cfg = DiffusionConfig(
-        input_features=inputs, output_features=outputs, device="cpu",
-        horizon=spec.chunk_size, n_action_steps=spec.n_action_steps,
-        pretrained_backbone_weights=weights, use_group_norm=weights is None,
-        crop_shape=None, optimizer_lr=params.lr,
+        input_features=inputs,
+        output_features=outputs,
+        device="cpu",
+        horizon=spec.chunk_size,
+        n_action_steps=spec.n_action_steps,
+        pretrained_backbone_weights=weights,
+        use_group_norm=weights is None,
+        crop_shape=None,
+        optimizer_lr=params.lr,
         down_dims=(params.dim_model, 2 * params.dim_model, 4 * params.dim_model),
     )
     return DiffusionPolicy(cfg)
@@ -181,8 +195,15 @@ class BatchSampler:
     ``t`` (clamped at the episode start, as lerobot's ``delta_timestamps`` padding does).
     """
 
-    def __init__(self, data: TrainingData, norm: Normalizer, horizon: int, n_obs_steps: int | None,
-                 image: bool, seed: int) -> None:
+    def __init__(
+        self,
+        data: TrainingData,
+        norm: Normalizer,
+        horizon: int,
+        n_obs_steps: int | None,
+        image: bool,
+        seed: int,
+    ) -> None:
         self.data, self.norm, self.horizon, self.n_obs, self.image = data, norm, horizon, n_obs_steps, image
         lengths = np.array([len(a) for a in data.action])
         self.episode = np.repeat(np.arange(lengths.size), lengths)
@@ -236,13 +257,21 @@ class TrainedPolicy:
         if self.spec.image:
             batch[TOP] = torch.from_numpy(self.norm(TOP, obs["top"]))[None]
         else:
-            batch[ENV_STATE] = torch.from_numpy(self.norm(ENV_STATE, obs["env_state"].astype(np.float32)))[None]
+            batch[ENV_STATE] = torch.from_numpy(self.norm(ENV_STATE, obs["env_state"].astype(np.float32)))[
+                None
+            ]
         a = self.policy.select_action(batch)[0].numpy()
         return self.norm.unnormalize_action(a).astype(np.float64)
 
 
-def train_policy(data: TrainingData, spec: PolicySpec, params: EvaluateParams, steps: int | None = None,
-                 log_every: int = 200, name: str = "") -> TrainedPolicy:
+def train_policy(
+    data: TrainingData,
+    spec: PolicySpec,
+    params: EvaluateParams,
+    steps: int | None = None,
+    log_every: int = 200,
+    name: str = "",
+) -> TrainedPolicy:
     """Train ``spec`` on ``data`` for ``steps`` (default ``params.steps``) AdamW steps from ``params.seed``."""
     steps = params.steps if steps is None else steps
     torch.manual_seed(params.seed)
@@ -251,11 +280,16 @@ def train_policy(data: TrainingData, spec: PolicySpec, params: EvaluateParams, s
     n_obs = policy.config.n_obs_steps if spec.kind == "diffusion" else None
     sampler = BatchSampler(data, norm, spec.chunk_size, n_obs, spec.image, params.seed)
     if spec.kind == "act":
-        opt = torch.optim.AdamW(policy.get_optim_params(), lr=params.lr,
-                                weight_decay=policy.config.optimizer_weight_decay)
+        opt = torch.optim.AdamW(
+            policy.get_optim_params(), lr=params.lr, weight_decay=policy.config.optimizer_weight_decay
+        )
     else:
-        opt = torch.optim.AdamW(policy.parameters(), lr=params.lr, betas=policy.config.optimizer_betas,
-                                weight_decay=policy.config.optimizer_weight_decay)
+        opt = torch.optim.AdamW(
+            policy.parameters(),
+            lr=params.lr,
+            betas=policy.config.optimizer_betas,
+            weight_decay=policy.config.optimizer_weight_decay,
+        )
     policy.train()
     losses: list[float] = []
     t0 = time.perf_counter()
@@ -268,7 +302,13 @@ def train_policy(data: TrainingData, spec: PolicySpec, params: EvaluateParams, s
         losses.append(float(loss.item()))
         if log_every and (step + 1) % log_every == 0:
             el = time.perf_counter() - t0
-            log.info("train %s: step %d/%d loss %.4f (%.3f s/step)", name, step + 1, steps,
-                     float(np.mean(losses[-log_every:])), el / (step + 1))
+            log.info(
+                "train %s: step %d/%d loss %.4f (%.3f s/step)",
+                name,
+                step + 1,
+                steps,
+                float(np.mean(losses[-log_every:])),
+                el / (step + 1),
+            )
     policy.eval()
     return TrainedPolicy(policy, norm, spec, losses, time.perf_counter() - t0, steps)

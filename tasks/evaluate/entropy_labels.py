@@ -25,8 +25,10 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from tasks.evaluate.policy_train import ACTION, ENV_STATE, STATE, TrainedPolicy, TrainingData
+from tasks.evaluate.policy_train import ACTION, DEVICE, ENV_STATE, STATE, TOP, TrainedPolicy, TrainingData
 from tasks.schemas import LABELS, write_table
+
+OBS_IMAGES = "observation.images"  # lerobot's key for the list of camera tensors ACT's model reads
 
 PRECISION = LABELS.index("precision")
 CASUAL = LABELS.index("casual")
@@ -76,16 +78,24 @@ def label_entropy(entropy: np.ndarray, min_cluster_size: int = 5) -> np.ndarray:
 
 @torch.no_grad()
 def sample_prior_chunks(
-    trained: TrainedPolicy, state: np.ndarray, env_state: np.ndarray, samples: int, batch_frames: int = 64
+    trained: TrainedPolicy,
+    state: np.ndarray,
+    env_state: np.ndarray,
+    samples: int,
+    batch_frames: int = 64,
+    images: np.ndarray | None = None,
 ) -> np.ndarray:
     """``(T, samples, K, A)`` normalised action chunks with latents from ACT's prior ``N(0, I)``.
 
     ACT feeds its latent through ``encoder_latent_input_proj``; a forward pre-hook replaces the zeros ACT
-    uses at inference with standard-normal draws, which is sampling from the prior.
+    uses at inference with standard-normal draws, which is sampling from the prior. ``images``
+    (``(T, H, W, 3)`` uint8) are the top-camera frames of an image-based proxy (``gpu`` profile).
     """
     policy = trained.policy
     if trained.spec.kind != "act" or not policy.config.use_vae:
         raise ValueError("the entropy baseline needs an ACT proxy trained with its CVAE (use_vae)")
+    if trained.spec.image and images is None:
+        raise ValueError("the proxy ACT is image-based: pass the episode's top-camera frames")
     norm = trained.norm
     s = torch.from_numpy(norm(STATE, state.astype(np.float32)))
     e = torch.from_numpy(norm(ENV_STATE, env_state.astype(np.float32)))
@@ -96,9 +106,15 @@ def sample_prior_chunks(
         out = []
         for a in range(0, len(s), batch_frames):
             bs, be = s[a : a + batch_frames], e[a : a + batch_frames]
-            batch = {STATE: bs.repeat_interleave(samples, 0), ENV_STATE: be.repeat_interleave(samples, 0)}
+            batch = {
+                STATE: bs.repeat_interleave(samples, 0).to(DEVICE),
+                ENV_STATE: be.repeat_interleave(samples, 0).to(DEVICE),
+            }
+            if trained.spec.image and images is not None:
+                im = torch.from_numpy(norm(TOP, images[a : a + batch_frames]))
+                batch[OBS_IMAGES] = [im.repeat_interleave(samples, 0).to(DEVICE)]  # type: ignore[assignment]
             chunk = policy.model(batch)[0]
-            out.append(chunk.reshape(len(bs), samples, *chunk.shape[1:]).numpy())
+            out.append(chunk.reshape(len(bs), samples, *chunk.shape[1:]).cpu().numpy())
     finally:
         handle.remove()
     return np.concatenate(out)
@@ -119,9 +135,10 @@ def action_entropy(
     trained: TrainedPolicy, data: TrainingData, samples: int, pool: int, bandwidth: float
 ) -> list[np.ndarray]:
     """Per episode of ``data``, the per-frame action entropy under the proxy policy (not z-scored)."""
+    images = data.images if trained.spec.image else [None] * len(data.state)
     return [
-        pooled_entropy(sample_prior_chunks(trained, s, e, samples), pool, bandwidth)
-        for s, e in zip(data.state, data.env_state, strict=True)
+        pooled_entropy(sample_prior_chunks(trained, s, e, samples, images=im), pool, bandwidth)
+        for s, e, im in zip(data.state, data.env_state, images, strict=True)
     ]
 
 

@@ -272,13 +272,13 @@ def load_trained(path: Path, data: Any, ev: EvaluateParams) -> Any:
     """Rebuild a policy saved by :func:`save_trained` (the architecture comes from ``ev`` and ``spec``)."""
     import torch
 
-    from tasks.evaluate.policy_train import Normalizer, PolicySpec, TrainedPolicy, build_policy
+    from tasks.evaluate.policy_train import DEVICE, Normalizer, PolicySpec, TrainedPolicy, build_policy
 
-    blob = torch.load(path, weights_only=False)
+    blob = torch.load(path, weights_only=False, map_location=DEVICE)
     spec = PolicySpec(**blob["spec"])
     policy = build_policy(data, spec, ev.model_copy(update={"pretrained_backbone": False}))
     policy.load_state_dict(blob["state_dict"])
-    policy.eval()
+    policy.to(DEVICE).eval()
     return TrainedPolicy(policy, Normalizer(blob["shift"], blob["scale"]), spec, [], 0.0, int(blob["steps"]))
 
 

@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 STATE, ENV_STATE, ACTION = "observation.state", "observation.environment_state", "action"
 TOP = "observation.images.top"
 PolicyKind = Literal["act", "diffusion"]
+DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
+"""Where policies train and run: the GPU when there is one (the ``gpu`` profile's setting), else the CPU."""
 
 
 @dataclass
@@ -157,7 +159,7 @@ def build_policy(data: TrainingData, spec: PolicySpec, params: EvaluateParams) -
         cfg = ACTConfig(
             input_features=inputs,
             output_features=outputs,
-            device="cpu",
+            device=DEVICE,
             chunk_size=spec.chunk_size,
             n_action_steps=spec.n_action_steps,
             dim_model=params.dim_model,
@@ -175,7 +177,7 @@ def build_policy(data: TrainingData, spec: PolicySpec, params: EvaluateParams) -
     cfg = DiffusionConfig(
         input_features=inputs,
         output_features=outputs,
-        device="cpu",
+        device=DEVICE,
         horizon=spec.chunk_size,
         n_action_steps=spec.n_action_steps,
         pretrained_backbone_weights=weights,
@@ -260,7 +262,8 @@ class TrainedPolicy:
             batch[ENV_STATE] = torch.from_numpy(self.norm(ENV_STATE, obs["env_state"].astype(np.float32)))[
                 None
             ]
-        a = self.policy.select_action(batch)[0].numpy()
+        batch = {k: v.to(DEVICE) for k, v in batch.items()}
+        a = self.policy.select_action(batch)[0].cpu().numpy()
         return self.norm.unnormalize_action(a).astype(np.float64)
 
 
@@ -275,7 +278,7 @@ def train_policy(
     """Train ``spec`` on ``data`` for ``steps`` (default ``params.steps``) AdamW steps from ``params.seed``."""
     steps = params.steps if steps is None else steps
     torch.manual_seed(params.seed)
-    policy = build_policy(data, spec, params)
+    policy = build_policy(data, spec, params).to(DEVICE)
     norm = Normalizer.fit(data, "mean_std" if spec.kind == "act" else "min_max")
     n_obs = policy.config.n_obs_steps if spec.kind == "diffusion" else None
     sampler = BatchSampler(data, norm, spec.chunk_size, n_obs, spec.image, params.seed)
@@ -294,7 +297,8 @@ def train_policy(
     losses: list[float] = []
     t0 = time.perf_counter()
     for step in range(steps):
-        loss, _ = policy.forward(sampler(params.batch_size))
+        batch = {k: v.to(DEVICE, non_blocking=True) for k, v in sampler(params.batch_size).items()}
+        loss, _ = policy.forward(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)

@@ -188,6 +188,11 @@ def test_gpu_profile_image_policies_train_and_act_tiny(kind: str) -> None:
     obs = {"state": data.state[0][0], "env_state": data.env_state[0][0], "top": data.images[0][0]}
     a = trained.act(obs)
     assert a.shape == (14,) and np.isfinite(a).all()
+    if kind == "act":  # the entropy baseline's proxy in this profile is the image ACT
+        chunks = sample_prior_chunks(
+            trained, data.state[0][:5], data.env_state[0][:5], 3, images=data.images[0][:5]
+        )
+        assert chunks.shape == (5, 3, 4, 14) and chunks.std(axis=1).max() > 0
 
 
 def test_env_reads_state_and_object_pose_without_rendering() -> None:

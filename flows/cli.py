@@ -299,3 +299,7 @@ def evaluate_policy_cmd(
     man = run_guarded(evaluate_policy, task, conds, out, p, dataset=dataset, workers=workers, episodes=episodes)
     Console().print((out / "results.md").read_text())
     console.print(f"evaluate policy: {len(man.metrics)} policies -> {out}")
+
+
+# Flow-level commands (run, flow, lineage, report, serve, dvc-yaml) register themselves on `app`.
+from flows import commands as _flow_commands  # noqa: E402,F401

@@ -43,6 +43,7 @@ format: setup
 
 bench: setup
 	$(PY) benchmarks/reader.py
+	$(PY) benchmarks/scale.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache .ruff_cache .mypy_cache

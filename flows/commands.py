@@ -63,9 +63,28 @@ def _runner(kind: str, workers: int, dask_address: str | None) -> Any:
     from flows.runners import RunnerUnavailable, make_task_runner
 
     try:
-        return make_task_runner(kind, workers=workers, dask_address=dask_address)
+        runner = make_task_runner(kind, workers=workers, dask_address=dask_address)
     except (RunnerUnavailable, ValueError) as exc:
         fail(exc)
+    if kind in ("processes", "dask") and not os.environ.get("PREFECT_API_URL"):
+        _share_temporary_server()
+    return runner
+
+
+def _share_temporary_server() -> None:
+    """Start this process's temporary Prefect server now and name it in the environment.
+
+    Worker processes (a process pool, Dask workers) inherit the environment: without this each would
+    start a temporary server of its own, slowly, and leave it behind.
+    """
+    from prefect.server.api.server import SubprocessASGIServer
+    from prefect.settings import PREFECT_API_URL
+
+    if PREFECT_API_URL.value():
+        return
+    server = SubprocessASGIServer()
+    server.start()
+    os.environ["PREFECT_API_URL"] = server.api_url
 
 
 def _print_stages(stages: list[dict[str, Any]]) -> None:
@@ -253,7 +272,7 @@ def lineage_cmd(
             doc["drift"] = [str(d) for d in drifts]
         sys.stdout.write(json.dumps(doc, indent=2, default=str) + "\n")
     else:
-        out = Console()
+        out = Console(soft_wrap=True, highlight=False)
         for n in nodes:
             d = n.to_json()
             out.print(f"[bold]{d['stage']}[/]  {d['path']}  sha256 {d['sha256'][:16]}")

@@ -139,6 +139,7 @@ def timeline_figure(
                 ax_l.plot([a, b], [1.15, 1.15], color=COLOURS[name], linewidth=6, solid_capstyle="butt")
         ax_l.set_ylim(0, 1.3)
         ax_l.set_yticks([])
+        ax_l.set_xticks([])
         ax_l.set_ylabel(f"ep {ep}", rotation=0, ha="right", va="center")
         ax_l.set_xlim(0, max(int(frames.max()) + 1 if frames.size else 1, 1))
         if rel is not None:
@@ -165,6 +166,7 @@ def timeline_figure(
         Patch(color="black", label="gripper-forced")
     ]
     fig.legend(handles=handles, loc="upper center", ncol=3, fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     return _png(fig)
 
 

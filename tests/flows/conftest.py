@@ -109,9 +109,11 @@ def prefect_server() -> Iterator[str]:
         with temporary_settings(updates={PREFECT_API_URL: url}):
             yield url
     finally:
-        _drain_prefect_workers()
-        os.environ.pop("PREFECT_API_URL", None)
-        stop_group(proc)
+        try:
+            _drain_prefect_workers()
+        finally:  # the server is stopped whatever the drain does
+            os.environ.pop("PREFECT_API_URL", None)
+            stop_group(proc)
         log.close()
 
 

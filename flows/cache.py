@@ -23,10 +23,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sqlite3
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -252,27 +251,3 @@ class StageCachePolicy(CachePolicy):
             # Refresh: Prefect re-runs a task whose key has no record, and writes a new one.
             record.unlink(missing_ok=True)
         return key
-
-
-def cached_outputs(manifests: Iterable[StageManifest]) -> list[str]:
-    return [str(Path(m.out_dir) / o.path) for m in manifests for o in m.outputs]
-
-
-def prune_results(store: CacheStore, keep: Sequence[str]) -> int:
-    """Remove Prefect records and registry entries not in ``keep``; return how many were removed."""
-    removed = 0
-    keep_set = set(keep)
-    for folder, suffix in ((store.results, ""), (store.root / REGISTRY_DIR, ".json")):
-        if not folder.is_dir():
-            continue
-        for p in folder.iterdir():
-            name = p.name[: -len(suffix)] if suffix and p.name.endswith(suffix) else p.name
-            if name not in keep_set:
-                p.unlink(missing_ok=True)
-                removed += 1
-    return removed
-
-
-def ensure_dir(path: Path) -> Path:
-    os.makedirs(path, exist_ok=True)
-    return path

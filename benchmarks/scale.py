@@ -240,7 +240,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--frames", type=int, default=1500)
-    ap.add_argument("--shards", type=int, default=2)
+    ap.add_argument(
+        "--shards",
+        type=int,
+        default=1,
+        help="propagate episode shards (mapped tasks); each shard re-fits the dataset's feature "
+        "statistics, so on 2 cores one shard with 2 threads is fastest",
+    )
     ap.add_argument("--workers", type=int, default=2, help="propagate.workers (threads per shard)")
     ap.add_argument("--rho", default=None, help="propagate.rho (default: params.yaml's)")
     ap.add_argument("--direct", action="store_true", help="call the stage functions without Prefect")

@@ -40,7 +40,9 @@ def tree_sha256(path: Path) -> str:
     if path.is_file():
         return file_sha256(path)
     h = hashlib.sha256()
-    for f in sorted(p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")):
+    for f in sorted(
+        p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")
+    ):
         h.update(str(f.relative_to(path)).encode())
         h.update(file_sha256(f).encode())
     return h.hexdigest()
@@ -63,8 +65,14 @@ def code_sha256(*modules: ModuleType | str | Path) -> str:
 
 def git_commit(cwd: Path | None = None) -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd or Path(__file__).parent, capture_output=True,
-                             text=True, timeout=5, check=False)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=cwd or Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None
@@ -161,11 +169,17 @@ def write_manifest(
     backend: Mapping[str, Any] | None = None,
     metrics: Mapping[str, Any] | None = None,
     started: float | None = None,
+    publish_as: Path | None = None,
 ) -> StageManifest:
+    """Describe ``files`` (inside ``out_dir``) and write ``out_dir/manifest.json`` atomically.
+
+    ``publish_as``: the folder ``out_dir`` will be renamed to (a stage building its outputs in a
+    temporary folder records where they are published, not where they were built).
+    """
     out_dir = Path(out_dir)
     man = StageManifest(
         stage=stage,
-        out_dir=str(out_dir),
+        out_dir=str(publish_as if publish_as is not None else out_dir),
         outputs=describe_outputs(out_dir, files),
         params=params_dict(params),
         code_sha256=code,

@@ -60,7 +60,7 @@ from tasks.compile.rbd import (
     replica_count,
 )
 from tasks.compile.video import decode_episode_frames
-from tasks.compile.writer import CompiledDatasetWriter
+from tasks.dataset.writer import EpisodeWriter
 from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
 from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
 from tasks.params import CompileParams
@@ -362,7 +362,7 @@ def compile_dataset(
     with staged_dir(out_dir) as tmp:
         writer = None
         if params.write_dataset:
-            writer = CompiledDatasetWriter(
+            writer = EpisodeWriter(
                 tmp,
                 repo_id,
                 fps,

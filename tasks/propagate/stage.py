@@ -289,6 +289,7 @@ def propagate_labels(
             },
             metrics=metrics,
             started=started,
+            publish_as=Path(out_dir),
         )
     from tasks.manifest import read_manifest
 

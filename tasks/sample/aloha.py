@@ -29,6 +29,7 @@ when everything succeeded:
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import logging
 import os
@@ -60,6 +61,7 @@ from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
 from gym_aloha.tasks.sim_end_effector import InsertionEndEffectorTask, TransferCubeEndEffectorTask
 from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
+from tasks.dataset.writer import EpisodeWriter
 from tasks.manifest import StageManifest, code_sha256, write_manifest
 from tasks.params import SampleParams
 from tasks.sample import camera as camera_mod
@@ -591,23 +593,32 @@ def _record(root: Path, params: SampleParams, progress: bool) -> dict[str, Any]:
             params.image_width,
         )
 
-    ds = LeRobotDataset.create(
-        repo_id=REPO_ID[task],
-        fps=FPS,
-        features=_features(task, params),
-        root=root,
-        robot_type="aloha",
-        use_videos=render,
-        video_backend="pyav",
-        image_writer_threads=4 if render else 0,
-    )
+    if render:
+        ds = LeRobotDataset.create(
+            repo_id=REPO_ID[task],
+            fps=FPS,
+            features=_features(task, params),
+            root=root,
+            robot_type="aloha",
+            use_videos=True,
+            video_backend="pyav",
+            image_writer_threads=4,
+        )
+        writer: EpisodeWriter | None = None
+    else:  # state only: whole episodes through save_episode(episode_data=...), ~3x faster than add_frame
+        writer = EpisodeWriter(root, REPO_ID[task], FPS, _features(task, params), robot_type="aloha")
+        ds = writer.dataset
     sim_dir = root / "sim"
     sim_dir.mkdir()
     attempts: list[dict[str, Any]] = []
     kept: list[dict[str, Any]] = []
     segments: dict[str, list[Any]] = {}
     seconds = {"ee": 0.0, "replay": 0.0, "render": 0.0, "write": 0.0}
-    with TableWriter(sim_dir / "oracle.parquet", "oracle") as oracle, _Progress(progress, n, task) as bar:
+    with (
+        TableWriter(sim_dir / "oracle.parquet", "oracle") as oracle,
+        _Progress(progress, n, task) as bar,
+        writer if writer is not None else contextlib.nullcontext(),
+    ):
         for rec in _attempts(make_job, workers, MAX_ATTEMPTS(n)):
             for k, v in rec.seconds.items():
                 seconds[k] += v
@@ -623,7 +634,7 @@ def _record(root: Path, params: SampleParams, progress: bool) -> dict[str, Any]:
             if rec.success:
                 w0 = time.perf_counter()
                 ep = len(kept)  # kept episodes are renumbered 0..N-1
-                _write_episode(ds, rec, task)
+                _write_episode(ds, writer, rec, task)
                 oracle.write(_oracle_table(rec, ep, task))
                 for column, values in _segment_rows(rec, ep, task).items():
                     segments.setdefault(column, []).extend(values)
@@ -641,7 +652,8 @@ def _record(root: Path, params: SampleParams, progress: bool) -> dict[str, Any]:
             bar(len(kept), len(attempts))
             if len(kept) == n:
                 break
-        ds.finalize()
+        if writer is None:
+            ds.finalize()  # the EpisodeWriter finalizes when its block ends
         if len(kept) < n:
             raise RuntimeError(
                 f"only {len(kept)} of {len(attempts)} scripted {task} attempts succeeded; {n} were requested "
@@ -667,9 +679,19 @@ def _record(root: Path, params: SampleParams, progress: bool) -> dict[str, Any]:
     return {"kept": kept, "attempts": attempts, "seconds": seconds, "workers": workers}
 
 
-def _write_episode(ds: Any, rec: EpisodeRecord, task: Task) -> None:
+def _write_episode(ds: Any, writer: EpisodeWriter | None, rec: EpisodeRecord, task: Task) -> None:
     assert rec.state is not None and rec.action is not None and rec.env_state is not None
     text = TASK_TEXT[task]
+    if writer is not None and rec.images is None:
+        writer.write_episode(
+            text,
+            {
+                "observation.state": rec.state.astype(np.float32),
+                "action": rec.action.astype(np.float32),
+                "observation.environment_state": rec.env_state.astype(np.float32),
+            },
+        )
+        return
     for t in range(rec.state.shape[0]):
         frame: dict[str, Any] = {
             "observation.state": rec.state[t],

@@ -1,6 +1,7 @@
-"""Write the compiled episodes as a LeRobot v3.0 dataset through lerobot's own API.
+"""Write episodes as a LeRobot v3.0 dataset through lerobot's own API (the compile stage and the
+sample generator share it).
 
-``LeRobotDataset.create(..., root=...)``, one ``save_episode`` per replica, ``finalize`` once. Two
+``LeRobotDataset.create(..., root=...)``, one ``save_episode`` per episode, ``finalize`` once. Two
 paths, chosen by ``compile.writer`` in ``params.yaml``, write datasets that load identically
 (``tests/tasks/test_compile.py`` checks it):
 
@@ -68,7 +69,7 @@ def _quiet_datasets() -> Iterator[None]:
             datasets.enable_progress_bars()
 
 
-class CompiledDatasetWriter:
+class EpisodeWriter:
     """One compiled LeRobot dataset being written; use as a context manager (finalizes on success).
 
     ``features`` uses lerobot's feature spec (``{"dtype", "shape", "names"}``); numeric columns are
@@ -127,7 +128,7 @@ class CompiledDatasetWriter:
 
         meta.get_task_index = get_task_index
 
-    def __enter__(self) -> CompiledDatasetWriter:
+    def __enter__(self) -> EpisodeWriter:
         self._stack.enter_context(_quiet_datasets())
         if self.mode == "bulk":
             self._stack.enter_context(self._skip_image_embedding())
@@ -165,13 +166,13 @@ class CompiledDatasetWriter:
     def _check(self, columns: Mapping[str, np.ndarray], images: Mapping[str, np.ndarray]) -> int:
         if set(columns) != set(self.numeric_keys) or set(images) != set(self.video_keys):
             raise ValueError(
-                f"compiled episode has columns {sorted(columns) + sorted(images)}; the dataset was created "
+                f"episode has columns {sorted(columns) + sorted(images)}; the dataset was created "
                 f"with {sorted(self.features)}"
             )
         sizes = {k: len(v) for k, v in {**columns, **images}.items()}
         n = next(iter(sizes.values()))
         if any(s != n for s in sizes.values()) or n == 0:
-            raise ValueError(f"compiled episode columns must have one equal, non-zero length; got {sizes}")
+            raise ValueError(f"episode columns must have one equal, non-zero length; got {sizes}")
         for k, v in columns.items():
             want = (n, *self.features[k]["shape"])
             if v.shape != want or v.dtype != np.float32:

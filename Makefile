@@ -12,7 +12,6 @@ export HF_HUB_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-DEMO := data/sample
 
 .PHONY: setup demo test lint format bench clean
 
@@ -25,9 +24,16 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 demo: setup
-	$(ESPADA) sample aloha --task transfer_cube --episodes 20 --seed 0 --jitter 0.3 --out $(DEMO)/raw
-	$(ESPADA) info $(DEMO)/raw
-	@echo "sample dataset: $(DEMO)/raw (LeRobot v3.0; ground truth in $(DEMO)/raw/sim/)"
+	$(ESPADA) run
+	$(ESPADA) evaluate segments --pred data/05_propagate --truth data/01_sample
+	$(ESPADA) plot segments --segments data/05_propagate --truth data/01_sample --relations data/03_relations --out data/05_propagate/timelines.png --episodes 0,1,2
+	$(ESPADA) lineage data/06_compile
+	$(ESPADA) report
+	@echo
+	@echo "sample dataset (LeRobot v3.0, ground truth in sim/): data/01_sample"
+	@echo "relations: data/03_relations   seed labels: data/04_seed_labels   propagated labels: data/05_propagate"
+	@echo "compiled LeRobot dataset (replicas.parquet, compile.json): data/06_compile"
+	@echo "label timelines: data/05_propagate/timelines.png   run report: reports/ (latest run-*.html)"
 
 test: setup
 	$(PY) -m pytest -q
@@ -46,4 +52,4 @@ bench: setup
 	$(PY) benchmarks/scale.py
 
 clean:
-	rm -rf $(DEMO) .pytest_cache .ruff_cache .mypy_cache
+	rm -rf data/0[1-6]_* reports .pytest_cache .ruff_cache .mypy_cache

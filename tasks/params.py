@@ -45,6 +45,61 @@ class EntityPrompt(_Section):
     role: Literal["gripper", "object"]
 
 
+class GroundedSam2Params(_Section):
+    """``tracks.backend: grounded_sam2``: Grounding DINO detections seed SAM2 video propagation (paper §A).
+
+    Model folders come from here or from ``ESPADA_GROUNDING_DINO`` / ``ESPADA_SAM2`` (loaded offline).
+    """
+
+    detector: str | None = None
+    """Local Grounding DINO folder (``GroundingDinoForObjectDetection`` + processor); else ``ESPADA_GROUNDING_DINO``."""
+    segmenter: str | None = None
+    """Local SAM2 folder (``Sam2VideoModel`` + ``Sam2VideoProcessor``); else ``ESPADA_SAM2``."""
+    box_threshold: float = Field(0.35, gt=0.0, lt=1.0)
+    """An entity's detection counts when its phrase score (max token sigmoid) reaches this."""
+    iou_match: float = Field(0.3, gt=0.0, le=1.0)
+    """IoU (boxes; for point prompts: fraction of positive points inside the mask) that associates a
+    detection or a user keyframe with an existing track."""
+    keep_alive: int = Field(10, ge=0)
+    """Frames a track may go without a mask before it is lost; during the outage its last geometry is held
+    (``source = keep_alive``) and its track id is kept."""
+    redetect_every: int = Field(15, ge=1)
+    """Re-run the detector every K frames while some entity is lost or not yet found."""
+    min_area: int = Field(16, ge=1)
+    """A mask smaller than this many pixels counts as no mask."""
+    mask_threshold: float = 0.0
+    """SAM2 mask logits above this are foreground."""
+    chunk_frames: int = Field(32, ge=1)
+    """Frames decoded (and depth-estimated) at a time: memory is bounded by this, not the episode length."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    dtype: Literal["float32", "bfloat16", "float16"] = "float32"
+
+
+class DepthParams(_Section):
+    """Depth sampled at each tracked mask for back-projection (paper §A, Eq. 1); maps are never stored."""
+
+    source: Literal["depth_anything", "dataset", "none"] = "depth_anything"
+    """``depth_anything``: Depth Anything V2 (``DepthAnythingForDepthEstimation``) per frame; ``dataset``: the
+    dataset's own depth video stream for the camera; ``none``: leave the ``depth`` column null."""
+    model: str | None = None
+    """Local Depth Anything folder; else ``ESPADA_DEPTH``. Metric or relative is read from its config:
+    relative models predict inverse depth, stored as ``1 / disparity`` (scale it with ``relations.z_scale``)."""
+    stream: str | None = None
+    """``source: dataset``: the depth video key; ``None`` finds the video feature marked
+    ``video.is_depth_map`` whose name contains the colour camera's name."""
+    stream_scale: float = Field(0.001, gt=0.0)
+    """``source: dataset``: multiply decoded depth values by this (millimetres to metres by default)."""
+    smoothing: Literal["median", "ema", "none"] = "median"
+    """Temporal smoothing of each entity's per-frame mask depth: a centred running median (robust to
+    single-frame flicker, keeps steps) or a causal EMA; missing samples are skipped, never invented."""
+    window: int = Field(5, ge=1)
+    """``median``: window in frames (odd is centred)."""
+    alpha: float = Field(0.5, gt=0.0, le=1.0)
+    """``ema``: weight of the new sample."""
+    batch_size: int = Field(8, ge=1)
+    """Frames per depth-model forward pass."""
+
+
 class TracksParams(_Section):
     """tracks stage: which perception backend produces per-frame masks, and for which entities."""
 
@@ -59,7 +114,14 @@ class TracksParams(_Section):
     """Entities to track; backends track those present in the scene (ALOHA: cube, or peg and socket)."""
     cameras: tuple[str, ...] = ("observation.images.top",)
     keyframes: str | None = None
-    """Optional YAML/JSON file of user boxes or points at chosen frames (seeding and correction)."""
+    """Optional YAML/JSON file of user boxes or points at chosen frames (seeding and correction); see
+    :mod:`tasks.tracks.keyframes` for the format."""
+    episodes: tuple[int, ...] | None = None
+    """Episodes to track (``grounded_sam2``); ``None``: every episode whose video is present."""
+    max_frames: int | None = Field(None, ge=1)
+    """Track only the first N frames of each episode (quick looks, tests, benchmarks)."""
+    grounded_sam2: GroundedSam2Params = GroundedSam2Params()
+    depth: DepthParams = DepthParams()
 
 
 class RelationsParams(_Section):
@@ -71,6 +133,9 @@ class RelationsParams(_Section):
     preferred_cameras: tuple[str, ...] = ("observation.images.top", "observation.images.cam_high")
     intrinsics: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] | None = None
     """Camera matrix K; when absent it comes from ``sim/cameras.json`` or the dataset."""
+    fov_deg: float | None = Field(None, gt=0.0, lt=180.0)
+    """Horizontal field of view for a pinhole K (principal point at the image centre) when neither
+    ``intrinsics`` nor the dataset has a calibration; only the temporal trend of r_t matters (paper §A)."""
     grippers: tuple[str, ...] = ("left_gripper", "right_gripper")
     """Entities that are grippers (the g of r_t(g, o)); every other entity is an object."""
     objects: tuple[str, ...] | None = None
@@ -117,6 +182,56 @@ class RulesParams(_Section):
     farther from every event is casual."""
 
 
+class LlmParams(_Section):
+    """``seed_labels.backend: llm``: segmentation by an OpenAI-compatible chat endpoint (paper §A)."""
+
+    model: str | None = None
+    """Model name sent to the endpoint; else ``ESPADA_LLM_MODEL``."""
+    base_url: str | None = None
+    """Endpoint, e.g. ``http://127.0.0.1:8000/v1``; else ``ESPADA_LLM_BASE_URL``, else ``OPENAI_BASE_URL``."""
+    api_key_env: str = "OPENAI_API_KEY"
+    """Environment variable holding the API key (never written to params or manifests); unset: ``EMPTY``."""
+    char_budget: int = Field(16_000, ge=500)
+    """Characters of frame-wise data in the prompt: the most evenly spaced frames that fit are sent."""
+    decimals: int = Field(3, ge=0, le=8)
+    """Float rounding of the compact prompt data."""
+    max_attempts: int = Field(3, ge=1, le=10)
+    """Requests per episode; an invalid answer is sent back with the validation error."""
+    timeout_s: float = Field(120.0, gt=0.0)
+    temperature: float | None = None
+    """Sent only when set (some reasoning models accept only their default)."""
+    max_tokens: int | None = Field(None, ge=1)
+    json_mode: bool = True
+    """Ask for ``response_format: json_object``."""
+    replay: str | None = None
+    """An earlier ``llm_exchanges.jsonl`` (or its seed_labels folder): requests whose prompt hash is there
+    reuse the recorded answer instead of calling the endpoint."""
+    offline: bool = False
+    """With ``replay``: never call the endpoint; a request missing from the cache is a failure."""
+
+
+class VlmParams(_Section):
+    """The VLM episode summary attached to the LLM prompt (paper §A): ~10 frames plus their 3D cues."""
+
+    backend: Literal["internvl", "openai", "none"] = "openai"
+    """``internvl``: local ``InternVLForConditionalGeneration``; ``openai``: an OpenAI-compatible vision
+    endpoint (``seed_labels.llm``'s unless ``base_url``/``model`` are set here); ``none``: no summary."""
+    model: str | None = None
+    """``internvl``: local folder, else ``ESPADA_VLM``; ``openai``: model name, else ``ESPADA_VLM_MODEL``, else
+    the llm model."""
+    base_url: str | None = None
+    frames: int = Field(10, ge=4, le=10)
+    """Evenly sampled frames of the seed episode (the paper uses 4 to 10)."""
+    camera: str | None = None
+    """Camera whose frames are shown; ``None``: the camera selected most often in the relations."""
+    image_size: int = Field(448, ge=28, le=2048)
+    """Frames are downscaled so that their longer side is at most this many pixels."""
+    max_new_tokens: int = Field(768, ge=16)
+    max_attempts: int = Field(2, ge=1, le=10)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    dtype: Literal["float32", "bfloat16", "float16"] = "bfloat16"
+
+
 class SeedLabelsParams(_Section):
     """seed_labels stage: segment one episode into casual / precision spans."""
 
@@ -124,7 +239,10 @@ class SeedLabelsParams(_Section):
     seed_episode: int = Field(0, ge=0)
     rules: RulesParams = RulesParams()
     llm_fallback: Literal["fail", "rules"] = "rules"
-    """When the requested backend is unavailable: fail, or segment with ``rules`` and record it."""
+    """When the ``llm`` backend cannot give a valid answer (endpoint down, timeouts, invalid answers after
+    ``llm.max_attempts``, no relations): fail, or segment with ``rules`` and record which happened."""
+    llm: LlmParams = LlmParams()
+    vlm: VlmParams = VlmParams()
     force_gripper: bool = False
     """Apply gripper-event precision forcing (paper §C) to the seed labels themselves. Off by default:
     forcing goes on top of the final labels downstream, and ALOHA's gripper opens during the approach."""

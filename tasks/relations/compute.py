@@ -8,7 +8,10 @@ Sources (``params.source``):
 * ``camera`` — back-project each tracked centroid with its depth, ``p = Z K^{-1} [u, v, 1]^T`` with
   ``Z = z_scale * depth``, in that camera's frame (no extrinsics: the paper relies on the temporal
   trend of ``r_t``, not on a shared frame). ``K`` is ``params.intrinsics`` for every camera, else the
-  camera's entry in ``DATASET/sim/cameras.json``. Needs ``tracks`` (the tracks stage's folder).
+  camera's entry in ``DATASET/sim/cameras.json`` or ``DATASET/meta/cameras.json``, else a calibration in
+  the camera's ``meta/info.json`` feature ``info`` (``K``/``intrinsics``/``fx fy cx cy``), else a pinhole
+  from ``params.fov_deg`` and the camera's image size. Needs ``tracks`` (the tracks stage's folder), whose
+  ``depth`` column the tracks stage samples at each mask (metric, or relative scaled by ``z_scale``).
 * ``world`` — the simulator's own 3D positions (``camera == "world"`` rows of
   ``DATASET/sim/oracle.parquet``); one pseudo-camera ``world``.
 
@@ -89,16 +92,62 @@ def _as_matrix(entry: Any, where: str) -> np.ndarray:
     return K
 
 
+def _dataset_matrices(
+    dataset: Path, cameras: list[str], fov_deg: float | None
+) -> dict[str, np.ndarray] | None:
+    """``K`` per camera from ``meta/info.json`` (a feature's ``info`` calibration, or ``fov_deg`` with the
+    feature's image shape); ``None`` when some camera has neither."""
+    info_path = Path(dataset) / "meta" / "info.json"
+    if not info_path.is_file():
+        return None
+    try:
+        features = json.loads(info_path.read_text()).get("features", {})
+    except json.JSONDecodeError:
+        return None
+    out = {}
+    for cam in cameras:
+        key = next((k for k in features if camera_matches(cam, k)), None)
+        feat = features.get(key, {}) if key else {}
+        info = feat.get("info") or {}
+        calib = {
+            k.removeprefix("video."): v
+            for k, v in info.items()
+            if k.removeprefix("video.") in ("K", "intrinsics", "camera_matrix", "fx", "fy", "cx", "cy")
+        }
+        if calib:
+            out[cam] = _as_matrix(calib, f"{info_path}:features.{key}.info")
+            continue
+        shape = feat.get("shape")
+        if fov_deg is None or not shape or len(shape) < 2:
+            return None
+        names = feat.get("names") or []
+        h, w = (
+            (shape[1], shape[2])
+            if names[:1] == ["channels"] or names[:1] == ["channel"]
+            else (shape[0], shape[1])
+        )
+        f = 0.5 * float(w) / np.tan(np.deg2rad(fov_deg) / 2)
+        out[cam] = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], float)
+    return out
+
+
 def camera_matrices(dataset: Path, cameras: list[str], params: RelationsParams) -> dict[str, np.ndarray]:
-    """``K`` per camera: ``params.intrinsics`` for all, else each camera's entry in ``sim/cameras.json``."""
+    """``K`` per camera: ``params.intrinsics``, else ``sim/cameras.json`` / ``meta/cameras.json``, else
+    ``meta/info.json`` (a calibration, or ``params.fov_deg`` with the image size)."""
     if params.intrinsics is not None:
         K = _as_matrix(params.intrinsics, "params.yaml relations.intrinsics")
         return dict.fromkeys(cameras, K)
-    path = Path(dataset) / CAMERAS_FILE
+    path = next(
+        (p for p in (Path(dataset) / CAMERAS_FILE, Path(dataset) / "meta" / "cameras.json") if p.is_file()),
+        Path(dataset) / CAMERAS_FILE,
+    )
     if not path.is_file():
+        found = _dataset_matrices(Path(dataset), cameras, params.fov_deg)
+        if found is not None:
+            return found
         raise FileNotFoundError(
-            f"{path}: no camera intrinsics for cameras {cameras}; set relations.intrinsics in params.yaml "
-            "or provide sim/cameras.json"
+            f"{path}: no camera intrinsics for cameras {cameras}; set relations.intrinsics (or relations.fov_deg) "
+            "in params.yaml, or provide sim/cameras.json"
         )
     try:
         raw = json.loads(path.read_text())
@@ -267,7 +316,11 @@ def compute_relations(
     n_pref = sum(any(camera_matches(c, p) for p in params.preferred_cameras) for c in cameras)
     K = camera_matrices(dataset, cameras, params) if params.source == "camera" else {}
     if params.source == "camera" and params.intrinsics is None:
-        inputs.append(input_ref("cameras", dataset / CAMERAS_FILE))
+        cams_file = next(
+            (p for p in (dataset / CAMERAS_FILE, dataset / "meta" / "cameras.json") if p.is_file()),
+            dataset / "meta" / "info.json",
+        )
+        inputs.append(input_ref("cameras", cams_file))
 
     eps = table.column("episode_index").to_numpy()
     order = np.argsort(eps, kind="stable")

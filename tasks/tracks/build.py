@@ -7,11 +7,15 @@ The backend is chosen by ``params.backend``:
 * ``oracle`` — the simulator's own masks: the camera rows of ``DATASET/sim/oracle.parquet`` (written
   by ``espada sample aloha --render top``) become tracks with ``score = 1`` and ``source = "oracle"``.
   Frames where an entity is not visible keep their row, with null bbox/centroid/area/depth/score.
-* ``grounded_sam2`` — open-vocabulary tracking from the entity prompts; not part of this build, so
-  asking for it is a :class:`ValueError` naming the backend (it lands with its own issue).
+* ``grounded_sam2`` — open-vocabulary tracking of the entity prompts in the camera videos (Grounding
+  DINO + SAM2 video propagation, keyframe seeding, keep-alive, re-detection) with depth sampled at each
+  mask (Depth Anything V2 or the dataset's depth stream); masks stored as COCO RLE. See
+  :mod:`tasks.tracks.grounded_sam2`; the manifest reports ``tracked_fraction`` (paper: about 89%).
 
-Entities are the ``params.entities`` present in the source; declared entities that are absent are
-recorded in the manifest (``backend.missing_entities``), and an error is raised when none is found.
+Oracle: entities are the ``params.entities`` present in the source; declared entities that are absent
+are recorded in the manifest (``backend.missing_entities``), and an error is raised when none is found.
+``grounded_sam2`` tracks every declared entity (one row per frame each; ``track_id = -1`` while it has
+no track) and lists those never found in ``metrics.per_episode.*.never_found``.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -28,6 +32,9 @@ import pyarrow.compute as pc
 from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
 from tasks.params import TracksParams
 from tasks.schemas import TRACKS, WORLD_CAMERA, TableWriter, read_table
+
+if TYPE_CHECKING:
+    from tasks.tracks.grounded_sam2 import BackendRun
 
 STAGE = "tracks"
 TRACKS_FILE = "tracks.parquet"
@@ -112,15 +119,37 @@ def _oracle_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict
     return table, info
 
 
-def _grounded_sam2_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict[str, Any]]:
-    raise ValueError(
-        "tracks backend 'grounded_sam2' is not available in this build (it needs the Grounded-SAM2 "
-        "models and lands with its own issue); set tracks.backend: oracle in params.yaml for simulated data"
+def _grounded_sam2_backend(dataset: Path, params: TracksParams) -> BackendRun:
+    from tasks.tracks.grounded_sam2 import grounded_sam2_backend
+
+    return grounded_sam2_backend(dataset, params)
+
+
+def _oracle_run(dataset: Path, params: TracksParams) -> BackendRun:
+    from tasks.tracks.grounded_sam2 import BackendRun
+
+    table, info = _oracle_backend(dataset, params)
+    order = pc.sort_indices(
+        table,
+        sort_keys=[
+            ("episode_index", "ascending"),
+            ("frame_index", "ascending"),
+            ("camera", "ascending"),
+            ("track_id", "ascending"),
+        ],
     )
+    table = table.take(order)
+    eps = table.column("episode_index").to_numpy()
+    bounds = np.flatnonzero(np.diff(eps)) + 1
+    pieces = [
+        table.slice(int(a), int(b - a))
+        for a, b in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [eps.size]]), strict=True)
+    ]
+    return BackendRun(iter(pieces), info, [input_ref("oracle", Path(dataset) / ORACLE_FILE)])
 
 
-BACKENDS: dict[str, Callable[[Path, TracksParams], tuple[pa.Table, dict[str, Any]]]] = {
-    "oracle": _oracle_backend,
+BACKENDS: dict[str, Callable[[Path, TracksParams], BackendRun]] = {
+    "oracle": _oracle_run,
     "grounded_sam2": _grounded_sam2_backend,
 }
 
@@ -132,37 +161,30 @@ def build_tracks(dataset: Path, out_dir: Path, params: TracksParams) -> StageMan
     backend = BACKENDS.get(params.backend)
     if backend is None:
         raise ValueError(f"tracks backend {params.backend!r} is unknown; available: {sorted(BACKENDS)}")
-    table, info = backend(dataset, params)
-    order = pc.sort_indices(
-        table,
-        sort_keys=[
-            ("episode_index", "ascending"),
-            ("frame_index", "ascending"),
-            ("camera", "ascending"),
-            ("track_id", "ascending"),
-        ],
-    )
-    table = table.take(order)
+    run = backend(dataset, params)
     out = out_dir / TRACKS_FILE
-    eps = table.column("episode_index").to_numpy()
+    rows = valid = 0
+    episodes: set[int] = set()
     with TableWriter(out, "tracks") as w:
-        bounds = np.flatnonzero(np.diff(eps)) + 1
-        for a, b in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [eps.size]]), strict=True):
-            w.write(table.slice(int(a), int(b - a)))
-    valid = pc.sum(pc.is_valid(table.column("score"))).as_py() or 0
+        for table in run.episodes:
+            w.write(table)
+            rows += table.num_rows
+            valid += pc.sum(pc.is_valid(table.column("score"))).as_py() or 0
+            episodes.update(pc.unique(table.column("episode_index")).to_pylist())
     return write_manifest(
         out_dir,
         STAGE,
         [out],
         params,
         code_sha256(Path(__file__).parent),
-        inputs=[input_ref("oracle", dataset / ORACLE_FILE)] if params.backend == "oracle" else [],
-        backend=info,
+        inputs=run.inputs,
+        backend=run.info,
         metrics={
-            "rows": table.num_rows,
+            "rows": rows,
             "detected_rows": int(valid),
-            "detected_fraction": float(valid / table.num_rows) if table.num_rows else 0.0,
-            "episodes": len(set(eps.tolist())),
+            "detected_fraction": float(valid / rows) if rows else 0.0,
+            "episodes": len(episodes),
+            **run.metrics,
         },
         started=started,
     )

@@ -68,7 +68,8 @@ def test_world_only_oracle_is_a_clear_error(tmp_path: Path) -> None:
 
 def test_bad_backend_camera_and_entities(tmp_path: Path) -> None:
     write_oracle(tmp_path / "ds", length=10)
-    with pytest.raises(ValueError, match="tracks backend 'grounded_sam2' is not available"):
+    # grounded_sam2 reads the camera videos of a LeRobot dataset (tests/tasks/test_perception.py)
+    with pytest.raises(ValueError, match=r"meta/info.json: missing; expected a LeRobot dataset root"):
         build_tracks(tmp_path / "ds", tmp_path / "out", TracksParams(backend="grounded_sam2"))
     with pytest.raises(
         ValueError,

@@ -1,0 +1,105 @@
+"""Binary masks: compact storage (COCO RLE), geometry (bbox, centroid, area), overlaps, depth at a mask.
+
+    rle = encode_rle(mask)             # str: pycocotools compressed counts, with the size, as JSON
+    mask = decode_rle(rle)             # (H, W) bool
+    geometry(mask)                     # MaskGeometry(bbox, centroid, area) or None when empty
+    box_iou(a, b)                      # (N, M) IoU of xyxy boxes
+    mask_depth(depth_map, mask)        # median depth inside the mask (NaN when none is valid)
+
+The ``mask_rle`` column of the tracks table holds ``{"size": [H, W], "counts": "..."}`` as compact JSON,
+exactly what ``pycocotools.mask.decode`` takes back.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+from pycocotools import mask as mask_utils
+
+
+@dataclass(frozen=True)
+class MaskGeometry:
+    bbox: tuple[float, float, float, float]
+    """``(x0, y0, x1, y1)`` in pixels; ``x1``/``y1`` exclusive (one past the last mask pixel)."""
+    centroid: tuple[float, float]
+    """``(u, v)``: mean pixel column and row of the mask."""
+    area: int
+
+
+def encode_rle(mask: np.ndarray) -> str:
+    """COCO RLE (compressed counts) of a 2D boolean mask, as compact JSON text."""
+    m = np.asfortranarray(np.asarray(mask, dtype=np.uint8))
+    if m.ndim != 2:
+        raise ValueError(f"encode_rle: expected a 2D mask, got shape {m.shape}")
+    rle = mask_utils.encode(m)
+    return json.dumps(
+        {"size": [int(s) for s in rle["size"]], "counts": rle["counts"].decode("ascii")},
+        separators=(",", ":"),
+    )
+
+
+def decode_rle(text: str) -> np.ndarray:
+    """The ``(H, W)`` boolean mask of an :func:`encode_rle` string."""
+    rle = json.loads(text)
+    return mask_utils.decode({"size": rle["size"], "counts": rle["counts"].encode("ascii")}).astype(bool)
+
+
+def geometry(mask: np.ndarray) -> MaskGeometry | None:
+    """Bounding box, centroid and area of a boolean mask; ``None`` when it is empty."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    vv, uu = np.nonzero(mask)
+    return MaskGeometry(
+        (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1)),
+        (float(uu.mean()), float(vv.mean())),
+        int(vv.size),
+    )
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of every box in ``a`` ``(N, 4)`` with every box in ``b`` ``(M, 4)`` (xyxy); ``(N, M)``."""
+    a = np.asarray(a, dtype=float).reshape(-1, 4)
+    b = np.asarray(b, dtype=float).reshape(-1, 4)
+    x0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    y0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    x1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    y1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    area_a = np.clip(a[:, 2] - a[:, 0], 0, None) * np.clip(a[:, 3] - a[:, 1], 0, None)
+    area_b = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    union = area_a[:, None] + area_b[None, :] - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, inter / union, 0.0)
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two boolean masks of the same shape (0 when both are empty)."""
+    inter = np.logical_and(a, b).sum()
+    union = np.logical_or(a, b).sum()
+    return float(inter / union) if union else 0.0
+
+
+def points_inside(points: np.ndarray, labels: np.ndarray, mask: np.ndarray) -> float:
+    """Fraction of the positive points (label 1) that fall inside ``mask`` (0 when there are none)."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)[np.asarray(labels).reshape(-1) == 1]
+    if pts.size == 0:
+        return 0.0
+    h, w = mask.shape
+    u = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+    return float(mask[v, u].mean())
+
+
+def mask_depth(depth: np.ndarray, mask: np.ndarray) -> float:
+    """Median of the positive finite depth values inside ``mask``; NaN when there is none.
+
+    The median (not the mean) keeps the estimate on the object when the mask bleeds onto the background
+    at its border.
+    """
+    vals = depth[mask]
+    vals = vals[np.isfinite(vals) & (vals > 0)]
+    return float(np.median(vals)) if vals.size else float("nan")

@@ -11,7 +11,7 @@ import logging
 import sys
 import warnings
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
@@ -47,7 +47,7 @@ def load(params: Path | None) -> Params:
         fail(exc)
 
 
-def fail(exc: BaseException) -> Any:
+def fail(exc: BaseException) -> NoReturn:
     console.print(f"[bold red]error:[/] {exc}")
     raise typer.Exit(2)
 
@@ -125,6 +125,28 @@ def info(
     out.print(f"cameras: {', '.join(summary['cameras']) or '(none)'}")
     for cam, eps in summary["missing_videos"].items():
         out.print(f"[yellow]missing videos[/] {cam}: {len(eps)} of {summary['episodes']} episodes")
+
+
+@stage_app.command("propagate")
+def stage_propagate(
+    dataset: DatasetOpt,
+    out: OutOpt,
+    seed_labels: Annotated[
+        Path, typer.Option("--seed-labels", help="seed_labels stage folder, or a .parquet/.csv/.json segments file.")
+    ],
+    params: ParamsOpt = None,
+    episodes: Annotated[str | None, typer.Option(help="Episode subset, e.g. 0,2,5-7 (default: all).")] = None,
+) -> None:
+    """Carry seed labels to every episode by banded DTW, then force precision around gripper events."""
+    from tasks.propagate.stage import propagate_labels
+
+    p = load(params)
+    subset = _episode_list(episodes)
+    man = run_guarded(propagate_labels, dataset, seed_labels, out, p.propagate, episodes=subset)
+    console.print(
+        f"propagate: {man.metrics['episodes']} episodes, precision fraction "
+        f"{man.metrics['precision_fraction']:.3f} -> {out}"
+    )
 
 
 # -- tracks, relations, seed labels; evaluate / plot segments ------------------------------------------

@@ -5,9 +5,17 @@
 
 ``relations`` is the relations stage's folder (``centers.parquet`` + ``relations.parquet``); with
 ``None`` the segmenter falls back to proprioception only (gripper events and the joint-speed profile),
-which the segments' ``note`` and the manifest's ``backend.input`` record. Backends: ``rules``
-(:mod:`tasks.seed_labels.rules`); ``llm`` is not part of this build — with ``llm_fallback: rules`` the
-stage segments with ``rules`` and records that, with ``fail`` it raises.
+which the segments' ``note`` and the manifest's ``backend.input`` record. Backends:
+
+* ``rules`` (:mod:`tasks.seed_labels.rules`): the deterministic segmenter.
+* ``llm`` (:mod:`tasks.seed_labels.llm`): a VLM summary of the episode (:mod:`tasks.seed_labels.vlm`,
+  ``OUT/vlm_summary.json``) and the frame-wise 3D relations go to an OpenAI-compatible chat model; its
+  ranges are validated and gap-filled like ``rules``. Every exchange is in ``OUT/llm_exchanges.jsonl``
+  (:mod:`tasks.seed_labels.chat`), and the manifest's backend records the model and the prompt hash.
+  Configuration (endpoint, model names, weight folders) is checked before any work and is an error when
+  missing. When an episode gets no valid answer (endpoint down, timeouts, invalid answers after the
+  retries, no relations), ``llm_fallback: rules`` segments it with ``rules`` and records which episodes
+  fell back and why; ``fail`` raises (the exchanges are still written, for the audit).
 
 :func:`load_evidence` + :func:`tasks.seed_labels.rules.segment_episode` segment any single episode;
 ``segment_seed(..., episodes=[...])`` labels several episodes, each on its own.
@@ -15,6 +23,7 @@ stage segments with ``rules`` and records that, with ``fail`` it raises.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Sequence
@@ -30,6 +39,14 @@ from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
 from tasks.params import GripperParams, SeedLabelsParams
 from tasks.relations.compute import CENTERS_FILE, RELATIONS_FILE
 from tasks.schemas import TableWriter, read_frame
+from tasks.seed_labels.chat import (
+    EXCHANGES_FILE,
+    ChatClient,
+    ExchangeLog,
+    LlmError,
+    resolve_endpoint,
+    sha256_json,
+)
 from tasks.seed_labels.rules import EpisodeEvidence, Segmentation, segment_episode
 from tasks.segments import (
     check_cover,
@@ -61,6 +78,17 @@ class RelationsTables:
         self.relations = read_frame(self.relations_path, "relations")
         self.centers = read_frame(self.centers_path, "centers") if self.centers_path.is_file() else None
         self.folder = folder
+
+    def selected_cameras(self, episode: int) -> list[str]:
+        """Cameras selected at the frames of ``episode``, most often selected first."""
+        sel = self.relations.filter((pl.col("episode_index") == episode) & pl.col("selected"))
+        counts = (
+            sel.unique(subset=["frame_index"])
+            .group_by("camera")
+            .len()
+            .sort(["len", "camera"], descending=[True, False])
+        )
+        return [str(c) for c in counts["camera"].to_list()]
 
     def episode(self, episode: int, length: int, fps: float) -> EpisodeEvidence:
         """Distances and gripper positions of ``episode`` on the selected camera of each frame."""
@@ -195,29 +223,81 @@ def load_evidence(
     )
 
 
-def _backend(params: SeedLabelsParams) -> dict[str, Any]:
-    if params.backend == "rules":
-        return {"name": "rules"}
-    if params.llm_fallback == "rules":
-        log.warning(
-            "seed_labels backend %r is not available in this build; segmenting with 'rules'", params.backend
-        )
-        return {
-            "name": "rules",
-            "requested": params.backend,
-            "reason": f"backend {params.backend!r} not available in this build (seed_labels.llm_fallback: rules)",
+class LlmBackend:
+    """The ``llm`` backend's clients and logs for one stage run; built (and checked) before any work."""
+
+    def __init__(self, params: SeedLabelsParams) -> None:
+        self.params = params
+        self.log = ExchangeLog.open(params.llm.replay, params.llm.offline)
+        endpoint = resolve_endpoint(params.llm)
+        options = {
+            "temperature": params.llm.temperature,
+            "max_tokens": params.llm.max_tokens,
+            "response_format": {"type": "json_object"} if params.llm.json_mode else None,
         }
-    raise ValueError(
-        f"seed_labels backend {params.backend!r} is not available in this build; set seed_labels.backend: rules "
-        "or seed_labels.llm_fallback: rules in params.yaml"
-    )
+        self.client = ChatClient(endpoint, self.log, options)
+        vlm = params.vlm
+        if vlm.backend == "internvl":
+            from tasks.tracks.weights import resolve_weights
+
+            resolve_weights("vlm", vlm.model)
+        elif vlm.backend == "openai":
+            resolve_endpoint(params.llm, vlm.base_url, vlm.model, "ESPADA_VLM_MODEL", "seed_labels.vlm")
+        self.summaries: list[dict[str, Any]] = []
+        self.episodes: dict[str, dict[str, Any]] = {}
+
+    def segment(
+        self, reader: DatasetReader, tables: RelationsTables | None, ev: EpisodeEvidence, episode: int
+    ) -> tuple[Segmentation, dict[str, Any]]:
+        """Summary + LLM segmentation of one episode; :class:`LlmError` when it cannot give one."""
+        from tasks.seed_labels.llm import llm_segment
+        from tasks.seed_labels.vlm import summarise_episode, summary_camera
+
+        if tables is None:
+            raise LlmError(
+                f"episode {episode}: the llm backend needs relations (--relations), none were given"
+            )
+        meta = reader.episode(episode)
+        task = meta.tasks[0] if meta.tasks else None
+        summary = None
+        info: dict[str, Any] = {}
+        if self.params.vlm.backend != "none":
+            camera = summary_camera(reader, tables.selected_cameras(episode), self.params.vlm)
+            try:
+                s, vinfo = summarise_episode(reader, episode, ev, camera, task, self.params, self.log)
+            except DatasetError as exc:
+                raise LlmError(f"episode {episode}: VLM summary: {exc}") from None
+            summary = s.model_dump(mode="json")
+            self.summaries.append({"episode": episode, **vinfo, "summary": summary})
+            info["vlm"] = {k: v for k, v in vinfo.items() if k != "errors"} | {
+                "errors": vinfo.get("errors", [])
+            }
+        seg, linfo = llm_segment(ev, episode, task, summary, self.params, self.client)
+        info.update(linfo)
+        return seg, info
+
+    def write(self, out_dir: Path) -> list[Path]:
+        """``llm_exchanges.jsonl`` and (when a VLM ran) ``vlm_summary.json`` in ``out_dir``."""
+        from tasks.schemas import atomic_path
+        from tasks.seed_labels.vlm import SUMMARY_FILE
+
+        out = [self.log.write(Path(out_dir) / EXCHANGES_FILE)]
+        if self.summaries:
+            with atomic_path(Path(out_dir) / SUMMARY_FILE) as tmp:
+                tmp.write_text(json.dumps({"summaries": self.summaries}, indent=2, sort_keys=True))
+            out.append(Path(out_dir) / SUMMARY_FILE)
+        return out
 
 
-def label_episode(
-    ev: EpisodeEvidence, params: SeedLabelsParams, gripper: GripperParams, episode: int
-) -> tuple[Segmentation, pa.Table]:
-    """Segment one episode and return it with its ``segments`` rows (forcing applied when enabled)."""
-    seg = segment_episode(ev, params.rules, gripper)
+def finish_episode(
+    seg: Segmentation,
+    ev: EpisodeEvidence,
+    params: SeedLabelsParams,
+    gripper: GripperParams,
+    episode: int,
+    source: str = "rules",
+) -> pa.Table:
+    """A segmentation's ``segments`` rows (gripper forcing applied when enabled), checked to cover the episode."""
     note = seg.note
     segments = seg.segments
     if params.force_gripper and ev.gripper_command is not None:
@@ -226,7 +306,15 @@ def label_episode(
         segments = codes_to_segments(codes)
         note += f"; gripper-event forcing over {len(windows)} window(s)"
     check_cover(segments, ev.length, episode, "seed_labels")
-    return seg, segments_table(episode, segments, "rules", seed_episode=episode, note=note)
+    return segments_table(episode, segments, source, seed_episode=episode, note=note)
+
+
+def label_episode(
+    ev: EpisodeEvidence, params: SeedLabelsParams, gripper: GripperParams, episode: int
+) -> tuple[Segmentation, pa.Table]:
+    """Segment one episode with ``rules`` and return it with its ``segments`` rows."""
+    seg = segment_episode(ev, params.rules, gripper)
+    return seg, finish_episode(seg, ev, params, gripper, episode, "rules")
 
 
 def segment_seed(
@@ -240,7 +328,7 @@ def segment_seed(
     """Run the seed_labels stage on ``params.seed_episode`` (or on each of ``episodes``, independently)."""
     started = time.time()
     dataset, out_dir = Path(dataset), Path(out_dir)
-    backend = _backend(params)
+    llm = LlmBackend(params) if params.backend == "llm" else None  # configuration errors: before any work
     reader = DatasetReader(dataset)
     todo = list(episodes) if episodes is not None else [params.seed_episode]
     for ep in todo:
@@ -257,12 +345,40 @@ def segment_seed(
     if tables is not None:
         inputs.append(input_ref("relations", tables.folder))
     per_episode: dict[str, Any] = {}
-    with TableWriter(out_dir / SEGMENTS_FILE, "segments") as w:
-        for ep in todo:
-            ev = load_evidence(dataset, tables, ep, gripper, reader, value_range)
-            seg, rows = label_episode(ev, params, gripper, ep)
-            w.write(rows)
-            per_episode[str(ep)] = {"segments": rows.num_rows, "input": seg.source, "steps": seg.steps}
+    fallbacks: dict[str, str] = {}
+    extra: list[Path] = []
+    try:
+        with TableWriter(out_dir / SEGMENTS_FILE, "segments") as w:
+            for ep in todo:
+                ev = load_evidence(dataset, tables, ep, gripper, reader, value_range)
+                info: dict[str, Any] = {}
+                if llm is None:
+                    seg, rows = label_episode(ev, params, gripper, ep)
+                else:
+                    try:
+                        seg, info = llm.segment(reader, tables, ev, ep)
+                        rows = finish_episode(seg, ev, params, gripper, ep, "llm")
+                    except LlmError as exc:
+                        if params.llm_fallback == "fail":
+                            raise LlmError(
+                                f"seed_labels llm: {exc} (seed_labels.llm_fallback: fail; the exchanges are in "
+                                f"{out_dir / EXCHANGES_FILE})"
+                            ) from None
+                        log.warning("seed_labels llm: %s; segmenting episode %d with 'rules'", exc, ep)
+                        fallbacks[str(ep)] = str(exc)
+                        seg, rows = label_episode(ev, params, gripper, ep)
+                        info = {"fallback": "rules", "reason": str(exc)}
+                w.write(rows)
+                per_episode[str(ep)] = {
+                    "segments": rows.num_rows,
+                    "input": seg.source,
+                    "steps": seg.steps,
+                    **info,
+                }
+    finally:
+        if llm is not None:
+            extra = llm.write(out_dir)
+    backend = _backend_record(params, llm, per_episode, fallbacks)
     sources = sorted({v["input"] for v in per_episode.values()})
     backend.update(
         {
@@ -275,11 +391,45 @@ def segment_seed(
     return write_manifest(
         out_dir,
         STAGE,
-        [out_dir / SEGMENTS_FILE],
+        [out_dir / SEGMENTS_FILE, *extra],
         {"seed_labels": params.model_dump(mode="json"), "gripper": gripper.model_dump(mode="json")},
-        code_sha256(Path(__file__).parent, Path(__file__).parents[1] / "segments.py"),
+        code_sha256(
+            Path(__file__).parent,
+            Path(__file__).parents[1] / "segments.py",
+            Path(__file__).parents[1] / "tracks" / "video.py",
+            Path(__file__).parents[1] / "tracks" / "weights.py",
+        ),
         inputs=inputs,
         backend=backend,
         metrics={"episodes": per_episode},
         started=started,
     )
+
+
+def _backend_record(
+    params: SeedLabelsParams, llm: LlmBackend | None, per_episode: dict[str, Any], fallbacks: dict[str, str]
+) -> dict[str, Any]:
+    """The manifest's ``backend``: which segmenter ran, and for ``llm`` the model and the prompt hash(es)."""
+    if llm is None:
+        return {"name": "rules"}
+    hashes = {ep: v["prompt_sha256"] for ep, v in per_episode.items() if "prompt_sha256" in v}
+    record: dict[str, Any] = {
+        "name": "llm" if hashes else "rules",
+        "requested": "llm",
+        "model": llm.client.endpoint.model,
+        "base_url": llm.client.endpoint.base_url,
+        "prompt_sha256": next(iter(hashes.values()))
+        if len(hashes) == 1
+        else (sha256_json(hashes) if hashes else None),
+        "exchanges": EXCHANGES_FILE,
+        "replay": llm.log.source,
+        "vlm": {"backend": params.vlm.backend, "model": params.vlm.model or None},
+        "fallback": "rules" if fallbacks else None,
+        "fallback_episodes": fallbacks,
+    }
+    if fallbacks and not hashes:
+        record["reason"] = "; ".join(fallbacks.values())
+    vlm_models = [v["vlm"].get("model") for v in per_episode.values() if "vlm" in v]
+    if vlm_models:
+        record["vlm"]["model"] = vlm_models[0]
+    return record

@@ -205,6 +205,7 @@ def save_tiny_internvl(path: Path, seed: int = 0) -> Path:
         tokenizer_object=tk,
         eos_token="<|im_end|>",
         pad_token="<|endoftext|>",
+        model_input_names=["input_ids", "attention_mask"],
         additional_special_tokens=specials,
         extra_special_tokens={
             "start_image_token": "<img>",

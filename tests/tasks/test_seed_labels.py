@@ -236,7 +236,8 @@ def test_bad_seed_inputs(synthetic: Path, tmp_path: Path) -> None:
         segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(seed_episode=7), GripperParams())
     with pytest.raises(DatasetError, match=r"gripper dimension\(s\) \[9\] out of range"):
         segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(), GripperParams(dims=(9,)))
-    with pytest.raises(ValueError, match="backend 'llm' is not available"):
+    # the llm backend without an endpoint is a configuration error (tests/tasks/test_llm.py has the rest)
+    with pytest.raises(ValueError, match=r"seed_labels\.llm: no endpoint"):
         segment_seed(
             synthetic,
             rel,
@@ -244,8 +245,6 @@ def test_bad_seed_inputs(synthetic: Path, tmp_path: Path) -> None:
             SeedLabelsParams(backend="llm", llm_fallback="fail"),
             GripperParams(),
         )
-    man = segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(backend="llm"), GripperParams())
-    assert man.backend["name"] == "rules" and man.backend["requested"] == "llm"
     # relations whose distances are all null for the seed episode
     bad = tmp_path / "badrel"
     shutil.copytree(rel, bad)

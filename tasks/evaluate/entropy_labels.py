@@ -23,10 +23,12 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import torch
 
 from tasks.evaluate.policy_train import ACTION, DEVICE, ENV_STATE, STATE, TOP, TrainedPolicy, TrainingData
 from tasks.schemas import LABELS, write_table
+from tasks.segments import codes_to_segments, segments_table
 
 OBS_IMAGES = "observation.images"  # lerobot's key for the list of camera tensors ACT's model reads
 
@@ -145,15 +147,18 @@ def action_entropy(
 def write_entropy_labels(
     entropy: list[np.ndarray], out_dir: Path, min_cluster_size: int, episode_indices: list[int] | None = None
 ) -> dict[str, Any]:
-    """``frame_labels.parquet`` (the compile stage's input) and ``entropy.parquet`` in ``out_dir``."""
+    """``frame_labels.parquet`` (the compile stage's input), ``segments.parquet`` (the same labels as runs,
+    source ``entropy``, for ``espada evaluate segments``) and ``entropy.parquet`` in ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     eps = episode_indices if episode_indices is not None else list(range(len(entropy)))
     cols: dict[str, list[Any]] = {"episode_index": [], "frame_index": [], "label": [], "forced": []}
     ent_cols: dict[str, list[Any]] = {"episode_index": [], "frame_index": [], "entropy": [], "z_entropy": []}
     precision = 0
+    seg_tables = []
     for ep, h in zip(eps, entropy, strict=True):
         codes = label_entropy(h, min_cluster_size)
+        seg_tables.append(segments_table(ep, codes_to_segments(codes), source="entropy"))
         precision += int((codes == PRECISION).sum())
         n = h.size
         cols["episode_index"] += [ep] * n
@@ -165,10 +170,8 @@ def write_entropy_labels(
         ent_cols["entropy"] += h.tolist()
         ent_cols["z_entropy"] += zscore(h).tolist()
     write_table(cols, out_dir / "frame_labels.parquet", "frame_labels")
-    pa_tab = pa.table(ent_cols)
-    import pyarrow.parquet as pq
-
-    pq.write_table(pa_tab, out_dir / "entropy.parquet")
+    write_table(pa.concat_tables(seg_tables), out_dir / "segments.parquet", "segments")
+    pq.write_table(pa.table(ent_cols), out_dir / "entropy.parquet")
     total = sum(h.size for h in entropy)
     return {"episodes": len(entropy), "frames": total, "precision_fraction": precision / max(total, 1)}
 

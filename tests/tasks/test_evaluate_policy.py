@@ -134,6 +134,10 @@ def test_write_entropy_labels_is_a_compile_input(tmp_path: Path) -> None:
 
     codes, _, schema = load_frame_codes(tmp_path, {0: 130, 1: 100})
     assert schema == "frame_labels" and (codes[0][60:75] == PRECISION).all()
+    from tasks.evaluate.segments import evaluate_segments
+
+    report = evaluate_segments(tmp_path / "segments.parquet", tmp_path / "segments.parquet")
+    assert report["overall"]["frame_accuracy"] == 1.0
     z = pq.read_table(tmp_path / "entropy.parquet").column("z_entropy").to_numpy()
     assert abs(z[:130].mean()) < 1e-9
 

@@ -175,7 +175,12 @@ def stage_tracks(dataset: DatasetOpt, out: OutOpt, params: ParamsOpt = None) -> 
 
     p = load(params)
     man = run_guarded(build_tracks, dataset, out, p.tracks)
-    console.print(f"tracks: {man.metrics['rows']} rows ({man.metrics['detected_fraction']:.1%} detected) -> {out}")
+    auto = man.metrics.get("tracked_fraction")
+    tracked = f", {auto:.1%} tracked automatically" if auto is not None else ""
+    console.print(
+        f"tracks ({man.backend['name']}): {man.metrics['rows']} rows ({man.metrics['detected_fraction']:.1%} detected"
+        f"{tracked}) -> {out}"
+    )
 
 
 @stage_app.command("relations")
@@ -205,15 +210,74 @@ def stage_seed_labels(
         str | None, typer.Option(help="Label these episodes, each on its own (e.g. 0-19); default: the seed episode.")
     ] = None,
 ) -> None:
-    """Casual/precision segments of the seed episode by the deterministic rules backend."""
+    """Casual/precision segments of the seed episode (backend from params: rules, or llm with a VLM summary)."""
+    from tasks.seed_labels.chat import LlmError
     from tasks.seed_labels.stage import segment_seed
 
     p = load(params)
-    man = run_guarded(segment_seed, dataset, relations, out, p.seed_labels, p.propagate.gripper,
-                      episodes=_episode_list(episodes))
+    try:
+        man = run_guarded(segment_seed, dataset, relations, out, p.seed_labels, p.propagate.gripper,
+                          episodes=_episode_list(episodes))
+    except LlmError as exc:
+        fail(exc)
     eps = man.metrics["episodes"]
+    fell_back = man.backend.get("fallback_episodes") or {}
+    note = f"; fell back to rules on episode(s) {', '.join(fell_back)}" if fell_back else ""
     console.print(f"seed_labels ({man.backend['name']}, from {man.backend['input']}): "
-                  f"{sum(v['segments'] for v in eps.values())} segments over {len(eps)} episode(s) -> {out}")
+                  f"{sum(v['segments'] for v in eps.values())} segments over {len(eps)} episode(s){note} -> {out}")
+
+
+@app.command("llm-prompt")
+def llm_prompt_cmd(
+    dataset: DatasetOpt,
+    relations: Annotated[Path, typer.Option("--relations", help="relations stage folder.")],
+    params: ParamsOpt = None,
+    episode: Annotated[int | None, typer.Option(help="Episode (default: seed_labels.seed_episode).")] = None,
+    summary: Annotated[Path | None, typer.Option(help="A vlm_summary.json to attach.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Write the chat messages here (JSON).")] = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Build the llm backend's prompt offline and report its size (token-budgeted sampling, compaction)."""
+    from tasks.seed_labels.stage import preview_llm_prompt
+
+    p = load(params)
+    messages, stats = run_guarded(preview_llm_prompt, dataset, relations, p.seed_labels, p.propagate.gripper,
+                                  episode, summary)
+    if out is not None:
+        out.write_text(json.dumps(messages, indent=2, ensure_ascii=False))
+    if as_json:
+        sys.stdout.write(json.dumps(stats, indent=2) + "\n")
+        return
+    Console().print(
+        f"episode {stats['episode']}: {stats['frames_sent']} of {stats['frames_total']} frames under a "
+        f"{stats['char_budget']}-character budget; data {stats['data_chars']} chars compact vs "
+        f"{stats['data_chars_verbose']} as json.dumps ({stats['compaction_reduction']:.1%} smaller; "
+        f"{stats['compaction_reduction_vs_indented']:.1%} vs indented), {stats['total_reduction']:.1%} smaller than "
+        f"every frame verbose; prompt {stats['prompt_chars']} chars"
+    )
+
+
+@app.command()
+def doctor(
+    params: ParamsOpt = None,
+    dataset: Annotated[Path | None, typer.Option("--dataset", help="Also check this dataset's inputs.")] = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+    strict: Annotated[bool, typer.Option(help="Exit 1 when a backend params.yaml selects cannot run.")] = False,
+) -> None:
+    """Which perception/segmentation backends can run here, and why not (weights, GPU, endpoints)."""
+    from tasks.tracks.doctor import diagnose
+
+    checks = diagnose(load(params), dataset)
+    if as_json:
+        sys.stdout.write(json.dumps([c.as_dict() for c in checks], indent=2) + "\n")
+    else:
+        table = Table("backend", "selected", "ready", "details")
+        for c in checks:
+            table.add_row(c.backend, "yes" if c.selected else "", "[green]yes[/]" if c.ready else "[red]no[/]",
+                          "\n".join(c.details))
+        Console().print(table)
+    if strict and any(c.selected and not c.ready for c in checks):
+        raise typer.Exit(1)
 
 
 @evaluate_app.command("segments")

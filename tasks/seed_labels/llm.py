@@ -12,7 +12,8 @@ backend's policy hints with their numbers (intent criteria, stability, parsimony
 **Token-budgeted sampling.** The frame-wise data is the largest set of evenly spaced frames (first and
 last included) whose compact JSON fits ``llm.char_budget`` characters; compact means floats rounded to
 ``llm.decimals`` and no whitespace. The prompt info reports the reduction against the same frames
-pretty-printed at full precision (the paper saw 30-40%) and against all frames.
+serialised by ``json.dumps`` defaults at full precision (the paper saw 30-40%), against them indented,
+and against all frames.
 
 **Answer.** JSON ``{"segments": [{"start", "end", "label"}, ...]}``: half-open ``[start, end)`` frame
 ranges, chronological and non-overlapping, labelled ``precision`` or ``casual``, checked against a JSON
@@ -165,8 +166,9 @@ def compact_json(obj: Any, decimals: int) -> str:
     return json.dumps(_round(obj, decimals), separators=(",", ":"), ensure_ascii=False)
 
 
-def verbose_json(obj: Any) -> str:
-    return json.dumps(obj, indent=2, ensure_ascii=False)
+def verbose_json(obj: Any, indent: int | None = None) -> str:
+    """The uncompacted baseline: ``json.dumps`` defaults (``", "``/``": "`` separators, full float precision)."""
+    return json.dumps(obj, indent=indent, ensure_ascii=False)
 
 
 def frame_record(ev: EpisodeEvidence, t: int) -> dict[str, Any]:
@@ -211,16 +213,23 @@ def budgeted_frames(ev: EpisodeEvidence, budget: int, decimals: int) -> tuple[li
         else:
             hi = mid - 1
     frames, compact = best
-    verbose = verbose_json([rec(t) for t in frames])
+    sent = [rec(t) for t in frames]
+    verbose = verbose_json(sent)
+    indented = verbose_json(sent, indent=2)
     verbose_all = verbose_json([rec(t) for t in range(ev.length)])
     stats = {
         "frames_total": ev.length,
         "frames_sent": len(frames),
         "char_budget": budget,
+        "decimals": decimals,
         "data_chars": len(compact),
         "data_chars_verbose": len(verbose),
+        "data_chars_indented": len(indented),
         "data_chars_verbose_all_frames": len(verbose_all),
+        # rounding + whitespace removal on the same frames (the paper's 30-40%), against json.dumps defaults
         "compaction_reduction": 1 - len(compact) / len(verbose) if verbose else 0.0,
+        "compaction_reduction_vs_indented": 1 - len(compact) / len(indented) if indented else 0.0,
+        # ... and with the frame sampling, against every frame
         "total_reduction": 1 - len(compact) / len(verbose_all) if verbose_all else 0.0,
     }
     return frames, compact, stats

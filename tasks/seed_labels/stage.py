@@ -433,3 +433,31 @@ def _backend_record(
     if vlm_models:
         record["vlm"]["model"] = vlm_models[0]
     return record
+
+
+def preview_llm_prompt(
+    dataset: Path,
+    relations: Path,
+    params: SeedLabelsParams,
+    gripper: GripperParams,
+    episode: int | None = None,
+    summary: Path | None = None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The ``llm`` backend's prompt for one episode, built offline (no endpoint, no VLM) with its size
+    statistics: what ``espada llm-prompt`` prints. ``summary`` is an earlier ``vlm_summary.json``."""
+    from tasks.seed_labels.llm import build_messages
+
+    reader = DatasetReader(Path(dataset))
+    ep = params.seed_episode if episode is None else episode
+    meta = reader.episode(ep)
+    tables = RelationsTables(Path(relations))
+    ev = load_evidence(Path(dataset), tables, ep, gripper, reader)
+    attached = None
+    if summary is not None:
+        data = json.loads(Path(summary).read_text())
+        found = [s["summary"] for s in data.get("summaries", []) if s.get("episode") == ep]
+        if not found:
+            raise ValueError(f"{summary}: no summary for episode {ep}")
+        attached = found[0]
+    messages, stats = build_messages(ev, ep, meta.tasks[0] if meta.tasks else None, attached, params)
+    return messages, {"episode": ep, **stats}

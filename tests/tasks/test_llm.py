@@ -140,6 +140,9 @@ def test_token_budget_sampling_compaction_and_reduction() -> None:
     assert (
         0.3 < stats["compaction_reduction"] < 1 and stats["total_reduction"] > stats["compaction_reduction"]
     )
+    assert stats["compaction_reduction_vs_indented"] > stats["compaction_reduction"]
+    sent = [frame_record(ev, t) for t in frames]
+    assert stats["data_chars_verbose"] == len(json.dumps(sent))  # the baseline: json.dumps defaults
     everything, _, st_all = budgeted_frames(ev, 10**7, 3)
     assert everything == list(range(120)) and st_all["total_reduction"] == pytest.approx(
         st_all["compaction_reduction"]
@@ -478,3 +481,119 @@ def test_internvl_code_path_on_a_tiny_model(g1_root: Path, g1_relations: Path, t
     assert lines[1]["request"]["messages"][-1]["role"] == "user"  # the retry carries the validation error
     assert man.backend["name"] == "rules" and man.backend["fallback"] == "rules"
     assert "no valid VLM summary after 2 attempt(s)" in man.backend["reason"]
+
+
+# -- doctor and the prompt preview ------------------------------------------------------------------------
+def test_doctor_reports_weights_gpu_and_endpoints(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from tasks.params import Params
+    from tasks.tracks.doctor import diagnose
+
+    for k in ("ESPADA_GROUNDING_DINO", "ESPADA_SAM2", "ESPADA_DEPTH"):
+        monkeypatch.delenv(k, raising=False)
+    (tmp_path / "gd").mkdir()
+    (tmp_path / "gd" / "config.json").write_text("{}")
+    monkeypatch.setenv("ESPADA_GROUNDING_DINO", str(tmp_path / "gd"))
+    with ScriptedServer() as srv:
+        p = Params.model_validate(
+            {
+                "tracks": {
+                    "backend": "grounded_sam2",
+                    "grounded_sam2": {"segmenter": str(tmp_path / "none")},
+                },
+                "seed_labels": {
+                    "backend": "llm",
+                    "llm": {"base_url": srv.url, "model": "scripted-model"},
+                    "vlm": {"backend": "openai", "model": "other-model"},
+                },
+            }
+        )
+        checks = {c.backend: c for c in diagnose(p)}
+    gs = checks["tracks.grounded_sam2"]
+    assert gs.selected and not gs.ready
+    assert any(d.startswith("grounding_dino weights: ") and "(from env)" in d for d in gs.details)
+    assert any("none (from tracks.grounded_sam2.segmenter) is not a folder" in d for d in gs.details)
+    assert any("depth weights: not configured (tracks.depth.model or $ESPADA_DEPTH)" in d for d in gs.details)
+    assert any("CUDA" in d or "GPU" in d for d in gs.details)
+    assert (
+        checks["seed_labels.llm"].ready
+        and "reachable, model 'scripted-model'" in checks["seed_labels.llm"].details[0]
+    )
+    vlm = checks["seed_labels.vlm.openai"]
+    assert not vlm.ready and "'other-model' is not listed" in vlm.details[0]
+    assert checks["seed_labels.rules"].ready and not checks["seed_labels.rules"].selected
+    down = Params.model_validate(
+        {"seed_labels": {"llm": {"base_url": "http://127.0.0.1:9/v1", "model": "m"}}}
+    )
+    llm = next(c for c in diagnose(down, probe_timeout_s=1.0) if c.backend == "seed_labels.llm")
+    assert not llm.ready and "not reachable" in llm.details[0]
+
+
+def test_cli_doctor_and_llm_prompt(synthetic: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["doctor", "--json"])
+    assert res.exit_code == 0, res.output
+    assert {c["backend"] for c in json.loads(res.stdout)} >= {
+        "tracks.oracle",
+        "tracks.grounded_sam2",
+        "seed_labels.llm",
+    }
+    params = tmp_path / "params.yaml"
+    params.write_text("seed_labels:\n  backend: llm\n  llm:\n    char_budget: 3000\n")
+    assert (
+        runner.invoke(app, ["doctor", "--params", str(params), "--strict"]).exit_code == 1
+    )  # llm selected, no endpoint
+    res = runner.invoke(
+        app,
+        [
+            "llm-prompt",
+            "--dataset",
+            str(synthetic),
+            "--relations",
+            str(synthetic.parent / "rel"),
+            "--params",
+            str(params),
+            "--json",
+            "--out",
+            str(tmp_path / "prompt.json"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    stats = json.loads(res.stdout)
+    assert stats["frames_total"] == 150 and stats["data_chars"] <= 3000 and stats["frames_sent"] < 150
+    messages = json.loads((tmp_path / "prompt.json").read_text())
+    assert [m["role"] for m in messages] == ["system", "user"] and len(messages[1]["content"]) == stats[
+        "prompt_chars"
+    ] - len(messages[0]["content"])
+
+
+def test_cli_seed_labels_llm_failure_is_one_clear_message(synthetic: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "seed_labels:\n  backend: llm\n  llm_fallback: fail\n  vlm: {backend: none}\n"
+        "  llm: {base_url: 'http://127.0.0.1:9/v1', model: m, max_attempts: 1, timeout_s: 2}\n"
+    )
+    res = CliRunner().invoke(
+        app,
+        [
+            "stage",
+            "seed_labels",
+            "--dataset",
+            str(synthetic),
+            "--out",
+            str(tmp_path / "s"),
+            "--relations",
+            str(synthetic.parent / "rel"),
+            "--params",
+            str(params),
+        ],
+    )
+    assert res.exit_code == 2 and "no valid answer" in res.output and "APIConnectionError" in res.output
+    assert "Traceback" not in res.output and (tmp_path / "s" / "llm_exchanges.jsonl").is_file()

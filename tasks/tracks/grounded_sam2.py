@@ -257,6 +257,12 @@ def track_episode(
         "keyframe_fraction": float((src == "keyframe").sum() / n),
         "keep_alive_fraction": float((src == "keep_alive").sum() / n),
         "lost_fraction": float(((src == "grounded_sam2") & ~has_mask).sum() / n),
+        "tracked_fraction_by_entity": {
+            e: float(((src == "grounded_sam2") & has_mask)[np.array(cols["entity"]) == e].mean())
+            if frames
+            else 0.0
+            for e in entities
+        },
         "frames_per_second": len(frames) / wall if wall > 0 else None,
         "never_found": [
             e for e in entities if all(o.track_id < 0 for fo in obs for o in fo if o.entity == e)

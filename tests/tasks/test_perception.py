@@ -484,6 +484,14 @@ def test_grounded_sam2_tracks_g1_with_keyframes_depth_and_rle(
     auto = sum(r["source"] == "grounded_sam2" and r["mask_rle"] is not None for r in rows) / len(rows)
     assert m["tracked_fraction"] == pytest.approx(auto) and m["keyframe_fraction"] == pytest.approx(1 / 18)
     assert m["per_episode"]["1"]["frames"] == 6 and m["frames"] == 6
+    by_entity = m["per_episode"]["1"]["tracked_fraction_by_entity"]
+    assert by_entity["bottle"] == pytest.approx(
+        sum(
+            r["entity"] == "bottle" and r["source"] == "grounded_sam2" and r["mask_rle"] is not None
+            for r in rows
+        )
+        / 6
+    )
     assert any(e["event"] in ("refine", "relabel", "init") and e["frame"] == 2 for e in m["label_map"]["1"])
     b = man.backend
     assert b["name"] == "grounded_sam2" and set(b["models"]) == {"grounding_dino", "sam2", "depth"}

@@ -22,7 +22,7 @@ import numpy as np
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from tasks.dataset.reader import DatasetReader  # noqa: E402
+from tasks.dataset.reader import DatasetReader
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,12 +35,18 @@ def build_v3_copy(src: Path, dst: Path) -> Path:
 
     reader = DatasetReader(src)
     feats = {
-        k: {"dtype": "float32", "shape": reader.info.features[k].shape, "names": list(reader.info.names(k) or [])}
+        k: {
+            "dtype": "float32",
+            "shape": reader.info.features[k].shape,
+            "names": list(reader.info.names(k) or []),
+        }
         for k in ("observation.state", "action")
     }
     tmp = dst.with_name(dst.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    ds = LeRobotDataset.create("bench/g1_v3", fps=int(reader.info.fps), features=feats, root=tmp, use_videos=False)
+    ds = LeRobotDataset.create(
+        "bench/g1_v3", fps=int(reader.info.fps), features=feats, root=tmp, use_videos=False
+    )
     for ep in reader.iter_episodes():
         for t in range(len(ep)):
             ds.add_frame({"observation.state": ep.state[t], "action": ep.action[t], "task": ep.meta.tasks[0]})

@@ -21,7 +21,9 @@ from tasks.dataset.reader import DatasetError, DatasetReader
 from tasks.params import Params, ParamsError, load_params
 from tasks.schemas import SchemaError
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help="ESPADA: accelerate LeRobot demonstrations.")
+app = typer.Typer(
+    no_args_is_help=True, add_completion=False, help="ESPADA: accelerate LeRobot demonstrations."
+)
 stage_app = typer.Typer(no_args_is_help=True, help="Run one pipeline stage (what dvc.yaml calls).")
 sample_app = typer.Typer(no_args_is_help=True, help="Generate simulated sample demonstrations.")
 evaluate_app = typer.Typer(no_args_is_help=True, help="Evaluate segmentations and policies.")
@@ -62,7 +64,9 @@ def run_guarded(fn: Any, *args: Any, **kwargs: Any) -> Any:
 
 @app.callback()
 def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
     warnings.simplefilter("default")
 
 
@@ -73,7 +77,9 @@ def sample_aloha(
     episodes: Annotated[int, typer.Option(help="Successful episodes to keep.")] = 50,
     seed: Annotated[int, typer.Option(help="Seed of object poses, tempo and waypoint noise.")] = 0,
     render: Annotated[str, typer.Option(help="none (state only) or top (camera video + masks).")] = "none",
-    jitter: Annotated[float, typer.Option(help="Tempo jitter j: waypoint intervals scaled by U[1-j, 1+j].")] = 0.3,
+    jitter: Annotated[
+        float, typer.Option(help="Tempo jitter j: waypoint intervals scaled by U[1-j, 1+j].")
+    ] = 0.3,
     workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
     overwrite: Annotated[bool, typer.Option(help="Replace a non-empty --out.")] = False,
     params: ParamsOpt = None,
@@ -86,11 +92,26 @@ def sample_aloha(
 
     base = load(params).sample if params is not None else SampleParams()
     try:
-        sp = SampleParams.model_validate({**base.model_dump(), "task": task, "episodes": episodes, "seed": seed,
-                                          "render": render, "jitter": jitter, "workers": workers})
+        sp = SampleParams.model_validate(
+            {
+                **base.model_dump(),
+                "task": task,
+                "episodes": episodes,
+                "seed": seed,
+                "render": render,
+                "jitter": jitter,
+                "workers": workers,
+            }
+        )
     except ValidationError as exc:
-        fail(ValueError("; ".join(f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
-                                  for e in exc.errors())))
+        fail(
+            ValueError(
+                "; ".join(
+                    f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
+                    for e in exc.errors()
+                )
+            )
+        )
     man = run_guarded(generate_aloha, out, sp, progress=True, overwrite=overwrite)
     m = man.metrics
     console.print(
@@ -110,7 +131,9 @@ def info(
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
         return
     out = Console()
-    out.print(f"[bold]{summary['root']}[/]  LeRobot {summary['codebase_version']}  robot: {summary['robot_type']}")
+    out.print(
+        f"[bold]{summary['root']}[/]  LeRobot {summary['codebase_version']}  robot: {summary['robot_type']}"
+    )
     el = summary["episode_length"]
     out.print(
         f"episodes: {summary['episodes']}  frames: {summary['frames']}  fps: {summary['fps']:g}  "
@@ -132,7 +155,10 @@ def stage_propagate(
     dataset: DatasetOpt,
     out: OutOpt,
     seed_labels: Annotated[
-        Path, typer.Option("--seed-labels", help="seed_labels stage folder, or a .parquet/.csv/.json segments file.")
+        Path,
+        typer.Option(
+            "--seed-labels", help="seed_labels stage folder, or a .parquet/.csv/.json segments file."
+        ),
     ],
     params: ParamsOpt = None,
     episodes: Annotated[str | None, typer.Option(help="Episode subset, e.g. 0,2,5-7 (default: all).")] = None,
@@ -187,7 +213,9 @@ def stage_tracks(dataset: DatasetOpt, out: OutOpt, params: ParamsOpt = None) -> 
 def stage_relations(
     dataset: DatasetOpt,
     out: OutOpt,
-    tracks: Annotated[Path | None, typer.Option("--tracks", help="tracks stage folder (relations.source: camera).")] = None,
+    tracks: Annotated[
+        Path | None, typer.Option("--tracks", help="tracks stage folder (relations.source: camera).")
+    ] = None,
     params: ParamsOpt = None,
 ) -> None:
     """center_3d per entity (Eq. 1) and gripper-object distances r_t (Eq. 2), per frame and camera."""
@@ -207,7 +235,8 @@ def stage_seed_labels(
     ] = None,
     params: ParamsOpt = None,
     episodes: Annotated[
-        str | None, typer.Option(help="Label these episodes, each on its own (e.g. 0-19); default: the seed episode.")
+        str | None,
+        typer.Option(help="Label these episodes, each on its own (e.g. 0-19); default: the seed episode."),
     ] = None,
 ) -> None:
     """Casual/precision segments of the seed episode (backend from params: rules, or llm with a VLM summary)."""
@@ -216,15 +245,24 @@ def stage_seed_labels(
 
     p = load(params)
     try:
-        man = run_guarded(segment_seed, dataset, relations, out, p.seed_labels, p.propagate.gripper,
-                          episodes=_episode_list(episodes))
+        man = run_guarded(
+            segment_seed,
+            dataset,
+            relations,
+            out,
+            p.seed_labels,
+            p.propagate.gripper,
+            episodes=_episode_list(episodes),
+        )
     except LlmError as exc:
         fail(exc)
     eps = man.metrics["episodes"]
     fell_back = man.backend.get("fallback_episodes") or {}
     note = f"; fell back to rules on episode(s) {', '.join(fell_back)}" if fell_back else ""
-    console.print(f"seed_labels ({man.backend['name']}, from {man.backend['input']}): "
-                  f"{sum(v['segments'] for v in eps.values())} segments over {len(eps)} episode(s){note} -> {out}")
+    console.print(
+        f"seed_labels ({man.backend['name']}, from {man.backend['input']}): "
+        f"{sum(v['segments'] for v in eps.values())} segments over {len(eps)} episode(s){note} -> {out}"
+    )
 
 
 @app.command("llm-prompt")
@@ -241,8 +279,9 @@ def llm_prompt_cmd(
     from tasks.seed_labels.stage import preview_llm_prompt
 
     p = load(params)
-    messages, stats = run_guarded(preview_llm_prompt, dataset, relations, p.seed_labels, p.propagate.gripper,
-                                  episode, summary)
+    messages, stats = run_guarded(
+        preview_llm_prompt, dataset, relations, p.seed_labels, p.propagate.gripper, episode, summary
+    )
     if out is not None:
         out.write_text(json.dumps(messages, indent=2, ensure_ascii=False))
     if as_json:
@@ -260,9 +299,13 @@ def llm_prompt_cmd(
 @app.command()
 def doctor(
     params: ParamsOpt = None,
-    dataset: Annotated[Path | None, typer.Option("--dataset", help="Also check this dataset's inputs.")] = None,
+    dataset: Annotated[
+        Path | None, typer.Option("--dataset", help="Also check this dataset's inputs.")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
-    strict: Annotated[bool, typer.Option(help="Exit 1 when a backend params.yaml selects cannot run.")] = False,
+    strict: Annotated[
+        bool, typer.Option(help="Exit 1 when a backend params.yaml selects cannot run.")
+    ] = False,
 ) -> None:
     """Which perception/segmentation backends can run here, and why not (weights, GPU, endpoints)."""
     from tasks.tracks.doctor import diagnose
@@ -273,8 +316,12 @@ def doctor(
     else:
         table = Table("backend", "selected", "ready", "details")
         for c in checks:
-            table.add_row(c.backend, "yes" if c.selected else "", "[green]yes[/]" if c.ready else "[red]no[/]",
-                          "\n".join(c.details))
+            table.add_row(
+                c.backend,
+                "yes" if c.selected else "",
+                "[green]yes[/]" if c.ready else "[red]no[/]",
+                "\n".join(c.details),
+            )
         Console().print(table)
     if strict and any(c.selected and not c.ready for c in checks):
         raise typer.Exit(1)
@@ -282,8 +329,12 @@ def doctor(
 
 @evaluate_app.command("segments")
 def evaluate_segments_cmd(
-    pred: Annotated[Path, typer.Option("--pred", help="Predicted segments: .parquet, stage folder or dataset.")],
-    truth: Annotated[Path, typer.Option("--truth", help="Truth segments: .parquet, stage folder or sample dataset.")],
+    pred: Annotated[
+        Path, typer.Option("--pred", help="Predicted segments: .parquet, stage folder or dataset.")
+    ],
+    truth: Annotated[
+        Path, typer.Option("--truth", help="Truth segments: .parquet, stage folder or sample dataset.")
+    ],
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Frame accuracy, macro segment IoU, segment F1@0.5, boundary MAE and segment counts."""
@@ -298,8 +349,9 @@ def evaluate_segments_cmd(
     for ep, m in rows:
         mae = "-" if m["boundary_mae"] is None else f"{m['boundary_mae']:.1f}"
         counts = f"{m['n_pred']:g}/{m['n_true']:g}"
-        table.add_row(ep, f"{m['frame_accuracy']:.3f}", f"{m['segment_iou']:.3f}", f"{m['segment_f1']:.3f}", mae,
-                      counts)
+        table.add_row(
+            ep, f"{m['frame_accuracy']:.3f}", f"{m['segment_iou']:.3f}", f"{m['segment_f1']:.3f}", mae, counts
+        )
     Console().print(table)
 
 
@@ -307,9 +359,15 @@ def evaluate_segments_cmd(
 def plot_segments_cmd(
     segments: Annotated[Path, typer.Option("--segments", help="Segments to draw: .parquet or stage folder.")],
     out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
-    truth: Annotated[Path | None, typer.Option("--truth", help="Truth segments (file, folder or dataset).")] = None,
-    relations: Annotated[Path | None, typer.Option("--relations", help="relations folder: r_t curves.")] = None,
-    episodes: Annotated[str | None, typer.Option(help="Episodes to draw, e.g. 0,1,2 (default: first 3).")] = None,
+    truth: Annotated[
+        Path | None, typer.Option("--truth", help="Truth segments (file, folder or dataset).")
+    ] = None,
+    relations: Annotated[
+        Path | None, typer.Option("--relations", help="relations folder: r_t curves.")
+    ] = None,
+    episodes: Annotated[
+        str | None, typer.Option(help="Episodes to draw, e.g. 0,1,2 (default: first 3).")
+    ] = None,
 ) -> None:
     """Timeline PNG: one row per episode with truth, prediction and r_t underneath."""
     from tasks.evaluate.segments_plot import plot_segments
@@ -331,7 +389,9 @@ def stage_compile(
         ),
     ],
     params: ParamsOpt = None,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar over episodes.")] = True,
+    progress: Annotated[
+        bool, typer.Option("--progress/--no-progress", help="Progress bar over episodes.")
+    ] = True,
 ) -> None:
     """Compile the accelerated LeRobot dataset: RBD replicas, stride-end actions, Eq. 4 chunk horizon."""
     from tasks.compile import compile_dataset
@@ -360,9 +420,12 @@ def evaluate_policy_cmd(
     rollouts: Annotated[int | None, typer.Option(help="Rollouts per condition (fixed seeds).")] = None,
     steps: Annotated[int | None, typer.Option(help="Training steps per policy.")] = None,
     dataset: Annotated[
-        Path | None, typer.Option("--dataset", help="Existing sample (espada sample aloha); default: generate one.")
+        Path | None,
+        typer.Option("--dataset", help="Existing sample (espada sample aloha); default: generate one."),
     ] = None,
-    episodes: Annotated[int | None, typer.Option(help="Episodes to generate when --dataset is omitted.")] = None,
+    episodes: Annotated[
+        int | None, typer.Option(help="Episodes to generate when --dataset is omitted.")
+    ] = None,
     workers: Annotated[int, typer.Option(help="Conditions trained in parallel (one torch thread each).")] = 2,
     params: ParamsOpt = None,
 ) -> None:
@@ -372,17 +435,27 @@ def evaluate_policy_cmd(
     from tasks.evaluate.policy import evaluate_policy
 
     p = load(params)
-    update = {k: v for k, v in {"profile": profile, "rollouts": rollouts, "steps": steps}.items() if v is not None}
+    update = {
+        k: v for k, v in {"profile": profile, "rollouts": rollouts, "steps": steps}.items() if v is not None
+    }
     try:
         ev = type(p.evaluate).model_validate({**p.evaluate.model_dump(), **update})
     except ValidationError as exc:
-        fail(ValueError("; ".join(f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
-                                  for e in exc.errors())))
+        fail(
+            ValueError(
+                "; ".join(
+                    f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
+                    for e in exc.errors()
+                )
+            )
+        )
     if task not in ("transfer_cube", "insertion"):
         fail(ValueError(f"--task {task!r}: expected transfer_cube or insertion"))
     p = p.model_copy(update={"evaluate": ev})
     conds = [c.strip() for c in conditions.split(",") if c.strip()]
-    man = run_guarded(evaluate_policy, task, conds, out, p, dataset=dataset, workers=workers, episodes=episodes)
+    man = run_guarded(
+        evaluate_policy, task, conds, out, p, dataset=dataset, workers=workers, episodes=episodes
+    )
     Console().print((out / "results.md").read_text())
     console.print(f"evaluate policy: {len(man.metrics)} policies -> {out}")
 

@@ -52,10 +52,7 @@ def code_sha256(*modules: ModuleType | str | Path) -> str:
     """Hash of the source of the given modules or files (a stage's code version)."""
     h = hashlib.sha256()
     for m in modules:
-        if isinstance(m, ModuleType):
-            src = Path(m.__file__ or "")
-        else:
-            src = Path(m)
+        src = Path(m.__file__ or "") if isinstance(m, ModuleType) else Path(m)
         files = sorted(src.rglob("*.py")) if src.is_dir() else [src]
         for f in files:
             h.update(f.name.encode())
@@ -152,10 +149,7 @@ def input_ref(name: str, path: Path) -> InputRef:
     """Reference an upstream artefact: its manifest hash when it has one, else its content hash."""
     path = Path(path)
     man = (path if path.is_dir() else path.parent) / MANIFEST
-    if path.is_dir() and man.is_file():
-        sha = read_manifest(path).sha256
-    else:
-        sha = tree_sha256(path)
+    sha = read_manifest(path).sha256 if path.is_dir() and man.is_file() else tree_sha256(path)
     return InputRef(name, str(path), sha)
 
 

@@ -131,7 +131,9 @@ class RelationsParams(_Section):
     """``camera``: back-project tracked centroids with depth; ``world``: simulator 3D positions."""
     z_scale: float = Field(1.0, gt=0.0)
     preferred_cameras: tuple[str, ...] = ("observation.images.top", "observation.images.cam_high")
-    intrinsics: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] | None = None
+    intrinsics: (
+        tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] | None
+    ) = None
     """Camera matrix K; when absent it comes from ``sim/cameras.json`` or the dataset."""
     fov_deg: float | None = Field(None, gt=0.0, lt=180.0)
     """Horizontal field of view for a pinhole K (principal point at the image centre) when neither

@@ -25,8 +25,14 @@ def make_v3_dataset(
         "action": {"dtype": "float32", "shape": (dim,), "names": names},
     }
     if env_state:
-        features["observation.environment_state"] = {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]}
-    ds = LeRobotDataset.create(repo_id="test/synthetic", fps=fps, features=features, root=root, use_videos=False)
+        features["observation.environment_state"] = {
+            "dtype": "float32",
+            "shape": (3,),
+            "names": ["x", "y", "z"],
+        }
+    ds = LeRobotDataset.create(
+        repo_id="test/synthetic", fps=fps, features=features, root=root, use_videos=False
+    )
     rng = np.random.default_rng(seed)
     for length in lengths:
         q = np.cumsum(rng.normal(scale=0.02, size=(length + 1, dim)), axis=0).astype(np.float32)

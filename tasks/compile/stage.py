@@ -60,8 +60,8 @@ from tasks.compile.rbd import (
     replica_count,
 )
 from tasks.compile.video import decode_episode_frames
-from tasks.dataset.writer import EpisodeWriter
 from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
+from tasks.dataset.writer import EpisodeWriter
 from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
 from tasks.params import CompileParams
 from tasks.schemas import LABELS, TableWriter

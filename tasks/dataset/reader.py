@@ -225,7 +225,9 @@ class DatasetReader:
     def _episodes_v2(self) -> dict[int, EpisodeMeta]:
         path = self.root / "meta" / "episodes.jsonl"
         if not path.is_file():
-            raise DatasetError(f"{path}: missing; a {self.info.codebase_version} dataset lists its episodes there")
+            raise DatasetError(
+                f"{path}: missing; a {self.info.codebase_version} dataset lists its episodes there"
+            )
         chunks_size = int(json.loads((self.root / "meta" / "info.json").read_text()).get("chunks_size", 1000))
         out: dict[int, EpisodeMeta] = {}
         for lineno, line in enumerate(path.read_text().splitlines(), start=1):
@@ -251,16 +253,29 @@ class DatasetReader:
         meta_dir = self.root / "meta" / "episodes"
         files = sorted(meta_dir.glob("chunk-*/file-*.parquet"))
         if not files:
-            raise DatasetError(f"{meta_dir}: no chunk-*/file-*.parquet; a v3.0 dataset lists its episodes there")
+            raise DatasetError(
+                f"{meta_dir}: no chunk-*/file-*.parquet; a v3.0 dataset lists its episodes there"
+            )
         out: dict[int, EpisodeMeta] = {}
         cams = self.info.video_cameras
         for f in files:
             schema = pq.read_schema(f)
-            wanted = ["episode_index", "length", "tasks", "data/chunk_index", "data/file_index",
-                      "dataset_from_index", "dataset_to_index"]
+            wanted = [
+                "episode_index",
+                "length",
+                "tasks",
+                "data/chunk_index",
+                "data/file_index",
+                "dataset_from_index",
+                "dataset_to_index",
+            ]
             for cam in cams:
-                wanted += [f"videos/{cam}/chunk_index", f"videos/{cam}/file_index",
-                           f"videos/{cam}/from_timestamp", f"videos/{cam}/to_timestamp"]
+                wanted += [
+                    f"videos/{cam}/chunk_index",
+                    f"videos/{cam}/file_index",
+                    f"videos/{cam}/from_timestamp",
+                    f"videos/{cam}/to_timestamp",
+                ]
             missing = [c for c in wanted[:7] if c not in schema.names]
             if missing:
                 raise DatasetError(f"{f}: missing episode metadata column(s) {missing}")
@@ -339,7 +354,9 @@ class DatasetReader:
 
     def iter_episodes(self, episodes: Iterable[int] | None = None) -> Iterator[Episode]:
         """Yield episodes in order, reading each data file once (bounded memory)."""
-        metas = [self.episode(i) for i in (sorted(episodes) if episodes is not None else self.episode_indices)]
+        metas = [
+            self.episode(i) for i in (sorted(episodes) if episodes is not None else self.episode_indices)
+        ]
         by_file: dict[Path, list[EpisodeMeta]] = {}
         for m in metas:
             by_file.setdefault(m.data_file, []).append(m)
@@ -349,7 +366,7 @@ class DatasetReader:
     def _columns(self, path: Path) -> list[str]:
         names = pq.read_schema(path).names
         cols = ["episode_index", "frame_index", "timestamp"]
-        missing = [c for c in cols + [ACTION, STATE] if c not in names]
+        missing = [c for c in [*cols, ACTION, STATE] if c not in names]
         if missing:
             raise DatasetError(f"{path}: missing column(s) {missing}")
         return cols + [c for c in NUMERIC_COLUMNS if c in names and c in self.info.features]
@@ -380,7 +397,11 @@ class DatasetReader:
     def _array(self, table: pa.Table, name: str, meta: EpisodeMeta, path: Path) -> np.ndarray:
         col = table.column(name).combine_chunks()
         expected = self.info.dim(name)
-        if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+        if (
+            pa.types.is_fixed_size_list(col.type)
+            or pa.types.is_list(col.type)
+            or pa.types.is_large_list(col.type)
+        ):
             values = col.flatten().to_numpy(zero_copy_only=False)
             if values.size != len(col) * expected:
                 widths = sorted(set(np.asarray(col.value_lengths()).tolist()))
@@ -413,8 +434,13 @@ class DatasetReader:
             table = table.take(pa.array(order))
             frame_index = frame_index[order]
         if table.num_rows != meta.length:
-            log.warning("%s: episode %d has %d rows but the metadata says length %d",
-                        path, meta.episode_index, table.num_rows, meta.length)
+            log.warning(
+                "%s: episode %d has %d rows but the metadata says length %d",
+                path,
+                meta.episode_index,
+                table.num_rows,
+                meta.length,
+            )
         names = table.column_names
         return Episode(
             meta=meta,
@@ -443,10 +469,15 @@ class DatasetReader:
                 "mean": float(np.mean(lengths)) if lengths else 0.0,
                 "max": int(max(lengths)) if lengths else 0,
             },
-            "features": {k: {"dtype": f.dtype, "shape": list(f.shape)} for k, f in self.info.features.items()},
+            "features": {
+                k: {"dtype": f.dtype, "shape": list(f.shape)} for k, f in self.info.features.items()
+            },
             "cameras": list(self.info.cameras),
-            "missing_videos": {cam: sorted(i for i, c in missing.items() if cam in c) for cam in self.info.video_cameras
-                               if any(cam in c for c in missing.values())},
+            "missing_videos": {
+                cam: sorted(i for i, c in missing.items() if cam in c)
+                for cam in self.info.video_cameras
+                if any(cam in c for c in missing.values())
+            },
             "tasks": sorted({t for m in self.episodes.values() for t in m.tasks}),
         }
 
@@ -456,7 +487,7 @@ def _ranges(indices: Sequence[int]) -> str:
     if not indices:
         return "(none)"
     out, start, prev = [], indices[0], indices[0]
-    for i in list(indices[1:]) + [None]:
+    for i in [*list(indices[1:]), None]:
         if i is not None and i == prev + 1:
             prev = i
             continue

@@ -45,7 +45,9 @@ def test_g1_gripper_dims_are_the_hand_joints(g1_root: Path) -> None:
     info = DatasetReader(g1_root).info
     assert gripper_dims(info) == tuple(range(14, 26))
     assert gripper_dims(info, (14, 20)) == (14, 20)
-    with pytest.raises(DatasetError, match=r"gripper dimension\(s\) \[26\] out of range; column 'action' has 26"):
+    with pytest.raises(
+        DatasetError, match=r"gripper dimension\(s\) \[26\] out of range; column 'action' has 26"
+    ):
         gripper_dims(info, (26,))
 
 
@@ -54,7 +56,10 @@ def test_missing_video_is_a_warning_until_needed(g1_root: Path) -> None:
     with pytest.warns(MissingVideoWarning, match="96 video file"):
         reader.warn_missing_videos()
     assert reader.video(1, "observation.images.cam_high").exists
-    with pytest.raises(DatasetError, match=r"episode_000000\.mp4: video of episode 0, camera 'observation\.images\.cam_high' is listed"):
+    with pytest.raises(
+        DatasetError,
+        match=r"episode_000000\.mp4: video of episode 0, camera 'observation\.images\.cam_high' is listed",
+    ):
         reader.video(0, "observation.images.cam_high")
 
 
@@ -110,7 +115,9 @@ def _rewrite_action(path: Path, fn) -> None:  # type: ignore[no-untyped-def]
 
 def test_wrong_feature_shape(g1_copy: Path) -> None:
     _rewrite_action(g1_copy / "data/chunk-000/episode_000002.parquet", lambda a: a[:, :20])
-    with pytest.raises(DatasetError, match=r"episode 2, column 'action': rows have \[20\] values, expected shape \[26\]"):
+    with pytest.raises(
+        DatasetError, match=r"episode 2, column 'action': rows have \[20\] values, expected shape \[26\]"
+    ):
         DatasetReader(g1_copy).read_episode(2)
 
 
@@ -122,7 +129,9 @@ def test_non_finite_action(g1_copy: Path, bad: float) -> None:
         return a
 
     _rewrite_action(g1_copy / "data/chunk-000/episode_000004.parquet", poison)
-    with pytest.raises(DatasetError, match=r"episode 4, column 'action' has non-finite values \(first at frame 17, dim 5\)"):
+    with pytest.raises(
+        DatasetError, match=r"episode 4, column 'action' has non-finite values \(first at frame 17, dim 5\)"
+    ):
         DatasetReader(g1_copy).read_episode(4)
 
 

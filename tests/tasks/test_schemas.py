@@ -53,8 +53,12 @@ def test_write_rejects_nulls_in_required_column(tmp_path: Path) -> None:
 
 def test_read_names_file_and_column(tmp_path: Path) -> None:
     path = tmp_path / "bad.parquet"
-    pl.DataFrame({"episode_index": [0], "start": ["zero"], "end": [1], "label": ["casual"], "source": ["x"]}).write_parquet(path)
-    with pytest.raises(SchemaError, match=r"bad\.parquet: column 'start' has type (string|large_string), expected int64"):
+    pl.DataFrame(
+        {"episode_index": [0], "start": ["zero"], "end": [1], "label": ["casual"], "source": ["x"]}
+    ).write_parquet(path)
+    with pytest.raises(
+        SchemaError, match=r"bad\.parquet: column 'start' has type (string|large_string), expected int64"
+    ):
         read_table(path, "segments")
     with pytest.raises(FileNotFoundError, match=r"nothing\.parquet: expected a segments table"):
         read_table(tmp_path / "nothing.parquet", "segments")
@@ -68,5 +72,12 @@ def test_streamed_writer_is_atomic(tmp_path: Path) -> None:
     assert not path.exists() and os.listdir(tmp_path) == []
     with TableWriter(path, "frame_labels") as w:
         for ep in range(3):
-            w.write({"episode_index": [ep] * 2, "frame_index": [0, 1], "label": ["casual"] * 2, "forced": [False] * 2})
+            w.write(
+                {
+                    "episode_index": [ep] * 2,
+                    "frame_index": [0, 1],
+                    "label": ["casual"] * 2,
+                    "forced": [False] * 2,
+                }
+            )
     assert pq.ParquetFile(path).num_row_groups == 3 and w.rows == 6

@@ -31,3 +31,9 @@ compile:
     precision: 2
     casual: 4
   chunk_size: 100    # K: the policy's original chunk horizon (ACT default)
+
+evaluate:            # espada evaluate policy (CPU profile: reduced state-based ACT)
+  profile: cpu
+  rollouts: 50
+  steps: 3000
+  chunk_size: 50     # K of the original policy; other conditions use K/2 or their compile's K'

@@ -219,21 +219,27 @@ def atomic_path(path: Path) -> Iterator[Path]:
 
 
 @contextmanager
-def atomic_dir(path: Path) -> Iterator[Path]:
+def atomic_dir(path: Path, create: bool = True) -> Iterator[Path]:
     """Yield a temporary folder beside ``path``; on success it replaces ``path`` whole, else it is removed.
 
     A stage that writes several files builds them all in the temporary folder, so a killed run never
-    leaves a folder mixing old and new outputs.
+    leaves a folder mixing old and new outputs. ``create=False`` yields a path that does not exist yet
+    (``LeRobotDataset.create`` insists on creating its root); the block must create it.
     """
     import shutil
+    import uuid
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    if create:
+        tmp.mkdir()
     try:
         yield tmp
+        if not tmp.is_dir():
+            raise RuntimeError(f"{tmp}: the stage wrote nothing")
         if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            old = path.parent / f".{path.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             os.replace(path, old)
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)

@@ -34,13 +34,10 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
 import time
-import uuid
 import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,7 +61,7 @@ from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, Dataset
 from tasks.dataset.writer import EpisodeWriter
 from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
 from tasks.params import CompileParams
-from tasks.schemas import LABELS, TableWriter
+from tasks.schemas import LABELS, TableWriter, atomic_dir
 
 log = logging.getLogger(__name__)
 
@@ -78,30 +75,10 @@ class MissingCameraWarning(UserWarning):
     """A camera is left out of the compiled dataset because its source videos are missing."""
 
 
-@contextmanager
-def staged_dir(out_dir: Path) -> Iterator[Path]:
-    """Yield a not-yet-existing hidden path beside ``out_dir``; on success it replaces ``out_dir``.
-
-    The path does not exist on entry because ``LeRobotDataset.create`` insists on creating its root.
-    On failure whatever was built there is removed and ``out_dir`` is left as it was.
-    """
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    try:
-        yield tmp
-        if not tmp.is_dir():
-            raise RuntimeError(f"{tmp}: the stage wrote nothing")
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+def staged_dir(out_dir: Path) -> AbstractContextManager[Path]:
+    """A not-yet-existing hidden path beside ``out_dir`` that replaces it on success (see
+    :func:`tasks.schemas.atomic_dir`); ``LeRobotDataset.create`` creates it."""
+    return atomic_dir(out_dir, create=False)
 
 
 def compiled_features(info: DatasetInfo, cameras: tuple[str, ...]) -> dict[str, dict[str, Any]]:

@@ -26,14 +26,14 @@ setup: $(VENV)/.installed
 demo: setup
 	$(ESPADA) run
 	$(ESPADA) evaluate segments --pred data/05_propagate --truth data/01_sample
-	$(ESPADA) plot segments --segments data/05_propagate --truth data/01_sample --relations data/03_relations --out data/05_propagate/timelines.png --episodes 0,1,2
+	$(ESPADA) plot segments --segments data/05_propagate --truth data/01_sample --relations data/03_relations --out reports/timelines.png --episodes 0,1,2
 	$(ESPADA) lineage data/06_compile
 	$(ESPADA) report
 	@echo
 	@echo "sample dataset (LeRobot v3.0, ground truth in sim/): data/01_sample"
 	@echo "relations: data/03_relations   seed labels: data/04_seed_labels   propagated labels: data/05_propagate"
 	@echo "compiled LeRobot dataset (replicas.parquet, compile.json): data/06_compile"
-	@echo "label timelines: data/05_propagate/timelines.png   run report: reports/ (latest run-*.html)"
+	@echo "label timelines: reports/timelines.png   run report: reports/ (latest run-*.html)"
 
 test: setup
 	$(PY) -m pytest -q

@@ -32,6 +32,7 @@ import pyarrow as pa
 from tasks.dataset.reader import DatasetReader
 from tasks.manifest import InputRef, input_ref
 from tasks.params import TracksParams
+from tasks.schemas import TRACKS
 from tasks.tracks.depth import depth_stream, is_depth_stream, smooth_depth
 from tasks.tracks.keyframes import Keyframes, load_keyframes
 from tasks.tracks.masks import encode_rle
@@ -124,27 +125,7 @@ def _episodes(
 def _rows(
     episode: int, camera: str, frames: list[int], obs: list[list[Observation]], depth: list[list[float]]
 ) -> dict[str, list[Any]]:
-    cols: dict[str, list[Any]] = {
-        k: []
-        for k in (
-            "episode_index",
-            "frame_index",
-            "camera",
-            "entity",
-            "track_id",
-            "bbox_x0",
-            "bbox_y0",
-            "bbox_x1",
-            "bbox_y1",
-            "centroid_u",
-            "centroid_v",
-            "area",
-            "depth",
-            "score",
-            "mask_rle",
-            "source",
-        )
-    }
+    cols: dict[str, list[Any]] = {k: [] for k in TRACKS.names}
     for t, frame_obs, frame_depth in zip(frames, obs, depth, strict=True):
         for o, d in zip(frame_obs, frame_depth, strict=True):
             g = o.geometry

@@ -18,13 +18,13 @@ seed_labels:
   backend: rules
   seed_episode: 0
 
+gripper:             # gripper-event precision forcing (paper §C); seed_labels and propagate read it
+  lookahead: 4
+  threshold: 0.03
+
 propagate:
   rho: auto          # band half-width b = floor(rho * max(T0, Tk)); a number (paper: 0.08) or "auto"
   snap_window: 12    # W: boundary snapping window, frames
-  workers: 2
-  gripper:           # gripper-event precision forcing (paper §C); seed_labels reads it too
-    lookahead: 4
-    threshold: 0.03
 
 compile:
   factors:

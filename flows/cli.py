@@ -1,7 +1,10 @@
-"""The ``espada`` command line.
+"""The ``espada`` command line: the app, its sub-commands, registered explicitly here.
 
-Every pipeline stage is ``espada stage NAME --dataset DIR --out DIR [--params params.yaml]``; these are
-the commands ``dvc.yaml`` runs, and they call the same stage functions the Prefect flows wrap.
+Every pipeline stage is ``espada stage NAME --dataset DIR --out DIR [--params params.yaml]``
+(generated from the stage declarations, :mod:`flows.stage_cli`); these are the commands ``dvc.yaml``
+runs, and they call the same contract (:func:`tasks.contract.run_stage`) the Prefect flows do. The
+flow-level commands (``run``, ``flow``, ``lineage``, ``report``, ``serve``, ``dvc-yaml``) live in
+:mod:`flows.commands`. Nothing heavy (Prefect, torch, MuJoCo) is imported until a command needs it.
 """
 
 from __future__ import annotations
@@ -11,20 +14,33 @@ import logging
 import sys
 import warnings
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from tasks.dataset.reader import DatasetError, DatasetReader
-from tasks.params import Params, ParamsError, load_params
-from tasks.schemas import SchemaError
+from flows import commands
+from flows.cli_common import (
+    EXTRA_ARGS,
+    OutOpt,
+    ParamsOpt,
+    RevisionOpt,
+    WorkersOpt,
+    console,
+    fail,
+    guarded,
+    load,
+    overrides_from,
+    parse_episodes,
+    set_verbose,
+)
+from flows.stage_cli import stage_app
+from tasks.errors import InputError
 
 app = typer.Typer(
     no_args_is_help=True, add_completion=False, help="ESPADA: accelerate LeRobot demonstrations."
 )
-stage_app = typer.Typer(no_args_is_help=True, help="Run one pipeline stage (what dvc.yaml calls).")
 sample_app = typer.Typer(no_args_is_help=True, help="Generate simulated sample demonstrations.")
 evaluate_app = typer.Typer(no_args_is_help=True, help="Evaluate segmentations and policies.")
 plot_app = typer.Typer(no_args_is_help=True, help="Plots for people.")
@@ -32,46 +48,37 @@ app.add_typer(stage_app, name="stage")
 app.add_typer(sample_app, name="sample")
 app.add_typer(evaluate_app, name="evaluate")
 app.add_typer(plot_app, name="plot")
+app.command("run", context_settings=EXTRA_ARGS)(commands.run)
+app.command("flow", context_settings=EXTRA_ARGS)(commands.flow_cmd)
+app.command("lineage")(commands.lineage_cmd)
+app.command("report")(commands.report_cmd)
+app.command("serve", context_settings=EXTRA_ARGS)(commands.serve_cmd)
+app.command("dvc-yaml")(commands.dvc_yaml_cmd)
+app.command("push")(commands.push_cmd)
 
-console = Console(stderr=True)
-
-DatasetOpt = Annotated[Path, typer.Option("--dataset", help="LeRobot dataset root (v2.1 or v3.0).")]
-OutOpt = Annotated[Path, typer.Option("--out", help="Output folder of the stage.")]
-ParamsOpt = Annotated[Path | None, typer.Option("--params", help="params.yaml (defaults when omitted).")]
-
-USER_ERRORS = (DatasetError, ParamsError, SchemaError, FileNotFoundError, ValueError)
-
-
-def load(params: Path | None) -> Params:
-    try:
-        return load_params(params)
-    except ParamsError as exc:
-        fail(exc)
-
-
-def fail(exc: BaseException) -> NoReturn:
-    console.print(f"[bold red]error:[/] {exc}")
-    raise typer.Exit(2)
-
-
-def run_guarded(fn: Any, *args: Any, **kwargs: Any) -> Any:
-    """Run a stage function and turn bad-input errors into a one-paragraph message and exit code 2."""
-    try:
-        return fn(*args, **kwargs)
-    except USER_ERRORS as exc:
-        fail(exc)
+DatasetOpt = Annotated[str, typer.Option("--dataset", help="LeRobot dataset root, or a hub repo id (user/name).")]
 
 
 @app.callback()
-def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False) -> None:
+def _main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logs; tracebacks for errors.")] = False,
+) -> None:
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
+    set_verbose(verbose)
     warnings.simplefilter("default")
 
 
-@sample_app.command("aloha")
+def dataset_path(spec: str, revision: str | None = None) -> Path:
+    from tasks.dataset.hub import resolve_dataset
+
+    return guarded(resolve_dataset, spec, revision)[0]
+
+
+@sample_app.command("aloha", context_settings=EXTRA_ARGS)
 def sample_aloha(
+    ctx: typer.Context,
     out: OutOpt,
     task: Annotated[str, typer.Option(help="transfer_cube or insertion.")] = "transfer_cube",
     episodes: Annotated[int, typer.Option(help="Successful episodes to keep.")] = 50,
@@ -80,53 +87,36 @@ def sample_aloha(
     jitter: Annotated[
         float, typer.Option(help="Tempo jitter j: waypoint intervals scaled by U[1-j, 1+j].")
     ] = 0.3,
-    workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
-    overwrite: Annotated[bool, typer.Option(help="Replace a non-empty --out.")] = False,
+    workers: WorkersOpt = 2,
     params: ParamsOpt = None,
 ) -> None:
-    """Scripted ALOHA demonstrations (ACT's recipe) as a LeRobot v3.0 data set with ground truth in sim/."""
-    from pydantic import ValidationError
+    """Scripted ALOHA demonstrations (ACT's recipe) as a LeRobot v3.0 data set with ground truth in sim/.
 
-    from tasks.params import SampleParams
-    from tasks.sample.aloha import generate_aloha
+    The sample stage with these options in place of params.yaml's sample section; an --out that holds
+    an earlier sample is replaced, any other non-empty folder is refused."""
+    from flows.stage_cli import report
+    from tasks.contract import run_stage
+    from tasks.execution import execution
 
-    base = load(params).sample if params is not None else SampleParams()
-    try:
-        sp = SampleParams.model_validate(
-            {
-                **base.model_dump(),
-                "task": task,
-                "episodes": episodes,
-                "seed": seed,
-                "render": render,
-                "jitter": jitter,
-                "workers": workers,
-            }
-        )
-    except ValidationError as exc:
-        fail(
-            ValueError(
-                "; ".join(
-                    f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
-                    for e in exc.errors()
-                )
-            )
-        )
-    man = run_guarded(generate_aloha, out, sp, progress=True, overwrite=overwrite)
-    m = man.metrics
-    console.print(
-        f"sample aloha {sp.task}: {m['episodes']} episodes from {m['attempts']} attempts "
-        f"(success {m['success_rate']:.0%}) in {m['wall_seconds']:.1f} s -> {out}"
-    )
+    chosen = {"task": task, "episodes": episodes, "seed": seed, "render": render, "jitter": jitter}
+    flags = [f"--sample.{k}={v}" for k, v in chosen.items()]
+    p = load(params, [*flags, *overrides_from(ctx)])
+    with execution(workers=workers, progress=True):
+        run = guarded(run_stage, "sample", {}, p, out)
+    report("sample", run)
 
 
 @app.command()
 def info(
-    path: Annotated[Path, typer.Argument(help="LeRobot dataset root.")],
+    path: Annotated[str, typer.Argument(help="LeRobot dataset root, or a hub repo id (user/name).")],
+    revision: RevisionOpt = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Summarise a dataset: episodes, frames, fps, features, cameras and missing videos."""
-    summary = run_guarded(lambda: DatasetReader(path).summary())
+    from tasks.dataset.reader import DatasetReader
+
+    root = dataset_path(path, revision)
+    summary = guarded(lambda: DatasetReader(root).summary())
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
         return
@@ -150,121 +140,6 @@ def info(
         out.print(f"[yellow]missing videos[/] {cam}: {len(eps)} of {summary['episodes']} episodes")
 
 
-@stage_app.command("propagate")
-def stage_propagate(
-    dataset: DatasetOpt,
-    out: OutOpt,
-    seed_labels: Annotated[
-        Path,
-        typer.Option(
-            "--seed-labels", help="seed_labels stage folder, or a .parquet/.csv/.json segments file."
-        ),
-    ],
-    params: ParamsOpt = None,
-    episodes: Annotated[str | None, typer.Option(help="Episode subset, e.g. 0,2,5-7 (default: all).")] = None,
-) -> None:
-    """Carry seed labels to every episode by banded DTW, then force precision around gripper events."""
-    from tasks.propagate.stage import propagate_labels
-
-    p = load(params)
-    subset = _episode_list(episodes)
-    man = run_guarded(propagate_labels, dataset, seed_labels, out, p.propagate, episodes=subset)
-    console.print(
-        f"propagate: {man.metrics['episodes']} episodes, precision fraction "
-        f"{man.metrics['precision_fraction']:.3f} -> {out}"
-    )
-
-
-# -- tracks, relations, seed labels; evaluate / plot segments ------------------------------------------
-def _episode_list(spec: str | None) -> list[int] | None:
-    """``"0,2,5-7"`` -> ``[0, 2, 5, 6, 7]``; ``None`` stays ``None``."""
-    if spec is None:
-        return None
-    out: list[int] = []
-    try:
-        for part in spec.split(","):
-            part = part.strip()
-            if "-" in part:
-                a, b = part.split("-", 1)
-                out.extend(range(int(a), int(b) + 1))
-            elif part:
-                out.append(int(part))
-    except ValueError:
-        fail(ValueError(f"--episodes {spec!r}: expected comma-separated indices or ranges such as 0,2,5-7"))
-    return out
-
-
-@stage_app.command("tracks")
-def stage_tracks(dataset: DatasetOpt, out: OutOpt, params: ParamsOpt = None) -> None:
-    """Per-frame entity detections per camera (backend from params: oracle = the simulator's masks)."""
-    from tasks.tracks.build import build_tracks
-
-    p = load(params)
-    man = run_guarded(build_tracks, dataset, out, p.tracks)
-    auto = man.metrics.get("tracked_fraction")
-    tracked = f", {auto:.1%} tracked automatically" if auto is not None else ""
-    console.print(
-        f"tracks ({man.backend['name']}): {man.metrics['rows']} rows ({man.metrics['detected_fraction']:.1%} detected"
-        f"{tracked}) -> {out}"
-    )
-
-
-@stage_app.command("relations")
-def stage_relations(
-    dataset: DatasetOpt,
-    out: OutOpt,
-    tracks: Annotated[
-        Path | None, typer.Option("--tracks", help="tracks stage folder (relations.source: camera).")
-    ] = None,
-    params: ParamsOpt = None,
-) -> None:
-    """center_3d per entity (Eq. 1) and gripper-object distances r_t (Eq. 2), per frame and camera."""
-    from tasks.relations.compute import compute_relations
-
-    p = load(params)
-    man = run_guarded(compute_relations, dataset, tracks, out, p.relations)
-    console.print(f"relations ({p.relations.source}): {man.metrics['episodes']} episodes -> {out}")
-
-
-@stage_app.command("seed_labels")
-def stage_seed_labels(
-    dataset: DatasetOpt,
-    out: OutOpt,
-    relations: Annotated[
-        Path | None, typer.Option("--relations", help="relations stage folder; omit for proprioception only.")
-    ] = None,
-    params: ParamsOpt = None,
-    episodes: Annotated[
-        str | None,
-        typer.Option(help="Label these episodes, each on its own (e.g. 0-19); default: the seed episode."),
-    ] = None,
-) -> None:
-    """Casual/precision segments of the seed episode (backend from params: rules, or llm with a VLM summary)."""
-    from tasks.seed_labels.chat import LlmError
-    from tasks.seed_labels.stage import segment_seed
-
-    p = load(params)
-    try:
-        man = run_guarded(
-            segment_seed,
-            dataset,
-            relations,
-            out,
-            p.seed_labels,
-            p.propagate.gripper,
-            episodes=_episode_list(episodes),
-        )
-    except LlmError as exc:
-        fail(exc)
-    eps = man.metrics["episodes"]
-    fell_back = man.backend.get("fallback_episodes") or {}
-    note = f"; fell back to rules on episode(s) {', '.join(fell_back)}" if fell_back else ""
-    console.print(
-        f"seed_labels ({man.backend['name']}, from {man.backend['input']}): "
-        f"{sum(v['segments'] for v in eps.values())} segments over {len(eps)} episode(s){note} -> {out}"
-    )
-
-
 @app.command("llm-prompt")
 def llm_prompt_cmd(
     dataset: DatasetOpt,
@@ -279,8 +154,8 @@ def llm_prompt_cmd(
     from tasks.seed_labels.stage import preview_llm_prompt
 
     p = load(params)
-    messages, stats = run_guarded(
-        preview_llm_prompt, dataset, relations, p.seed_labels, p.propagate.gripper, episode, summary
+    messages, stats = guarded(
+        preview_llm_prompt, dataset_path(dataset), relations, p.seed_labels, p.gripper, episode, summary
     )
     if out is not None:
         out.write_text(json.dumps(messages, indent=2, ensure_ascii=False))
@@ -300,7 +175,7 @@ def llm_prompt_cmd(
 def doctor(
     params: ParamsOpt = None,
     dataset: Annotated[
-        Path | None, typer.Option("--dataset", help="Also check this dataset's inputs.")
+        str | None, typer.Option("--dataset", help="Also check this dataset's inputs (path or repo id).")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
     strict: Annotated[
@@ -310,7 +185,7 @@ def doctor(
     """Which perception/segmentation backends can run here, and why not (weights, GPU, endpoints)."""
     from tasks.tracks.doctor import diagnose
 
-    checks = diagnose(load(params), dataset)
+    checks = diagnose(load(params), dataset_path(dataset) if dataset else None)
     if as_json:
         sys.stdout.write(json.dumps([c.as_dict() for c in checks], indent=2) + "\n")
     else:
@@ -333,14 +208,17 @@ def evaluate_segments_cmd(
         Path, typer.Option("--pred", help="Predicted segments: .parquet, stage folder or dataset.")
     ],
     truth: Annotated[
-        Path, typer.Option("--truth", help="Truth segments: .parquet, stage folder or sample dataset.")
+        Path, typer.Option("--truth", help="Truth segments: .parquet/.csv/.json, stage folder or sample dataset.")
     ],
+    episodes: Annotated[
+        str | None, typer.Option(help="Score only these episodes, e.g. 1,2,4,5 (default: every one in both).")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Frame accuracy, macro segment IoU, segment F1@0.5, boundary MAE and segment counts."""
     from tasks.evaluate.segments import evaluate_segments
 
-    report = run_guarded(evaluate_segments, pred, truth)
+    report = guarded(evaluate_segments, pred, truth, parse_episodes(episodes))
     if as_json:
         sys.stdout.write(json.dumps(report, indent=2) + "\n")
         return
@@ -372,39 +250,8 @@ def plot_segments_cmd(
     """Timeline PNG: one row per episode with truth, prediction and r_t underneath."""
     from tasks.evaluate.segments_plot import plot_segments
 
-    path = run_guarded(plot_segments, segments, out, truth, relations, _episode_list(episodes))
+    path = guarded(plot_segments, segments, out, truth, relations, parse_episodes(episodes))
     console.print(f"plot: {path}")
-
-
-@stage_app.command("compile")
-def stage_compile(
-    dataset: DatasetOpt,
-    out: OutOpt,
-    labels: Annotated[
-        Path,
-        typer.Option(
-            "--labels",
-            help="propagate output folder (frame_labels.parquet or segments.parquet), or one such Parquet file, "
-            "e.g. DIR/sim/phases.parquet.",
-        ),
-    ],
-    params: ParamsOpt = None,
-    progress: Annotated[
-        bool, typer.Option("--progress/--no-progress", help="Progress bar over episodes.")
-    ] = True,
-) -> None:
-    """Compile the accelerated LeRobot dataset: RBD replicas, stride-end actions, Eq. 4 chunk horizon."""
-    from tasks.compile import compile_dataset
-
-    p = load(params)
-    man = run_guarded(compile_dataset, dataset, labels, out, p.compile, progress=progress)
-    summary = json.loads((out / "compile.json").read_text())
-    console.print(
-        f"compile: {summary['source_episodes']} episodes, {summary['frames_in']} frames -> "
-        f"{summary['replicas']} replicas, {summary['frames_out']} frames, mean speed-up "
-        f"{summary['mean_speedup']:.2f}x, K' = {man.metrics['chunk_horizon']} -> {out}"
-    )
-    console.print(f"train with: {summary['lerobot_train']['command']}", soft_wrap=True)
 
 
 @evaluate_app.command("policy")
@@ -430,35 +277,15 @@ def evaluate_policy_cmd(
     params: ParamsOpt = None,
 ) -> None:
     """Train one policy per condition on the simulated sample and roll each out in gym-aloha."""
-    from pydantic import ValidationError
-
     from tasks.evaluate.policy import evaluate_policy
 
-    p = load(params)
-    update = {
-        k: v for k, v in {"profile": profile, "rollouts": rollouts, "steps": steps}.items() if v is not None
-    }
-    try:
-        ev = type(p.evaluate).model_validate({**p.evaluate.model_dump(), **update})
-    except ValidationError as exc:
-        fail(
-            ValueError(
-                "; ".join(
-                    f"--{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})"
-                    for e in exc.errors()
-                )
-            )
-        )
+    flags = [
+        f"--evaluate.{k}={v}" for k, v in {"profile": profile, "rollouts": rollouts, "steps": steps}.items() if v is not None
+    ]
+    p = load(params, flags)
     if task not in ("transfer_cube", "insertion"):
-        fail(ValueError(f"--task {task!r}: expected transfer_cube or insertion"))
-    p = p.model_copy(update={"evaluate": ev})
+        fail(InputError(f"--task {task!r}: expected transfer_cube or insertion"))
     conds = [c.strip() for c in conditions.split(",") if c.strip()]
-    man = run_guarded(
-        evaluate_policy, task, conds, out, p, dataset=dataset, workers=workers, episodes=episodes
-    )
+    man = guarded(evaluate_policy, task, conds, out, p, dataset=dataset, workers=workers, episodes=episodes)
     Console().print((out / "results.md").read_text())
-    console.print(f"evaluate policy: {len(man.metrics)} policies -> {out}")
-
-
-# Flow-level commands (run, flow, lineage, report, serve, dvc-yaml) register themselves on `app`.
-from flows import commands as _flow_commands  # noqa: E402,F401
+    console.print(f"evaluate policy: {len(man['metrics'])} policies -> {out}")

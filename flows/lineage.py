@@ -1,12 +1,19 @@
 """``espada lineage PATH``: the chain of stages behind an artefact, back to the raw dataset.
 
-Every stage leaves ``manifest.json`` beside its outputs, naming its inputs with their hashes. Starting
-from any stage folder or a file inside one, :func:`lineage` follows ``inputs`` upstream (depth first,
-each folder once) and returns the nodes in run order, raw dataset first. A user dataset without a
-manifest ends the chain as a ``raw`` node with its content hash.
+Every stage leaves a deterministic ``manifest.json`` in its output folder naming its inputs (paths
+relative to the project root, the parts read, their content hashes) and, beside the data folder, a run
+record with when, where and how long (``PARENT/.runs/NAME/<sha>.json``, :mod:`tasks.contract`).
+:func:`lineage` follows the manifests' inputs upstream from any stage folder or file inside one and
+returns the nodes in run order, raw dataset first, each with its run record when there is one.
 
-:func:`verify` recomputes every hash (outputs of each stage; each recorded input against what is
-there now) and reports the first artefact, upstream first, that drifted.
+:func:`verify` recomputes everything a manifest claims and reports every drift, upstream first:
+
+* an output file or the folder's content no longer hashes to what the manifest records;
+* a recorded input no longer hashes to what the stage read (an edited episode file, an upstream
+  folder replaced by another run's output);
+* the manifest's own fingerprint does not follow from its params, code and inputs (edited params);
+* an input that is a stage's output folder has no readable manifest (a deleted or corrupt manifest is
+  a drift, never a "raw" input).
 """
 
 from __future__ import annotations
@@ -16,7 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tasks.manifest import MANIFEST, InputRef, StageManifest, input_ref, read_manifest, tree_sha256
+from tasks.contract import project_root, read_run_record, resolve_recorded
+from tasks.errors import EspadaError
+from tasks.hashing import MANIFEST, parts_sha256, tree_sha256
+from tasks.manifest import InputRef, ManifestError, StageManifest, fingerprint, read_manifest
+from tasks.stages import STAGES
 
 
 @dataclass
@@ -24,9 +35,13 @@ class LineageNode:
     path: Path
     """The stage folder (or the raw dataset / file without a manifest)."""
     manifest: StageManifest | None
-    sha256: str
+    sha256: str | None
     upstream: list[str] = field(default_factory=list)
     """Paths of the nodes this one read."""
+    run: dict[str, Any] | None = None
+    """The run record of the execution that produced this folder (times, host, git commit)."""
+    problem: str | None = None
+    """Why this node is not what the chain expects (a stage folder without a readable manifest)."""
 
     @property
     def stage(self) -> str:
@@ -40,21 +55,30 @@ class LineageNode:
             "sha256": self.sha256,
             "upstream": self.upstream,
         }
+        if self.problem:
+            doc["problem"] = self.problem
         if m is not None:
             doc |= {
+                "fingerprint": m.fingerprint,
                 "outputs": [{"path": o.path, "sha256": o.sha256, "rows": o.rows} for o in m.outputs],
                 "params": m.params,
-                "code": {"git_commit": m.git_commit, "code_sha256": m.code_sha256},
+                "code": m.code,
+                "episodes": m.episodes,
                 "backend": m.backend,
-                "inputs": [{"name": i.name, "path": i.path, "sha256": i.sha256} for i in m.inputs],
-                "started": m.started,
-                "finished": m.finished,
-                "seconds": round(m.finished - m.started, 3),
+                "inputs": [
+                    {"name": i.name, "path": i.path, "parts": list(i.parts), "sha256": i.sha256, "origin": i.origin}
+                    for i in m.inputs
+                ],
+            }
+        if self.run is not None:
+            doc["run"] = {
+                k: self.run.get(k)
+                for k in ("started", "finished", "seconds", "host", "user", "git_commit", "command", "out_dir")
             }
         return doc
 
 
-class LineageError(ValueError):
+class LineageError(EspadaError, ValueError):
     """The path is not an artefact lineage can start from."""
 
 
@@ -76,19 +100,15 @@ def dataset_root(path: Path) -> Path | None:
     return None
 
 
-def resolve_recorded(recorded: str, near: Path) -> Path:
-    """A path as a manifest recorded it: absolute, or relative to the folder a stage was run from.
-
-    ``dvc repro`` runs stages from the project root with relative paths; try each ancestor of the
-    manifest's folder (and the current directory) until the path exists.
-    """
-    p = Path(recorded)
-    if p.is_absolute():
-        return p
-    for base in [Path(near).resolve(), *Path(near).resolve().parents, Path.cwd()]:
-        if (base / p).exists():
-            return (base / p).resolve()
-    return p
+def _expects_manifest(stage: str, ref: InputRef) -> bool:
+    """The input is declared as an upstream stage's output (a folder there must have a manifest)."""
+    spec = STAGES.get(stage)
+    if spec is None:
+        return False
+    try:
+        return spec.input(ref.name).upstream is not None
+    except KeyError:
+        return False
 
 
 def lineage(path: Path) -> list[LineageNode]:
@@ -102,58 +122,80 @@ def lineage(path: Path) -> list[LineageNode]:
     nodes: dict[Path, LineageNode] = {}
     order: list[LineageNode] = []
 
-    def visit(folder: Path, raw_path: Path | None = None) -> str:
-        key = folder if raw_path is None else raw_path
-        if key in nodes:
-            return str(key)
-        if raw_path is not None:
-            node = LineageNode(raw_path, None, tree_sha256(raw_path))
-            nodes[key] = node
-            order.append(node)
-            return str(key)
+    def visit_stage(folder: Path) -> str:
+        if folder in nodes:
+            return str(folder)
         manifest = read_manifest(folder)
-        node = LineageNode(folder, manifest, manifest.sha256)
-        nodes[key] = node  # before recursing: a cycle (it cannot happen) would not loop
+        node = LineageNode(folder, manifest, manifest.sha256, run=read_run_record(folder, manifest.sha256))
+        nodes[folder] = node  # before recursing: a cycle (it cannot happen) would not loop
+        root = project_root(folder.parent)
         for ref in manifest.inputs:
-            target = resolve_recorded(ref.path, folder)
-            owner = owning_folder(target) if target.exists() else None
-            if owner is not None and owner != folder:
-                node.upstream.append(visit(owner))
-            elif target.exists():
-                node.upstream.append(visit(target, raw_path=dataset_root(target) or target))
-            else:
+            target = resolve_recorded(ref.path, root)
+            if not target.exists():
                 node.upstream.append(str(target))
+                continue
+            if target.is_dir() and (target / MANIFEST).exists():
+                try:
+                    node.upstream.append(visit_stage(target))
+                    continue
+                except ManifestError as exc:
+                    node.upstream.append(visit_other(target, str(exc)))
+                    continue
+            if target.is_dir() and _expects_manifest(manifest.stage, ref):
+                node.upstream.append(
+                    visit_other(target, f"{target / MANIFEST}: missing; {ref.name!r} should be a stage output")
+                )
+                continue
+            owner = owning_folder(target)
+            if owner is not None and owner != folder and target.is_file():
+                node.upstream.append(visit_stage(owner))
+            else:
+                node.upstream.append(visit_other(dataset_root(target) or target, None))
         order.append(node)
-        return str(key)
+        return str(folder)
 
-    visit(start)
+    def visit_other(target: Path, problem: str | None) -> str:
+        if target not in nodes:
+            sha = tree_sha256(target) if problem is None else None
+            node = LineageNode(target, None, sha, problem=problem)
+            nodes[target] = node
+            order.append(node)
+        return str(target)
+
+    visit_stage(start)
     return order
 
 
 @dataclass(frozen=True)
 class Drift:
     artefact: str
-    """What drifted: an output file of a stage, or a stage's recorded input."""
+    """What drifted: an output of a stage, a stage's recorded input, its manifest."""
     stage: str
-    expected: str
+    expected: str | None
     found: str | None
+    detail: str | None = None
 
     def __str__(self) -> str:
+        if self.detail:
+            return f"{self.artefact} (stage {self.stage}): {self.detail}"
         found = "missing" if self.found is None else f"sha256 {self.found[:12]}"
-        return f"{self.artefact} (stage {self.stage}): recorded sha256 {self.expected[:12]}, now {found}"
+        expected = (self.expected or "?")[:12]
+        return f"{self.artefact} (stage {self.stage}): recorded sha256 {expected}, now {found}"
 
 
-def _current_input_sha(ref: InputRef, near: Path) -> str | None:
-    target = resolve_recorded(ref.path, near)
+def current_input_sha(ref: InputRef, root: Path) -> str | None:
+    target = resolve_recorded(ref.path, root)
     if not target.exists():
         return None
-    return input_ref(ref.name, target).sha256
+    return parts_sha256(target, ref.parts) if ref.parts and target.is_dir() else tree_sha256(target)
 
 
 def verify(nodes: Iterable[LineageNode]) -> list[Drift]:
-    """Every drift in the chain, upstream first (outputs recomputed from the files, not from caches)."""
+    """Every drift in the chain, upstream first (recomputed from the files, not from caches)."""
     drifts: list[Drift] = []
     for node in nodes:
+        if node.problem:
+            drifts.append(Drift(str(node.path), "?", None, None, node.problem))
         m = node.manifest
         if m is None:
             continue
@@ -162,8 +204,33 @@ def verify(nodes: Iterable[LineageNode]) -> list[Drift]:
             found = tree_sha256(p) if p.exists() else None
             if found != o.sha256:
                 drifts.append(Drift(str(p), m.stage, o.sha256, found))
+        found = tree_sha256(node.path)
+        if found != m.sha256:
+            drifts.append(Drift(f"{node.path} (folder content)", m.stage, m.sha256, found))
+        expected_fp = fingerprint(m.stage, m.code, m.params, m.inputs, m.episodes)
+        if expected_fp != m.fingerprint:
+            drifts.append(
+                Drift(
+                    str(node.path / MANIFEST),
+                    m.stage,
+                    m.fingerprint,
+                    expected_fp,
+                    "its fingerprint does not follow from its params, code and inputs (the manifest was edited)",
+                )
+            )
+        root = project_root(node.path.parent)
         for ref in m.inputs:
-            found = _current_input_sha(ref, node.path)
-            if found != ref.sha256:
-                drifts.append(Drift(f"input {ref.name!r} = {ref.path}", m.stage, ref.sha256, found))
+            found_in = current_input_sha(ref, root)
+            if found_in != ref.sha256:
+                drifts.append(Drift(f"input {ref.name!r} = {ref.path}", m.stage, ref.sha256, found_in))
     return drifts
+
+
+def stale_code(nodes: Iterable[LineageNode]) -> list[str]:
+    """Stages whose output was produced by other code than this checkout's (not a drift: not re-run yet)."""
+    out = []
+    for node in nodes:
+        m = node.manifest
+        if m is not None and m.stage in STAGES and STAGES[m.stage].code_sha256 != m.code:
+            out.append(m.stage)
+    return out

@@ -22,6 +22,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from flows.lineage import lineage
+from tasks.errors import MissingInputError
 from tasks.schemas import LABELS
 
 COLOURS = {"casual": "#9ecae1", "precision": "#e6550d"}
@@ -36,7 +37,7 @@ code{font-size:12px}.mono{font-family:monospace;font-size:12px}img{max-width:100
 def latest_run(data: Path) -> Path:
     runs = sorted((Path(data) / ".runs").glob("*.json"))
     if not runs:
-        raise FileNotFoundError(f"{Path(data) / '.runs'}: no run records; run `espada run` first")
+        raise MissingInputError(f"{Path(data) / '.runs'}: no run records; run `espada run` first")
     return runs[-1]
 
 
@@ -195,7 +196,7 @@ def lineage_section(final: Path) -> str:
     for node in lineage(final):
         m = node.manifest
         if m is None:
-            rows.append(["raw", _esc(node.path), node.sha256[:12], "", "", "", ""])
+            rows.append(["raw", _esc(node.path), (node.sha256 or "?")[:12], "", "", "", ""])
             continue
         params = json.dumps(m.params, sort_keys=True)
         inputs = "<br>".join(f"{_esc(i.name)}: {i.sha256[:12]}" for i in m.inputs)
@@ -205,10 +206,10 @@ def lineage_section(final: Path) -> str:
                 m.stage,
                 _esc(node.path),
                 m.sha256[:12],
-                f"{(m.git_commit or '?')[:10]} / {m.code_sha256[:12]}",
+                f"{((node.run or {}).get('git_commit') or '?')[:10]} / {m.code[:12]}",
                 f"<span class='mono'>{_esc(params[:400])}</span>",
                 f"<span class='mono'>{backend}</span>",
-                inputs + f"<br>{m.finished - m.started:.2f} s",
+                inputs + (f"<br>{node.run['seconds']:.2f} s" if node.run else ""),
             ]
         )
     return _table(

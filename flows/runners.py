@@ -15,11 +15,13 @@ from typing import Any, Literal
 
 from prefect.task_runners import ProcessPoolTaskRunner, TaskRunner, ThreadPoolTaskRunner
 
+from tasks.errors import EspadaError
+
 RunnerKind = Literal["threads", "processes", "dask", "ray"]
 RUNNERS: tuple[str, ...] = ("threads", "processes", "dask", "ray")
 
 
-class RunnerUnavailable(RuntimeError):
+class RunnerUnavailable(EspadaError, RuntimeError):
     """The requested task runner needs a package that is not installed."""
 
 

@@ -1,189 +1,144 @@
-"""Thin Prefect tasks around the stage functions: run a stage into a staging folder, publish it whole.
+"""Thin Prefect tasks around :func:`tasks.contract.run_prepared`: every argument and result is plain data.
 
-Every task takes paths, the stage's params sections (small frozen models) and an episode shard, and
-returns the stage's :class:`~tasks.manifest.StageManifest` (paths, content hashes, row counts): nothing
-large crosses a task boundary. Tasks are built per run by :func:`stage_task` / :func:`merge_task`,
-because the cache store (``.espada-cache/`` of the project being run) is only known then.
+Tasks take the stage name, input paths, the parameters as JSON, the output folder, the episode subset
+and the execution options, and return small dicts (the manifest and how long it took): nothing large
+crosses a task boundary, and every runner (threads, processes, Dask, Ray) can ship them. Whether a
+stage is up to date is the contract's decision, read from the output folder's manifest; Prefect's
+result store only caches the per-shard parts of a fanned-out stage (:mod:`flows.cache`), an
+accelerator that lets an interrupted stage resume.
 
-    run = stage_task(SPECS["tracks"], store)
-    manifest = run(inputs={"dataset": raw}, out_dir=data / "02_tracks", sections=sections)
+    stage_task.submit(name="compile", inputs={...}, params=params_json, out_dir=str(out), ...)
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 import time
-from collections.abc import Mapping, Sequence
+import uuid
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import pyarrow.parquet as pq
-from prefect import Task, task
-from pydantic import BaseModel
+from prefect import task
 
-from flows.cache import CacheStore, StageCachePolicy
-from flows.publish import retarget_manifest, staging
-from flows.stages import SRC, StageSpec
-from tasks.manifest import StageManifest, read_manifest, write_manifest
-from tasks.schemas import SCHEMAS, TableWriter
-
-MERGE_CODE = (str(SRC / "flows" / "tasks.py"),)
+from flows.cache import ShardCachePolicy, record_part
+from tasks.contract import Prepared, StageResult, prepare, run_prepared
+from tasks.execution import execution
+from tasks.params import Params, parse_params
 
 
-def _task_options(store: CacheStore, policy: StageCachePolicy, name: str) -> dict[str, Any]:
+def _prepare(
+    name: str,
+    inputs: dict[str, str | None],
+    params: dict[str, Any],
+    out_dir: str,
+    episodes: list[int] | None,
+    origins: dict[str, dict[str, str]] | None,
+) -> Prepared:
+    return prepare(
+        name,
+        {k: Path(v) if v else None for k, v in inputs.items()},
+        parse_params(params, "params"),
+        Path(out_dir),
+        episodes,
+        origins,
+    )
+
+
+def _run_summary(run: Any, call_seconds: float) -> dict[str, Any]:
     return {
-        "name": name,
-        "cache_policy": policy,
-        "persist_result": True,
-        "result_storage": store.results,
-        "result_serializer": "pickle",
+        "state": "Cached" if run.state == "up_to_date" else "Completed",
+        "manifest": run.manifest.to_json(),
+        "seconds": run.seconds,
+        "call_seconds": call_seconds if run.state == "ran" else None,
+        "record": str(run.record) if run.record else None,
     }
 
 
-def run_stage(
-    spec: StageSpec,
-    policy: StageCachePolicy,
-    inputs: Mapping[str, Path | None],
-    out_dir: Path,
-    sections: Mapping[str, BaseModel],
-    episodes: Sequence[int] | None,
-) -> StageManifest:
-    """Run ``spec`` so that ``out_dir`` is published whole, and register what it published.
-
-    A stage that does not publish atomically itself runs into a staging folder that replaces
-    ``out_dir`` once complete; either way the manifest ends up naming ``out_dir``. The returned
-    manifest carries ``metrics["call_seconds"]`` (in memory only, not in ``manifest.json``): the time
-    inside the stage function, lazy imports included, from which the flow derives its overhead.
-    """
+@task(name="stage", persist_result=False)
+def stage_task(
+    name: str,
+    inputs: dict[str, str | None],
+    params: dict[str, Any],
+    out_dir: str,
+    episodes: list[int] | None = None,
+    origins: dict[str, dict[str, str]] | None = None,
+    workers: int = 2,
+) -> dict[str, Any]:
+    """Run one stage through the contract (up-to-date check, staging, manifest, publish)."""
     t0 = time.perf_counter()
-    if spec.atomic:
-        spec.call(inputs, out_dir, sections, episodes)
-        retarget_manifest(out_dir)
-    else:
-        with staging(out_dir) as tmp:
-            spec.call(inputs, tmp, sections, episodes)
-    call_seconds = time.perf_counter() - t0
-    manifest = read_manifest(out_dir)
-    assert policy.store is not None
-    key = policy.key_for(
-        {
-            "inputs": dict(inputs),
-            "out_dir": out_dir,
-            "sections": dict(sections),
-            "episodes": tuple(episodes) if episodes is not None else None,
-        }
-    )
-    policy.store.registry.record(key, manifest)
-    manifest.metrics["call_seconds"] = call_seconds
-    return manifest
+    with execution(workers=workers, progress=False):
+        run = run_prepared(_prepare(name, inputs, params, out_dir, episodes, origins))
+    return _run_summary(run, time.perf_counter() - t0)
 
 
-def stage_task(spec: StageSpec, store: CacheStore, name: str | None = None) -> Task[..., StageManifest]:
-    """The Prefect task of one stage (or, with ``name``, of one shard of it)."""
-    policy = StageCachePolicy(
-        store=store, stage=name or spec.name, code=tuple(str(p) for p in spec.code_paths())
-    )
-
-    def body(
-        inputs: dict[str, Path | None],
-        out_dir: Path,
-        sections: dict[str, BaseModel],
-        episodes: tuple[int, ...] | None = None,
-    ) -> StageManifest:
-        return run_stage(spec, policy, inputs, out_dir, sections, episodes)
-
-    body.__name__ = (name or spec.name).replace("-", "_")
-    body.__qualname__ = body.__name__
-    return task(**_task_options(store, policy, name or spec.name))(body)
+def part_dir(out_dir: Path, fingerprint: str, index: int) -> Path:
+    """Where shard ``index`` of a fanned-out stage keeps its part (beside the output, hidden)."""
+    return out_dir.parent / f".{out_dir.name}.parts" / f"{fingerprint[:16]}-{index:03d}"
 
 
-def merge_parts(spec: StageSpec, parts: Sequence[StageManifest], out_dir: Path) -> StageManifest:
-    """Publish the union of shard outputs as ``out_dir``: tables concatenated row group by row group.
-
-    ``parts`` come in episode order: shards cover disjoint, increasing episode ranges and each writes one row group per episode, so
-    copying row groups in shard order gives the table an unsharded run writes. The manifest keeps the
-    shards' params, code, inputs and backend (identical across shards) and combines their metrics.
-    """
-    if not parts:
-        raise ValueError(f"{spec.name}: nothing to merge (no shards)")
-    first = parts[0]
-    started = min(p.started for p in parts)
+@task(name="stage-shard", persist_result=True, result_serializer="json")
+def shard_task(
+    name: str,
+    inputs: dict[str, str | None],
+    params: dict[str, Any],
+    out_dir: str,
+    fingerprint: str,
+    index: int,
+    episodes: list[int],
+    origins: dict[str, dict[str, str]] | None = None,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """One shard's part of a stage: the stage function on ``episodes``, into a part folder."""
     t0 = time.perf_counter()
-    with staging(out_dir) as tmp:
-        files = []
-        for name in spec.outputs:
-            schema = _schema_of(name)
-            target = tmp / name
-            with TableWriter(target, schema) as w:
-                for part in parts:
-                    pf = pq.ParquetFile(Path(part.out_dir) / name)
-                    for rg in range(pf.num_row_groups):
-                        w.write(pf.read_row_group(rg))
-            files.append(target)
-        metrics = combine_metrics([p.metrics for p in parts]) | {"merge_seconds": time.perf_counter() - t0}
-        metrics.pop("call_seconds", None)
-        write_manifest(
-            tmp,
-            spec.name,
-            files,
-            first.params,
-            first.code_sha256,
-            inputs=first.inputs,
-            backend=first.backend,
-            metrics=metrics,
-            started=started,
-        )
-    return read_manifest(out_dir)
-
-
-def merge_task(spec: StageSpec, store: CacheStore) -> Task[..., StageManifest]:
-    """The Prefect task that merges a sharded stage's parts (cached on the parts' contents)."""
-    name = f"{spec.name}-merge"
-    policy = StageCachePolicy(store=store, stage=name, code=MERGE_CODE)
-
-    def body(parts: list[StageManifest], part_dirs: list[Path], out_dir: Path) -> StageManifest:
-        t0 = time.perf_counter()
-        manifest = merge_parts(spec, parts, out_dir)
-        assert policy.store is not None
-        key = policy.key_for({"parts": parts, "part_dirs": part_dirs, "out_dir": out_dir})
-        policy.store.registry.record(key, manifest)
-        manifest.metrics["call_seconds"] = time.perf_counter() - t0
-        return manifest
-
-    body.__name__ = name.replace("-", "_")
-    body.__qualname__ = body.__name__
-    return task(**_task_options(store, policy, name))(body)
-
-
-def _schema_of(filename: str) -> str:
-    stem = Path(filename).stem
-    if stem not in SCHEMAS:
-        raise ValueError(f"{filename}: no declared table schema named {stem!r}; cannot merge shards")
-    return stem
-
-
-def combine_metrics(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Shard metrics as one: counts and seconds summed, fractions and means weighted, the rest per shard.
-
-    Weights are ``frames`` when every shard reports it, else ``episodes``, else equal.
-    """
-    if not metrics:
-        return {}
-    weight_key = next(
-        (k for k in ("frames", "episodes") if all(isinstance(m.get(k), int) for m in metrics)), None
-    )
-    weights = np.array([float(m[weight_key]) if weight_key else 1.0 for m in metrics])
-    out: dict[str, Any] = {"shards": len(metrics)}
-    for key in metrics[0]:
-        values = [m.get(key) for m in metrics]
-        if all(isinstance(v, bool) for v in values):
-            out[key] = all(values)
-        elif all(isinstance(v, int) for v in values) or key == "seconds":
-            out[key] = sum(v for v in values if isinstance(v, int | float))
-        elif all(isinstance(v, int | float) for v in values):
-            out[key] = (
-                float(np.average(np.asarray(values, dtype=float), weights=weights)) if weights.sum() else None
+    p = _prepare(name, inputs, params, out_dir, None, origins)
+    target = part_dir(p.out_dir, fingerprint, index)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}-{uuid.uuid4().hex[:6]}")
+    tmp.mkdir()
+    try:
+        with execution(workers=workers, progress=False):
+            result: StageResult = p.stage.resolve()(
+                type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins), p.params, tmp
             )
-        else:
-            out[key] = values
-    return out
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    record_part(target)
+    return {"dir": str(target), "backend": result.backend, "seconds": time.perf_counter() - t0}
+
+
+def shard_task_with_cache(store: Path) -> Any:
+    """:func:`shard_task` cached in ``store`` on (fingerprint, shard episodes); refreshed when its part
+    folder is gone or changed."""
+    return shard_task.with_options(
+        cache_policy=ShardCachePolicy(),
+        result_storage=str(store / "results"),
+    )
+
+
+@task(name="stage-merge", persist_result=False)
+def merge_task(
+    name: str,
+    inputs: dict[str, str | None],
+    params: dict[str, Any],
+    out_dir: str,
+    parts: list[dict[str, Any]],
+    episodes: list[int] | None = None,
+    origins: dict[str, dict[str, str]] | None = None,
+) -> dict[str, Any]:
+    """Merge the shard parts into the stage's staging folder and publish it through the contract."""
+    t0 = time.perf_counter()
+    p = _prepare(name, inputs, params, out_dir, episodes, origins)
+    merge = p.stage.resolve_merge()
+    dirs = [Path(part["dir"]) for part in parts]
+
+    def produce(_inputs: Any, view: Params, staging: Path) -> StageResult:
+        return merge(dirs, view, staging, parts[0]["backend"] if parts else {})
+
+    run = run_prepared(p, produce=produce, force=True)
+    shutil.rmtree(p.out_dir.parent / f".{p.out_dir.name}.parts", ignore_errors=True)
+    return _run_summary(run, time.perf_counter() - t0)

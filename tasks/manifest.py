@@ -1,84 +1,42 @@
-"""Stage manifests: the small record every stage leaves beside its outputs (``OUT/manifest.json``).
+"""Stage manifests: the small record every stage leaves in its output folder (``OUT/manifest.json``).
 
-A manifest names the stage, the files it wrote with their content hashes and row counts, the exact
-parameters it used, a hash of the stage's code, the backend and model identifiers, and the hashes of
-its inputs. Flows pass manifests (never tables) between tasks, and ``espada lineage`` follows the
-``inputs`` of manifests back to the raw dataset.
+A manifest is a function of the stage's inputs, parameters and code only, so two runs of the same
+pipeline on the same inputs, on two machines, in clones at different paths, write byte-identical
+manifests (and DVC sees byte-identical output folders). It holds:
+
+* ``stage``, ``fingerprint`` (the hash a stage is up to date by: code + params + input hashes + episode
+  subset; see :func:`fingerprint`), ``code`` (hash of the stage's import closure),
+* ``params``: every section the stage read, as in effect,
+* ``inputs``: name, path relative to the project root, the sub-paths read, and their content hash,
+* ``outputs``: files with content hashes and row counts, and ``sha256``: the folder's content hash
+  (what a downstream stage records as its input),
+* ``backend`` and ``metrics``: deterministic facts about what ran and what came out.
+
+Wall times, dates, host names, pids, absolute paths and the git commit go to the run record beside
+the data folder (``DATA/.runs/``, see :mod:`tasks.contract`), never into the manifest.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
-import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
-import pyarrow.parquet as pq
-from pydantic import BaseModel
-
-from tasks.schemas import atomic_path
-
-MANIFEST = "manifest.json"
+from tasks.errors import EspadaError
+from tasks.hashing import MANIFEST
 
 
-def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def tree_sha256(path: Path) -> str:
-    """Content hash of a file, or of a folder (relative paths and file hashes, sorted)."""
-    path = Path(path)
-    if path.is_file():
-        return file_sha256(path)
-    h = hashlib.sha256()
-    for f in sorted(
-        p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST and not p.name.startswith(".")
-    ):
-        h.update(str(f.relative_to(path)).encode())
-        h.update(file_sha256(f).encode())
-    return h.hexdigest()
-
-
-def code_sha256(*modules: ModuleType | str | Path) -> str:
-    """Hash of the source of the given modules or files (a stage's code version)."""
-    h = hashlib.sha256()
-    for m in modules:
-        src = Path(m.__file__ or "") if isinstance(m, ModuleType) else Path(m)
-        files = sorted(src.rglob("*.py")) if src.is_dir() else [src]
-        for f in files:
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()
-
-
-def git_commit(cwd: Path | None = None) -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=cwd or Path(__file__).parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None
+class ManifestError(EspadaError, ValueError):
+    """A ``manifest.json`` is missing, unreadable or not a stage manifest; the message names the file."""
 
 
 @dataclass(frozen=True)
 class OutputFile:
     path: str
-    """Path relative to the stage's output folder."""
+    """Path relative to the stage's output folder (POSIX)."""
     sha256: str
     rows: int | None = None
 
@@ -87,110 +45,99 @@ class OutputFile:
 class InputRef:
     name: str
     path: str
+    """Relative to the project root (POSIX; may start with ``..`` for a dataset outside it)."""
     sha256: str
+    """Content hash of ``parts`` of ``path`` (the whole of it when ``parts`` is empty)."""
+    parts: tuple[str, ...] = ()
+    origin: dict[str, str] = field(default_factory=dict)
+    """Where a dataset came from when it was named by hub repo id: ``repo_id``, ``revision``."""
 
 
 @dataclass
 class StageManifest:
     stage: str
-    out_dir: str
-    outputs: list[OutputFile]
+    fingerprint: str
+    code: str
     params: dict[str, Any]
-    code_sha256: str
-    inputs: list[InputRef] = field(default_factory=list)
+    inputs: list[InputRef]
+    outputs: list[OutputFile]
+    sha256: str
+    """Content hash of the output folder (all files but this manifest)."""
+    episodes: list[int] | None = None
     backend: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
-    git_commit: str | None = None
-    started: float = 0.0
-    finished: float = 0.0
-
-    @property
-    def sha256(self) -> str:
-        """One hash over all outputs (what a downstream stage records as its input hash)."""
-        h = hashlib.sha256()
-        for o in sorted(self.outputs, key=lambda o: o.path):
-            h.update(o.path.encode())
-            h.update(o.sha256.encode())
-        return h.hexdigest()
 
     def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["sha256"] = self.sha256
-        return d
+        return asdict(self)
+
+    def dumps(self) -> str:
+        """The file's text: sorted keys, fixed indentation, a trailing newline (byte-reproducible)."""
+        return json.dumps(self.to_json(), indent=2, sort_keys=True, allow_nan=False) + "\n"
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> StageManifest:
-        d = dict(d)
-        d.pop("sha256", None)
-        d["outputs"] = [OutputFile(**o) for o in d.get("outputs", [])]
-        d["inputs"] = [InputRef(**i) for i in d.get("inputs", [])]
-        return cls(**d)
+    def from_json(cls, d: Mapping[str, Any], where: str = MANIFEST) -> StageManifest:
+        try:
+            doc = dict(d)
+            doc["outputs"] = [OutputFile(**o) for o in doc.get("outputs", [])]
+            doc["inputs"] = [
+                InputRef(**{**i, "parts": tuple(i.get("parts", ()))}) for i in doc.get("inputs", [])
+            ]
+            return cls(**doc)
+        except (TypeError, KeyError) as exc:
+            raise ManifestError(f"{where}: not a stage manifest of this espada version ({exc})") from None
+
+    def output(self, path: str) -> OutputFile:
+        for o in self.outputs:
+            if o.path == path:
+                return o
+        raise KeyError(path)
 
 
-def params_dict(section: BaseModel | Mapping[str, Any] | None) -> dict[str, Any]:
+def fingerprint(
+    stage: str,
+    code: str,
+    params: Mapping[str, Any],
+    inputs: list[InputRef],
+    episodes: list[int] | None,
+) -> str:
+    """What a stage's result is a function of. Paths are left out on purpose: the same contents at
+    another path (another clone, a ``dvc pull``) are the same input."""
+    doc = {
+        "stage": stage,
+        "code": code,
+        "params": params,
+        "inputs": sorted((i.name, i.sha256, list(i.parts)) for i in inputs),
+        "episodes": episodes,
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def read_manifest(folder: Path) -> StageManifest:
+    """The manifest of a stage folder; :class:`ManifestError` naming the file when it is absent or corrupt."""
+    path = Path(folder) / MANIFEST
+    if not path.is_file():
+        raise ManifestError(f"{path}: no stage manifest; was this folder written by an espada stage?")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ManifestError(f"{path}: corrupt stage manifest ({exc})") from None
+    if not isinstance(doc, dict) or "stage" not in doc:
+        raise ManifestError(f"{path}: not a stage manifest (no 'stage' key)")
+    return StageManifest.from_json(doc, str(path))
+
+
+def manifest_stage(folder: Path) -> str | None:
+    """The stage that wrote ``folder`` (from its manifest), or ``None`` if it has no readable one."""
+    try:
+        return read_manifest(folder).stage
+    except ManifestError:
+        return None
+
+
+def params_dict(section: Any) -> dict[str, Any]:
+    """A params section (pydantic model) or mapping as plain JSON-able data."""
     if section is None:
         return {}
-    if isinstance(section, BaseModel):
-        return section.model_dump(mode="json")
+    if hasattr(section, "model_dump"):
+        return dict(section.model_dump(mode="json"))
     return dict(section)
-
-
-def describe_outputs(out_dir: Path, files: Iterable[Path]) -> list[OutputFile]:
-    out = []
-    for f in files:
-        f = Path(f)
-        rows = pq.read_metadata(f).num_rows if f.suffix == ".parquet" and f.is_file() else None
-        sha = tree_sha256(f)
-        out.append(OutputFile(str(f.relative_to(out_dir)), sha, rows))
-    return out
-
-
-def input_ref(name: str, path: Path) -> InputRef:
-    """Reference an upstream artefact: its manifest hash when it has one, else its content hash."""
-    path = Path(path)
-    man = (path if path.is_dir() else path.parent) / MANIFEST
-    sha = read_manifest(path).sha256 if path.is_dir() and man.is_file() else tree_sha256(path)
-    return InputRef(name, str(path), sha)
-
-
-def write_manifest(
-    out_dir: Path,
-    stage: str,
-    files: Iterable[Path],
-    params: BaseModel | Mapping[str, Any] | None,
-    code: str,
-    inputs: Iterable[InputRef] = (),
-    backend: Mapping[str, Any] | None = None,
-    metrics: Mapping[str, Any] | None = None,
-    started: float | None = None,
-    publish_as: Path | None = None,
-) -> StageManifest:
-    """Describe ``files`` (inside ``out_dir``) and write ``out_dir/manifest.json`` atomically.
-
-    ``publish_as``: the folder ``out_dir`` will be renamed to (a stage building its outputs in a
-    temporary folder records where they are published, not where they were built).
-    """
-    out_dir = Path(out_dir)
-    man = StageManifest(
-        stage=stage,
-        out_dir=str(publish_as if publish_as is not None else out_dir),
-        outputs=describe_outputs(out_dir, files),
-        params=params_dict(params),
-        code_sha256=code,
-        inputs=list(inputs),
-        backend=dict(backend or {}),
-        metrics=dict(metrics or {}),
-        git_commit=git_commit(),
-        started=started if started is not None else time.time(),
-        finished=time.time(),
-    )
-    with atomic_path(out_dir / MANIFEST) as tmp:
-        tmp.write_text(json.dumps(man.to_json(), indent=2, sort_keys=True))
-    return man
-
-
-def read_manifest(out_dir: Path) -> StageManifest:
-    path = Path(out_dir) / MANIFEST
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no stage manifest; was this folder written by an espada stage?")
-    return StageManifest.from_json(json.loads(path.read_text()))

@@ -1,17 +1,36 @@
 """Typed ``params.yaml``: one frozen pydantic model per stage section, parsed once at the entry point.
 
-``load_params(path)`` rejects unknown keys, wrong types and out-of-range values before any stage
-runs, naming the offending key (``propagate.rho: ...``). Each stage receives only its own section, and
-``dvc.yaml`` lists only that section's keys as the stage's params.
+``load_params(path, overrides)`` rejects unknown keys, wrong types (strictly: ``rho: true`` is not
+1.0, ``"5"`` is not 5), out-of-range values, duplicate YAML keys and non-UTF-8 files before any stage
+runs, naming the offending key (``propagate.rho: ...``). ``overrides`` are lerobot-style
+``--section.key=value`` flags. A stage is handed :meth:`Params.restrict` of the sections it declares
+(``tasks/stages.py``), and ``dvc.yaml`` lists exactly those sections as the stage's params.
 """
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from tasks.errors import EspadaError
+
+VideoCodec = Literal[
+    "libsvtav1",
+    "h264",
+    "hevc",
+    "auto",
+    "h264_videotoolbox",
+    "hevc_videotoolbox",
+    "h264_nvenc",
+    "hevc_nvenc",
+    "h264_vaapi",
+    "h264_qsv",
+]
 
 
 class _Section(BaseModel):
@@ -33,8 +52,6 @@ class SampleParams(_Section):
     image_height: int = Field(480, ge=16, le=480)
     """Rendered ``top`` camera size (only with ``render: top``); MuJoCo's offscreen buffer is 480x640."""
     image_width: int = Field(640, ge=16, le=640)
-    workers: int = Field(2, ge=1, le=64)
-    """Simulation processes (each attempt is seeded on its own, so results do not depend on this)."""
 
 
 class EntityPrompt(_Section):
@@ -114,10 +131,9 @@ class TracksParams(_Section):
     """Entities to track; backends track those present in the scene (ALOHA: cube, or peg and socket)."""
     cameras: tuple[str, ...] = ("observation.images.top",)
     keyframes: str | None = None
-    """Optional YAML/JSON file of user boxes or points at chosen frames (seeding and correction); see
-    :mod:`tasks.tracks.keyframes` for the format."""
-    episodes: tuple[int, ...] | None = None
-    """Episodes to track (``grounded_sam2``); ``None``: every episode whose video is present."""
+    """Optional YAML/JSON file of user boxes or points at chosen frames (seeding and correction; see
+    :mod:`tasks.tracks.keyframes` for the format), relative to the project root. ``espada run`` hands it to
+    the tracks stage as its ``keyframes`` input (so its content is part of the stage's fingerprint)."""
     max_frames: int | None = Field(None, ge=1)
     """Track only the first N frames of each episode (quick looks, tests, benchmarks)."""
     grounded_sam2: GroundedSam2Params = GroundedSam2Params()
@@ -238,7 +254,8 @@ class SeedLabelsParams(_Section):
     """seed_labels stage: segment one episode into casual / precision spans."""
 
     backend: Literal["rules", "llm"] = "rules"
-    seed_episode: int = Field(0, ge=0)
+    seed_episode: int | None = Field(None, ge=0)
+    """The episode to segment; ``None``: the dataset's first episode (of ``--episodes`` when given)."""
     rules: RulesParams = RulesParams()
     llm_fallback: Literal["fail", "rules"] = "rules"
     """When the ``llm`` backend cannot give a valid answer (endpoint down, timeouts, invalid answers after
@@ -288,8 +305,9 @@ class PropagateParams(_Section):
     auto_rho_tol: float = Field(0.02, gt=0.0, lt=1.0)
     """``rho: auto``: keep widening the band while the normalised cost falls by at least this fraction."""
     auto_rho_max: float = Field(0.4, gt=0.05, le=1.0)
-    workers: int = Field(2, ge=1)
-    gripper: GripperParams = GripperParams()
+    force_seeds: bool = False
+    """Apply gripper-event forcing to the seed episodes too. Off by default: a seed's labels (often a
+    person's) come back exactly as given; target episodes are always forced."""
 
     @field_validator("rho")
     @classmethod
@@ -306,6 +324,11 @@ class CompileParams(_Section):
     """RBD downsampling factor per label (the paper's settings: 2/4, 1/3, 4/6 as precision/casual)."""
     chunk_size: int = Field(100, ge=1)
     """Original chunk horizon K (ACT's default 100)."""
+    repo_id: str | None = None
+    """The compiled dataset's name in its metadata and on the hub; ``None``: ``<input name>_espada``."""
+    require_all: bool = False
+    """Fail when some source episodes would not be compiled (unlabelled, or outside ``--episodes``)
+    instead of naming them in one warning."""
     write_dataset: bool = True
     """False: write only ``replicas.parquet`` and ``compile.json`` (no LeRobot dataset; streams)."""
     video: bool = True
@@ -316,8 +339,8 @@ class CompileParams(_Section):
     """Replicas keeping fewer frames than this are not written (only very short episodes have them)."""
     writer: Literal["bulk", "add_frame"] = "bulk"
     """How episodes go through lerobot's API: whole columns at once, or lerobot's per-frame loop."""
-    vcodec: str = "libsvtav1"
-    """Video codec for re-encoded cameras (lerobot's choices: libsvtav1, h264, hevc, ...)."""
+    vcodec: VideoCodec = "libsvtav1"
+    """Video codec for re-encoded cameras: lerobot 0.4.4's ``VALID_VIDEO_CODECS`` (a test checks the list)."""
 
     @field_validator("factors")
     @classmethod
@@ -371,44 +394,167 @@ class Params(_Section):
     tracks: TracksParams = TracksParams()
     relations: RelationsParams = RelationsParams()
     seed_labels: SeedLabelsParams = SeedLabelsParams()
+    gripper: GripperParams = GripperParams()
     propagate: PropagateParams = PropagateParams()
     compile: CompileParams = CompileParams()
     evaluate: EvaluateParams = EvaluateParams()
 
-    @model_validator(mode="before")
-    @classmethod
-    def _none_sections(cls, data: Any) -> Any:
-        if isinstance(data, dict):
-            return {k: v for k, v in data.items() if v is not None}
-        return data
+    def section_dump(self, keys: tuple[str, ...]) -> dict[str, Any]:
+        """The named sections as JSON-able values (what a stage's manifest and cache key record)."""
+        return {key: getattr(self, key).model_dump(mode="json") for key in keys}
+
+    def restrict(self, keys: tuple[str, ...], stage: str) -> Params:
+        """A copy in which only the sections ``keys`` can be read; any other raises naming the stage.
+
+        A stage is handed this view, so a stage reading a section it does not declare (whose changes
+        would then not invalidate its cache or its DVC stage) fails loudly instead of going stale.
+        """
+        unknown = sorted(set(keys) - set(type(self).model_fields))
+        if unknown:
+            raise ValueError(f"stage {stage!r} declares unknown params section(s) {unknown}")
+        values: dict[str, Any] = {
+            name: getattr(self, name) if name in keys else Undeclared(stage, name, keys)
+            for name in type(self).model_fields
+        }
+        return type(self).model_construct(None, **values)
 
 
-class ParamsError(ValueError):
+class Undeclared:
+    """Stands in for a params section a stage did not declare (see :meth:`Params.restrict`)."""
+
+    def __init__(self, stage: str, section: str, declared: tuple[str, ...]) -> None:
+        self._where = (stage, section, declared)
+
+    def __getattr__(self, name: str) -> Any:
+        stage, section, declared = object.__getattribute__(self, "_where")
+        raise UndeclaredParamsError(
+            f"stage {stage!r} read params section {section!r} ({section}.{name}) but declares only "
+            f"{list(declared)}; add it to the stage's params in tasks/stages.py"
+        )
+
+
+class UndeclaredParamsError(RuntimeError):
+    """A stage read a params section it does not declare: a bug in the stage table, not user input."""
+
+
+class ParamsError(EspadaError, ValueError):
     """``params.yaml`` is invalid; the message names the file and the key."""
 
 
+MOVED = {
+    ("propagate", "gripper"): "gripper",
+    ("propagate", "workers"): "is an execution option now (the --workers flag), not a parameter",
+    ("sample", "workers"): "is an execution option now (the --workers flag), not a parameter",
+    ("tracks", "episodes"): "is the --episodes option now (every stage and espada run take it)",
+}
+"""Keys that moved or became execution options (``--workers``), with a message instead of 'extra input'."""
+
+
+def _moved_keys(data: dict[str, Any], where: str) -> None:
+    for (section, key), target in MOVED.items():
+        if isinstance(data.get(section), dict) and key in data[section]:
+            what = target if " " in target else f"moved to the top-level section {target!r}"
+            raise ParamsError(f"{where}: {section}.{key} {what}")
+
+
 def parse_params(data: dict[str, Any] | None, where: str = "params.yaml") -> Params:
+    """Validate a params document strictly: types as written (``rho: true`` is not 1.0, ``episodes: "5"``
+    is not 5), unknown keys rejected, each error naming the dotted key."""
+    data = {k: v for k, v in (data or {}).items() if v is not None}  # an empty section: its defaults
+    _moved_keys(data, where)
     try:
-        return Params.model_validate(data or {})
+        doc = json.dumps(data)
+    except (TypeError, ValueError) as exc:
+        raise ParamsError(f"{where}: a value is not plain data (numbers, strings, lists, mappings): {exc}") from exc
+    try:
+        return Params.model_validate_json(doc, strict=True)
     except ValidationError as exc:
         lines = []
         for err in exc.errors():
-            key = ".".join(str(p) for p in err["loc"])
+            key = ".".join(str(p) for p in err["loc"] if not str(p).startswith(("function-", "json-or-python")))
             lines.append(f"  {key}: {err['msg']} (got {err.get('input')!r})")
         raise ParamsError(f"{where}: invalid parameters\n" + "\n".join(lines)) from None
 
 
-def load_params(path: Path | None) -> Params:
-    """Parse ``params.yaml`` (or the defaults when ``path`` is None)."""
-    if path is None:
-        return Params()
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a mapping that repeats a key (YAML itself keeps the last one)."""
+
+
+def _mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None,
+                None,
+                f"duplicate key {key!r} (first on line {seen[key] + 1})",
+                key_node.start_mark,
+            )
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+
+
+def read_yaml(path: Path) -> Any:
+    """A YAML file as plain data; non-UTF-8 text, binary files and duplicate keys are :class:`ParamsError`."""
     path = Path(path)
     if not path.is_file():
         raise ParamsError(f"{path}: params file not found")
+    raw = path.read_bytes()
+    if b"\0" in raw:
+        raise ParamsError(f"{path}: a binary file, not YAML text")
     try:
-        data = yaml.safe_load(path.read_text())
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ParamsError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start : exc.start + 1]!r})") from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as exc:
-        raise ParamsError(f"{path}: not valid YAML ({exc})") from exc
-    if data is not None and not isinstance(data, dict):
-        raise ParamsError(f"{path}: expected a mapping of stage sections, got {type(data).__name__}")
-    return parse_params(data, str(path))
+        raise ParamsError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
+
+
+def apply_overrides(data: dict[str, Any], overrides: Sequence[str], where: str = "--") -> dict[str, Any]:
+    """``["propagate.rho=0.1", "compile.factors.casual=3"]`` merged into a params document.
+
+    Values are read as YAML scalars or flow collections (``0.1``, ``auto``, ``[1, 2]``, ``null``), the
+    same way a value in ``params.yaml`` is, then validated with the rest.
+    """
+    out = json.loads(json.dumps(data or {}))
+    for item in overrides:
+        text = item[2:] if item.startswith("--") else item
+        key, sep, value = text.partition("=")
+        parts = key.split(".")
+        if not sep or not key or any(not p for p in parts) or len(parts) < 2:
+            raise ParamsError(
+                f"{where}{text}: expected --SECTION.KEY=VALUE, e.g. --propagate.rho=0.1 or "
+                "--compile.factors.casual=3"
+            )
+        try:
+            parsed = yaml.load(value, Loader=_UniqueKeyLoader) if value.strip() else None
+        except yaml.YAMLError as exc:
+            raise ParamsError(f"{where}{text}: the value is not valid YAML ({exc})") from None
+        node = out
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ParamsError(f"{where}{text}: {part} is a value, not a section")
+            node = child
+        node[parts[-1]] = parsed
+    return out
+
+
+def load_params(path: Path | None, overrides: Sequence[str] = ()) -> Params:
+    """Parse ``params.yaml`` (or the defaults when ``path`` is None), then ``--section.key=value`` overrides."""
+    data: Any = {}
+    where = "defaults" if path is None else str(path)
+    if path is not None:
+        data = read_yaml(Path(path))
+        if data is not None and not isinstance(data, dict):
+            raise ParamsError(f"{path}: expected a mapping of stage sections, got {type(data).__name__}")
+    if overrides:
+        data = apply_overrides(data or {}, overrides)
+        where = f"{where} with {' '.join(overrides)}"
+    return parse_params(data, where)

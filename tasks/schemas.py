@@ -22,6 +22,8 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from tasks.errors import EspadaError
+
 LABELS = ("casual", "precision")
 """Segment labels, in the order used for integer codes (0 = casual, 1 = precision)."""
 
@@ -29,7 +31,7 @@ WORLD_CAMERA = "world"
 """Camera name used for rows expressed in the simulator's world frame rather than a camera frame."""
 
 
-class SchemaError(ValueError):
+class SchemaError(EspadaError, ValueError):
     """A table does not match its declared schema; the message names the file and the column."""
 
 
@@ -94,6 +96,7 @@ SEGMENTS = pa.schema(
         _f("dtw_cost", pa.float64(), True, "DTW cost of the alignment to the seed"),
         _f("snap_start", pa.int32(), True, "boundary snap offset applied to start, frames"),
         _f("snap_end", pa.int32(), True, "boundary snap offset applied to end, frames"),
+        _f("rho", pa.float64(), True, "band half-width fraction the alignment used (propagate)"),
         _f("note", pa.string(), True, "free provenance, e.g. the simulator phase name"),
     ]
 )
@@ -202,12 +205,19 @@ def conform(table: pa.Table, schema: pa.Schema, where: str) -> pa.Table:
     return out
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; a published file gets the user's umask
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -216,38 +226,6 @@ def atomic_path(path: Path) -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
-
-
-@contextmanager
-def atomic_dir(path: Path, create: bool = True) -> Iterator[Path]:
-    """Yield a temporary folder beside ``path``; on success it replaces ``path`` whole, else it is removed.
-
-    A stage that writes several files builds them all in the temporary folder, so a killed run never
-    leaves a folder mixing old and new outputs. ``create=False`` yields a path that does not exist yet
-    (``LeRobotDataset.create`` insists on creating its root); the block must create it.
-    """
-    import shutil
-    import uuid
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    if create:
-        tmp.mkdir()
-    try:
-        yield tmp
-        if not tmp.is_dir():
-            raise RuntimeError(f"{tmp}: the stage wrote nothing")
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def write_table(data: pa.Table | pl.DataFrame | Mapping[str, Any], path: Path, schema: str) -> pa.Table:

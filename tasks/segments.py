@@ -34,6 +34,7 @@ import numpy as np
 import pyarrow as pa
 
 from tasks.dataset.reader import ACTION, DatasetError, DatasetInfo, DatasetReader, gripper_dims
+from tasks.errors import EspadaError
 from tasks.params import GripperParams
 from tasks.schemas import LABELS, SEGMENTS, conform
 
@@ -41,7 +42,7 @@ CASUAL, PRECISION, UNCOVERED = 0, 1, -1
 """Per-frame label codes (``LABELS[code]`` for the covered ones)."""
 
 
-class SegmentError(ValueError):
+class SegmentError(EspadaError, ValueError):
     """A segmentation does not cover its episode exactly; the message names the episode and frames."""
 
 

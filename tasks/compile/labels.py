@@ -3,9 +3,10 @@
 ``load_frame_codes(labels, lengths)`` accepts a folder (the propagate stage's output: its
 ``frame_labels.parquet`` is preferred, else its ``segments.parquet``) or a single Parquet file of
 either schema (e.g. the simulator's ground truth ``DIR/sim/phases.parquet``, schema ``segments``). It
-returns one ``int8`` code array per episode (``0`` casual, ``1`` precision, see
-:data:`tasks.schemas.LABELS`) and checks that every dataset episode is labelled on every frame, exactly
-once, and that no label names an episode the dataset does not have.
+returns one ``int8`` code array per labelled episode (``0`` casual, ``1`` precision, see
+:data:`tasks.schemas.LABELS`) and checks that each labelled episode is labelled on every frame, exactly
+once, and that no label names an episode the dataset does not have (which episodes are compiled is the
+compile stage's choice: :func:`tasks.compile.stage.select_episodes`).
 """
 
 from __future__ import annotations
@@ -16,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from tasks.errors import EspadaError, MissingInputError
 from tasks.schemas import LABELS, read_table
 
 FRAME_LABELS_FILE = "frame_labels.parquet"
 SEGMENTS_FILE = "segments.parquet"
 
 
-class LabelsError(ValueError):
+class LabelsError(EspadaError, ValueError):
     """Labels do not fit the dataset; the message names the file, the episode and the frames."""
 
 
@@ -38,7 +40,7 @@ def labels_file(labels: Path) -> tuple[Path, str]:
             "output), found neither"
         )
     if not labels.is_file():
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{labels}: labels not found; pass a propagate output folder or a Parquet file"
         )
     try:
@@ -73,12 +75,8 @@ def _check_episodes(found: Sequence[int], lengths: Mapping[int, int], where: Pat
             f"{where}: labels name episode(s) {extra[:20]} that the dataset does not have "
             f"(dataset episodes: {min(lengths)}..{max(lengths)}, {len(lengths)} in all)"
         )
-    missing = sorted(set(lengths) - set(found))
-    if missing:
-        raise LabelsError(
-            f"{where}: no labels for dataset episode(s) {missing[:20]}"
-            f"{' ...' if len(missing) > 20 else ''}; every episode must be labelled on every frame"
-        )
+    if not found:
+        raise LabelsError(f"{where}: no labelled episode")
 
 
 def _codes_from_frame_labels(path: Path, lengths: Mapping[int, int]) -> dict[int, np.ndarray]:

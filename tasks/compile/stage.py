@@ -1,9 +1,7 @@
 """The compile stage: casual/precision labels + a LeRobot dataset -> an accelerated LeRobot dataset.
 
-    from tasks.compile import compile_dataset
-    man = compile_dataset(Path("data/raw"), Path("data/propagate"), Path("data/compiled"), params.compile)
-
-or ``espada stage compile --dataset DIR --labels DIR|FILE --out DIR [--params params.yaml]``.
+    espada stage compile --dataset DIR --labels DIR|FILE --out DIR [--params params.yaml]
+    compile_dataset(inputs, params, out_dir) -> StageResult   (tasks.contract)
 
 Per source episode, in order and one at a time (bounded memory): labels -> maximal label runs -> RBD
 replicas (:func:`tasks.compile.rbd.plan_replicas`) -> one compiled episode per replica, whose frame ``i``
@@ -12,12 +10,12 @@ is the source observation at the ``i``-th kept frame with the action that reache
 (:func:`~tasks.compile.rbd.chunk_horizons`). The compiled dataset keeps the source's frame rate: the
 policy trained on it runs at the same control rate and so moves faster.
 
-Outputs in ``out_dir``, built in a hidden folder beside it and renamed into place on success:
+Outputs in ``out_dir`` (the staging folder the contract publishes whole):
 
 * the LeRobot v3.0 dataset (``meta/``, ``data/``, ``videos/``), unless ``write_dataset`` is false;
 * ``replicas.parquet`` (schema ``replicas``): one row per compiled frame, mapping it to its source;
-* ``compile.json``: counts, speed-up, the recommended ``K'`` and the ``lerobot-train`` flags using it;
-* ``manifest.json`` (written last, once the folder is in place).
+* ``compile.json``: counts, speed-up, the recommended ``K'`` and the ``lerobot-train`` flags using it
+  (no timings or absolute paths: those go to the run record, so identical runs give identical files).
 
 Memory
     One source episode at a time (the reader holds one data file's numeric columns). With cameras, the
@@ -37,7 +35,7 @@ import logging
 import time
 import warnings
 from collections.abc import Iterator
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,11 +55,12 @@ from tasks.compile.rbd import (
     replica_count,
 )
 from tasks.compile.video import decode_episode_frames
+from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
 from tasks.dataset.writer import EpisodeWriter
-from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
-from tasks.params import CompileParams
-from tasks.schemas import LABELS, TableWriter, atomic_dir
+from tasks.execution import current
+from tasks.params import CompileParams, Params
+from tasks.schemas import LABELS, TableWriter
 
 log = logging.getLogger(__name__)
 
@@ -73,12 +72,6 @@ GEOMETRY = STATE
 
 class MissingCameraWarning(UserWarning):
     """A camera is left out of the compiled dataset because its source videos are missing."""
-
-
-def staged_dir(out_dir: Path) -> AbstractContextManager[Path]:
-    """A not-yet-existing hidden path beside ``out_dir`` that replaces it on success (see
-    :func:`tasks.schemas.atomic_dir`); ``LeRobotDataset.create`` creates it."""
-    return atomic_dir(out_dir, create=False)
 
 
 def compiled_features(info: DatasetInfo, cameras: tuple[str, ...]) -> dict[str, dict[str, Any]]:
@@ -98,13 +91,16 @@ def compiled_features(info: DatasetInfo, cameras: tuple[str, ...]) -> dict[str, 
     return out
 
 
-def select_cameras(reader: DatasetReader, params: CompileParams) -> tuple[tuple[str, ...], dict[str, str]]:
-    """Cameras to re-encode, and the ones left out with the reason.
+def select_cameras(
+    reader: DatasetReader, params: CompileParams, episodes: list[int] | None = None
+) -> tuple[tuple[str, ...], dict[str, str]]:
+    """Cameras of the compiled dataset, and the ones left out with the reason.
 
-    A camera is left out (with a :class:`MissingCameraWarning`) when any episode's video of it is absent
-    on disk, since every compiled episode needs every camera; with ``require_video`` that is an error.
-    ``image``-dtype cameras (frames inside Parquet) are not re-encoded.
+    A camera is left out (with a :class:`MissingCameraWarning`) when any compiled episode's video of it
+    is absent on disk, since every compiled episode needs every camera; with ``require_video`` that is an
+    error. ``image``-dtype cameras (frames inside Parquet) are not supported.
     """
+    metas = {i: reader.episodes[i] for i in (episodes if episodes is not None else reader.episode_indices)}
     info = reader.info
     skipped: dict[str, str] = {}
     if not params.write_dataset:
@@ -116,16 +112,15 @@ def select_cameras(reader: DatasetReader, params: CompileParams) -> tuple[tuple[
         if info.features[cam].dtype != "video":
             reason = "image-dtype camera (frames stored in Parquet) is not supported by compile"
         else:
-            missing = [
-                i for i, m in reader.episodes.items() if cam not in m.videos or not m.videos[cam].exists
-            ]
+            missing = [i for i, m in metas.items() if cam not in m.videos or not m.videos[cam].exists]
             if not missing:
                 keep.append(cam)
                 continue
-            ex = reader.episodes[missing[0]].videos.get(cam)
+            ex = metas[missing[0]].videos.get(cam)
+            where = ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
             reason = (
-                f"source video missing for {len(missing)} of {len(reader.episodes)} episodes "
-                f"(first: episode {missing[0]}, {ex.path if ex else 'not listed in the episode metadata'})"
+                f"source video missing for {len(missing)} of {len(metas)} compiled episodes "
+                f"(first: episode {missing[0]}, {where})"
             )
         if params.require_video:
             raise DatasetError(f"{reader.root}: camera {cam!r}: {reason}; compile.require_video is true")
@@ -306,22 +301,16 @@ class _Tally:
         }
 
 
-def compile_dataset(
-    dataset: Path, labels: Path, out_dir: Path, params: CompileParams, progress: bool = True
-) -> StageManifest:
-    """Compile an accelerated LeRobot dataset from ``dataset`` and its casual/precision ``labels``.
+def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
+    """Compile an accelerated LeRobot dataset from the ``dataset`` input and its casual/precision ``labels``.
 
     ``labels`` is a propagate output folder (``frame_labels.parquet`` preferred, else
-    ``segments.parquet``) or one Parquet file of either schema. Every dataset episode must be labelled
-    on every frame. Returns the stage manifest written to ``out_dir/manifest.json``.
+    ``segments.parquet``) or one Parquet file of either schema. The episodes compiled are those with
+    labels (all of ``--episodes`` when given, each labelled on every frame); labelled-but-left-out and
+    unlabelled episodes are named in one warning (an error with ``compile.require_all``).
     """
-    started = time.time()
-    dataset, labels, out_dir = Path(dataset), Path(labels), Path(out_dir)
-    bad = {k: v for k, v in params.factors.items() if v < 1}
-    if bad:
-        raise ValueError(f"compile.factors: {bad} must be >= 1")
-    if out_dir.resolve() == dataset.resolve() or dataset.resolve().is_relative_to(out_dir.resolve()):
-        raise ValueError(f"{out_dir}: the compile output would replace its input dataset {dataset}")
+    cp = params.compile
+    dataset, labels = inputs["dataset"], inputs["labels"]
     reader = DatasetReader(dataset)
     info = reader.info
     if float(info.fps) != int(info.fps):
@@ -329,126 +318,145 @@ def compile_dataset(
     fps = int(info.fps)
     lengths = {i: m.length for i, m in reader.episodes.items()}
     codes, labels_path, labels_schema = load_frame_codes(labels, lengths)
-    factor_of = {LABELS.index(k): int(v) for k, v in params.factors.items()}
-    cameras, skipped_cameras = select_cameras(reader, params)
+    episodes = select_episodes(dataset, labels_path, sorted(codes), sorted(lengths), inputs.episodes, cp)
+    factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
+    cameras, skipped_cameras = select_cameras(reader, cp, episodes)
     features = compiled_features(info, cameras)
-    repo_id = f"espada/{out_dir.name}"
-    tally = _Tally(params.chunk_size)
+    repo_id = cp.repo_id or f"{dataset.name}_espada"
+    tally = _Tally(cp.chunk_size)
     seconds = dict.fromkeys(("read", "plan", "decode", "write", "finalize"), 0.0)
-
-    with staged_dir(out_dir) as tmp:
-        writer = None
-        if params.write_dataset:
-            writer = EpisodeWriter(
-                tmp,
-                repo_id,
-                fps,
-                features,
-                robot_type=info.robot_type,
-                mode=params.writer,
-                vcodec=params.vcodec,
-                max_episode_frames=max(lengths.values()),
-            )
-        else:
-            tmp.mkdir()
-        with writer or nullcontext(), TableWriter(tmp / REPLICAS_FILE, "replicas") as rows:
-            episodes = _timed(reader.iter_episodes(), seconds, "read")
-            for ep in track(
-                episodes,
-                description="compile",
-                total=len(lengths),
-                disable=not progress,
-                console=Console(stderr=True),
-                transient=True,
-            ):
-                t0 = time.perf_counter()
-                c = codes[ep.index]
-                if c.size != len(ep) or not np.array_equal(ep.frame_index, np.arange(len(ep))):
-                    raise LabelsError(
-                        f"{dataset}: episode {ep.index} has {len(ep)} rows (frame_index "
-                        f"{int(ep.frame_index[0])}..{int(ep.frame_index[-1])}) but its metadata length, which "
-                        f"the labels were checked against, is {c.size}; expected frame_index 0..{c.size - 1}"
-                    )
-                compiled, skipped, short = plan_episode(c, ep.state, factor_of, params)
-                first = tally.counts["replicas"]
-                tally.add_episode(c, compiled, skipped, short)
-                if compiled:  # one row group per source episode
-                    rows.write(
-                        pa.concat_tables(
-                            [replica_rows(first + i, ep.index, cr) for i, cr in enumerate(compiled)]
-                        )
-                    )
-                seconds["plan"] += time.perf_counter() - t0
-                if writer is None or not compiled:
-                    continue
-
-                t0 = time.perf_counter()
-                needed = np.unique(np.concatenate([cr.replica.frames for cr in compiled]))
-                images = {
-                    cam: decode_episode_frames(
-                        reader.video(ep.index, cam), info.fps, len(ep), needed, info.features[cam].shape
-                    )
-                    for cam in cameras
-                }
-                seconds["decode"] += time.perf_counter() - t0
-
-                t0 = time.perf_counter()
-                task = _episode_task(ep.meta.tasks, ep.index)
-                for cr in compiled:
-                    kept = cr.replica.frames
-                    columns = {STATE: ep.state[kept], ACTION: ep.action[cr.action_frames]}
-                    if ENV_STATE in features:
-                        assert ep.env_state is not None
-                        columns[ENV_STATE] = ep.env_state[kept]
-                    writer.write_episode(task, columns, {cam: images[cam][kept] for cam in cameras})
-                del images
-                seconds["write"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-        seconds["finalize"] = time.perf_counter() - t0
-        if tally.counts["replicas"] == 0:
-            raise LabelsError(
-                f"{dataset}: no replica keeps at least compile.min_replica_frames={params.min_replica_frames} "
-                "frames; nothing to compile"
-            )
-        summary = _summary(
-            dataset,
-            labels_path,
-            labels_schema,
-            out_dir,
+    progress = current().progress
+    tmp = out_dir
+    writer = None
+    if cp.write_dataset:
+        tmp.rmdir()  # LeRobotDataset.create makes its root itself
+        writer = EpisodeWriter(
+            tmp,
             repo_id,
-            params,
             fps,
-            tally,
-            cameras,
-            skipped_cameras,
-            seconds,
+            features,
+            robot_type=info.robot_type,
+            mode=cp.writer,
+            vcodec=cp.vcodec,
+            max_episode_frames=max(lengths[e] for e in episodes),
         )
-        (tmp / COMPILE_JSON).write_text(json.dumps(summary, indent=2) + "\n")
+    with writer or nullcontext(), TableWriter(tmp / REPLICAS_FILE, "replicas") as rows:
+        stream = _timed(reader.iter_episodes(episodes), seconds, "read")
+        for ep in track(
+            stream,
+            description="compile",
+            total=len(episodes),
+            disable=not progress,
+            console=Console(stderr=True),
+            transient=True,
+        ):
+            t0 = time.perf_counter()
+            c = codes[ep.index]
+            if c.size != len(ep) or not np.array_equal(ep.frame_index, np.arange(len(ep))):
+                raise LabelsError(
+                    f"{dataset}: episode {ep.index} has {len(ep)} rows (frame_index "
+                    f"{int(ep.frame_index[0])}..{int(ep.frame_index[-1])}) but its metadata length, which "
+                    f"the labels were checked against, is {c.size}; expected frame_index 0..{c.size - 1}"
+                )
+            compiled, skipped, short = plan_episode(c, ep.state, factor_of, cp)
+            first = tally.counts["replicas"]
+            tally.add_episode(c, compiled, skipped, short)
+            if compiled:  # one row group per source episode
+                rows.write(
+                    pa.concat_tables([replica_rows(first + i, ep.index, cr) for i, cr in enumerate(compiled)])
+                )
+            seconds["plan"] += time.perf_counter() - t0
+            if writer is None or not compiled:
+                continue
 
-    files = [out_dir / REPLICAS_FILE, out_dir / COMPILE_JSON]
-    if params.write_dataset:
-        files += [p for p in (out_dir / "meta", out_dir / "data", out_dir / "videos") if p.exists()]
+            t0 = time.perf_counter()
+            needed = np.unique(np.concatenate([cr.replica.frames for cr in compiled]))
+            images = {
+                cam: decode_episode_frames(
+                    reader.video(ep.index, cam), info.fps, len(ep), needed, info.features[cam].shape
+                )
+                for cam in cameras
+            }
+            seconds["decode"] += time.perf_counter() - t0
+
+            t0 = time.perf_counter()
+            task = _episode_task(ep.meta.tasks, ep.index)
+            for cr in compiled:
+                kept = cr.replica.frames
+                columns = {STATE: ep.state[kept], ACTION: ep.action[cr.action_frames]}
+                if ENV_STATE in features:
+                    assert ep.env_state is not None
+                    columns[ENV_STATE] = ep.env_state[kept]
+                writer.write_episode(task, columns, {cam: images[cam][kept] for cam in cameras})
+            del images
+            seconds["write"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+    seconds["finalize"] = time.perf_counter() - t0
+    if tally.counts["replicas"] == 0:
+        raise LabelsError(
+            f"{dataset}: no replica keeps at least compile.min_replica_frames={cp.min_replica_frames} "
+            "frames; nothing to compile"
+        )
+    summary = _summary(
+        labels_path.name, labels_schema, repo_id, cp, fps, tally, cameras, skipped_cameras, episodes
+    )
+    (tmp / COMPILE_JSON).write_text(json.dumps(summary, indent=2) + "\n")
+    outputs = [REPLICAS_FILE, COMPILE_JSON]
+    if cp.write_dataset:
+        outputs += [p for p in ("meta", "data", "videos") if (tmp / p).exists()]
     import lerobot
 
-    return write_manifest(
-        out_dir,
-        STAGE,
-        files,
-        params,
-        code_sha256(Path(__file__).parent),
-        inputs=[input_ref("dataset", dataset), input_ref("labels", labels_path)],
+    return StageResult(
+        outputs=outputs,
         backend={
             "lerobot": lerobot.__version__,
-            "writer": params.writer if params.write_dataset else None,
-            "vcodec": params.vcodec if cameras else None,
+            "writer": cp.writer if cp.write_dataset else None,
+            "vcodec": cp.vcodec if cameras else None,
         },
         metrics={
-            key: summary[key]
-            for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
+            key: summary[key] for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
         }
         | {"chunk_horizon": summary["chunk_horizon"]["recommended"]},
-        started=started,
+        timings={"seconds": {key: round(v, 3) for key, v in seconds.items()}},
     )
+
+
+def select_episodes(
+    dataset: Path,
+    labels: Path,
+    labelled: list[int],
+    available: list[int],
+    subset: tuple[int, ...] | None,
+    params: CompileParams,
+) -> list[int]:
+    """The episodes to compile: ``subset`` (each must be labelled) or every labelled one; the dataset's
+    other episodes are named in one warning, or refused with ``compile.require_all``."""
+    if subset is not None:
+        missing = sorted(set(subset) - set(labelled))
+        if missing:
+            raise LabelsError(
+                f"{labels}: --episodes {missing} have no labels (labelled episodes: {_ranges(labelled)})"
+            )
+        chosen = list(subset)
+    else:
+        chosen = labelled
+    left_out = sorted(set(available) - set(chosen))
+    if left_out:
+        what = f"{len(left_out)} of {len(available)} episodes of {dataset} are not compiled ({_ranges(left_out)})"
+        if params.require_all:
+            raise LabelsError(f"{what}: compile.require_all is true; label them or pass --episodes")
+        warnings.warn(f"{what}: {'not in --episodes' if subset else 'no labels'}", LeftOutWarning, stacklevel=2)
+    return chosen
+
+
+class LeftOutWarning(UserWarning):
+    """Episodes of the source dataset are not in the compiled one (no labels, or not in --episodes)."""
+
+
+def _ranges(eps: list[int]) -> str:
+    from tasks.dataset.reader import _ranges as ranges
+
+    return ranges(eps)
 
 
 def _timed(it: Iterator[Any], seconds: dict[str, float], key: str) -> Iterator[Any]:
@@ -465,43 +473,40 @@ def _timed(it: Iterator[Any], seconds: dict[str, float], key: str) -> Iterator[A
 
 
 def _summary(
-    dataset: Path,
-    labels_path: Path,
+    labels_file: str,
     labels_schema: str,
-    out_dir: Path,
     repo_id: str,
     params: CompileParams,
     fps: int,
     tally: _Tally,
     cameras: tuple[str, ...],
     skipped_cameras: dict[str, str],
-    seconds: dict[str, float],
+    episodes: list[int],
 ) -> dict[str, Any]:
     body = tally.summary()
     recommended = body["chunk_horizon"]["recommended"]
     k = recommended if recommended is not None else params.chunk_size
     # Flag names checked against lerobot 0.4.4: DatasetConfig.repo_id / root, ACTConfig.chunk_size /
-    # n_action_steps (n_action_steps <= chunk_size is enforced by ACTConfig).
+    # n_action_steps (n_action_steps <= chunk_size is enforced by ACTConfig). The dataset root is added
+    # where the command is printed (an absolute path is machine-specific: not in this file).
     flags = [
         f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={out_dir.resolve()}",
         "--policy.type=act",
         f"--policy.chunk_size={k}",
         f"--policy.n_action_steps={k}",
     ]
     return {
-        "source": str(dataset),
-        "labels": str(labels_path),
+        "labels": labels_file,
         "labels_schema": labels_schema,
         "fps": fps,
         "factors": dict(params.factors),
         "chunk_size": params.chunk_size,
+        "episodes": episodes,
         **body,
         "geometry": f"{GEOMETRY} (joint space; no end-effector positions in the dataset)",
         "dataset_written": params.write_dataset,
         "repo_id": repo_id if params.write_dataset else None,
         "cameras": list(cameras),
         "cameras_skipped": skipped_cameras,
-        "lerobot_train": {"flags": flags, "command": "lerobot-train " + " ".join(flags)},
-        "seconds": {key: round(v, 3) for key, v in seconds.items()},
+        "lerobot_train": {"flags": flags},
     }

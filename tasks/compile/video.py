@@ -17,9 +17,10 @@ import av
 import numpy as np
 
 from tasks.dataset.reader import VideoRef
+from tasks.errors import EspadaError
 
 
-class VideoDecodeError(ValueError):
+class VideoDecodeError(EspadaError, ValueError):
     """A source video does not hold the frames its metadata promises; names the file and frames."""
 
 

@@ -29,6 +29,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from tasks.errors import EspadaError
+
 log = logging.getLogger(__name__)
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -39,7 +41,7 @@ VELOCITY = "observation.velocity"
 NUMERIC_COLUMNS = (ACTION, STATE, ENV_STATE, VELOCITY)
 
 
-class DatasetError(ValueError):
+class DatasetError(EspadaError, ValueError):
     """The dataset on disk is not what its metadata says; the message names path, episode and column."""
 
 

@@ -49,6 +49,18 @@ def _identity(dataset: Any) -> Any:
     return dataset
 
 
+def canonical_stats(root: Path) -> None:
+    """Re-write ``meta/stats.json`` with sorted keys: lerobot 0.4.4 writes it in the iteration order of a
+    set of feature names, which depends on the interpreter's hash seed, so two identical runs would
+    write the same statistics in a different order (and DVC would see two different outputs)."""
+    import json
+
+    path = Path(root) / "meta" / "stats.json"
+    if path.is_file():
+        doc = json.loads(path.read_text())
+        path.write_text(json.dumps(doc, indent=4, sort_keys=True))
+
+
 def _remove_empty_dirs(root: Path) -> None:
     """Remove ``root`` if the tree under it holds no file."""
     if root.is_dir() and not any(p.is_file() for p in root.rglob("*")):
@@ -56,7 +68,7 @@ def _remove_empty_dirs(root: Path) -> None:
 
 
 @contextlib.contextmanager
-def _quiet_datasets() -> Iterator[None]:
+def quiet_datasets() -> Iterator[None]:
     """Hide ``datasets``' per-episode 'Map' progress bars (the stage has its own over episodes)."""
     import datasets
 
@@ -129,7 +141,7 @@ class EpisodeWriter:
         meta.get_task_index = get_task_index
 
     def __enter__(self) -> EpisodeWriter:
-        self._stack.enter_context(_quiet_datasets())
+        self._stack.enter_context(quiet_datasets())
         if self.mode == "bulk":
             self._stack.enter_context(self._skip_image_embedding())
         return self
@@ -138,6 +150,7 @@ class EpisodeWriter:
         try:
             if exc_type is None:
                 self.dataset.finalize()
+                canonical_stats(Path(self.dataset.root))
                 _remove_empty_dirs(Path(self.dataset.root) / "images")  # left by lerobot's PNG path
             else:
                 with contextlib.suppress(Exception):

@@ -30,7 +30,7 @@ the ``top`` camera (the sample is rendered; DP keeps its horizon 16 and scales `
 Outputs in ``out_dir``: ``results.csv``, ``results.md``, ``results.png``, ``rollouts.csv`` (one row per
 rollout), ``train.csv`` (loss curves), the intermediate folders (``sample/`` unless ``--dataset``,
 ``labels/<condition>/``, ``compiled/<condition>/``, ``policies/<policy>_<condition>.pt``) and
-``manifest.json`` whose inputs are the data sets and labels each policy was trained on.
+``evaluation.json`` whose inputs are the data sets and labels each policy was trained on.
 
 Conditions train in ``workers`` processes (one torch thread each: on two shared cores two one-thread
 trainings finish sooner than one two-thread training); ``entropy`` starts once ``original`` is trained.
@@ -52,8 +52,12 @@ from typing import Any
 
 import numpy as np
 
+from tasks.errors import InputError, MissingInputError
 from tasks.evaluate.policy_metrics import BASELINE, summarise
-from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
+from tasks.code import closure_files, files_sha256
+from tasks.contract import run_stage
+from tasks.execution import execution
+from tasks.hashing import tree_sha256
 from tasks.params import CompileParams, EvaluateParams, Params, SampleParams
 
 log = logging.getLogger(__name__)
@@ -91,26 +95,21 @@ def _setup_worker() -> None:
 
 # -- labels and compiled data per condition ---------------------------------------------------------
 def espada_labels(dataset: Path, out: Path, p: Params) -> Path:
-    """relations (world) -> seed labels (rules) -> propagate; returns the propagate folder."""
-    from tasks.propagate.stage import propagate_labels
-    from tasks.relations.compute import compute_relations
-    from tasks.seed_labels.stage import segment_seed
-
+    """relations (world) -> seed labels (rules) -> propagate; returns the propagate folder (each stage
+    through the contract: up to date outputs are reused)."""
     rel, seed, prop = out / "relations", out / "seed_labels", out / "propagate"
-    if not (prop / "manifest.json").is_file():
-        compute_relations(dataset, None, rel, p.relations.model_copy(update={"source": "world"}))
-        segment_seed(dataset, rel, seed, p.seed_labels, p.propagate.gripper)
-        propagate_labels(dataset, seed, prop, p.propagate.model_copy(update={"workers": 1}), progress=False)
+    world = p.model_copy(update={"relations": p.relations.model_copy(update={"source": "world"})})
+    with execution(workers=1, progress=False):
+        run_stage("relations", {"dataset": dataset}, world, rel)
+        run_stage("seed_labels", {"dataset": dataset, "relations": rel}, p, seed)
+        run_stage("propagate", {"dataset": dataset, "seed_labels": seed}, p, prop)
     return prop
 
 
-def compile_condition(
-    dataset: Path, labels: Path, out: Path, compile_params: CompileParams
-) -> dict[str, Any]:
-    from tasks.compile import compile_dataset
-
-    if not (out / "manifest.json").is_file():
-        compile_dataset(dataset, labels, out, compile_params, progress=False)
+def compile_condition(dataset: Path, labels: Path, out: Path, compile_params: CompileParams) -> dict[str, Any]:
+    params = Params(compile=compile_params)
+    with execution(workers=1, progress=False):
+        run_stage("compile", {"dataset": dataset, "labels": labels}, params, out)
     return dict(json.loads((out / "compile.json").read_text()))
 
 
@@ -176,7 +175,7 @@ def run_condition(job: Job) -> dict[str, Any]:
     elif cond == "entropy":
         proxy_file = out / "policies" / f"act_{BASELINE}.pt"
         if not proxy_file.is_file():
-            raise FileNotFoundError(
+            raise MissingInputError(
                 f"{proxy_file}: the entropy baseline needs the trained original ACT first"
             )
         lab_dir = out / "labels" / cond
@@ -200,7 +199,7 @@ def run_condition(job: Job) -> dict[str, Any]:
             (f"dataset:{cond}", train_root),
         ]
     else:
-        raise ValueError(f"condition {cond!r}: expected one of {CONDITIONS}")
+        raise InputError(f"condition {cond!r}: expected one of {CONDITIONS}")
     info["prepare_seconds"] = round(time.perf_counter() - t0, 1)
 
     data = load_training_data(train_root, cams, size)
@@ -291,32 +290,30 @@ def evaluate_policy(
     dataset: Path | None = None,
     workers: int = 2,
     episodes: int | None = None,
-) -> StageManifest:
+) -> dict[str, Any]:
     """Run the comparison (see the module doc); returns the manifest written to ``out_dir``."""
     started = time.time()
     out_dir = Path(out_dir)
     ev = params.evaluate
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad or not conditions:
-        raise ValueError(f"--conditions {','.join(conditions)}: expected a subset of {','.join(CONDITIONS)}")
+        raise InputError(f"--conditions {','.join(conditions)}: expected a subset of {','.join(CONDITIONS)}")
     if "entropy" in conditions and BASELINE not in conditions:
-        raise ValueError("--conditions: 'entropy' needs 'original' (its proxy policy is the original ACT)")
+        raise InputError("--conditions: 'entropy' needs 'original' (its proxy policy is the original ACT)")
     out_dir.mkdir(parents=True, exist_ok=True)
     if dataset is None:
         dataset = out_dir / "sample"
-        if not (dataset / "manifest.json").is_file():
-            from tasks.sample.aloha import generate_aloha
-
-            sp = params.sample.model_copy(
-                update={
-                    "task": task,
-                    "render": "top" if ev.profile == "gpu" else "none",
-                    **({"episodes": episodes} if episodes else {}),
-                    **({"image_height": 480, "image_width": 640} if ev.profile == "gpu" else {}),
-                }
-            )
-            SampleParams.model_validate(sp.model_dump())
-            generate_aloha(dataset, sp, progress=False, overwrite=True)
+        sp = params.sample.model_copy(
+            update={
+                "task": task,
+                "render": "top" if ev.profile == "gpu" else "none",
+                **({"episodes": episodes} if episodes else {}),
+                **({"image_height": 480, "image_width": 640} if ev.profile == "gpu" else {}),
+            }
+        )
+        SampleParams.model_validate(sp.model_dump())
+        with execution(workers=workers, progress=False):
+            run_stage("sample", {}, params.model_copy(update={"sample": sp}), dataset)
     dataset = Path(dataset)
     pjson = params.model_dump(mode="json")
     jobs = {c: Job(c, task, str(dataset), str(out_dir), pjson, ev.rollouts) for c in conditions}
@@ -349,7 +346,7 @@ def evaluate_policy(
 
 def write_results(
     out_dir: Path, task: str, results: list[dict[str, Any]], dataset: Path, params: Params, started: float
-) -> StageManifest:
+) -> dict[str, Any]:
     ev = params.evaluate
     records = [r for res in results for r in res["records"]]
     trains = [t for res in results for t in res["trains"]]
@@ -406,12 +403,12 @@ def write_results(
     from tasks.evaluate.policy_plot import plot_results
 
     plot_results(rows, out_dir / "results.png", title=f"{task}: {ev.profile} profile, {ev.rollouts} rollouts")
-    inputs = [input_ref("dataset:sample", dataset)]
+    inputs = [{"name": "dataset:sample", "path": str(dataset), "sha256": tree_sha256(dataset)}]
     seen = {str(dataset)}
     for res in results:
         for name, pth in res["inputs"]:
             if pth not in seen and Path(pth).exists():
-                inputs.append(input_ref(name, Path(pth)))
+                inputs.append({"name": name, "path": str(pth), "sha256": tree_sha256(Path(pth))})
                 seen.add(pth)
     files = [out_dir / f for f in ("results.csv", "results.md", "results.png", "rollouts.csv", "train.csv")]
     files += sorted((out_dir / "policies").glob("*.pt"))
@@ -423,37 +420,27 @@ def write_results(
     }
     import lerobot
 
-    return write_manifest(
-        out_dir,
-        STAGE,
-        files,
-        {
+    doc = {
+        "stage": STAGE,
+        "params": {
             "task": task,
             "evaluate": ev.model_dump(mode="json"),
             "compile": params.compile.model_dump(mode="json"),
         },
-        code_sha256(
-            *(
-                Path(__file__).parent / f
-                for f in (
-                    "policy.py",
-                    "policy_train.py",
-                    "policy_rollout.py",
-                    "policy_metrics.py",
-                    "entropy_labels.py",
-                    "policy_plot.py",
-                )
-            )
-        ),
-        inputs=inputs,
-        backend={
+        "code": files_sha256(closure_files(__name__)),
+        "inputs": inputs,
+        "outputs": [{"path": f.relative_to(out_dir).as_posix(), "sha256": tree_sha256(f)} for f in files],
+        "backend": {
             "lerobot": getattr(lerobot, "__version__", "0.4.4"),
             "torch_threads": 1,
             "seconds": {res["condition"]: res["seconds"] for res in results},
         },
-        metrics=metrics,
-        started=started,
-    )
+        "metrics": metrics,
+        "started": started,
+        "finished": time.time(),
+    }
+    (out_dir / "evaluation.json").write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    return doc
 
 
 def _num(x: Any) -> Any:

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from tasks.errors import InputError, MissingInputError
 from tasks.schemas import LABELS, read_table
 from tasks.segments import Segment, check_cover, merge_adjacent, segments_to_codes, table_segments
 
@@ -56,7 +57,7 @@ def resolve_segments(path: Path) -> Path:
     for candidate in (path / SEGMENTS_FILE, path / PHASES_FILE):
         if candidate.is_file():
             return candidate
-    raise FileNotFoundError(
+    raise MissingInputError(
         f"{path}: no segments table; expected a .parquet file, {path / SEGMENTS_FILE} or {path / PHASES_FILE}"
     )
 
@@ -142,10 +143,10 @@ def evaluate_segments(pred: Path, truth: Path) -> dict[str, Any]:
     p_by = table_segments(read_table(pred_path, "segments"))
     t_by = table_segments(read_table(truth_path, "segments"))
     if not p_by:
-        raise ValueError(f"{pred_path}: the predicted segments table is empty")
+        raise InputError(f"{pred_path}: the predicted segments table is empty")
     missing = sorted(set(p_by) - set(t_by))
     if missing:
-        raise ValueError(
+        raise InputError(
             f"{truth_path}: no truth for predicted episode(s) {missing}; truth has {sorted(t_by)}"
         )
     episodes: dict[str, dict[str, Any]] = {}

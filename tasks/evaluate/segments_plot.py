@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from tasks.errors import InputError
 from tasks.evaluate.segments import resolve_segments
 from tasks.relations.compute import RELATIONS_FILE
 from tasks.schemas import atomic_path, read_frame, read_table
@@ -62,7 +63,7 @@ def plot_segments(
     eps = list(episodes) if episodes is not None else sorted(pred)[:3]
     missing = [e for e in eps if e not in pred]
     if missing:
-        raise ValueError(
+        raise InputError(
             f"{resolve_segments(segments)}: no segments for episode(s) {missing}; has {sorted(pred)}"
         )
     per = 3 if rel is not None else 1

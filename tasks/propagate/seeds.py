@@ -14,6 +14,7 @@ from pathlib import Path
 
 import polars as pl
 
+from tasks.errors import MissingInputError
 from tasks.schemas import LABELS
 from tasks.segments import Segment, SegmentError, check_cover
 
@@ -24,10 +25,10 @@ def _read_any(path: Path) -> pl.DataFrame:
     if path.is_dir():
         path = path / "segments.parquet"
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: the seed-labels folder has no segments.parquet")
+            raise MissingInputError(f"{path}: the seed-labels folder has no segments.parquet")
     suffix = path.suffix.lower()
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: seed labels not found")
+        raise MissingInputError(f"{path}: seed labels not found")
     try:
         if suffix == ".parquet":
             return pl.read_parquet(path)

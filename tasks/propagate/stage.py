@@ -1,12 +1,17 @@
 """propagate stage: carry seed labels to every episode by banded DTW (paper §B), then force precision
 around gripper events (paper §C).
 
-    espada stage propagate --dataset DIR --seed-labels FILE|DIR --out DIR [--params params.yaml]
+    espada stage propagate --dataset DIR --seed-labels FILE|DIR --out DIR [--episodes 0-99] [--workers 2]
+    propagate_labels(inputs, params, out_dir) -> StageResult   (tasks.contract; reads propagate + gripper)
 
-Writes ``OUT/segments.parquet`` (every episode; provenance: seed episode, DTW cost, snap offsets) and
-``OUT/frame_labels.parquet`` (one row per frame, ``forced`` where gripper forcing set precision), one
-row group per episode, streamed: episodes are read, aligned and written one at a time, ``workers``
-in flight, so memory does not grow with the dataset.
+Writes ``OUT/segments.parquet`` (every episode; provenance: seed episode, DTW cost, band, snap offsets)
+and ``OUT/frame_labels.parquet`` (one row per frame, ``forced`` where gripper forcing set precision), one
+row group per episode, streamed: episodes are read, aligned and written one at a time, ``--workers``
+threads in flight, so memory does not grow with the dataset. A seed episode keeps the labels it was
+given exactly (a person's labels are the truth); ``propagate.force_seeds: true`` applies gripper
+forcing to the seeds too. The manifest's metrics are computed from the written tables
+(:func:`summarise`), so a run fanned out over shards and merged (:func:`merge_parts`) is byte-identical
+to an unsharded one.
 
 Beyond the paper, for real teleoperation whose phases differ in timing:
 
@@ -22,7 +27,6 @@ Beyond the paper, for real teleoperation whose phases differ in timing:
 from __future__ import annotations
 
 import logging
-import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -32,19 +36,20 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
+from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import DatasetReader, Episode, gripper_dims
-from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
-from tasks.params import PropagateParams
-from tasks.propagate import dtw as dtw_mod
-from tasks.propagate import features as feat_mod
-from tasks.propagate import seeds as seeds_mod
-from tasks.propagate import transfer as transfer_mod
+from tasks.errors import InputError
+from tasks.execution import current
+from tasks.params import GripperParams, Params, PropagateParams
+from tasks.progress import progress_bar
 from tasks.propagate.dtw import DTWResult, dtw_path
 from tasks.propagate.features import FeatureStats, episode_features
 from tasks.propagate.seeds import read_seed_labels
 from tasks.propagate.transfer import MappedSegment, index_map, mapped_codes, transfer_segments
-from tasks.schemas import LABELS, SEGMENTS, TableWriter, atomic_dir, conform
+from tasks.schemas import LABELS, SEGMENTS, TableWriter, conform
 from tasks.segments import (
     Segment,
     codes_to_segments,
@@ -62,10 +67,8 @@ AUTO_RHO_START = 0.05
 AUTO_RHO_GROWTH = 1.5
 
 
-def code_version() -> str:
-    import tasks.segments as segments_mod
-
-    return code_sha256(dtw_mod, feat_mod, seeds_mod, transfer_mod, segments_mod, Path(__file__))
+SEGMENTS_FILE = "segments.parquet"
+FRAME_LABELS_FILE = "frame_labels.parquet"
 
 
 @dataclass(frozen=True)
@@ -115,9 +118,11 @@ def propagate_episode(
     episode: int,
     gripper: np.ndarray,
     params: PropagateParams,
+    forcing: GripperParams,
     fps: float | None = None,
 ) -> EpisodeResult:
-    """Labels of one target episode from the best-aligned seed, then gripper-event forcing."""
+    """Labels of one target episode from the best-aligned seed, then gripper-event forcing (a seed keeps
+    its own labels untouched unless ``params.force_seeds``)."""
     tk = features.shape[0]
     own = next((s for s in seeds if s.episode == episode), None)
     if own is not None:  # a seed keeps its own labels
@@ -141,7 +146,9 @@ def propagate_episode(
         )
         best_seed, cost = seed.episode, float(res.cost)
     codes = mapped_codes(segs, tk)
-    windows = gripper_forcing_windows(gripper, params.gripper, fps)
+    if own is not None and not params.force_seeds:
+        return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, np.zeros(tk, dtype=bool))
+    windows = gripper_forcing_windows(gripper, forcing, fps)
     codes, forced = force_precision(codes, windows)
     return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, forced)
 
@@ -160,10 +167,10 @@ def _episode_tables(r: EpisodeResult) -> tuple[pa.Table, pa.Table]:
             note = "gripper_forced"
         elif not any(s.start < run.end and s.end > run.start for s in r.segments):
             note = "uncovered"
+        elif r.seed == r.episode and r.rho is None:
+            note = "seed"
         else:
             note = None
-        if r.rho is not None and note is None:
-            note = f"rho={r.rho:.4g}"
         notes.append(note)
         snap_a.append(src.snap_start if src is not None else None)
         snap_b.append(dst.snap_end if dst is not None else None)
@@ -179,6 +186,7 @@ def _episode_tables(r: EpisodeResult) -> tuple[pa.Table, pa.Table]:
             "dtw_cost": pa.array([None if np.isnan(r.cost) else r.cost] * n, pa.float64()),
             "snap_start": pa.array(snap_a, pa.int32()),
             "snap_end": pa.array(snap_b, pa.int32()),
+            "rho": pa.array([r.rho] * n, pa.float64()),
             "note": pa.array(notes, pa.string()),
         }
     )
@@ -203,111 +211,108 @@ def fit_stats(reader: DatasetReader, params: PropagateParams) -> FeatureStats:
     return FeatureStats.fit(_features(ep, params) for ep in reader.iter_episodes())
 
 
-def propagate_labels(
-    dataset: Path,
-    seed_labels: Path,
-    out_dir: Path,
-    params: PropagateParams,
-    episodes: Sequence[int] | None = None,
-    progress: bool = True,
-) -> StageManifest:
-    """Propagate the seed labels to ``episodes`` (default: all) of ``dataset``; publish ``out_dir`` atomically."""
-    started = time.time()
+def propagate_labels(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
+    """Propagate the seed labels to ``--episodes`` (default: all) of the dataset into ``out_dir``."""
+    pp, forcing = params.propagate, params.gripper
+    dataset, seed_labels = inputs["dataset"], inputs["seed_labels"]
     reader = DatasetReader(dataset)
     lengths = {i: m.length for i, m in reader.episodes.items()}
     seed_segments = read_seed_labels(seed_labels, lengths)
-    if params.seed_episodes is not None:
-        missing = sorted(set(params.seed_episodes) - set(seed_segments))
+    if pp.seed_episodes is not None:
+        missing = sorted(set(pp.seed_episodes) - set(seed_segments))
         if missing:
-            raise ValueError(
+            raise InputError(
                 f"{seed_labels}: propagate.seed_episodes lists {missing}, which have no labels there "
                 f"(labelled episodes: {sorted(seed_segments)})"
             )
-        seed_segments = {k: v for k, v in seed_segments.items() if k in params.seed_episodes}
-    targets = sorted(episodes) if episodes is not None else reader.episode_indices
+        seed_segments = {k: v for k, v in seed_segments.items() if k in pp.seed_episodes}
+    targets = list(inputs.episodes) if inputs.episodes is not None else reader.episode_indices
     for ep in targets:
         reader.episode(ep)  # existence check with a clear message
 
-    stats = fit_stats(reader, params)
+    stats = fit_stats(reader, pp)
     seeds = [
-        Seed(ep, stats.apply(_features(reader.read_episode(ep), params)), segs)
+        Seed(ep, stats.apply(_features(reader.read_episode(ep), pp)), segs)
         for ep, segs in sorted(seed_segments.items())
     ]
-    dims = gripper_dims(reader.info, params.gripper.dims)
+    dims = gripper_dims(reader.info, forcing.dims)
     g_range = gripper_range(reader, dims)
     hands = gripper_groups(reader.info, dims)
 
     def work(ep: Episode) -> EpisodeResult:
-        x = stats.apply(_features(ep, params))
+        x = stats.apply(_features(ep, pp))
         g = hand_signal(normalise_gripper(ep.action[:, list(dims)], *g_range), hands)
-        return propagate_episode(seeds, x, ep.index, g, params, reader.info.fps)
+        return propagate_episode(seeds, x, ep.index, g, pp, forcing, reader.info.fps)
 
-    costs: list[float] = []
-    precision_frames = frames = forced_frames = 0
-    rhos: list[float] = []
-    with atomic_dir(out_dir) as tmp:
-        seg_w = TableWriter(tmp / "segments.parquet", "segments")
-        lab_w = TableWriter(tmp / "frame_labels.parquet", "frame_labels")
-        with seg_w, lab_w:
-            for r in _run_ordered(
-                work, reader.iter_episodes(targets), params.workers, len(targets), progress
-            ):
-                seg, lab = _episode_tables(r)
-                seg_w.write(seg)
-                lab_w.write(lab)
-                if r.episode not in seed_segments and not np.isnan(r.cost):
-                    costs.append(r.cost)
-                if r.rho is not None:
-                    rhos.append(r.rho)
-                frames += r.length
-                precision_frames += int((r.codes == 1).sum())
-                forced_frames += int(r.forced.sum())
-        metrics: dict[str, Any] = {
-            "episodes": len(targets),
-            "frames": frames,
-            "precision_fraction": precision_frames / max(frames, 1),
-            "forced_fraction": forced_frames / max(frames, 1),
-            "dtw_cost_mean": float(np.mean(costs)) if costs else None,
-            "seconds": time.time() - started,
-        }
-        if params.rho == "auto" and rhos:
-            metrics["auto_rho"] = {"mean": float(np.mean(rhos)), "max": float(np.max(rhos))}
-        write_manifest(
-            tmp,
-            "propagate",
-            [tmp / "segments.parquet", tmp / "frame_labels.parquet"],
-            params,
-            code_version(),
-            inputs=[
-                input_ref("dataset", Path(dataset) / "meta" / "info.json"),
-                input_ref("seed_labels", Path(seed_labels)),
-            ],
-            backend={
-                "aligner": "banded_dtw",
-                "seed_episodes": sorted(seed_segments),
-                "gripper_dims": list(dims),
-            },
-            metrics=metrics,
-            started=started,
-            publish_as=Path(out_dir),
-        )
-    from tasks.manifest import read_manifest
-
-    return read_manifest(out_dir)
+    seg_w = TableWriter(out_dir / SEGMENTS_FILE, "segments")
+    lab_w = TableWriter(out_dir / FRAME_LABELS_FILE, "frame_labels")
+    with seg_w, lab_w:
+        for r in _run_ordered(work, reader.iter_episodes(targets), current().workers, len(targets)):
+            seg, lab = _episode_tables(r)
+            seg_w.write(seg)
+            lab_w.write(lab)
+    return StageResult(
+        outputs=[SEGMENTS_FILE, FRAME_LABELS_FILE],
+        backend={
+            "aligner": "banded_dtw",
+            "seed_episodes": sorted(seed_segments),
+            "gripper_dims": list(dims),
+        },
+        metrics=summarise(out_dir, pp),
+    )
 
 
-def _run_ordered(
-    fn: Any, items: Iterator[Episode], workers: int, total: int, progress: bool
-) -> Iterator[EpisodeResult]:
+def summarise(folder: Path, params: PropagateParams) -> dict[str, Any]:
+    """The stage's metrics, computed from its tables (so merged shards give exactly an unsharded run's)."""
+    frames = pq.read_table(folder / FRAME_LABELS_FILE, columns=["label", "forced"])
+    segs = pq.read_table(folder / SEGMENTS_FILE, columns=["episode_index", "seed_episode", "dtw_cost", "rho"])
+    n = frames.num_rows
+    precision = pc.sum(pc.equal(frames.column("label"), "precision")).as_py() or 0
+    forced = pc.sum(frames.column("forced")).as_py() or 0
+    # One cost and band per episode (repeated on its segments): first row of each episode.
+    eps = segs.column("episode_index").to_numpy()
+    first = np.flatnonzero(np.r_[True, eps[1:] != eps[:-1]]) if eps.size else np.zeros(0, int)
+    per_ep = segs.take(pa.array(first))
+    target = pc.not_equal(per_ep.column("episode_index"), per_ep.column("seed_episode"))
+    costs = per_ep.filter(pc.and_(target, pc.is_valid(per_ep.column("dtw_cost")))).column("dtw_cost")
+    rhos = per_ep.column("rho").drop_null().to_numpy()
+    metrics: dict[str, Any] = {
+        "episodes": int(first.size),
+        "frames": int(n),
+        "precision_fraction": precision / max(n, 1),
+        "forced_fraction": forced / max(n, 1),
+        "dtw_cost_mean": float(np.mean(costs.to_numpy())) if len(costs) else None,
+    }
+    if params.rho == "auto" and rhos.size:
+        metrics["auto_rho"] = {"mean": float(np.mean(rhos)), "max": float(np.max(rhos))}
+    return metrics
+
+
+def merge_parts(parts: Sequence[Path], params: Params, out_dir: Path, backend: dict[str, Any]) -> StageResult:
+    """The union of shard folders (disjoint, increasing episode ranges, in order) as one stage output:
+    tables concatenated row group by row group, which is exactly what an unsharded run writes."""
+    if not parts:
+        raise InputError("propagate: nothing to merge (no shards)")
+    for name, schema in ((SEGMENTS_FILE, "segments"), (FRAME_LABELS_FILE, "frame_labels")):
+        with TableWriter(out_dir / name, schema) as w:
+            for part in parts:
+                pf = pq.ParquetFile(Path(part) / name)
+                for rg in range(pf.num_row_groups):
+                    w.write(pf.read_row_group(rg))
+    return StageResult(
+        outputs=[SEGMENTS_FILE, FRAME_LABELS_FILE],
+        backend=backend,
+        metrics=summarise(out_dir, params.propagate),
+    )
+
+
+def _run_ordered(fn: Any, items: Iterator[Episode], workers: int, total: int) -> Iterator[EpisodeResult]:
     """``fn`` over ``items`` on ``workers`` threads, results in input order, at most ``2 * workers`` in flight."""
-    from rich.progress import Progress
-
-    with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task("propagate", total=total)
+    with progress_bar("propagate", total) as bar:
         if workers <= 1:
             for it in items:
                 yield fn(it)
-                bar.advance(task)
+                bar.advance()
             return
         window: deque[Future[EpisodeResult]] = deque()
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="propagate") as pool:
@@ -315,7 +320,7 @@ def _run_ordered(
                 window.append(pool.submit(fn, it))
                 if len(window) >= 2 * workers:
                     yield window.popleft().result()
-                    bar.advance(task)
+                    bar.advance()
             while window:
                 yield window.popleft().result()
-                bar.advance(task)
+                bar.advance()

@@ -1,6 +1,7 @@
 """relations stage: ``center_3d`` of every entity (paper Eq. 1) and gripper–object distances (Eq. 2).
 
-    compute_relations(dataset, tracks, out_dir, RelationsParams(...)) -> StageManifest
+    espada stage relations --dataset DIR [--tracks DIR] --out DIR [--episodes 0-9]
+    compute_relations(inputs, params, out_dir) -> StageResult   (tasks.contract)
     # writes OUT/centers.parquet (schema centers) and OUT/relations.parquet (schema relations)
 
 Sources (``params.source``):
@@ -30,7 +31,6 @@ when no camera has a valid relation, the first camera in that order (its distanc
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +38,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
-from tasks.params import RelationsParams
+from tasks.contract import StageInputs, StageResult
+from tasks.errors import InputError, MissingInputError
+from tasks.params import Params, RelationsParams
 from tasks.schemas import WORLD_CAMERA, TableWriter, read_table
 from tasks.tracks.build import ORACLE_FILE, TRACKS_FILE, camera_matches
 
@@ -79,14 +80,14 @@ def _as_matrix(entry: Any, where: str) -> np.ndarray:
             return np.array(
                 [[f, 0, (float(entry["width"]) - 1) / 2], [0, f, (float(entry["height"]) - 1) / 2], [0, 0, 1]]
             )
-        raise ValueError(
+        raise InputError(
             f"{where}: no camera matrix; expected 'K' (3x3), 'fx/fy/cx/cy' or 'fovy' with width/height"
         )
     K = np.asarray(entry, float)
     if K.shape == (9,):
         K = K.reshape(3, 3)
     if K.shape != (3, 3) or not np.isfinite(K).all() or abs(np.linalg.det(K)) < 1e-12:
-        raise ValueError(
+        raise InputError(
             f"{where}: camera matrix must be an invertible 3x3 of finite numbers, got {K.tolist()}"
         )
     return K
@@ -145,14 +146,14 @@ def camera_matrices(dataset: Path, cameras: list[str], params: RelationsParams) 
         found = _dataset_matrices(Path(dataset), cameras, params.fov_deg)
         if found is not None:
             return found
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{path}: no camera intrinsics for cameras {cameras}; set relations.intrinsics (or relations.fov_deg) "
             "in params.yaml, or provide sim/cameras.json"
         )
     try:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        raise InputError(f"{path}: not valid JSON ({exc})") from exc
     entries: dict[str, Any] = {}
     body = raw.get("cameras", raw) if isinstance(raw, dict) else raw
     if isinstance(body, list):
@@ -163,7 +164,7 @@ def camera_matrices(dataset: Path, cameras: list[str], params: RelationsParams) 
     for cam in cameras:
         key = next((k for k in entries if camera_matches(cam, k)), None)
         if key is None:
-            raise ValueError(f"{path}: no entry for camera {cam!r}; entries: {sorted(entries)}")
+            raise InputError(f"{path}: no entry for camera {cam!r}; entries: {sorted(entries)}")
         out[cam] = _as_matrix(entries[key], f"{path}:{key}")
     return out
 
@@ -261,66 +262,61 @@ def _positions(
 def _entities(present: set[str], params: RelationsParams, where: str) -> tuple[list[str], list[str]]:
     grippers = [g for g in params.grippers if g in present]
     if not grippers:
-        raise ValueError(
+        raise InputError(
             f"{where}: none of the gripper entities {list(params.grippers)} (relations.grippers) is present; "
             f"entities: {sorted(present)}"
         )
     if params.objects is not None:
         missing = [o for o in params.objects if o not in present]
         if missing:
-            raise ValueError(
+            raise InputError(
                 f"{where}: object(s) {missing} (relations.objects) absent; entities: {sorted(present)}"
             )
         objects = list(params.objects)
     else:
         objects = sorted(present - set(params.grippers))
     if not objects:
-        raise ValueError(f"{where}: no object entity besides the grippers; entities: {sorted(present)}")
+        raise InputError(f"{where}: no object entity besides the grippers; entities: {sorted(present)}")
     return grippers, objects
 
 
-def compute_relations(
-    dataset: Path, tracks: Path | None, out_dir: Path, params: RelationsParams
-) -> StageManifest:
-    """Run the relations stage (see the module docstring); returns the stage manifest."""
-    started = time.time()
-    dataset, out_dir = Path(dataset), Path(out_dir)
-    inputs = []
-    if params.source == "world":
+def compute_relations(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
+    """Run the relations stage (see the module docstring)."""
+    rp = params.relations
+    dataset = inputs["dataset"]
+    tracks = inputs.get("tracks")
+    if rp.source == "world":
         src = dataset / ORACLE_FILE
         table = read_table(src, "oracle")
         table = table.filter(pc.equal(table.column("camera"), WORLD_CAMERA))
         if table.num_rows == 0:
-            raise ValueError(
+            raise InputError(
                 f"{src}: no camera='world' rows; relations.source: world needs simulator positions"
             )
-        inputs.append(input_ref("oracle", src))
         cols = ("x", "y", "z")
     else:
         if tracks is None:
-            raise ValueError(
+            raise InputError(
                 "relations.source is 'camera' but no tracks were given (--tracks DIR of the tracks stage)"
             )
-        tracks = Path(tracks)
         src = tracks / TRACKS_FILE if tracks.is_dir() else tracks
         table = read_table(src, "tracks")
         if table.num_rows == 0:
-            raise ValueError(f"{src}: the tracks table is empty")
-        inputs.append(input_ref("tracks", tracks))
+            raise InputError(f"{src}: the tracks table is empty")
         cols = ("centroid_u", "centroid_v", "depth")
+    if inputs.episodes is not None:
+        have = set(pc.unique(table.column("episode_index")).to_pylist())
+        missing = sorted(set(inputs.episodes) - have)
+        if missing:
+            raise InputError(f"{src}: --episodes {missing} have no rows here (episodes present: {sorted(have)})")
+        table = table.filter(pc.is_in(table.column("episode_index"), pa.array(inputs.episodes, pa.int64())))
     where = str(src)
     present = set(table.column("entity").to_pylist())
-    grippers, objects = _entities(present, params, where)
+    grippers, objects = _entities(present, rp, where)
     entities = grippers + objects
-    cameras = camera_order(sorted(set(table.column("camera").to_pylist())), params.preferred_cameras)
-    n_pref = sum(any(camera_matches(c, p) for p in params.preferred_cameras) for c in cameras)
-    K = camera_matrices(dataset, cameras, params) if params.source == "camera" else {}
-    if params.source == "camera" and params.intrinsics is None:
-        cams_file = next(
-            (p for p in (dataset / CAMERAS_FILE, dataset / "meta" / "cameras.json") if p.is_file()),
-            dataset / "meta" / "info.json",
-        )
-        inputs.append(input_ref("cameras", cams_file))
+    cameras = camera_order(sorted(set(table.column("camera").to_pylist())), rp.preferred_cameras)
+    n_pref = sum(any(camera_matches(c, p) for p in rp.preferred_cameras) for c in cameras)
+    K = camera_matrices(dataset, cameras, rp) if rp.source == "camera" else {}
 
     eps = table.column("episode_index").to_numpy()
     order = np.argsort(eps, kind="stable")
@@ -335,11 +331,11 @@ def compute_relations(
         for rows in groups:
             ep = int(eps[rows[0]])
             frames, vals = _positions(table, rows, cameras, entities, cols)
-            if params.source == "camera":
+            if rp.source == "camera":
                 xyz = np.full_like(vals, np.nan)
                 for ci, cam in enumerate(cameras):
                     v = vals[ci].reshape(-1, 3)
-                    xyz[ci] = back_project(v[:, 0], v[:, 1], v[:, 2], K[cam], params.z_scale).reshape(
+                    xyz[ci] = back_project(v[:, 0], v[:, 1], v[:, 2], K[cam], rp.z_scale).reshape(
                         vals[ci].shape
                     )
             else:
@@ -352,23 +348,18 @@ def compute_relations(
             valid_frames[ep], n_frames[ep] = n_valid, int(frames.size)
         if not any(valid_frames.values()):
             # Raised inside the writers' context, so neither table is published.
-            raise ValueError(
+            raise InputError(
                 f"{where}: no frame of any episode has a valid gripper–object distance (grippers {grippers}, "
                 f"objects {objects}); every detection or depth is missing"
             )
-    return write_manifest(
-        out_dir,
-        STAGE,
-        [out_dir / CENTERS_FILE, out_dir / RELATIONS_FILE],
-        params,
-        code_sha256(Path(__file__).parent),
-        inputs=inputs,
+    return StageResult(
+        outputs=[CENTERS_FILE, RELATIONS_FILE],
         backend={
-            "source": params.source,
+            "source": rp.source,
             "cameras": cameras,
             "grippers": grippers,
             "objects": objects,
-            "units": "metres" if params.source == "world" else f"camera depth x z_scale={params.z_scale}",
+            "units": "metres" if rp.source == "world" else f"camera depth x z_scale={rp.z_scale}",
         },
         metrics={
             "episodes": len(valid_frames),
@@ -377,5 +368,4 @@ def compute_relations(
             },
             "episodes_without_valid_relations": sorted(e for e, n in valid_frames.items() if n == 0),
         },
-        started=started,
     )

@@ -1,4 +1,5 @@
-"""Simulated sample demonstrations (``espada sample ...``); see :mod:`tasks.sample.aloha`."""
+"""Simulated sample demonstrations (``espada sample ...``): :mod:`tasks.sample.stage` (the stage),
+:mod:`tasks.sample.sim` (simulation) and :mod:`tasks.sample.tables` (ground-truth tables)."""
 
 import os
 

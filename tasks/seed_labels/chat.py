@@ -25,17 +25,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tasks.errors import EspadaError
 from tasks.params import LlmParams
 from tasks.schemas import atomic_path
 
 EXCHANGES_FILE = "llm_exchanges.jsonl"
 
 
-class LlmError(RuntimeError):
+class LlmError(EspadaError, RuntimeError):
     """The VLM/LLM gave no valid answer (unreachable endpoint, timeouts, invalid answers after the retries)."""
 
 
-class LlmConfigError(ValueError):
+class LlmConfigError(EspadaError, ValueError):
     """The llm/vlm backend is not configured (no endpoint or model); the message names the params key and env var."""
 
 
@@ -105,6 +106,10 @@ def redact_images(messages: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+RUN_KEYS = ("time", "latency_s")
+"""Record keys that describe one execution, not the exchange: kept in memory, left out of the file."""
+
+
 class ExchangeLog:
     """Exchanges of one stage run, plus an optional earlier log to replay answers from."""
 
@@ -149,11 +154,21 @@ class ExchangeLog:
         return record
 
     def write(self, path: Path) -> Path:
+        """The exchanges as JSON lines, without wall times and latencies (:data:`RUN_KEYS`): the file is
+        a stage output, a function of the requests and answers; :meth:`timings` has those for the run record."""
         with atomic_path(Path(path)) as tmp:
             tmp.write_text(
-                "".join(json.dumps(r, sort_keys=True, ensure_ascii=False) + "\n" for r in self.records)
+                "".join(
+                    json.dumps({k: v for k, v in r.items() if k not in RUN_KEYS}, sort_keys=True, ensure_ascii=False)
+                    + "\n"
+                    for r in self.records
+                )
             )
         return Path(path)
+
+    def timings(self) -> dict[str, Any]:
+        latencies = [float(r.get("latency_s") or 0.0) for r in self.records]
+        return {"requests": len(self.records), "latency_s": round(sum(latencies), 3)}
 
 
 class ChatClient:

@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tasks.errors import InputError
 from tasks.params import GripperParams, RulesParams
 from tasks.segments import CASUAL, PRECISION, Segment, codes_to_segments, gripper_forcing_windows
 
@@ -384,7 +385,7 @@ def segment_episode(
     """Segment one episode (pure): relations when it has any valid one, else proprioception."""
     n = ev.length
     if n <= 0:
-        raise ValueError(f"segment_episode: episode length {n}; expected at least one frame")
+        raise InputError(f"segment_episode: episode length {n}; expected at least one frame")
     if n < rules.l_min:
         note = f"episode of {n} frames is shorter than l_min={rules.l_min}: one precision segment"
         src = "relations" if ev.has_relations else "proprioception"
@@ -395,7 +396,7 @@ def segment_episode(
         source, note = "relations", "rules on gripper-object relations r_t"
     else:
         if ev.joint_speed is None and ev.gripper_command is None:
-            raise ValueError("segment_episode: no valid relation and no proprioception to segment from")
+            raise InputError("segment_episode: no valid relation and no proprioception to segment from")
         evidence = proprio_evidence(ev, rules, gripper or GripperParams())
         votes = evidence
         source, note = (

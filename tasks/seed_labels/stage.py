@@ -1,7 +1,8 @@
 """seed_labels stage: casual/precision segments of the seed episode (paper §A, "Reproducible seed segmentation").
 
-    segment_seed(dataset, relations, out_dir, SeedLabelsParams(...), GripperParams(...)) -> StageManifest
-    # writes OUT/segments.parquet (schema segments) for params.seed_episode
+    espada stage seed_labels --dataset DIR [--relations DIR] --out DIR [--episodes 0-19]
+    segment_seed(inputs, params, out_dir) -> StageResult   (tasks.contract; reads seed_labels + gripper)
+    # writes OUT/segments.parquet (schema segments) for seed_labels.seed_episode (default: the first)
 
 ``relations`` is the relations stage's folder (``centers.parquet`` + ``relations.parquet``); with
 ``None`` the segmenter falls back to proprioception only (gripper events and the joint-speed profile),
@@ -18,15 +19,13 @@ which the segments' ``note`` and the manifest's ``backend.input`` record. Backen
   fell back and why; ``fail`` raises (the exchanges are still written, for the audit).
 
 :func:`load_evidence` + :func:`tasks.seed_labels.rules.segment_episode` segment any single episode;
-``segment_seed(..., episodes=[...])`` labels several episodes, each on its own.
+``--episodes`` labels several episodes, each on its own.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +33,10 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
+from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import DatasetError, DatasetReader, gripper_dims
-from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
-from tasks.params import GripperParams, SeedLabelsParams
+from tasks.errors import InputError
+from tasks.params import GripperParams, Params, SeedLabelsParams
 from tasks.relations.compute import CENTERS_FILE, RELATIONS_FILE
 from tasks.schemas import TableWriter, read_frame
 from tasks.seed_labels.chat import (
@@ -94,17 +94,17 @@ class RelationsTables:
         """Distances and gripper positions of ``episode`` on the selected camera of each frame."""
         rel = self.relations.filter(pl.col("episode_index") == episode)
         if rel.height == 0:
-            raise ValueError(f"{self.relations_path}: no rows for episode {episode}")
+            raise InputError(f"{self.relations_path}: no rows for episode {episode}")
         bad = rel.filter((pl.col("frame_index") < 0) | (pl.col("frame_index") >= length))
         if bad.height:
-            raise ValueError(
+            raise InputError(
                 f"{self.relations_path}: episode {episode} has frame_index {bad['frame_index'][0]} outside "
                 f"[0, {length}) (the dataset's episode length)"
             )
         sel = rel.filter(pl.col("selected"))
         dup = sel.group_by(["frame_index", "gripper", "object"]).len().filter(pl.col("len") > 1)
         if dup.height:
-            raise ValueError(
+            raise InputError(
                 f"{self.relations_path}: episode {episode}, frame {dup['frame_index'][0]}: more than one "
                 "selected camera; expected exactly one per frame (column 'selected')"
             )
@@ -119,7 +119,7 @@ class RelationsTables:
         d = sel["distance"].to_numpy().astype(float)  # nulls become NaN
         dist[f, j] = d
         if not np.isfinite(dist).any():
-            raise ValueError(
+            raise InputError(
                 f"{self.relations_path}: episode {episode} has no valid gripper–object distance in any frame "
                 "(column 'distance' is null throughout); fix the tracks/relations, or run seed_labels without "
                 "--relations to segment from proprioception only"
@@ -317,56 +317,56 @@ def label_episode(
     return seg, finish_episode(seg, ev, params, gripper, episode, "rules")
 
 
-def segment_seed(
-    dataset: Path,
-    relations: Path | None,
-    out_dir: Path,
-    params: SeedLabelsParams,
-    gripper: GripperParams,
-    episodes: Sequence[int] | None = None,
-) -> StageManifest:
-    """Run the seed_labels stage on ``params.seed_episode`` (or on each of ``episodes``, independently)."""
-    started = time.time()
-    dataset, out_dir = Path(dataset), Path(out_dir)
-    llm = LlmBackend(params) if params.backend == "llm" else None  # configuration errors: before any work
-    reader = DatasetReader(dataset)
-    todo = list(episodes) if episodes is not None else [params.seed_episode]
+def seed_episodes(reader: DatasetReader, params: SeedLabelsParams, episodes: tuple[int, ...] | None) -> list[int]:
+    """The episodes to segment: ``--episodes`` when given, else ``seed_episode`` (default: the first)."""
+    if episodes is not None:
+        todo = list(episodes)
+    elif params.seed_episode is not None:
+        todo = [params.seed_episode]
+    else:
+        todo = reader.episode_indices[:1]
     for ep in todo:
         reader.episode(ep)  # a clear DatasetError naming the episode and the ones that exist
+    return todo
+
+
+def segment_seed(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
+    """The seed_labels stage: segment ``seed_labels.seed_episode`` (or each of ``--episodes``, independently)."""
+    sp, gripper = params.seed_labels, params.gripper
+    dataset, relations = inputs["dataset"], inputs.get("relations")
+    llm = LlmBackend(sp) if sp.backend == "llm" else None  # configuration errors: before any work
+    reader = DatasetReader(dataset)
+    todo = seed_episodes(reader, sp, inputs.episodes)
     try:
         dims = gripper_dims(reader.info, gripper.dims)
     except DatasetError as exc:
-        raise DatasetError(
-            f"{exc} (gripper dims for seed_labels; params.yaml propagate.gripper.dims)"
-        ) from None
+        raise DatasetError(f"{exc} (gripper dims for seed_labels; params.yaml gripper.dims)") from None
     value_range = gripper_range(reader, dims)
-    tables = RelationsTables(Path(relations)) if relations is not None else None
-    inputs = [input_ref("dataset_meta", dataset / "meta")]
-    if tables is not None:
-        inputs.append(input_ref("relations", tables.folder))
+    tables = RelationsTables(relations) if relations is not None else None
     per_episode: dict[str, Any] = {}
     fallbacks: dict[str, str] = {}
-    extra: list[Path] = []
+    extra: list[str] = []
+    timings: dict[str, Any] = {}
     try:
         with TableWriter(out_dir / SEGMENTS_FILE, "segments") as w:
             for ep in todo:
                 ev = load_evidence(dataset, tables, ep, gripper, reader, value_range)
                 info: dict[str, Any] = {}
                 if llm is None:
-                    seg, rows = label_episode(ev, params, gripper, ep)
+                    seg, rows = label_episode(ev, sp, gripper, ep)
                 else:
                     try:
                         seg, info = llm.segment(reader, tables, ev, ep)
-                        rows = finish_episode(seg, ev, params, gripper, ep, "llm")
+                        rows = finish_episode(seg, ev, sp, gripper, ep, "llm")
                     except LlmError as exc:
-                        if params.llm_fallback == "fail":
+                        if sp.llm_fallback == "fail":
                             raise LlmError(
                                 f"seed_labels llm: {exc} (seed_labels.llm_fallback: fail; the exchanges are in "
                                 f"{out_dir / EXCHANGES_FILE})"
                             ) from None
                         log.warning("seed_labels llm: %s; segmenting episode %d with 'rules'", exc, ep)
                         fallbacks[str(ep)] = str(exc)
-                        seg, rows = label_episode(ev, params, gripper, ep)
+                        seg, rows = label_episode(ev, sp, gripper, ep)
                         info = {"fallback": "rules", "reason": str(exc)}
                 w.write(rows)
                 per_episode[str(ep)] = {
@@ -377,32 +377,24 @@ def segment_seed(
                 }
     finally:
         if llm is not None:
-            extra = llm.write(out_dir)
-    backend = _backend_record(params, llm, per_episode, fallbacks)
+            extra = [p.name for p in llm.write(out_dir)]
+            timings = llm.log.timings()
+    backend = _backend_record(sp, llm, per_episode, fallbacks)
     sources = sorted({v["input"] for v in per_episode.values()})
     backend.update(
         {
             "input": sources[0] if len(sources) == 1 else sources,
             "proprioception_only": tables is None,
             "gripper_dims": list(dims),
-            "force_gripper": params.force_gripper,
+            "force_gripper": sp.force_gripper,
+            "episodes": todo,
         }
     )
-    return write_manifest(
-        out_dir,
-        STAGE,
-        [out_dir / SEGMENTS_FILE, *extra],
-        {"seed_labels": params.model_dump(mode="json"), "gripper": gripper.model_dump(mode="json")},
-        code_sha256(
-            Path(__file__).parent,
-            Path(__file__).parents[1] / "segments.py",
-            Path(__file__).parents[1] / "tracks" / "video.py",
-            Path(__file__).parents[1] / "tracks" / "weights.py",
-        ),
-        inputs=inputs,
+    return StageResult(
+        outputs=[SEGMENTS_FILE, *extra],
         backend=backend,
         metrics={"episodes": per_episode},
-        started=started,
+        timings=timings,
     )
 
 
@@ -448,7 +440,7 @@ def preview_llm_prompt(
     from tasks.seed_labels.llm import build_messages
 
     reader = DatasetReader(Path(dataset))
-    ep = params.seed_episode if episode is None else episode
+    ep = episode if episode is not None else seed_episodes(reader, params, None)[0]
     meta = reader.episode(ep)
     tables = RelationsTables(Path(relations))
     ev = load_evidence(Path(dataset), tables, ep, gripper, reader)
@@ -457,7 +449,7 @@ def preview_llm_prompt(
         data = json.loads(Path(summary).read_text())
         found = [s["summary"] for s in data.get("summaries", []) if s.get("episode") == ep]
         if not found:
-            raise ValueError(f"{summary}: no summary for episode {ep}")
+            raise InputError(f"{summary}: no summary for episode {ep}")
         attached = found[0]
     messages, stats = build_messages(ev, ep, meta.tasks[0] if meta.tasks else None, attached, params)
     return messages, {"episode": ep, **stats}

@@ -39,6 +39,7 @@ from pydantic import (
 )
 
 from tasks.dataset.reader import DatasetReader
+from tasks.errors import InputError
 from tasks.params import SeedLabelsParams, VlmParams
 from tasks.seed_labels.chat import ChatClient, ExchangeLog, LlmError, resolve_endpoint, sha256_json
 from tasks.seed_labels.llm import _json_body, compact_json, frame_record
@@ -60,7 +61,7 @@ class SummaryStep(BaseModel):
     @model_validator(mode="after")
     def _ordered(self) -> SummaryStep:
         if self.end_frame < self.start_frame:
-            raise ValueError(f"end_frame {self.end_frame} is before start_frame {self.start_frame}")
+            raise InputError(f"end_frame {self.end_frame} is before start_frame {self.start_frame}")
         return self
 
 
@@ -79,14 +80,14 @@ class EpisodeSummary(BaseModel):
         length = (info.context or {}).get("length")
         for i in range(1, len(steps)):
             if steps[i].start_frame < steps[i - 1].start_frame:
-                raise ValueError(
+                raise InputError(
                     f"steps are not chronological: step {i} starts at frame {steps[i].start_frame}, "
                     f"before step {i - 1} ({steps[i - 1].start_frame})"
                 )
         if length is not None:
             for i, s in enumerate(steps):
                 if s.end_frame >= length:
-                    raise ValueError(
+                    raise InputError(
                         f"step {i} ends at frame {s.end_frame}; the episode has frames 0..{length - 1}"
                     )
         return steps
@@ -97,12 +98,12 @@ def parse_summary(text: str, length: int) -> EpisodeSummary:
     try:
         obj = json.loads(_json_body(text))
     except json.JSONDecodeError as exc:
-        raise ValueError(f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+        raise InputError(f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     try:
         return EpisodeSummary.model_validate(obj, context={"length": length})
     except ValidationError as exc:
         msgs = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'summary'}: {e['msg']}" for e in exc.errors())
-        raise ValueError(msgs) from None
+        raise InputError(msgs) from None
 
 
 def summary_camera(reader: DatasetReader, selected: list[str], params: VlmParams) -> str:
@@ -113,7 +114,7 @@ def summary_camera(reader: DatasetReader, selected: list[str], params: VlmParams
 
         match = [c for c in videos if camera_matches(c, params.camera)]
         if not match:
-            raise ValueError(
+            raise InputError(
                 f"seed_labels.vlm.camera {params.camera!r} is not a video camera; videos: {videos}"
             )
         return match[0]

@@ -1,6 +1,7 @@
 """tracks stage: per-frame 2D detections of every task entity, per camera (paper §A, object tracking).
 
-    build_tracks(dataset, out_dir, TracksParams(...)) -> StageManifest   # writes OUT/tracks.parquet
+    espada stage tracks --dataset DIR --out DIR [--keyframes FILE] [--episodes 0,3-5]
+    build_tracks(inputs, params, out_dir) -> StageResult   # writes OUT/tracks.parquet (tasks.contract)
 
 The backend is chosen by ``params.backend``:
 
@@ -20,21 +21,19 @@ no track) and lists those never found in ``metrics.per_episode.*.never_found``.
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
-from tasks.params import TracksParams
+from tasks.contract import StageInputs, StageResult
+from tasks.errors import InputError
+from tasks.params import Params, TracksParams
 from tasks.schemas import TRACKS, WORLD_CAMERA, TableWriter, read_table
-
-if TYPE_CHECKING:
-    from tasks.tracks.grounded_sam2 import BackendRun
+from tasks.tracks.backend import BackendRun
 
 STAGE = "tracks"
 TRACKS_FILE = "tracks.parquet"
@@ -52,20 +51,24 @@ def select_cameras(available: list[str], wanted: tuple[str, ...], where: str) ->
         return list(available)
     chosen = [c for c in available if any(camera_matches(c, w) for w in wanted)]
     if not chosen:
-        raise ValueError(
+        raise InputError(
             f"{where}: none of the cameras {list(wanted)} (tracks.cameras in params.yaml) is present; "
             f"available cameras: {available or '(none)'}"
         )
     return chosen
 
 
-def _oracle_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict[str, Any]]:
+def _oracle_backend(
+    dataset: Path, params: TracksParams, episodes: Sequence[int] | None
+) -> tuple[pa.Table, dict[str, Any]]:
     path = Path(dataset) / ORACLE_FILE
     oracle = read_table(path, "oracle")
+    if episodes is not None:
+        oracle = oracle.filter(pc.is_in(oracle.column("episode_index"), pa.array(list(episodes), pa.int64())))
     cams = oracle.column("camera")
     camera_rows = oracle.filter(pc.not_equal(cams, WORLD_CAMERA))
     if camera_rows.num_rows == 0:
-        raise ValueError(
+        raise InputError(
             f"{path}: has only camera='world' rows, no per-camera masks; generate the sample with "
             "'--render top', or use relations.source: world (no tracks needed)"
         )
@@ -76,7 +79,7 @@ def _oracle_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict
     declared = [e.name for e in params.entities]
     found = [n for n in declared if n in present]
     if not found:
-        raise ValueError(
+        raise InputError(
             f"{path}: none of the entities {declared} (tracks.entities in params.yaml) has camera rows; "
             f"entities present: {sorted(present)}"
         )
@@ -111,7 +114,7 @@ def _oracle_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict
     )
     info = {
         "name": "oracle",
-        "source_file": str(path),
+        "source_file": ORACLE_FILE.as_posix(),
         "cameras": chosen,
         "entities": found,
         "missing_entities": [n for n in declared if n not in present],
@@ -119,16 +122,23 @@ def _oracle_backend(dataset: Path, params: TracksParams) -> tuple[pa.Table, dict
     return table, info
 
 
-def _grounded_sam2_backend(dataset: Path, params: TracksParams) -> BackendRun:
+def _grounded_sam2_backend(
+    dataset: Path, params: TracksParams, episodes: Sequence[int] | None, keyframes: Path | None
+) -> BackendRun:
     from tasks.tracks.grounded_sam2 import grounded_sam2_backend
 
-    return grounded_sam2_backend(dataset, params)
+    return grounded_sam2_backend(dataset, params, episodes, keyframes)
 
 
-def _oracle_run(dataset: Path, params: TracksParams) -> BackendRun:
-    from tasks.tracks.grounded_sam2 import BackendRun
-
-    table, info = _oracle_backend(dataset, params)
+def _oracle_run(
+    dataset: Path, params: TracksParams, episodes: Sequence[int] | None, keyframes: Path | None
+) -> BackendRun:
+    if keyframes is not None:
+        raise InputError(
+            f"--keyframes {keyframes}: the oracle backend takes the simulator's masks; keyframes seed the "
+            "grounded_sam2 backend (tracks.backend: grounded_sam2)"
+        )
+    table, info = _oracle_backend(dataset, params, episodes)
     order = pc.sort_indices(
         table,
         sort_keys=[
@@ -145,23 +155,20 @@ def _oracle_run(dataset: Path, params: TracksParams) -> BackendRun:
         table.slice(int(a), int(b - a))
         for a, b in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [eps.size]]), strict=True)
     ]
-    return BackendRun(iter(pieces), info, [input_ref("oracle", Path(dataset) / ORACLE_FILE)])
+    return BackendRun(iter(pieces), info)
 
 
-BACKENDS: dict[str, Callable[[Path, TracksParams], BackendRun]] = {
+BACKENDS: dict[str, Callable[[Path, TracksParams, Sequence[int] | None, Path | None], BackendRun]] = {
     "oracle": _oracle_run,
     "grounded_sam2": _grounded_sam2_backend,
 }
 
 
-def build_tracks(dataset: Path, out_dir: Path, params: TracksParams) -> StageManifest:
-    """Run the tracks stage: ``OUT/tracks.parquet`` (schema ``tracks``), one row group per episode."""
-    started = time.time()
-    dataset, out_dir = Path(dataset), Path(out_dir)
-    backend = BACKENDS.get(params.backend)
-    if backend is None:
-        raise ValueError(f"tracks backend {params.backend!r} is unknown; available: {sorted(BACKENDS)}")
-    run = backend(dataset, params)
+def build_tracks(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
+    """The tracks stage: ``OUT/tracks.parquet`` (schema ``tracks``), one row group per episode."""
+    tp = params.tracks
+    backend = BACKENDS[tp.backend]
+    run = backend(inputs["dataset"], tp, inputs.episodes, inputs.get("keyframes"))
     out = out_dir / TRACKS_FILE
     rows = valid = 0
     episodes: set[int] = set()
@@ -171,13 +178,8 @@ def build_tracks(dataset: Path, out_dir: Path, params: TracksParams) -> StageMan
             rows += table.num_rows
             valid += pc.sum(pc.is_valid(table.column("score"))).as_py() or 0
             episodes.update(pc.unique(table.column("episode_index")).to_pylist())
-    return write_manifest(
-        out_dir,
-        STAGE,
-        [out],
-        params,
-        code_sha256(Path(__file__).parent),
-        inputs=run.inputs,
+    return StageResult(
+        outputs=[TRACKS_FILE],
         backend=run.info,
         metrics={
             "rows": rows,
@@ -186,7 +188,7 @@ def build_tracks(dataset: Path, out_dir: Path, params: TracksParams) -> StageMan
             "episodes": len(episodes),
             **run.metrics,
         },
-        started=started,
+        timings=run.timings,
     )
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from tasks.dataset.reader import DatasetInfo
+from tasks.errors import InputError
 from tasks.params import DepthParams
 
 
@@ -27,7 +28,7 @@ def depth_stream(info: DatasetInfo, camera: str, params: DepthParams) -> str:
     videos = list(info.video_cameras)
     if params.stream is not None:
         if params.stream not in videos:
-            raise ValueError(
+            raise InputError(
                 f"{info.root}: tracks.depth.stream {params.stream!r} is not a video feature; videos: {videos}"
             )
         return params.stream
@@ -38,7 +39,7 @@ def depth_stream(info: DatasetInfo, camera: str, params: DepthParams) -> str:
         return match[0]
     if len(marked) == 1 and not match:
         return marked[0]
-    raise ValueError(
+    raise InputError(
         f"{info.root}: tracks.depth.source is 'dataset' but no single depth video matches camera {camera!r} "
         f"(videos marked video.is_depth_map: {marked or 'none'}); set tracks.depth.stream"
     )

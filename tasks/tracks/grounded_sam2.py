@@ -1,8 +1,8 @@
 """The ``grounded_sam2`` tracks backend: open-vocabulary tracks with depth from demonstration videos (paper §A).
 
-    run = grounded_sam2_backend(dataset, TracksParams(backend="grounded_sam2", ...))
+    run = grounded_sam2_backend(dataset, TracksParams(backend="grounded_sam2", ...), episodes, keyframes)
     for table in run.episodes: ...        # one tracks table per episode, streamed
-    run.info, run.metrics                 # manifest backend (model identities) and metrics
+    run.info, run.metrics, run.timings    # manifest backend (model identities), metrics, run record
 
 Per episode and camera the video is decoded in chunks of ``grounded_sam2.chunk_frames`` frames
 (:mod:`tasks.tracks.video`); each frame goes through :class:`tasks.tracks.tracker.MultiTracker`
@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +30,10 @@ import numpy as np
 import pyarrow as pa
 
 from tasks.dataset.reader import DatasetReader
-from tasks.manifest import InputRef, input_ref
+from tasks.errors import InputError
 from tasks.params import TracksParams
 from tasks.schemas import TRACKS
+from tasks.tracks.backend import BackendRun
 from tasks.tracks.depth import depth_stream, is_depth_stream, smooth_depth
 from tasks.tracks.keyframes import Keyframes, load_keyframes
 from tasks.tracks.masks import encode_rle
@@ -49,18 +50,6 @@ from tasks.tracks.weights import model_identity, pick_device, resolve_weights, t
 log = logging.getLogger(__name__)
 
 SOURCES = ("grounded_sam2", "keyframe", "keep_alive")
-
-
-@dataclass
-class BackendRun:
-    """What a tracks backend hands to :func:`tasks.tracks.build.build_tracks`."""
-
-    episodes: Iterator[pa.Table]
-    """One tracks table per episode (consumed once, in order)."""
-    info: dict[str, Any]
-    inputs: list[InputRef] = field(default_factory=list)
-    metrics: dict[str, Any] = field(default_factory=dict)
-    """Filled while ``episodes`` is consumed."""
 
 
 @dataclass
@@ -98,15 +87,15 @@ def load_models(params: TracksParams) -> Models:
 
 
 def _episodes(
-    reader: DatasetReader, params: TracksParams, camera_keys: list[str]
+    reader: DatasetReader, episodes: Sequence[int] | None, camera_keys: list[str]
 ) -> tuple[list[int], dict[str, str]]:
     """Episodes to track and the ones skipped (with why): explicit ones must have their videos."""
     skipped: dict[str, str] = {}
-    if params.episodes is not None:
-        for ep in params.episodes:
+    if episodes is not None:
+        for ep in episodes:
             for cam in camera_keys:
                 reader.video(ep, cam)  # DatasetError naming the path when absent
-        return list(params.episodes), skipped
+        return list(episodes), skipped
     todo = []
     for ep, meta in reader.episodes.items():
         missing = [c for c in camera_keys if c not in meta.videos or not meta.videos[c].exists]
@@ -115,7 +104,7 @@ def _episodes(
         else:
             todo.append(ep)
     if not todo:
-        raise ValueError(
+        raise InputError(
             f"{reader.root}: no episode has videos for cameras {camera_keys} (tracks.cameras); "
             "the grounded_sam2 backend needs the camera videos"
         )
@@ -209,7 +198,7 @@ def track_episode(
             elif depth_chunks is not None:
                 dch = next(depth_chunks, None)
                 if dch is None or not np.array_equal(dch.frame_index, ch.frame_index):
-                    raise ValueError(
+                    raise InputError(
                         f"episode {episode}: the depth stream's frames do not line up with camera {camera!r} at "
                         f"frames {int(ch.frame_index[0])}..{int(ch.frame_index[-1])}"
                     )
@@ -264,7 +253,12 @@ def _summary(per_episode: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def grounded_sam2_backend(dataset: Path, params: TracksParams) -> BackendRun:
+def grounded_sam2_backend(
+    dataset: Path,
+    params: TracksParams,
+    episodes: Sequence[int] | None = None,
+    keyframes_file: Path | None = None,
+) -> BackendRun:
     """Set up the backend (weights, cameras, episodes, keyframes: every check before any frame is decoded)."""
     import torch
 
@@ -278,15 +272,9 @@ def grounded_sam2_backend(dataset: Path, params: TracksParams) -> BackendRun:
         for cam in cameras:
             depth_stream(reader.info, cam, params.depth)
     entities = [e.name for e in params.entities]
-    keyframes = load_keyframes(params.keyframes, entities)
-    todo, skipped = _episodes(reader, params, cameras)
+    keyframes = load_keyframes(str(keyframes_file) if keyframes_file else None, entities)
+    todo, skipped = _episodes(reader, episodes, cameras)
     models = load_models(params)
-    inputs = [input_ref("dataset_meta", dataset / "meta")]
-    for ep in todo:
-        for cam in cameras:
-            inputs.append(input_ref(f"video:{ep}:{cam}", reader.video(ep, cam).path))
-    if params.keyframes:
-        inputs.append(input_ref("keyframes", Path(params.keyframes)))
     info: dict[str, Any] = {
         "name": "grounded_sam2",
         "models": models.identities,
@@ -306,8 +294,9 @@ def grounded_sam2_backend(dataset: Path, params: TracksParams) -> BackendRun:
         "skipped_episodes": skipped,
     }
     metrics: dict[str, Any] = {}
+    timings: dict[str, Any] = {}
 
-    def episodes() -> Iterator[pa.Table]:
+    def tables() -> Iterator[pa.Table]:
         per_episode: dict[str, dict[str, Any]] = {}
         cuda = models.device.startswith("cuda")
         if cuda:
@@ -329,11 +318,11 @@ def grounded_sam2_backend(dataset: Path, params: TracksParams) -> BackendRun:
             yield pa.concat_tables(tables)
         wall = time.perf_counter() - started
         metrics.update(_summary(per_episode))
-        metrics["frames_per_second"] = metrics["frames"] / wall if wall > 0 else None
-        metrics["gpu_peak_memory_gib"] = torch.cuda.max_memory_allocated() / 2**30 if cuda else None
+        timings["frames_per_second"] = metrics["frames"] / wall if wall > 0 else None
+        timings["gpu_peak_memory_gib"] = torch.cuda.max_memory_allocated() / 2**30 if cuda else None
         metrics["per_episode"] = {
             k: {kk: vv for kk, vv in v.items() if kk != "label_map"} for k, v in per_episode.items()
         }
         metrics["label_map"] = {k: v["label_map"] for k, v in per_episode.items()}
 
-    return BackendRun(episodes(), info, inputs, metrics)
+    return BackendRun(tables(), info, metrics, timings)

@@ -30,6 +30,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from tasks.errors import InputError, MissingInputError
+
 
 class Keyframe(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -45,22 +47,22 @@ class Keyframe(BaseModel):
     @model_validator(mode="after")
     def _one_prompt(self) -> Keyframe:
         if (self.box is None) == (self.points is None):
-            raise ValueError("give exactly one of 'box' or 'points'")
+            raise InputError("give exactly one of 'box' or 'points'")
         if self.box is not None:
             x0, y0, x1, y1 = self.box
             if not (x1 > x0 and y1 > y0):
-                raise ValueError(f"box {list(self.box)} must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0")
+                raise InputError(f"box {list(self.box)} must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0")
         if self.points is not None:
             if not self.points:
-                raise ValueError("'points' is empty")
+                raise InputError("'points' is empty")
             if self.labels is not None and len(self.labels) != len(self.points):
-                raise ValueError(f"{len(self.labels)} labels for {len(self.points)} points")
+                raise InputError(f"{len(self.labels)} labels for {len(self.points)} points")
             if self.labels is not None and not set(self.labels) <= {0, 1}:
-                raise ValueError(f"labels must be 0 (background) or 1 (foreground), got {list(self.labels)}")
+                raise InputError(f"labels must be 0 (background) or 1 (foreground), got {list(self.labels)}")
             if self.labels is not None and 1 not in self.labels:
-                raise ValueError("at least one point must be foreground (label 1)")
+                raise InputError("at least one point must be foreground (label 1)")
         elif self.labels is not None:
-            raise ValueError("'labels' goes with 'points'")
+            raise InputError("'labels' goes with 'points'")
         return self
 
     @property
@@ -95,18 +97,18 @@ def load_keyframes(path: str | Path | None, entities: list[str]) -> Keyframes:
         return Keyframes([])
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: keyframe file (tracks.keyframes in params.yaml) not found")
+        raise MissingInputError(f"{path}: keyframe file (tracks.keyframes in params.yaml) not found")
     text = path.read_text()
     try:
         raw: Any = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise ValueError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({exc})") from exc
+        raise InputError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({exc})") from exc
     if isinstance(raw, dict) and "keyframes" in raw:
         raw = raw["keyframes"]
     if raw is None:
         raw = []
     if not isinstance(raw, list):
-        raise ValueError(
+        raise InputError(
             f"{path}: expected a list of keyframes (or {{keyframes: [...]}}), got {type(raw).__name__}"
         )
     items = []
@@ -115,9 +117,9 @@ def load_keyframes(path: str | Path | None, entities: list[str]) -> Keyframes:
             k = Keyframe.model_validate(rec)
         except ValidationError as exc:
             msgs = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'record'}: {e['msg']}" for e in exc.errors())
-            raise ValueError(f"{path}: keyframe {i}: {msgs}") from None
+            raise InputError(f"{path}: keyframe {i}: {msgs}") from None
         if k.entity not in entities:
-            raise ValueError(
+            raise InputError(
                 f"{path}: keyframe {i}: entity {k.entity!r} is not one of tracks.entities {entities}"
             )
         items.append(k)
@@ -125,7 +127,7 @@ def load_keyframes(path: str | Path | None, entities: list[str]) -> Keyframes:
     for i, k in enumerate(items):
         key = (k.episode, k.camera, k.frame, k.entity)
         if key in seen:
-            raise ValueError(
+            raise InputError(
                 f"{path}: keyframes {seen[key]} and {i} both set entity {k.entity!r} at episode {k.episode}, "
                 f"frame {k.frame}"
             )

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from tasks.errors import InputError
+
 
 @dataclass(frozen=True)
 class MaskGeometry:
@@ -32,7 +34,7 @@ def encode_rle(mask: np.ndarray) -> str:
     """COCO RLE (compressed counts) of a 2D boolean mask, as compact JSON text."""
     m = np.asfortranarray(np.asarray(mask, dtype=np.uint8))
     if m.ndim != 2:
-        raise ValueError(f"encode_rle: expected a 2D mask, got shape {m.shape}")
+        raise InputError(f"encode_rle: expected a 2D mask, got shape {m.shape}")
     rle = mask_utils.encode(m)
     return json.dumps(
         {"size": [int(s) for s in rle["size"]], "counts": rle["counts"].decode("ascii")},

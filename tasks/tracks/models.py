@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tasks.errors import InputError
 from tasks.tracks.masks import mask_depth
 from tasks.tracks.tracker import Detections, Prompt
 
@@ -48,7 +49,7 @@ class GroundingDinoDetector:
         self.device = device
         phrases = [_phrase(p) for p in prompts]
         if any(not p for p in phrases):
-            raise ValueError(f"entity prompts must not be empty: {list(prompts)}")
+            raise InputError(f"entity prompts must not be empty: {list(prompts)}")
         self.text = " . ".join(phrases) + " ."
         tok = processor.tokenizer
         ids = tok(self.text)["input_ids"]
@@ -62,12 +63,12 @@ class GroundingDinoDetector:
                 spans[-1].append(pos)
         spans = [s for s in spans if s]
         if len(spans) != len(phrases):
-            raise ValueError(
+            raise InputError(
                 f"Grounding DINO prompt {self.text!r} tokenises into {len(spans)} phrase(s), expected {len(phrases)}"
             )
         max_len = int(getattr(model.config, "max_text_len", 256))
         if max(max(s) for s in spans) >= max_len:
-            raise ValueError(
+            raise InputError(
                 f"Grounding DINO prompt {self.text!r} is longer than the model's {max_len} tokens"
             )
         self.spans = spans

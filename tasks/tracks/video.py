@@ -23,9 +23,10 @@ import av.logging
 import numpy as np
 
 from tasks.dataset.reader import VideoRef
+from tasks.errors import EspadaError
 
 
-class VideoDecodeError(ValueError):
+class VideoDecodeError(EspadaError, ValueError):
     """A video does not hold the frames its metadata promises; names the file and the frame."""
 
 

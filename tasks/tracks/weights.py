@@ -16,8 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from tasks.errors import EspadaError
 
-class WeightsError(FileNotFoundError):
+
+class WeightsError(EspadaError, FileNotFoundError):
     """A model folder is not configured or not usable; the message names the params key and the env var."""
 
 

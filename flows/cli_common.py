@@ -1,0 +1,127 @@
+"""What every ``espada`` command shares: the consoles, option types, error handling and argument parsing.
+
+Errors: the project's own error classes (:class:`tasks.errors.EspadaError`: bad input a person can fix)
+are printed as one line and exit with code 2 (``espada -v`` adds the traceback); any other exception
+is a bug and Python prints its traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Annotated, Any, NoReturn, TypeVar
+
+import typer
+from rich.console import Console
+
+from tasks.errors import EspadaError, InputError
+from tasks.locks import Busy
+from tasks.params import Params, load_params
+
+console = Console(stderr=True)
+log = logging.getLogger("espada.cli")
+
+EXIT_USER = 2
+EXIT_BUSY = 3
+
+OutOpt = Annotated[Path, typer.Option("--out", help="Output folder of the stage.")]
+ParamsOpt = Annotated[Path | None, typer.Option("--params", help="params.yaml (defaults when omitted).")]
+EpisodesOpt = Annotated[
+    str | None, typer.Option("--episodes", help="Episode subset, e.g. 0,2,5-7 (default: all).")
+]
+WorkersOpt = Annotated[
+    int, typer.Option("--workers", min=1, help="Worker threads/processes (execution only: no effect on outputs).")
+]
+RevisionOpt = Annotated[
+    str | None, typer.Option("--revision", help="Hub revision (branch, tag or commit) of a --dataset repo id.")
+]
+
+OVERRIDES_HELP = (
+    "Any params.yaml key can be overridden after the options, lerobot style: --propagate.rho=0.1 "
+    "--compile.factors.casual=3 (validated like the file, recorded in the manifest)."
+)
+EXTRA_ARGS = {"allow_extra_args": True, "ignore_unknown_options": True}
+"""Typer context settings of commands that take ``--section.key=value`` overrides."""
+
+_VERBOSE = False
+
+
+def set_verbose(on: bool) -> None:
+    global _VERBOSE
+    _VERBOSE = on
+
+
+def fail(exc: BaseException | str, code: int = EXIT_USER) -> NoReturn:
+    """Print a user error as one line (its traceback only with ``-v``) and exit."""
+    if _VERBOSE and isinstance(exc, BaseException):
+        console.print_exception(show_locals=False)
+    text = " ".join(str(exc).split()) if not isinstance(exc, str) else exc
+    label = "busy" if code == EXIT_BUSY else "error"
+    console.print(f"[bold red]{label}:[/] {text}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+T = TypeVar("T")
+
+
+def guarded(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """Call ``fn``; the project's own errors become a one-line message (exit 2, busy: exit 3)."""
+    try:
+        return fn(*args, **kwargs)
+    except Busy as exc:
+        fail(exc, EXIT_BUSY)
+    except EspadaError as exc:
+        fail(exc)
+
+
+def load(params: Path | None, overrides: Sequence[str] = ()) -> Params:
+    return guarded(load_params, params, overrides)
+
+
+_RANGE = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
+
+
+def parse_episodes(spec: str | None) -> list[int] | None:
+    """``"0,2,5-7"`` -> ``[0, 2, 5, 6, 7]``; ``None`` stays ``None``. Empty lists, reversed ranges,
+    duplicates and anything else malformed are errors naming the offending part."""
+    if spec is None:
+        return None
+    out: list[int] = []
+    parts = spec.split(",")
+    for part in parts:
+        m = _RANGE.match(part)
+        if m is None:
+            fail(
+                InputError(
+                    f"--episodes {spec!r}: {part.strip()!r} is not an episode index or a range like 5-7 "
+                    "(comma-separated, no spaces needed)"
+                )
+            )
+        a = int(m.group(1))
+        b = int(m.group(2)) if m.group(2) is not None else a
+        if b < a:
+            fail(InputError(f"--episodes {spec!r}: range {part.strip()!r} is reversed; write {b}-{a}"))
+        out.extend(range(a, b + 1))
+    dup = sorted({e for e in out if out.count(e) > 1})
+    if dup:
+        fail(InputError(f"--episodes {spec!r}: episode(s) {dup} listed more than once"))
+    if not out:
+        fail(InputError(f"--episodes {spec!r}: no episode given"))
+    return out
+
+
+def overrides_from(ctx: typer.Context) -> list[str]:
+    """The ``--section.key=value`` arguments left over after a command's own options."""
+    out = []
+    for arg in ctx.args:
+        if not arg.startswith("--") or "=" not in arg or "." not in arg.split("=", 1)[0]:
+            fail(
+                InputError(
+                    f"unexpected argument {arg!r}; parameter overrides look like --propagate.rho=0.1 "
+                    f"(see {ctx.command_path} --help)"
+                )
+            )
+        out.append(arg)
+    return out

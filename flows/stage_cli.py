@@ -1,0 +1,158 @@
+"""``espada stage NAME``: one command per declared stage, generated from :data:`tasks.stages.STAGES`.
+
+Each command takes the stage's inputs as options (``--dataset``, ``--seed-labels``, ...), ``--out``,
+``--params``, ``--episodes`` where the stage takes a subset, ``--workers``, ``--force``, and any
+``--section.key=value`` parameter override; it calls :func:`tasks.contract.run_stage`, the same call
+``dvc.yaml`` and the Prefect flows make. An output that is already up to date is left as it is
+(``--force`` runs the stage anyway).
+"""
+
+from __future__ import annotations
+
+import inspect
+import shlex
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from flows.cli_common import (
+    EXTRA_ARGS,
+    OVERRIDES_HELP,
+    EpisodesOpt,
+    OutOpt,
+    ParamsOpt,
+    RevisionOpt,
+    WorkersOpt,
+    console,
+    guarded,
+    load,
+    overrides_from,
+    parse_episodes,
+)
+from tasks.stages import STAGES, Stage
+
+stage_app = typer.Typer(no_args_is_help=True, help="Run one pipeline stage (what dvc.yaml calls).")
+
+
+def train_command(out_dir: Path, flags: list[str], video_backend: str | None) -> str:
+    """The ``lerobot-train`` command for a compiled dataset, shell-quoted, as it runs on this machine."""
+    args = ["lerobot-train", f"--dataset.root={Path(out_dir).resolve()}", *flags]
+    if video_backend:
+        args.append(f"--dataset.video_backend={video_backend}")
+    return shlex.join(args)
+
+
+def video_backend_here() -> str | None:
+    """``pyav`` where torchcodec (lerobot's default video backend) cannot load, else ``None``."""
+    try:
+        import torchcodec.decoders  # noqa: F401
+    except Exception:  # torchcodec raises RuntimeError/OSError when FFmpeg's libraries are missing
+        return "pyav"
+    return None
+
+
+def report(stage: str, run: Any) -> None:
+    """One line about what the stage did, plus the training command for compile."""
+    m = run.manifest
+    if run.state == "up_to_date":
+        console.print(f"{stage}: up to date (nothing ran) -> {run.out_dir}")
+    else:
+        figures = [
+            f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+            for k, v in m.metrics.items()
+            if isinstance(v, int | float) and not isinstance(v, bool)
+        ]
+        figures += [f"{o.path} {o.rows} rows" for o in m.outputs if o.rows is not None]
+        console.print(
+            f"{stage}: {', '.join(figures)} in {run.seconds:.1f} s -> {run.out_dir}", soft_wrap=True, markup=False
+        )
+    if stage == "compile":
+        import json
+
+        summary = json.loads((run.out_dir / "compile.json").read_text())
+        if summary.get("dataset_written"):
+            cmd = train_command(run.out_dir, summary["lerobot_train"]["flags"], video_backend_here())
+            console.print(f"train with: {cmd}", soft_wrap=True, highlight=False, markup=False)
+
+
+def run_from_cli(
+    stage: str,
+    given: dict[str, Any],
+    out: Path,
+    params: Path | None,
+    episodes: str | None,
+    workers: int,
+    force: bool,
+    revision: str | None,
+    overrides: list[str],
+) -> Any:
+    from tasks.contract import run_stage
+    from tasks.dataset.hub import resolve_dataset
+    from tasks.execution import execution
+
+    p = load(params, overrides)
+    inputs: dict[str, Path | None] = {}
+    origins: dict[str, dict[str, str]] = {}
+    for name, value in given.items():
+        if value is None:
+            inputs[name] = None
+        elif name == "dataset":
+            root, origin = guarded(resolve_dataset, value, revision)
+            inputs[name] = root
+            if origin:
+                origins[name] = origin
+        else:
+            inputs[name] = Path(value)
+    eps = parse_episodes(episodes)
+    with execution(workers=workers, progress=True):
+        run = guarded(run_stage, stage, inputs, p, out, eps, force, origins or None)
+    report(stage, run)
+    return run
+
+
+def _command(spec: Stage) -> Any:
+    def body(**kwargs: Any) -> None:
+        ctx: typer.Context = kwargs.pop("ctx")
+        given = {i.name: kwargs.pop(i.name) for i in spec.inputs}
+        run_from_cli(
+            spec.name,
+            given,
+            kwargs.pop("out"),
+            kwargs.pop("params"),
+            kwargs.pop("episodes", None),
+            kwargs.pop("workers"),
+            kwargs.pop("force"),
+            kwargs.pop("revision", None),
+            overrides_from(ctx),
+        )
+
+    params = [inspect.Parameter("ctx", inspect.Parameter.KEYWORD_ONLY, annotation=typer.Context)]
+    for inp in spec.inputs:
+        kind = str if inp.name == "dataset" else Path
+        default = ... if inp.required else None
+        annotation = Annotated[kind if inp.required else kind | None, typer.Option(inp.option, help=inp.help)]  # type: ignore[valid-type]
+        params.append(inspect.Parameter(inp.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation))
+    params.append(inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=OutOpt))
+    params.append(inspect.Parameter("params", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=ParamsOpt))
+    if spec.subset:
+        params.append(inspect.Parameter("episodes", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=EpisodesOpt))
+    if any(i.name == "dataset" for i in spec.inputs):
+        params.append(inspect.Parameter("revision", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=RevisionOpt))
+    params.append(inspect.Parameter("workers", inspect.Parameter.KEYWORD_ONLY, default=2, annotation=WorkersOpt))
+    params.append(
+        inspect.Parameter(
+            "force",
+            inspect.Parameter.KEYWORD_ONLY,
+            default=False,
+            annotation=Annotated[bool, typer.Option("--force", help="Run even when the output is up to date.")],
+        )
+    )
+    body.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    body.__name__ = f"stage_{spec.name}"
+    body.__doc__ = f"{spec.help}\n\n{OVERRIDES_HELP}"
+    return body
+
+
+for _spec in STAGES.values():
+    stage_app.command(_spec.name, context_settings=EXTRA_ARGS)(_command(_spec))

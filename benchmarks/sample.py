@@ -24,8 +24,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def time_generator(episodes: int, render: str) -> float:
-    from tasks.params import SampleParams
     from tasks.sample.aloha import generate_aloha
+
+    from tasks.params import SampleParams
 
     tmp = Path(tempfile.mkdtemp(prefix="espada-bench-sample-"))
     try:

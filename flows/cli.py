@@ -56,12 +56,16 @@ app.command("serve", context_settings=EXTRA_ARGS)(commands.serve_cmd)
 app.command("dvc-yaml")(commands.dvc_yaml_cmd)
 app.command("push")(commands.push_cmd)
 
-DatasetOpt = Annotated[str, typer.Option("--dataset", help="LeRobot dataset root, or a hub repo id (user/name).")]
+DatasetOpt = Annotated[
+    str, typer.Option("--dataset", help="LeRobot dataset root, or a hub repo id (user/name).")
+]
 
 
 @app.callback()
 def _main(
-    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logs; tracebacks for errors.")] = False,
+    verbose: Annotated[
+        bool, typer.Option("--verbose", "-v", help="Debug logs; tracebacks for errors.")
+    ] = False,
 ) -> None:
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
@@ -208,7 +212,8 @@ def evaluate_segments_cmd(
         Path, typer.Option("--pred", help="Predicted segments: .parquet, stage folder or dataset.")
     ],
     truth: Annotated[
-        Path, typer.Option("--truth", help="Truth segments: .parquet/.csv/.json, stage folder or sample dataset.")
+        Path,
+        typer.Option("--truth", help="Truth segments: .parquet/.csv/.json, stage folder or sample dataset."),
     ],
     episodes: Annotated[
         str | None, typer.Option(help="Score only these episodes, e.g. 1,2,4,5 (default: every one in both).")
@@ -280,7 +285,9 @@ def evaluate_policy_cmd(
     from tasks.evaluate.policy import evaluate_policy
 
     flags = [
-        f"--evaluate.{k}={v}" for k, v in {"profile": profile, "rollouts": rollouts, "steps": steps}.items() if v is not None
+        f"--evaluate.{k}={v}"
+        for k, v in {"profile": profile, "rollouts": rollouts, "steps": steps}.items()
+        if v is not None
     ]
     p = load(params, flags)
     if task not in ("transfer_cube", "insertion"):

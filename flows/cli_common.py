@@ -32,10 +32,12 @@ EpisodesOpt = Annotated[
     str | None, typer.Option("--episodes", help="Episode subset, e.g. 0,2,5-7 (default: all).")
 ]
 WorkersOpt = Annotated[
-    int, typer.Option("--workers", min=1, help="Worker threads/processes (execution only: no effect on outputs).")
+    int,
+    typer.Option("--workers", min=1, help="Worker threads/processes (execution only: no effect on outputs)."),
 ]
 RevisionOpt = Annotated[
-    str | None, typer.Option("--revision", help="Hub revision (branch, tag or commit) of a --dataset repo id.")
+    str | None,
+    typer.Option("--revision", help="Hub revision (branch, tag or commit) of a --dataset repo id."),
 ]
 
 OVERRIDES_HELP = (

@@ -50,7 +50,9 @@ WaitOpt = Annotated[
 ]
 DatasetRunOpt = Annotated[
     str | None,
-    typer.Option("--dataset", help="A user LeRobot dataset, folder or hub repo id (default: the simulated sample)."),
+    typer.Option(
+        "--dataset", help="A user LeRobot dataset, folder or hub repo id (default: the simulated sample)."
+    ),
 ]
 
 
@@ -225,12 +227,16 @@ def _no_op_run(cfg: Any, plan: Any, t0: float) -> dict[str, Any]:
                 metrics=man.metrics,
             )
         )
-    record = finish_run(cfg, runs, t_body, "espada-pipeline (up to date, no flow run)", f"local-{os.getpid()}-{int(t0)}")
+    record = finish_run(
+        cfg, runs, t_body, "espada-pipeline (up to date, no flow run)", f"local-{os.getpid()}-{int(t0)}"
+    )
     console.print("every stage is up to date: nothing to run (no Prefect server started)")
     return _with_timing(record, t0, t_body, None, time.time())
 
 
-def _with_timing(record: dict[str, Any], t0: float, t_flow: float, prefect: float | None, done: float) -> dict[str, Any]:
+def _with_timing(
+    record: dict[str, Any], t0: float, t_flow: float, prefect: float | None, done: float
+) -> dict[str, Any]:
     record["timing"] = {
         "process_to_command": round(t0 - record["process_started"], 3),
         "command_to_flow_call": round(t_flow - t0, 3),
@@ -286,7 +292,9 @@ def flow_cmd(
     keyframes: Annotated[Path | None, typer.Option("--keyframes")] = None,
     relations: Annotated[Path | None, typer.Option("--relations")] = None,
     seed_labels: Annotated[Path | None, typer.Option("--seed-labels")] = None,
-    labels: Annotated[Path | None, typer.Option("--labels", help="propagate folder (compile's input).")] = None,
+    labels: Annotated[
+        Path | None, typer.Option("--labels", help="propagate folder (compile's input).")
+    ] = None,
     params: Annotated[Path | None, typer.Option("--params")] = None,
     episodes: EpisodesOpt = None,
     project: ProjectOpt = Path("."),
@@ -369,7 +377,9 @@ def lineage_cmd(
             if n.manifest is None:
                 continue
             m = n.manifest
-            out.print(f"  code: stage code {m.code[:16]}{' (stale: this checkout differs)' if m.stage in stale else ''}")
+            out.print(
+                f"  code: stage code {m.code[:16]}{' (stale: this checkout differs)' if m.stage in stale else ''}"
+            )
             out.print(f"  params: {escape(json.dumps(m.params, sort_keys=True))}")
             if m.episodes is not None:
                 out.print(f"  episodes: {escape(str(m.episodes))}")
@@ -386,13 +396,16 @@ def lineage_cmd(
             if r:
                 when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(r["started"]))
                 git = (r.get("git_commit") or "?")[:12]
-                out.print(f"  run: {when}, {r['seconds']:.2f} s on {r.get('host')} ({r.get('user')}), git {git}")
+                out.print(
+                    f"  run: {when}, {r['seconds']:.2f} s on {r.get('host')} ({r.get('user')}), git {git}"
+                )
             else:
                 out.print("  run: no run record here (computed elsewhere, e.g. pulled with dvc)")
     if verify_:
         if drifts:
             console.print(
-                f"[bold red]drift:[/] {drifts[0]}" + (f" (and {len(drifts) - 1} more)" if len(drifts) > 1 else ""),
+                f"[bold red]drift:[/] {drifts[0]}"
+                + (f" (and {len(drifts) - 1} more)" if len(drifts) > 1 else ""),
                 soft_wrap=True,
                 highlight=False,
             )
@@ -406,8 +419,12 @@ def report_cmd(
     run_record: Annotated[
         Path | None, typer.Option("--run", help="Run record (DATA/.runs/*.json); default the latest.")
     ] = None,
-    data: Annotated[Path, typer.Option("--data", help="Data folder whose latest run to report.")] = Path("data"),
-    out: Annotated[Path | None, typer.Option("--out", help="HTML file (default reports/run-<id>.html).")] = None,
+    data: Annotated[Path, typer.Option("--data", help="Data folder whose latest run to report.")] = Path(
+        "data"
+    ),
+    out: Annotated[
+        Path | None, typer.Option("--out", help="HTML file (default reports/run-<id>.html).")
+    ] = None,
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to plot.")] = 4,
 ) -> None:
     """A self-contained HTML page of one run: timings, label timelines and r_t, compression, lineage."""
@@ -470,7 +487,13 @@ def serve_cmd(
         "origin": origin or None,
     }
     serve_pipeline(
-        name, cron=cron, interval=interval, parameters=parameters, runner=runner, workers=workers, dask_address=dask_address
+        name,
+        cron=cron,
+        interval=interval,
+        parameters=parameters,
+        runner=runner,
+        workers=workers,
+        dask_address=dask_address,
     )
 
 
@@ -489,7 +512,9 @@ def dvc_yaml_cmd(
     target = Path(project) / "dvc.yaml"
     if check:
         if not target.is_file() or target.read_text() != text:
-            console.print(f"[bold red]stale:[/] {target} differs from `espada dvc-yaml` output; regenerate it")
+            console.print(
+                f"[bold red]stale:[/] {target} differs from `espada dvc-yaml` output; regenerate it"
+            )
             raise typer.Exit(1)
         console.print(f"{target}: up to date")
         return

@@ -88,7 +88,9 @@ def dvc_yaml(params: Params, data: str = "data", params_file: str = "params.yaml
         stages[name] = {
             "cmd": " ".join(args),
             "deps": [p.as_posix() for p in spec.code_files] + upstream,
-            "params": list(spec.params) if params_file == "params.yaml" else [{params_file: list(spec.params)}],
+            "params": list(spec.params)
+            if params_file == "params.yaml"
+            else [{params_file: list(spec.params)}],
             "outs": [out],
         }
         ran[name] = out
@@ -167,13 +169,17 @@ def already_recorded(project: Path, stage_hashes: Mapping[str, str | None]) -> b
         doc = json.loads(marker.read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    return bool(doc.get("fingerprint") == dvc_fingerprint(project) and doc.get("stages") == dict(stage_hashes))
+    return bool(
+        doc.get("fingerprint") == dvc_fingerprint(project) and doc.get("stages") == dict(stage_hashes)
+    )
 
 
 def remember_recorded(project: Path, stage_hashes: Mapping[str, str | None]) -> None:
     marker = Path(project) / MARKER
     marker.parent.mkdir(parents=True, exist_ok=True)
-    marker.write_text(json.dumps({"fingerprint": dvc_fingerprint(project), "stages": dict(stage_hashes)}, indent=1))
+    marker.write_text(
+        json.dumps({"fingerprint": dvc_fingerprint(project), "stages": dict(stage_hashes)}, indent=1)
+    )
 
 
 def lock_is_current(project: Path, stages: Sequence[str]) -> bool:
@@ -208,7 +214,12 @@ def record_outputs(cfg: RunConfig, runs: Sequence[Any]) -> dict[str, Any]:
     hashes = {r.stage: r.sha256 for r in runs if r.state != "Skipped"}
     nothing_ran = all(r.state in ("Cached", "Skipped") for r in runs)
     if nothing_ran and already_recorded(cfg.project, hashes):
-        return {"recorded": True, "stages": applied, "seconds": 0.0, "note": "unchanged since the last dvc commit"}
+        return {
+            "recorded": True,
+            "stages": applied,
+            "seconds": 0.0,
+            "note": "unchanged since the last dvc commit",
+        }
     t0 = time.perf_counter()
     if nothing_ran and lock_is_current(cfg.project, applied):
         remember_recorded(cfg.project, hashes)

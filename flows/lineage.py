@@ -66,14 +66,29 @@ class LineageNode:
                 "episodes": m.episodes,
                 "backend": m.backend,
                 "inputs": [
-                    {"name": i.name, "path": i.path, "parts": list(i.parts), "sha256": i.sha256, "origin": i.origin}
+                    {
+                        "name": i.name,
+                        "path": i.path,
+                        "parts": list(i.parts),
+                        "sha256": i.sha256,
+                        "origin": i.origin,
+                    }
                     for i in m.inputs
                 ],
             }
         if self.run is not None:
             doc["run"] = {
                 k: self.run.get(k)
-                for k in ("started", "finished", "seconds", "host", "user", "git_commit", "command", "out_dir")
+                for k in (
+                    "started",
+                    "finished",
+                    "seconds",
+                    "host",
+                    "user",
+                    "git_commit",
+                    "command",
+                    "out_dir",
+                )
             }
         return doc
 
@@ -143,7 +158,9 @@ def lineage(path: Path) -> list[LineageNode]:
                     continue
             if target.is_dir() and _expects_manifest(manifest.stage, ref):
                 node.upstream.append(
-                    visit_other(target, f"{target / MANIFEST}: missing; {ref.name!r} should be a stage output")
+                    visit_other(
+                        target, f"{target / MANIFEST}: missing; {ref.name!r} should be a stage output"
+                    )
                 )
                 continue
             owner = owning_folder(target)

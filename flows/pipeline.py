@@ -75,7 +75,9 @@ def shard_episodes(episodes: Sequence[int], shards: int) -> list[list[int]]:
     """Contiguous, nearly equal episode shards in order (no empty shard)."""
     eps = sorted(episodes)
     n = max(1, min(shards, len(eps)))
-    return [[int(e) for e in part] for part in np.array_split(np.asarray(eps, dtype=np.int64), n) if len(part)]
+    return [
+        [int(e) for e in part] for part in np.array_split(np.asarray(eps, dtype=np.int64), n) if len(part)
+    ]
 
 
 def _call(p: Prepared, params: Params, cfg: RunConfig) -> dict[str, Any]:
@@ -103,9 +105,11 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
     elif p.stage.shardable and cfg.shards > 1:
         from tasks.dataset.reader import DatasetReader
 
-        eps = list(p.inputs.episodes) if p.inputs.episodes is not None else DatasetReader(
-            p.inputs["dataset"]
-        ).episode_indices
+        eps = (
+            list(p.inputs.episodes)
+            if p.inputs.episodes is not None
+            else DatasetReader(p.inputs["dataset"]).episode_indices
+        )
         shards = shard_episodes(eps, cfg.shards)
         part = shard_task_with_cache(cfg.cache)
         futures = part.map(

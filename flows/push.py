@@ -56,9 +56,13 @@ def push_compiled(
     folder = Path(folder).resolve()
     man = read_manifest(folder)
     if man.stage != "compile":
-        raise InputError(f"{folder}: holds the output of stage {man.stage!r}; espada push takes a compile output")
+        raise InputError(
+            f"{folder}: holds the output of stage {man.stage!r}; espada push takes a compile output"
+        )
     if not (folder / "meta" / "info.json").is_file():
-        raise InputError(f"{folder}: no LeRobot dataset in this compile output (compile.write_dataset was false)")
+        raise InputError(
+            f"{folder}: no LeRobot dataset in this compile output (compile.write_dataset was false)"
+        )
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds: Any = LeRobotDataset(repo_id, root=folder, video_backend="pyav")

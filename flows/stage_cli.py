@@ -65,7 +65,9 @@ def report(stage: str, run: Any) -> None:
         ]
         figures += [f"{o.path} {o.rows} rows" for o in m.outputs if o.rows is not None]
         console.print(
-            f"{stage}: {', '.join(figures)} in {run.seconds:.1f} s -> {run.out_dir}", soft_wrap=True, markup=False
+            f"{stage}: {', '.join(figures)} in {run.seconds:.1f} s -> {run.out_dir}",
+            soft_wrap=True,
+            markup=False,
         )
     if stage == "compile":
         import json
@@ -132,20 +134,38 @@ def _command(spec: Stage) -> Any:
         kind = str if inp.name == "dataset" else Path
         default = ... if inp.required else None
         annotation = Annotated[kind if inp.required else kind | None, typer.Option(inp.option, help=inp.help)]  # type: ignore[valid-type]
-        params.append(inspect.Parameter(inp.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation))
+        params.append(
+            inspect.Parameter(
+                inp.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation
+            )
+        )
     params.append(inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=OutOpt))
-    params.append(inspect.Parameter("params", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=ParamsOpt))
+    params.append(
+        inspect.Parameter("params", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=ParamsOpt)
+    )
     if spec.subset:
-        params.append(inspect.Parameter("episodes", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=EpisodesOpt))
+        params.append(
+            inspect.Parameter(
+                "episodes", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=EpisodesOpt
+            )
+        )
     if any(i.name == "dataset" for i in spec.inputs):
-        params.append(inspect.Parameter("revision", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=RevisionOpt))
-    params.append(inspect.Parameter("workers", inspect.Parameter.KEYWORD_ONLY, default=2, annotation=WorkersOpt))
+        params.append(
+            inspect.Parameter(
+                "revision", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=RevisionOpt
+            )
+        )
+    params.append(
+        inspect.Parameter("workers", inspect.Parameter.KEYWORD_ONLY, default=2, annotation=WorkersOpt)
+    )
     params.append(
         inspect.Parameter(
             "force",
             inspect.Parameter.KEYWORD_ONLY,
             default=False,
-            annotation=Annotated[bool, typer.Option("--force", help="Run even when the output is up to date.")],
+            annotation=Annotated[
+                bool, typer.Option("--force", help="Run even when the output is up to date.")
+            ],
         )
     )
     body.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]

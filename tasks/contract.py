@@ -257,7 +257,11 @@ def cache_db(folder: Path) -> Path:
     if os.environ.get("ESPADA_CACHE"):
         return Path(os.environ["ESPADA_CACHE"]) / "hashes.sqlite"
     project = find_project(folder)
-    base = project / ".espada-cache" if project else Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")).expanduser() / "espada"
+    base = (
+        project / ".espada-cache"
+        if project
+        else Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")).expanduser() / "espada"
+    )
     return base / "hashes.sqlite"
 
 

@@ -465,13 +465,17 @@ def parse_params(data: dict[str, Any] | None, where: str = "params.yaml") -> Par
     try:
         doc = json.dumps(data)
     except (TypeError, ValueError) as exc:
-        raise ParamsError(f"{where}: a value is not plain data (numbers, strings, lists, mappings): {exc}") from exc
+        raise ParamsError(
+            f"{where}: a value is not plain data (numbers, strings, lists, mappings): {exc}"
+        ) from exc
     try:
         return Params.model_validate_json(doc, strict=True)
     except ValidationError as exc:
         lines = []
         for err in exc.errors():
-            key = ".".join(str(p) for p in err["loc"] if not str(p).startswith(("function-", "json-or-python")))
+            key = ".".join(
+                str(p) for p in err["loc"] if not str(p).startswith(("function-", "json-or-python"))
+            )
             lines.append(f"  {key}: {err['msg']} (got {err.get('input')!r})")
         raise ParamsError(f"{where}: invalid parameters\n" + "\n".join(lines)) from None
 
@@ -509,7 +513,9 @@ def read_yaml(path: Path) -> Any:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ParamsError(f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start : exc.start + 1]!r})") from None
+        raise ParamsError(
+            f"{path}: not UTF-8 text (byte {exc.start}: {raw[exc.start : exc.start + 1]!r})"
+        ) from None
     try:
         return yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as exc:

@@ -27,6 +27,17 @@ from tasks.errors import EspadaError
 LABELS = ("casual", "precision")
 """Segment labels, in the order used for integer codes (0 = casual, 1 = precision)."""
 
+TRACKS_FILE = "tracks.parquet"
+CENTERS_FILE = "centers.parquet"
+RELATIONS_FILE = "relations.parquet"
+SEGMENTS_FILE = "segments.parquet"
+FRAME_LABELS_FILE = "frame_labels.parquet"
+REPLICAS_FILE = "replicas.parquet"
+ORACLE_FILE = "sim/oracle.parquet"
+"""The simulator's ground truth for the oracle backends, inside a sample dataset."""
+CAMERAS_FILE = "sim/cameras.json"
+"""A sample dataset's camera models (intrinsics and extrinsics)."""
+
 WORLD_CAMERA = "world"
 """Camera name used for rows expressed in the simulator's world frame rather than a camera frame."""
 

@@ -18,10 +18,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from tasks.errors import EspadaError, MissingInputError
-from tasks.schemas import LABELS, read_table
-
-FRAME_LABELS_FILE = "frame_labels.parquet"
-SEGMENTS_FILE = "segments.parquet"
+from tasks.schemas import FRAME_LABELS_FILE, LABELS, SEGMENTS_FILE, read_table
 
 
 class LabelsError(EspadaError, ValueError):

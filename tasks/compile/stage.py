@@ -54,18 +54,17 @@ from tasks.compile.rbd import (
     recommend_horizon,
     replica_count,
 )
-from tasks.compile.video import decode_episode_frames
 from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
 from tasks.dataset.writer import EpisodeWriter
 from tasks.execution import current
 from tasks.params import CompileParams, Params
-from tasks.schemas import LABELS, TableWriter
+from tasks.schemas import LABELS, REPLICAS_FILE, TableWriter
+from tasks.video import decode_episode_frames
 
 log = logging.getLogger(__name__)
 
 STAGE = "compile"
-REPLICAS_FILE = "replicas.parquet"
 COMPILE_JSON = "compile.json"
 GEOMETRY = STATE
 
@@ -117,7 +116,9 @@ def select_cameras(
                 keep.append(cam)
                 continue
             ex = metas[missing[0]].videos.get(cam)
-            where = ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
+            where = (
+                ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
+            )
             reason = (
                 f"source video missing for {len(missing)} of {len(metas)} compiled episodes "
                 f"(first: episode {missing[0]}, {where})"
@@ -414,7 +415,8 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             "vcodec": cp.vcodec if cameras else None,
         },
         metrics={
-            key: summary[key] for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
+            key: summary[key]
+            for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
         }
         | {"chunk_horizon": summary["chunk_horizon"]["recommended"]},
         timings={"seconds": {key: round(v, 3) for key, v in seconds.items()}},
@@ -445,7 +447,9 @@ def select_episodes(
         what = f"{len(left_out)} of {len(available)} episodes of {dataset} are not compiled ({_ranges(left_out)})"
         if params.require_all:
             raise LabelsError(f"{what}: compile.require_all is true; label them or pass --episodes")
-        warnings.warn(f"{what}: {'not in --episodes' if subset else 'no labels'}", LeftOutWarning, stacklevel=2)
+        warnings.warn(
+            f"{what}: {'not in --episodes' if subset else 'no labels'}", LeftOutWarning, stacklevel=2
+        )
     return chosen
 
 

@@ -35,11 +35,15 @@ def resolve_dataset(spec: str | Path, revision: str | None = None) -> tuple[Path
     path = Path(spec).expanduser()
     if path.exists():
         if revision is not None:
-            raise MissingInputError(f"--revision {revision}: only a hub repo id has revisions, not the folder {path}")
+            raise MissingInputError(
+                f"--revision {revision}: only a hub repo id has revisions, not the folder {path}"
+            )
         return path.resolve(), {}
     text = str(spec)
     if not REPO_ID.match(text):
-        raise MissingInputError(f"{spec}: no such dataset folder (and not a hub repo id of the form user/name)")
+        raise MissingInputError(
+            f"{spec}: no such dataset folder (and not a hub repo id of the form user/name)"
+        )
     local = lerobot_home() / text
     if (local / "meta" / "info.json").is_file() and revision is None:
         return local.resolve(), {"repo_id": text}
@@ -53,11 +57,15 @@ def resolve_dataset(spec: str | Path, revision: str | None = None) -> tuple[Path
     except (LocalEntryNotFoundError, FileNotFoundError) as exc:
         where = f"{local} (HF_LEROBOT_HOME) and the hub cache ({_hub_cache()})"
         how = "HF_HUB_OFFLINE=1, so nothing was downloaded" if offline() else f"download failed: {exc}"
-        raise MissingInputError(f"dataset {text}{'@' + revision if revision else ''}: not found in {where}; {how}") from None
+        raise MissingInputError(
+            f"dataset {text}{'@' + revision if revision else ''}: not found in {where}; {how}"
+        ) from None
     except HfHubHTTPError as exc:
         raise MissingInputError(f"dataset {text}: the hub answered {exc}") from None
     if not (root / "meta" / "info.json").is_file():
-        raise MissingInputError(f"{root}: the hub snapshot of {text} has no meta/info.json; not a LeRobot dataset")
+        raise MissingInputError(
+            f"{root}: the hub snapshot of {text} has no meta/info.json; not a LeRobot dataset"
+        )
     return root.resolve(), {"repo_id": text, "revision": root.name}
 
 

@@ -52,10 +52,10 @@ from typing import Any
 
 import numpy as np
 
-from tasks.errors import InputError, MissingInputError
-from tasks.evaluate.policy_metrics import BASELINE, summarise
 from tasks.code import closure_files, files_sha256
 from tasks.contract import run_stage
+from tasks.errors import InputError, MissingInputError
+from tasks.evaluate.policy_metrics import BASELINE, summarise
 from tasks.execution import execution
 from tasks.hashing import tree_sha256
 from tasks.params import CompileParams, EvaluateParams, Params, SampleParams
@@ -106,7 +106,9 @@ def espada_labels(dataset: Path, out: Path, p: Params) -> Path:
     return prop
 
 
-def compile_condition(dataset: Path, labels: Path, out: Path, compile_params: CompileParams) -> dict[str, Any]:
+def compile_condition(
+    dataset: Path, labels: Path, out: Path, compile_params: CompileParams
+) -> dict[str, Any]:
     params = Params(compile=compile_params)
     with execution(workers=1, progress=False):
         run_stage("compile", {"dataset": dataset, "labels": labels}, params, out)

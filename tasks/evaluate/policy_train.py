@@ -70,7 +70,7 @@ def load_training_data(
         data.env_state.append(ep.env_state.astype(np.float32))
         data.action.append(ep.action.astype(np.float32))
         for cam in cameras:
-            from tasks.compile.video import decode_episode_frames
+            from tasks.video import decode_episode_frames
 
             frames = decode_episode_frames(reader.video(ep.index, cam), data.fps, len(ep))
             data.images.append(resize_frames(frames, image_size) if image_size else frames)

@@ -42,10 +42,9 @@ from typing import Any
 import numpy as np
 
 from tasks.errors import InputError, MissingInputError
-from tasks.schemas import LABELS, read_table
+from tasks.schemas import LABELS, SEGMENTS_FILE, read_table
 from tasks.segments import Segment, check_cover, merge_adjacent, segments_to_codes, table_segments
 
-SEGMENTS_FILE = "segments.parquet"
 PHASES_FILE = Path("sim") / "phases.parquet"
 
 

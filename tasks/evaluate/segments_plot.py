@@ -18,8 +18,7 @@ import polars as pl
 
 from tasks.errors import InputError
 from tasks.evaluate.segments import resolve_segments
-from tasks.relations.compute import RELATIONS_FILE
-from tasks.schemas import atomic_path, read_frame, read_table
+from tasks.schemas import RELATIONS_FILE, atomic_path, read_frame, read_table
 from tasks.segments import Segment, table_segments
 
 COLOURS = {"casual": "#9ecae1", "precision": "#e6550d"}

@@ -43,16 +43,7 @@ from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import DatasetReader, Episode, gripper_dims
 from tasks.errors import InputError
 from tasks.execution import current
-from tasks.params import GripperParams, Params, PropagateParams
-from tasks.progress import progress_bar
-from tasks.propagate.dtw import DTWResult, dtw_path
-from tasks.propagate.features import FeatureStats, episode_features
-from tasks.propagate.seeds import read_seed_labels
-from tasks.propagate.transfer import MappedSegment, index_map, mapped_codes, transfer_segments
-from tasks.schemas import LABELS, SEGMENTS, TableWriter, conform
-from tasks.segments import (
-    Segment,
-    codes_to_segments,
+from tasks.gripper import (
     force_precision,
     gripper_forcing_windows,
     gripper_groups,
@@ -60,15 +51,19 @@ from tasks.segments import (
     hand_signal,
     normalise_gripper,
 )
+from tasks.params import GripperParams, Params, PropagateParams
+from tasks.progress import progress_bar
+from tasks.propagate.dtw import DTWResult, dtw_path
+from tasks.propagate.features import FeatureStats, episode_features
+from tasks.propagate.seeds import read_seed_labels
+from tasks.propagate.transfer import MappedSegment, index_map, mapped_codes, transfer_segments
+from tasks.schemas import FRAME_LABELS_FILE, LABELS, SEGMENTS, SEGMENTS_FILE, TableWriter, conform
+from tasks.segments import Segment, codes_to_segments
 
 log = logging.getLogger(__name__)
 
 AUTO_RHO_START = 0.05
 AUTO_RHO_GROWTH = 1.5
-
-
-SEGMENTS_FILE = "segments.parquet"
-FRAME_LABELS_FILE = "frame_labels.parquet"
 
 
 @dataclass(frozen=True)

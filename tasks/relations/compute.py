@@ -39,15 +39,21 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tasks.contract import StageInputs, StageResult
+from tasks.dataset.cameras import camera_matches
 from tasks.errors import InputError, MissingInputError
 from tasks.params import Params, RelationsParams
-from tasks.schemas import WORLD_CAMERA, TableWriter, read_table
-from tasks.tracks.build import ORACLE_FILE, TRACKS_FILE, camera_matches
+from tasks.schemas import (
+    CAMERAS_FILE,
+    CENTERS_FILE,
+    ORACLE_FILE,
+    RELATIONS_FILE,
+    TRACKS_FILE,
+    WORLD_CAMERA,
+    TableWriter,
+    read_table,
+)
 
 STAGE = "relations"
-CENTERS_FILE = "centers.parquet"
-RELATIONS_FILE = "relations.parquet"
-CAMERAS_FILE = Path("sim") / "cameras.json"
 
 
 # -- Eq. 1 ------------------------------------------------------------------------------------------------
@@ -308,7 +314,9 @@ def compute_relations(inputs: StageInputs, params: Params, out_dir: Path) -> Sta
         have = set(pc.unique(table.column("episode_index")).to_pylist())
         missing = sorted(set(inputs.episodes) - have)
         if missing:
-            raise InputError(f"{src}: --episodes {missing} have no rows here (episodes present: {sorted(have)})")
+            raise InputError(
+                f"{src}: --episodes {missing} have no rows here (episodes present: {sorted(have)})"
+            )
         table = table.filter(pc.is_in(table.column("episode_index"), pa.array(inputs.episodes, pa.int64())))
     where = str(src)
     present = set(table.column("entity").to_pylist())

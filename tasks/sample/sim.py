@@ -87,6 +87,7 @@ CAMERA_KEY = "observation.images.top"
 REPO_ID = {t: f"espada/aloha_sim_{t}_scripted" for t in TASK_TEXT}
 MAX_ATTEMPTS = lambda n: 3 * n + 20  # noqa: E731
 
+
 def entities(task: Task) -> tuple[str, ...]:
     return GRIPPERS + OBJECTS[task]
 
@@ -348,7 +349,6 @@ def simulate_episode(job: EpisodeJob) -> EpisodeRecord:
     return rec
 
 
-
 # -- attempts, in order, optionally in worker processes --------------------------------------------
 def attempts(
     make_job: Callable[[int], EpisodeJob], workers: int, max_attempts: int
@@ -376,7 +376,6 @@ def attempts(
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-
 def cameras_json(task: Task, height: int, width: int) -> dict[str, Any]:
     env = _environment(task, "joint")
     physics = env.physics
@@ -393,4 +392,3 @@ def cameras_json(task: Task, height: int, width: int) -> dict[str, Any]:
         ),
         "cameras": {CAMERA_KEY: {"mujoco_camera": CAMERA, **cam.to_json()}},
     }
-

@@ -87,5 +87,3 @@ def dataset_features(task: Task, params: SampleParams) -> dict[str, dict[str, An
             "names": ["height", "width", "channels"],
         }
     return features
-
-

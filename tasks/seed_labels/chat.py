@@ -159,7 +159,9 @@ class ExchangeLog:
         with atomic_path(Path(path)) as tmp:
             tmp.write_text(
                 "".join(
-                    json.dumps({k: v for k, v in r.items() if k not in RUN_KEYS}, sort_keys=True, ensure_ascii=False)
+                    json.dumps(
+                        {k: v for k, v in r.items() if k not in RUN_KEYS}, sort_keys=True, ensure_ascii=False
+                    )
                     + "\n"
                     for r in self.records
                 )

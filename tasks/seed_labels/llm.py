@@ -45,7 +45,7 @@ from tasks.seed_labels.rules import (
     relation_evidence,
 )
 from tasks.segments import CASUAL, PRECISION, Segment, codes_to_segments
-from tasks.tracks.video import evenly_spaced
+from tasks.video import evenly_spaced
 
 LABEL_CODES = {"casual": CASUAL, "precision": PRECISION}
 

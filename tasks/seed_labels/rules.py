@@ -56,8 +56,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tasks.errors import InputError
+from tasks.gripper import gripper_forcing_windows
 from tasks.params import GripperParams, RulesParams
-from tasks.segments import CASUAL, PRECISION, Segment, codes_to_segments, gripper_forcing_windows
+from tasks.segments import CASUAL, PRECISION, Segment, codes_to_segments
 
 NEUTRAL = -2
 """Evidence code: the frame is known but says neither casual nor precision."""

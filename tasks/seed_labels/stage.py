@@ -36,9 +36,16 @@ import pyarrow as pa
 from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import DatasetError, DatasetReader, gripper_dims
 from tasks.errors import InputError
+from tasks.gripper import (
+    force_precision,
+    gripper_forcing_windows,
+    gripper_groups,
+    gripper_range,
+    hand_signal,
+    normalise_gripper,
+)
 from tasks.params import GripperParams, Params, SeedLabelsParams
-from tasks.relations.compute import CENTERS_FILE, RELATIONS_FILE
-from tasks.schemas import TableWriter, read_frame
+from tasks.schemas import CENTERS_FILE, RELATIONS_FILE, SEGMENTS_FILE, TableWriter, read_frame
 from tasks.seed_labels.chat import (
     EXCHANGES_FILE,
     ChatClient,
@@ -48,23 +55,11 @@ from tasks.seed_labels.chat import (
     sha256_json,
 )
 from tasks.seed_labels.rules import EpisodeEvidence, Segmentation, segment_episode
-from tasks.segments import (
-    check_cover,
-    codes_to_segments,
-    force_precision,
-    gripper_forcing_windows,
-    gripper_groups,
-    gripper_range,
-    hand_signal,
-    normalise_gripper,
-    segments_table,
-    segments_to_codes,
-)
+from tasks.segments import check_cover, codes_to_segments, segments_table, segments_to_codes
 
 log = logging.getLogger(__name__)
 
 STAGE = "seed_labels"
-SEGMENTS_FILE = "segments.parquet"
 
 
 class RelationsTables:
@@ -317,7 +312,9 @@ def label_episode(
     return seg, finish_episode(seg, ev, params, gripper, episode, "rules")
 
 
-def seed_episodes(reader: DatasetReader, params: SeedLabelsParams, episodes: tuple[int, ...] | None) -> list[int]:
+def seed_episodes(
+    reader: DatasetReader, params: SeedLabelsParams, episodes: tuple[int, ...] | None
+) -> list[int]:
     """The episodes to segment: ``--episodes`` when given, else ``seed_episode`` (default: the first)."""
     if episodes is not None:
         todo = list(episodes)

@@ -44,7 +44,7 @@ from tasks.params import SeedLabelsParams, VlmParams
 from tasks.seed_labels.chat import ChatClient, ExchangeLog, LlmError, resolve_endpoint, sha256_json
 from tasks.seed_labels.llm import _json_body, compact_json, frame_record
 from tasks.seed_labels.rules import EpisodeEvidence
-from tasks.tracks.video import evenly_spaced, sample_frames
+from tasks.video import evenly_spaced, sample_frames
 
 SUMMARY_FILE = "vlm_summary.json"
 
@@ -110,7 +110,7 @@ def summary_camera(reader: DatasetReader, selected: list[str], params: VlmParams
     """``vlm.camera``, else the most often selected camera that has videos, else the first video camera."""
     videos = list(reader.info.video_cameras)
     if params.camera is not None:
-        from tasks.tracks.build import camera_matches
+        from tasks.dataset.cameras import camera_matches
 
         match = [c for c in videos if camera_matches(c, params.camera)]
         if not match:

@@ -1,5 +1,2 @@
-"""tracks stage: per-frame entity detections per camera (``build_tracks``); see :mod:`tasks.tracks.build`."""
-
-from tasks.tracks.build import BACKENDS, TRACKS_FILE, build_tracks, camera_matches, select_cameras
-
-__all__ = ["BACKENDS", "TRACKS_FILE", "build_tracks", "camera_matches", "select_cameras"]
+"""tracks stage: per-frame entity masks per camera; see :mod:`tasks.tracks.build` (the stage) and its
+backends :mod:`tasks.tracks.grounded_sam2` and the oracle in :mod:`tasks.tracks.build`."""

@@ -30,19 +30,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tasks.contract import StageInputs, StageResult
+from tasks.dataset.cameras import camera_matches
 from tasks.errors import InputError
 from tasks.params import Params, TracksParams
-from tasks.schemas import TRACKS, WORLD_CAMERA, TableWriter, read_table
+from tasks.schemas import ORACLE_FILE, TRACKS, TRACKS_FILE, WORLD_CAMERA, TableWriter, read_table
 from tasks.tracks.backend import BackendRun
-
-STAGE = "tracks"
-TRACKS_FILE = "tracks.parquet"
-ORACLE_FILE = Path("sim") / "oracle.parquet"
-
-
-def camera_matches(name: str, wanted: str) -> bool:
-    """``observation.images.top`` and ``top`` name the same camera (LeRobot key vs simulator name)."""
-    return name == wanted or name.rsplit(".", 1)[-1] == wanted.rsplit(".", 1)[-1]
 
 
 def select_cameras(available: list[str], wanted: tuple[str, ...], where: str) -> list[str]:
@@ -114,7 +106,7 @@ def _oracle_backend(
     )
     info = {
         "name": "oracle",
-        "source_file": ORACLE_FILE.as_posix(),
+        "source_file": ORACLE_FILE,
         "cameras": chosen,
         "entities": found,
         "missing_entities": [n for n in declared if n not in present],
@@ -192,4 +184,4 @@ def build_tracks(inputs: StageInputs, params: Params, out_dir: Path) -> StageRes
     )
 
 
-__all__ = ["BACKENDS", "TRACKS", "TRACKS_FILE", "build_tracks", "camera_matches", "select_cameras"]
+__all__ = ["BACKENDS", "TRACKS", "build_tracks", "select_cameras"]

@@ -5,7 +5,7 @@
     run.info, run.metrics, run.timings    # manifest backend (model identities), metrics, run record
 
 Per episode and camera the video is decoded in chunks of ``grounded_sam2.chunk_frames`` frames
-(:mod:`tasks.tracks.video`); each frame goes through :class:`tasks.tracks.tracker.MultiTracker`
+(:mod:`tasks.video`); each frame goes through :class:`tasks.tracks.tracker.MultiTracker`
 (keyframes, detection by Grounding DINO on the entity prompts, SAM2 propagation, keep-alive); then the
 chunk's masks get their depth in batches (:mod:`tasks.tracks.models`, :mod:`tasks.tracks.depth`) and are
 written as COCO RLE with bbox, centroid, area and score. Memory is bounded by the chunk, not by the
@@ -44,8 +44,8 @@ from tasks.tracks.models import (
     stream_depth_at_masks,
 )
 from tasks.tracks.tracker import MultiTracker, Observation
-from tasks.tracks.video import iter_frame_chunks
 from tasks.tracks.weights import model_identity, pick_device, resolve_weights, torch_dtype
+from tasks.video import iter_frame_chunks
 
 log = logging.getLogger(__name__)
 

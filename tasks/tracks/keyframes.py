@@ -82,7 +82,7 @@ class Keyframes:
         return len(self.items)
 
     def at(self, episode: int, camera: str) -> dict[int, list[Keyframe]]:
-        from tasks.tracks.build import camera_matches
+        from tasks.dataset.cameras import camera_matches
 
         out: dict[int, list[Keyframe]] = defaultdict(list)
         for k in self.items:

@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from flows.publish import DataFolderBusy, data_lock, publish, staging, sweep
+
 from tests.flows.conftest import stop_group
 
 

@@ -8,10 +8,10 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from flows.stages import CALLS, ORDER, SPECS, SRC
 
 from flows.dvc import dvc_yaml, render_dvc_yaml
 from flows.pipeline import plan_stages, shard_episodes
-from flows.stages import CALLS, ORDER, SPECS, SRC
 from flows.tasks import combine_metrics
 from tasks.params import Params, load_params
 

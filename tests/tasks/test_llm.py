@@ -132,7 +132,7 @@ def test_token_budget_sampling_compaction_and_reduction() -> None:
     assert len(more) > len(frames) and len(text2) <= 6000
     # one more frame would not have fitted: the search finds the largest set under the budget
     from tasks.seed_labels.llm import compact_json, frame_record
-    from tasks.tracks.video import evenly_spaced
+    from tasks.video import evenly_spaced
 
     bigger = compact_json([frame_record(ev, t) for t in evenly_spaced(120, len(frames) + 1)], 3)
     assert len(bigger) > 2000

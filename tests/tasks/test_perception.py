@@ -21,8 +21,8 @@ from tasks.tracks.depth import smooth_depth
 from tasks.tracks.keyframes import Keyframe, load_keyframes
 from tasks.tracks.masks import box_iou, decode_rle, encode_rle, geometry, mask_depth, points_inside
 from tasks.tracks.tracker import Detections, MultiTracker, Prompt, assign_entities
-from tasks.tracks.video import evenly_spaced, iter_frame_chunks, quiet_libav_logging, sample_frames
 from tasks.tracks.weights import WeightsError, resolve_weights
+from tasks.video import evenly_spaced, iter_frame_chunks, quiet_libav_logging, sample_frames
 from tests.tasks.perception_fixtures import save_tiny_depth, save_tiny_grounding_dino, save_tiny_sam2
 
 CAM = "observation.images.cam_high"
@@ -81,7 +81,7 @@ def test_chunked_decoding_matches_one_pass_and_is_bounded(g1_root: Path) -> None
     assert all(c.frames.shape[1:] == (480, 640, 3) and c.frames.dtype == np.uint8 for c in chunks)
     idx = np.concatenate([c.frame_index for c in chunks])
     assert idx.tolist() == list(range(10))
-    from tasks.compile.video import decode_episode_frames
+    from tasks.video import decode_episode_frames
 
     whole = decode_episode_frames(ref, fps, length, needed=np.arange(10))
     assert np.array_equal(np.concatenate([c.frames for c in chunks]), whole[:10])

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
+from tasks.sample.aloha import SampleError, generate_aloha
 
 from tasks.dataset.reader import DatasetReader, gripper_dims
 from tasks.manifest import read_manifest
 from tasks.params import SampleParams
 from tasks.sample import aloha, policies
-from tasks.sample.aloha import SampleError, generate_aloha
 from tasks.sample.camera import CameraModel, back_project
 from tasks.sample.policies import KEYS, episode_rngs, jitter_key_times
 from tasks.schemas import read_frame

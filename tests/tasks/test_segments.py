@@ -9,6 +9,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tasks.dataset.reader import DatasetError, DatasetReader
+from tasks.gripper import (
+    force_precision,
+    gripper_event_frames,
+    gripper_event_windows,
+    gripper_forcing_windows,
+    gripper_range,
+    gripper_signal,
+    normalise_gripper,
+)
 from tasks.params import GripperParams
 from tasks.segments import (
     PRECISION,
@@ -17,14 +26,7 @@ from tasks.segments import (
     SegmentError,
     check_cover,
     codes_to_segments,
-    force_precision,
-    gripper_event_frames,
-    gripper_event_windows,
-    gripper_forcing_windows,
-    gripper_range,
-    gripper_signal,
     merge_adjacent,
-    normalise_gripper,
     segments_table,
     segments_to_codes,
     table_segments,

@@ -6,10 +6,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
 
+from tasks.dataset.cameras import camera_matches
 from tasks.manifest import read_manifest
 from tasks.params import EntityPrompt, TracksParams
 from tasks.schemas import read_table, write_table
-from tasks.tracks import build_tracks, camera_matches
+from tasks.tracks import build_tracks
 from tests.tasks.sim_fixtures import CAMERA, write_oracle
 
 ENTITIES = (

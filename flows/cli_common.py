@@ -59,9 +59,11 @@ def fail(exc: BaseException | str, code: int = EXIT_USER) -> NoReturn:
     """Print a user error as one line (its traceback only with ``-v``) and exit."""
     if _VERBOSE and isinstance(exc, BaseException):
         console.print_exception(show_locals=False)
+    from rich.markup import escape
+
     text = " ".join(str(exc).split()) if not isinstance(exc, str) else exc
     label = "busy" if code == EXIT_BUSY else "error"
-    console.print(f"[bold red]{label}:[/] {text}", highlight=False, soft_wrap=True)
+    console.print(f"[bold red]{label}:[/] {escape(text)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 

@@ -3,17 +3,23 @@
 from tasks.relations.compute import (
     CENTERS_FILE,
     RELATIONS_FILE,
+    CameraCalibration,
     back_project,
+    camera_calibrations,
     camera_matrices,
     compute_relations,
+    normalised_rays,
     select_camera,
 )
 
 __all__ = [
     "CENTERS_FILE",
     "RELATIONS_FILE",
+    "CameraCalibration",
     "back_project",
+    "camera_calibrations",
     "camera_matrices",
     "compute_relations",
+    "normalised_rays",
     "select_camera",
 ]

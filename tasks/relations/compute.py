@@ -12,6 +12,15 @@ Sources (``params.source``):
   the camera's ``meta/info.json`` feature ``info`` (``K``/``intrinsics``/``fx fy cx cy``), else a pinhole
   from ``params.fov_deg`` and the camera's image size. Needs ``tracks`` (the tracks stage's folder), whose
   ``depth`` column the tracks stage samples at each mask (metric, or relative scaled by ``z_scale``).
+  Lens distortion: a camera with coefficients has its centroids undistorted first
+  (``cv2.undistortPoints`` for the ``opencv`` model, ``cv2.fisheye.undistortPoints`` for ``fisheye``) and
+  ``p = Z [x_n, y_n, 1]^T`` from the undistorted normalised coordinates. The coefficients are
+  ``params.distortion[camera]``, else a ``"distortion": {"model": "opencv" | "fisheye", "coefficients":
+  [...]}`` object in the same camera entry that gave ``K`` (``cameras.json``; in ``meta/info.json`` the
+  feature's ``info`` key ``distortion`` or ``video.distortion``); a ``K`` from ``params.intrinsics`` never
+  takes the dataset's coefficients, which belong to the dataset's own calibration. Without coefficients
+  the camera is pinhole (the simulator's cameras are). The manifest's ``backend.distortion`` records the
+  model of every camera.
 * ``world`` — the simulator's own 3D positions (``camera == "world"`` rows of
   ``DATASET/sim/oracle.parquet``); one pseudo-camera ``world``.
 
@@ -31,15 +40,17 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from tasks.manifest import StageManifest, code_sha256, input_ref, write_manifest
-from tasks.params import RelationsParams
+from tasks.params import Distortion, RelationsParams, parse_distortion
 from tasks.schemas import WORLD_CAMERA, TableWriter, read_table
 from tasks.tracks.build import ORACLE_FILE, TRACKS_FILE, camera_matches
 
@@ -50,18 +61,104 @@ CAMERAS_FILE = Path("sim") / "cameras.json"
 
 
 # -- Eq. 1 ------------------------------------------------------------------------------------------------
+# OpenCV's undistortion is a fixed-point iteration; by default it stops after 5 steps, which leaves errors
+# of several pixels at the periphery of a wide-angle lens (20 cm at 2 m in the tests' camera), so it is run
+# to convergence here. For strong pincushion distortion the fixed point does not converge at all, so every
+# result is checked by reprojecting it with OpenCV's forward model (``cv2.projectPoints``) and refined by
+# Newton's method (that model's Jacobian) where it misses its pixel.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+_NEWTON_STEPS = 30
+_REPROJECTION_TOL_PX = 1e-3
+"""A pixel whose undistorted ray reprojects farther than this from it is invalid (the lens model does not
+invert there: outside the calibrated field, or past the radius where the polynomial folds over)."""
+
+
+def _project_normalised(xy: np.ndarray, K: np.ndarray, d: Distortion) -> tuple[np.ndarray, np.ndarray]:
+    """Distorted pixels ``(N, 2)`` of normalised points ``(x, y)`` and the Jacobian ``(N, 2, 2)``."""
+    pts = np.concatenate([xy, np.ones((len(xy), 1))], axis=1).reshape(-1, 1, 3)
+    zero = np.zeros(3)
+    D = np.asarray(d.coefficients, float)
+    if d.model == "fisheye":
+        uv, jac = cv2.fisheye.projectPoints(pts, zero, zero, K, D)
+        cols = [11, 12]  # d(u, v) / d(translation x, y) = d(u, v) / d(x, y) at rotation 0, z = 1
+    else:
+        uv, jac = cv2.projectPoints(pts, zero, zero, K, D)
+        cols = [3, 4]
+    return uv.reshape(-1, 2), jac[:, cols].reshape(-1, 2, 2)
+
+
+def _undistort(uv: np.ndarray, K: np.ndarray, d: Distortion) -> np.ndarray:
+    """Normalised undistorted coordinates ``(N, 2)`` of distorted pixels; NaN where the model does not invert."""
+    src = uv.reshape(-1, 1, 2)
+    D = np.asarray(d.coefficients, float)
+    if d.model == "fisheye":
+        xy = cv2.fisheye.undistortPoints(src, K, D, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+    else:
+        xy = cv2.undistortPointsIter(src, K, D, None, None, _UNDISTORT_CRITERIA).reshape(-1, 2)
+    start = np.linalg.solve(K, np.concatenate([uv, np.ones((len(uv), 1))], axis=1).T).T[:, :2]
+    xy = np.where(np.isfinite(xy), xy, start)
+    proj, jac = _project_normalised(xy, K, d)
+    res = np.linalg.norm(uv - proj, axis=1)
+    for _ in range(_NEWTON_STEPS):
+        todo = np.flatnonzero(res > 1e-9)
+        if todo.size == 0:
+            break
+        with np.errstate(all="ignore"):
+            step = np.linalg.solve(jac[todo], (uv[todo] - proj[todo])[..., None])[..., 0]
+        step = np.where(np.isfinite(step), step, 0.0)
+        for _half in range(8):  # backtrack: keep a step only where it brings the pixel closer
+            cand = xy[todo] + step
+            p2, j2 = _project_normalised(cand, K, d)
+            r2 = np.linalg.norm(uv[todo] - p2, axis=1)
+            better = r2 < res[todo]
+            idx = todo[better]
+            xy[idx], proj[idx], jac[idx], res[idx] = cand[better], p2[better], j2[better], r2[better]
+            todo, step = todo[~better], step[~better] / 2
+            if todo.size == 0:
+                break
+    xy[~(res <= _REPROJECTION_TOL_PX)] = np.nan
+    return xy
+
+
+def normalised_rays(
+    u: np.ndarray, v: np.ndarray, K: np.ndarray, distortion: Distortion | None = None
+) -> np.ndarray:
+    """``(N, 3)`` rays ``[x_n, y_n, 1]`` of pixels: ``K^{-1} [u, v, 1]^T`` after undistorting ``(u, v)``.
+
+    Non-finite pixels give NaN rays, and so do pixels where the lens model does not invert (their
+    undistorted ray would not reproject onto them). ``distortion`` ``None`` or ``model: none`` is a pinhole.
+    """
+    u, v = np.asarray(u, float).ravel(), np.asarray(v, float).ravel()
+    K = np.asarray(K, float)
+    if distortion is None or distortion.model == "none" or u.size == 0:
+        return np.asarray(np.linalg.solve(K, np.stack([u, v, np.ones_like(u)])).T)
+    finite = np.isfinite(u) & np.isfinite(v)
+    rays = np.full((u.size, 3), np.nan)
+    if finite.any():
+        xy = _undistort(np.stack([u[finite], v[finite]], axis=1), K, distortion)
+        rays[finite, :2], rays[finite, 2] = xy, 1.0
+    return rays
+
+
 def back_project(
-    u: np.ndarray, v: np.ndarray, depth: np.ndarray, K: np.ndarray, z_scale: float = 1.0
+    u: np.ndarray,
+    v: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    z_scale: float = 1.0,
+    distortion: Distortion | None = None,
 ) -> np.ndarray:
     """``p = Z K^{-1} [u, v, 1]^T`` for arrays of pixels; ``(N, 3)``, NaN where the input is invalid.
 
-    A pixel is invalid when ``u``, ``v`` or ``depth`` is NaN/inf, or ``depth <= 0``.
+    A pixel is invalid when ``u``, ``v`` or ``depth`` is NaN/inf, or ``depth <= 0``. With ``distortion``
+    the pixel is undistorted first (:func:`normalised_rays`). ``depth`` is the Z (optical-axis) depth
+    sampled at the pixel as observed: the depth map is registered with the distorted image, so sampling it
+    at the distorted mask is right; only the ray direction through the pixel needs undistortion.
     """
-    u, v = np.asarray(u, float), np.asarray(v, float)
-    z = np.asarray(depth, float) * float(z_scale)
-    rays = np.linalg.solve(np.asarray(K, float), np.stack([u, v, np.ones_like(u)]))  # (3, N)
-    p = (rays * z).T
-    bad = ~(np.isfinite(u) & np.isfinite(v) & np.isfinite(z) & (z > 0))
+    z = np.asarray(depth, float).ravel() * float(z_scale)
+    rays = normalised_rays(u, v, K, distortion)
+    p = rays * z[:, None]
+    bad = ~(np.isfinite(rays).all(axis=1) & np.isfinite(z) & (z > 0))
     p[bad] = np.nan
     return p
 
@@ -92,11 +189,46 @@ def _as_matrix(entry: Any, where: str) -> np.ndarray:
     return K
 
 
-def _dataset_matrices(
+@dataclass(frozen=True)
+class CameraCalibration:
+    """One camera's intrinsics as the relations stage uses them, and where each part came from."""
+
+    K: np.ndarray
+    distortion: Distortion | None
+    """``None``: pinhole."""
+    source: str
+    """Where ``K`` came from (``params.yaml relations.intrinsics``, a file and entry, or ``fov_deg``)."""
+    distortion_source: str | None = None
+
+    def describe(self) -> dict[str, Any]:
+        """The manifest's record: model, coefficients and where they came from."""
+        if self.distortion is None or self.distortion.model == "none":
+            return {"model": "none", "source": self.distortion_source}
+        return {
+            "model": self.distortion.model,
+            "coefficients": list(self.distortion.coefficients),
+            "source": self.distortion_source,
+        }
+
+
+_DISTORTION_KEYS = ("distortion", "video.distortion")
+
+
+def _entry_distortion(entry: Any, where: str) -> tuple[Distortion | None, str | None]:
+    """The ``"distortion"`` object of one camera entry (``None`` when absent), validated strictly."""
+    if not isinstance(entry, dict):
+        return None, None
+    key = next((k for k in _DISTORTION_KEYS if k in entry), None)
+    if key is None or entry[key] is None:
+        return None, None
+    return parse_distortion(entry[key], f"{where}.{key}"), f"{where}.{key}"
+
+
+def _dataset_calibrations(
     dataset: Path, cameras: list[str], fov_deg: float | None
-) -> dict[str, np.ndarray] | None:
-    """``K`` per camera from ``meta/info.json`` (a feature's ``info`` calibration, or ``fov_deg`` with the
-    feature's image shape); ``None`` when some camera has neither."""
+) -> dict[str, CameraCalibration] | None:
+    """``K`` (and distortion) per camera from ``meta/info.json`` (a feature's ``info`` calibration, or
+    ``fov_deg`` with the feature's image shape); ``None`` when some camera has neither."""
     info_path = Path(dataset) / "meta" / "info.json"
     if not info_path.is_file():
         return None
@@ -109,13 +241,15 @@ def _dataset_matrices(
         key = next((k for k in features if camera_matches(cam, k)), None)
         feat = features.get(key, {}) if key else {}
         info = feat.get("info") or {}
+        where = f"{info_path}:features.{key}.info"
         calib = {
             k.removeprefix("video."): v
             for k, v in info.items()
             if k.removeprefix("video.") in ("K", "intrinsics", "camera_matrix", "fx", "fy", "cx", "cy")
         }
         if calib:
-            out[cam] = _as_matrix(calib, f"{info_path}:features.{key}.info")
+            dist, dist_where = _entry_distortion(info, where)
+            out[cam] = CameraCalibration(_as_matrix(calib, where), dist, where, dist_where)
             continue
         shape = feat.get("shape")
         if fov_deg is None or not shape or len(shape) < 2:
@@ -127,22 +261,25 @@ def _dataset_matrices(
             else (shape[0], shape[1])
         )
         f = 0.5 * float(w) / np.tan(np.deg2rad(fov_deg) / 2)
-        out[cam] = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], float)
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], float)
+        out[cam] = CameraCalibration(K, None, f"params.yaml relations.fov_deg={fov_deg} with {where}")
     return out
 
 
-def camera_matrices(dataset: Path, cameras: list[str], params: RelationsParams) -> dict[str, np.ndarray]:
-    """``K`` per camera: ``params.intrinsics``, else ``sim/cameras.json`` / ``meta/cameras.json``, else
-    ``meta/info.json`` (a calibration, or ``params.fov_deg`` with the image size)."""
-    if params.intrinsics is not None:
-        K = _as_matrix(params.intrinsics, "params.yaml relations.intrinsics")
-        return dict.fromkeys(cameras, K)
-    path = next(
+def _cameras_file(dataset: Path) -> Path:
+    """``sim/cameras.json`` or ``meta/cameras.json``, the first that exists (else the former)."""
+    return next(
         (p for p in (Path(dataset) / CAMERAS_FILE, Path(dataset) / "meta" / "cameras.json") if p.is_file()),
         Path(dataset) / CAMERAS_FILE,
     )
+
+
+def _file_calibrations(
+    dataset: Path, cameras: list[str], params: RelationsParams
+) -> dict[str, CameraCalibration]:
+    path = _cameras_file(dataset)
     if not path.is_file():
-        found = _dataset_matrices(Path(dataset), cameras, params.fov_deg)
+        found = _dataset_calibrations(Path(dataset), cameras, params.fov_deg)
         if found is not None:
             return found
         raise FileNotFoundError(
@@ -164,8 +301,51 @@ def camera_matrices(dataset: Path, cameras: list[str], params: RelationsParams) 
         key = next((k for k in entries if camera_matches(cam, k)), None)
         if key is None:
             raise ValueError(f"{path}: no entry for camera {cam!r}; entries: {sorted(entries)}")
-        out[cam] = _as_matrix(entries[key], f"{path}:{key}")
+        where = f"{path}:{key}"
+        dist, dist_where = _entry_distortion(entries[key], where)
+        out[cam] = CameraCalibration(_as_matrix(entries[key], where), dist, where, dist_where)
     return out
+
+
+def _params_distortion(cameras: list[str], params: RelationsParams) -> dict[str, Distortion]:
+    """``params.distortion`` resolved to the tracked cameras; a key naming no camera is an error."""
+    given = params.distortion or {}
+    out: dict[str, Distortion] = {}
+    for cam in cameras:
+        keys = [k for k in given if camera_matches(cam, k)]
+        exact = [k for k in keys if k == cam]
+        if len(keys) > 1 and not exact:
+            raise ValueError(
+                f"params.yaml relations.distortion: keys {keys} all name camera {cam!r}; keep one"
+            )
+        if keys:
+            out[cam] = given[(exact or keys)[0]]
+    unused = [k for k in given if not any(camera_matches(c, k) for c in cameras)]
+    if unused:
+        raise ValueError(
+            f"params.yaml relations.distortion: camera(s) {unused} match none of the tracked cameras {cameras}"
+        )
+    return out
+
+
+def camera_calibrations(
+    dataset: Path, cameras: list[str], params: RelationsParams
+) -> dict[str, CameraCalibration]:
+    """``K`` and lens distortion per camera (module docstring for the order of sources)."""
+    if params.intrinsics is not None:
+        K = _as_matrix(params.intrinsics, "params.yaml relations.intrinsics")
+        out = {c: CameraCalibration(K, None, "params.yaml relations.intrinsics") for c in cameras}
+    else:
+        out = _file_calibrations(dataset, cameras, params)
+    for cam, dist in _params_distortion(cameras, params).items():
+        out[cam] = CameraCalibration(out[cam].K, dist, out[cam].source, "params.yaml relations.distortion")
+    return out
+
+
+def camera_matrices(dataset: Path, cameras: list[str], params: RelationsParams) -> dict[str, np.ndarray]:
+    """``K`` per camera: ``params.intrinsics``, else ``sim/cameras.json`` / ``meta/cameras.json``, else
+    ``meta/info.json`` (a calibration, or ``params.fov_deg`` with the image size)."""
+    return {c: cal.K for c, cal in camera_calibrations(dataset, cameras, params).items()}
 
 
 # -- per-episode geometry ------------------------------------------------------------------------------
@@ -314,13 +494,12 @@ def compute_relations(
     entities = grippers + objects
     cameras = camera_order(sorted(set(table.column("camera").to_pylist())), params.preferred_cameras)
     n_pref = sum(any(camera_matches(c, p) for p in params.preferred_cameras) for c in cameras)
-    K = camera_matrices(dataset, cameras, params) if params.source == "camera" else {}
+    calib = camera_calibrations(dataset, cameras, params) if params.source == "camera" else {}
     if params.source == "camera" and params.intrinsics is None:
-        cams_file = next(
-            (p for p in (dataset / CAMERAS_FILE, dataset / "meta" / "cameras.json") if p.is_file()),
-            dataset / "meta" / "info.json",
+        cams_file = _cameras_file(dataset)
+        inputs.append(
+            input_ref("cameras", cams_file if cams_file.is_file() else dataset / "meta" / "info.json")
         )
-        inputs.append(input_ref("cameras", cams_file))
 
     eps = table.column("episode_index").to_numpy()
     order = np.argsort(eps, kind="stable")
@@ -339,9 +518,10 @@ def compute_relations(
                 xyz = np.full_like(vals, np.nan)
                 for ci, cam in enumerate(cameras):
                     v = vals[ci].reshape(-1, 3)
-                    xyz[ci] = back_project(v[:, 0], v[:, 1], v[:, 2], K[cam], params.z_scale).reshape(
-                        vals[ci].shape
-                    )
+                    cal = calib[cam]
+                    xyz[ci] = back_project(
+                        v[:, 0], v[:, 1], v[:, 2], cal.K, params.z_scale, cal.distortion
+                    ).reshape(vals[ci].shape)
             else:
                 xyz = np.where(np.isfinite(vals).all(axis=-1, keepdims=True), vals, np.nan)
             centers, relations, n_valid = _episode_rows(
@@ -369,6 +549,7 @@ def compute_relations(
             "grippers": grippers,
             "objects": objects,
             "units": "metres" if params.source == "world" else f"camera depth x z_scale={params.z_scale}",
+            **({"distortion": {c: calib[c].describe() for c in cameras}} if calib else {}),
         },
         metrics={
             "episodes": len(valid_frames),

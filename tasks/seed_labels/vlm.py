@@ -3,9 +3,9 @@
     summary, info = summarise_episode(reader, episode, ev, camera, task, params, log)   # EpisodeSummary
 
 ``vlm.frames`` (4-10, default 10) frames are sampled evenly over the episode from one camera's video
-(``vlm.camera``, else the camera the relations selected most often), downscaled to ``vlm.image_size``,
-and each is shown with its cues: time, ``r_t`` of every gripper-object pair and ``center_3d`` of every
-entity at that frame (from the relations stage). The model must answer one JSON object matching
+(``vlm.camera``, else the camera the relations selected most often), downscaled to ``vlm.image_size``
+(OpenCV area resampling, :mod:`tasks.dataset.frames`), and each is shown with its cues: time, ``r_t`` of
+every gripper-object pair and ``center_3d`` of every entity at that frame (from the relations stage). The model must answer one JSON object matching
 :class:`EpisodeSummary` (its JSON schema is in the prompt); the answer is validated by pydantic (steps
 chronological, frames inside the episode), and an invalid one is sent back with the validation error
 (``vlm.max_attempts`` requests). The summary is stored in ``OUT/vlm_summary.json`` and attached to the
@@ -19,9 +19,7 @@ replay from a cache by prompt hash.
 
 from __future__ import annotations
 
-import base64
 import hashlib
-import io
 import json
 import time
 from pathlib import Path
@@ -38,6 +36,7 @@ from pydantic import (
     model_validator,
 )
 
+from tasks.dataset.frames import jpeg_data_url, resize_longest
 from tasks.dataset.reader import DatasetReader
 from tasks.params import SeedLabelsParams, VlmParams
 from tasks.seed_labels.chat import ChatClient, ExchangeLog, LlmError, resolve_endpoint, sha256_json
@@ -123,24 +122,6 @@ def summary_camera(reader: DatasetReader, selected: list[str], params: VlmParams
     if not videos:
         raise LlmError(f"{reader.root}: the dataset has no video camera to show the VLM")
     return videos[0]
-
-
-def _resize(img: np.ndarray, longest: int) -> Any:
-    from PIL import Image
-
-    im = Image.fromarray(img)
-    scale = longest / max(im.size)
-    if scale < 1:
-        im = im.resize(
-            (max(1, round(im.width * scale)), max(1, round(im.height * scale))), Image.Resampling.BICUBIC
-        )
-    return im
-
-
-def _jpeg_data_url(im: Any) -> str:
-    buf = io.BytesIO()
-    im.save(buf, format="JPEG", quality=90)
-    return "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
 INSTRUCTIONS = (
@@ -275,7 +256,7 @@ def summarise_episode(
     vp = params.vlm
     frames = evenly_spaced(ev.length, vp.frames)
     images = sample_frames(reader.video(episode, camera), reader.info.fps, ev.length, frames)
-    pics = [_resize(images[t], vp.image_size) for t in frames]
+    pics = [resize_longest(images[t], vp.image_size) for t in frames]
     cues = []
     for t in frames:
         rec = frame_record(ev, t)
@@ -298,9 +279,14 @@ def summarise_episode(
         model = _InternVL.get(path, pick_device(vp.device), torch_dtype(vp.dtype))
         content: list[dict[str, Any]] = [{"type": "text", "text": intro}]
         hashes = []
+        from PIL import Image
+
         for pic, cue in zip(pics, cues, strict=True):
-            content += [{"type": "text", "text": f"\nFrame cues: {cue}\n"}, {"type": "image", "image": pic}]
-            hashes.append(hashlib.sha256(pic.tobytes()).hexdigest())
+            content += [
+                {"type": "text", "text": f"\nFrame cues: {cue}\n"},
+                {"type": "image", "image": Image.fromarray(pic)},  # the processor's chat template loads PIL
+            ]
+            hashes.append(hashlib.sha256(np.ascontiguousarray(pic).tobytes()).hexdigest())
         messages: list[dict[str, Any]] = [{"role": "user", "content": content}]
         info["model"] = identity
 
@@ -313,7 +299,7 @@ def summarise_episode(
         for pic, cue in zip(pics, cues, strict=True):
             content += [
                 {"type": "text", "text": f"Frame cues: {cue}"},
-                {"type": "image_url", "image_url": {"url": _jpeg_data_url(pic)}},
+                {"type": "image_url", "image_url": {"url": jpeg_data_url(pic, quality=90)}},
             ]
         messages = [{"role": "user", "content": content}]
         info["model"] = {"name": endpoint.model, "base_url": endpoint.base_url}

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
 
@@ -47,7 +48,34 @@ def decode_rle(text: str) -> np.ndarray:
 
 
 def geometry(mask: np.ndarray) -> MaskGeometry | None:
-    """Bounding box, centroid and area of a boolean mask; ``None`` when it is empty."""
+    """Bounding box, centroid and area of a boolean mask; ``None`` when it is empty.
+
+    ``cv2.boundingRect`` of the nonzero pixels, then ``cv2.moments`` of the binary image inside that box
+    only (``m00`` the area, ``m10 / m00`` and ``m01 / m00`` the mean column and row, offset by the box
+    corner): a small object in a large frame costs a small box. A Fortran-ordered mask (what
+    :func:`decode_rle` returns) is read through its C-ordered transpose, with the axes swapped back, rather
+    than copied. :func:`geometry_numpy` is the reference this replaced (``benchmarks/opencv.py`` times both).
+    """
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"geometry: expected a 2D mask, got shape {m.shape}")
+    transposed = m.flags.f_contiguous and not m.flags.c_contiguous
+    if transposed:
+        m = m.T
+    u8 = np.ascontiguousarray(m if m.dtype == np.bool_ else m != 0).view(np.uint8)
+    x, y, w, h = cv2.boundingRect(u8)
+    if w == 0 or h == 0:
+        return None
+    mom = cv2.moments(u8[y : y + h, x : x + w], binaryImage=True)
+    area = mom["m00"]
+    cx, cy = x + mom["m10"] / area, y + mom["m01"] / area
+    if transposed:
+        return MaskGeometry((float(y), float(x), float(y + h), float(x + w)), (cy, cx), int(area))
+    return MaskGeometry((float(x), float(y), float(x + w), float(y + h)), (cx, cy), int(area))
+
+
+def geometry_numpy(mask: np.ndarray) -> MaskGeometry | None:
+    """:func:`geometry` in plain NumPy (the reference implementation, kept for tests and the benchmark)."""
     rows = np.flatnonzero(mask.any(axis=1))
     if rows.size == 0:
         return None

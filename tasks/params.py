@@ -128,7 +128,7 @@ class TracksParams(_Section):
 DISTORTION_COUNTS: dict[str, tuple[int, ...]] = {"opencv": (4, 5, 8), "fisheye": (4,), "none": (0,)}
 """Coefficient counts each lens model takes (OpenCV's ``distCoeffs`` and ``cv2.fisheye``'s ``D``)."""
 DISTORTION_NAMES = {
-    "opencv": "k1 k2 p1 p2 [k3 [k4 k5 k6]]",
+    "opencv": "k1 k2 p1 p2, then k3, then k4 k5 k6",  # no brackets: the CLI prints errors as rich markup
     "fisheye": "k1 k2 k3 k4",
     "none": "a distortion-free camera",
 }

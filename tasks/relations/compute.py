@@ -91,11 +91,13 @@ def _undistort(uv: np.ndarray, K: np.ndarray, d: Distortion) -> np.ndarray:
     """Normalised undistorted coordinates ``(N, 2)`` of distorted pixels; NaN where the model does not invert."""
     src = uv.reshape(-1, 1, 2)
     D = np.asarray(d.coefficients, float)
+    eye = np.eye(3)  # no rectification, normalised output
     if d.model == "fisheye":
-        xy = cv2.fisheye.undistortPoints(src, K, D, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+        found = cv2.fisheye.undistortPoints(src, K, D, R=eye, P=eye, criteria=_UNDISTORT_CRITERIA)
     else:
-        xy = cv2.undistortPointsIter(src, K, D, None, None, _UNDISTORT_CRITERIA).reshape(-1, 2)
+        found = cv2.undistortPointsIter(src, K, D, eye, eye, _UNDISTORT_CRITERIA)
     start = np.linalg.solve(K, np.concatenate([uv, np.ones((len(uv), 1))], axis=1).T).T[:, :2]
+    xy: np.ndarray = np.asarray(found, float).reshape(-1, 2)
     xy = np.where(np.isfinite(xy), xy, start)
     proj, jac = _project_normalised(xy, K, d)
     res = np.linalg.norm(uv - proj, axis=1)

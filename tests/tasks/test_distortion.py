@@ -129,6 +129,16 @@ def test_the_pinhole_model_is_centimetres_off_at_the_periphery_of_a_wide_lens() 
     )
 
 
+def test_pixels_the_lens_model_cannot_reach_are_invalid_not_wrong() -> None:
+    """This model's radial distortion peaks at a normalised radius of ~1.0 (< 1.25 at the image corners):
+    no ray reaches the corners, so they are NaN; pixels inside the reach are exact."""
+    d = Distortion(model="opencv", coefficients=(-0.30, 0.09, 0.0, 0.0, -0.012))
+    u, v = np.array([0.0, 639.0, 319.5, 600.0, 330.0]), np.array([0.0, 479.0, 239.5, 240.0, 400.0])
+    p = back_project(u, v, np.ones(5), K_WIDE, distortion=d)
+    assert np.isnan(p[:2]).all() and np.isfinite(p[2:]).all()
+    np.testing.assert_allclose(project(p[2:], K_WIDE, d), np.stack([u[2:], v[2:]], axis=1), atol=1e-6)
+
+
 def test_no_coefficients_change_nothing_and_invalid_pixels_stay_nan() -> None:
     rng = np.random.default_rng(1)
     u, v, z = rng.uniform(0, W, 50), rng.uniform(0, H, 50), rng.uniform(0.3, 2, 50)
@@ -165,7 +175,7 @@ def test_distortion_params_are_validated_naming_the_camera_and_the_counts(tmp_pa
         "opencv_3": (
             {"observation.images.wrist": {"model": "opencv", "coefficients": [0.1, 0.0, 0.0]}},
             r"camera 'observation.images.wrist': model 'opencv' takes 4, 5 or 8 coefficients "
-            r"\(k1 k2 p1 p2 \[k3 \[k4 k5 k6\]\]\), got 3",
+            r"\(k1 k2 p1 p2, then k3, then k4 k5 k6\), got 3",
         ),
         "opencv_6": (
             {"wrist": {"model": "opencv", "coefficients": [0.0] * 6}},

@@ -62,10 +62,11 @@ CAMERAS_FILE = Path("sim") / "cameras.json"
 
 # -- Eq. 1 ------------------------------------------------------------------------------------------------
 # OpenCV's undistortion is a fixed-point iteration; by default it stops after 5 steps, which leaves errors
-# of several pixels at the periphery of a wide-angle lens (20 cm at 2 m in the tests' camera), so it is run
-# to convergence here. For strong pincushion distortion the fixed point does not converge at all, so every
-# result is checked by reprojecting it with OpenCV's forward model (``cv2.projectPoints``) and refined by
-# Newton's method (that model's Jacobian) where it misses its pixel.
+# of several pixels at the periphery of a wide-angle lens (up to 20 cm at 2 m across a 90 degree 640x480
+# lens with k1 = -0.28, measured), so it is run to convergence here. For strong pincushion distortion the
+# fixed point does not converge at all, so every result is checked by reprojecting it with OpenCV's
+# forward model (``cv2.projectPoints``) and refined by Newton's method (that model's Jacobian) where it
+# misses its pixel.
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 _NEWTON_STEPS = 30
 _REPROJECTION_TOL_PX = 1e-3

@@ -415,6 +415,14 @@ def publish(src: Path, out_dir: Path) -> None:
         os.replace(src, out_dir)
 
 
+def failure_dir(staging_dir: Path) -> Path:
+    """Where a stage running in ``staging_dir`` keeps files for the audit of a failed run (the LLM
+    exchanges of a segmentation that failed): ``PARENT/.runs/NAME/failed/``, outside any output."""
+    staging_dir = Path(staging_dir)
+    name = staging_dir.name.removeprefix(".").rsplit(".tmp-", 1)[0]
+    return staging_dir.parent / RUNS / name / "failed"
+
+
 def leftovers(out_dir: Path) -> list[Path]:
     """Staging and set-aside folders a killed run left beside ``out_dir``."""
     out_dir = Path(out_dir)

@@ -3,8 +3,9 @@
 * :func:`data_lock`: ``DATA/.espada.lock``, held by a pipeline run for its whole length (the CLI takes
   it before Prefect starts, so a refusal costs nothing; the flow body takes it again: the lock is
   re-entrant within a process).
-* :func:`output_lock`: ``PARENT/.NAME.lock`` beside one stage's output folder, held while a stage
-  builds and publishes it (also by ``espada stage``, which runs outside any data folder lock).
+* :func:`output_lock`: ``PARENT/.runs/locks/NAME.lock`` beside one stage's output folder (with the run
+  records), held while a stage builds and publishes it (also by ``espada stage``, which runs outside
+  any data folder lock).
 
 Both are ``flock`` locks: the kernel drops them when the holder dies, so a SIGKILLed run never leaves
 a stale lock. The holder's pid, host and command are written to ``<lock>.json`` for the message.
@@ -91,7 +92,7 @@ def data_lock(data_dir: Path, wait: float | None = 0.0) -> Iterator[Path]:
 
 def output_lock_path(out_dir: Path) -> Path:
     out_dir = Path(out_dir).resolve()
-    return out_dir.parent / f".{out_dir.name}.lock"
+    return out_dir.parent / ".runs" / "locks" / f"{out_dir.name}.lock"
 
 
 @contextmanager

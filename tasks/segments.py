@@ -14,7 +14,9 @@ Gripper-event precision forcing lives in :mod:`tasks.gripper`.
 from __future__ import annotations
 
 import itertools
+import json
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -180,3 +182,79 @@ def validate_segments(table: pa.Table, lengths: Mapping[int, int], where: str = 
                 f"{where}: episode {ep} has no segments; expected a cover of [0, {lengths[ep]})"
             )
         check_cover(by_ep[ep], int(lengths[ep]), ep, where)
+
+
+# -- reading a segments table from wherever a person or a stage put it --------------------------------
+PHASES_FILE = "sim/phases.parquet"
+REQUIRED = ("episode_index", "start", "end", "label")
+
+
+def segments_path(path: Path) -> Path:
+    """The file behind ``path``: itself, ``DIR/segments.parquet`` (a stage output) or ``DIR/sim/phases.parquet``
+    (a simulated sample's ground truth)."""
+    from tasks.errors import MissingInputError
+    from tasks.schemas import SEGMENTS_FILE
+
+    path = Path(path)
+    if path.is_file():
+        return path
+    for candidate in (path / SEGMENTS_FILE, path / PHASES_FILE):
+        if candidate.is_file():
+            return candidate
+    if path.is_dir():
+        raise MissingInputError(
+            f"{path}: no segments table here; expected {path / SEGMENTS_FILE} or {path / PHASES_FILE}"
+        )
+    raise MissingInputError(
+        f"{path}: segments not found (a .parquet, .csv or .json file, or a folder with segments.parquet)"
+    )
+
+
+def read_segments(path: Path) -> pa.Table:
+    """A ``segments`` table from Parquet, CSV or JSON (a list of records or ``{"segments": [...]}``), or a
+    folder holding one (:func:`segments_path`), checked against the declared schema: the one reader for
+    seed labels, truth and predictions. Only ``episode_index, start, end, label`` are required; the other
+    columns of the schema are filled with nulls (``source`` with ``manual``)."""
+    import polars as pl
+
+    file = segments_path(path)
+    suffix = file.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            table = pq.read_table(file)
+        elif suffix == ".csv":
+            table = pl.read_csv(file).to_arrow()
+        elif suffix == ".json":
+            data = json.loads(file.read_text())
+            if isinstance(data, Mapping):
+                data = data.get("segments")
+            if not isinstance(data, list):
+                raise SegmentError(f'{file}: expected a list of segments or {{"segments": [...]}}')
+            table = pl.DataFrame(data).to_arrow() if data else pa.table({c: [] for c in REQUIRED})
+        else:
+            raise SegmentError(
+                f"{file}: segments must be .parquet, .csv or .json (or a folder with segments.parquet)"
+            )
+    except (
+        pl.exceptions.PolarsError,
+        json.JSONDecodeError,
+        OSError,
+        pa.ArrowInvalid,
+        UnicodeDecodeError,
+    ) as exc:
+        raise SegmentError(f"{file}: cannot read segments ({' '.join(str(exc).split())})") from exc
+    missing = [c for c in REQUIRED if c not in table.column_names]
+    if missing:
+        raise SegmentError(f"{file}: missing column(s) {missing}; segments need {list(REQUIRED)}")
+    for col in ("episode_index", "start", "end"):
+        typ = table.column(col).type
+        if not pa.types.is_integer(typ):
+            raise SegmentError(f"{file}: column {col!r} has type {typ}, expected integers")
+    bad = sorted({str(v) for v in table.column("label").to_pylist()} - set(LABELS))
+    if bad:
+        raise SegmentError(f"{file}: column 'label' has value(s) {bad}; expected one of {list(LABELS)}")
+    if "source" not in table.column_names:
+        table = table.append_column("source", pa.array(["manual"] * table.num_rows, pa.string()))
+    return conform(table, SEGMENTS, str(file))

@@ -10,15 +10,14 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
-G1 = SHARED / "datasets" / "g1_pick_bottle"
+G1 = ROOT / "tests" / "data" / "g1_pick_bottle"
+"""Episodes 0-9 of the real G1 dataset (videos of 1 and 2 only), shipped in the repository."""
 
 
 @pytest.fixture(scope="session")
 def g1_root() -> Path:
-    """The real G1 dataset (read-only); copy it before any step that writes beside its input."""
-    if not (G1 / "meta" / "info.json").is_file():
-        pytest.fail(f"{G1}: the shared G1 dataset is required by the test suite and is missing")
+    """The real G1 subset (read-only); copy it before any step that writes beside its input."""
+    assert (G1 / "meta" / "info.json").is_file(), f"{G1}: the G1 test subset is missing from the checkout"
     return G1
 
 

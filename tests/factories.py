@@ -44,3 +44,63 @@ def make_v3_dataset(
         ds.save_episode()
     ds.finalize()
     return Path(root)
+
+
+# -- running stages the way every entry point does (tasks.contract.run_stage) --------------------------
+def run(stage: str, out: Path, params: object = None, episodes: list[int] | None = None, **inputs: object):  # type: ignore[no-untyped-def]
+    """Run ``stage`` through the contract into ``out``; return its manifest."""
+    from tasks.contract import run_stage
+    from tasks.params import Params
+
+    p = params if params is not None else Params()
+    return run_stage(stage, {k: v for k, v in inputs.items()}, p, out, episodes).manifest  # type: ignore[arg-type]
+
+
+def params_with(**sections: object):  # type: ignore[no-untyped-def]
+    """``Params`` with the given sections replaced (``params_with(propagate=PropagateParams(rho=0.1))``)."""
+    from tasks.params import Params
+
+    return Params().model_copy(update=sections)
+
+
+def sample_stage(out: Path, sp: object):  # type: ignore[no-untyped-def]
+    return run("sample", out, params_with(sample=sp))
+
+
+def tracks_stage(
+    dataset: Path, out: Path, tp: object, episodes: list[int] | None = None, keyframes: Path | None = None
+):  # type: ignore[no-untyped-def]
+    return run("tracks", out, params_with(tracks=tp), episodes, dataset=dataset, keyframes=keyframes)
+
+
+def relations_stage(dataset: Path, tracks: Path | None, out: Path, rp: object):  # type: ignore[no-untyped-def]
+    return run("relations", out, params_with(relations=rp), dataset=dataset, tracks=tracks)
+
+
+def seed_stage(  # type: ignore[no-untyped-def]
+    dataset: Path,
+    relations: Path | None,
+    out: Path,
+    sp: object,
+    gp: object = None,
+    episodes: list[int] | None = None,
+):
+    from tasks.params import GripperParams
+
+    sections = {"seed_labels": sp, "gripper": gp if gp is not None else GripperParams()}
+    return run("seed_labels", out, params_with(**sections), episodes, dataset=dataset, relations=relations)
+
+
+def propagate_stage(
+    dataset: Path, seed_labels: Path, out: Path, pp: object = None, episodes: list[int] | None = None
+):  # type: ignore[no-untyped-def]
+    from tasks.params import PropagateParams
+
+    return run(
+        "propagate",
+        out,
+        params_with(propagate=pp or PropagateParams()),
+        episodes,
+        dataset=dataset,
+        seed_labels=seed_labels,
+    )

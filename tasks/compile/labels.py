@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 
 from tasks.errors import EspadaError, MissingInputError
 from tasks.schemas import FRAME_LABELS_FILE, LABELS, SEGMENTS_FILE, read_table
+from tasks.segments import read_segments
 
 
 class LabelsError(EspadaError, ValueError):
@@ -40,6 +41,8 @@ def labels_file(labels: Path) -> tuple[Path, str]:
         raise MissingInputError(
             f"{labels}: labels not found; pass a propagate output folder or a Parquet file"
         )
+    if labels.suffix.lower() in (".csv", ".json"):
+        return labels, "segments"  # a person's segments table (tasks.segments.read_segments)
     try:
         names = set(pq.read_schema(labels).names)
     except Exception as exc:
@@ -114,7 +117,7 @@ def _codes_from_frame_labels(path: Path, lengths: Mapping[int, int]) -> dict[int
 
 
 def _codes_from_segments(path: Path, lengths: Mapping[int, int]) -> dict[int, np.ndarray]:
-    t = read_table(path, "segments", columns=["episode_index", "start", "end", "label"]).to_pydict()
+    t = read_segments(path).select(["episode_index", "start", "end", "label"]).to_pydict()
     by_ep: dict[int, list[tuple[int, int, str]]] = {}
     for e, a, b, lab in zip(t["episode_index"], t["start"], t["end"], t["label"], strict=True):
         by_ep.setdefault(int(e), []).append((int(a), int(b), str(lab)))

@@ -36,29 +36,28 @@ episodes where it is defined), and ``count_match`` the fraction of episodes whos
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tasks.errors import InputError, MissingInputError
-from tasks.schemas import LABELS, SEGMENTS_FILE, read_table
-from tasks.segments import Segment, check_cover, merge_adjacent, segments_to_codes, table_segments
-
-PHASES_FILE = Path("sim") / "phases.parquet"
+from tasks.errors import InputError
+from tasks.schemas import LABELS
+from tasks.segments import (
+    Segment,
+    check_cover,
+    merge_adjacent,
+    read_segments,
+    segments_path,
+    segments_to_codes,
+    table_segments,
+)
 
 
 def resolve_segments(path: Path) -> Path:
-    """The ``segments`` table behind ``path``: the file itself, ``DIR/segments.parquet`` or ``DIR/sim/phases.parquet``."""
-    path = Path(path)
-    if path.is_file():
-        return path
-    for candidate in (path / SEGMENTS_FILE, path / PHASES_FILE):
-        if candidate.is_file():
-            return candidate
-    raise MissingInputError(
-        f"{path}: no segments table; expected a .parquet file, {path / SEGMENTS_FILE} or {path / PHASES_FILE}"
-    )
+    """The ``segments`` table behind ``path`` (see :func:`tasks.segments.segments_path`)."""
+    return segments_path(path)
 
 
 def _iou(a: Segment, b: Segment) -> float:
@@ -136,26 +135,35 @@ def episode_metrics(pred: list[Segment], truth: list[Segment], length: int) -> d
     }
 
 
-def evaluate_segments(pred: Path, truth: Path) -> dict[str, Any]:
-    """Per-episode and overall metrics of ``pred`` against ``truth`` (see the module docstring)."""
-    pred_path, truth_path = resolve_segments(pred), resolve_segments(truth)
-    p_by = table_segments(read_table(pred_path, "segments"))
-    t_by = table_segments(read_table(truth_path, "segments"))
+def evaluate_segments(pred: Path, truth: Path, episodes: Sequence[int] | None = None) -> dict[str, Any]:
+    """Per-episode and overall metrics of ``pred`` against ``truth`` (see the module docstring), on
+    ``episodes`` (each must be in both) or every predicted episode. Either table may be a stage folder,
+    a sample dataset (its ``sim/phases.parquet``) or a Parquet/CSV/JSON file a person wrote."""
+    pred_path, truth_path = segments_path(pred), segments_path(truth)
+    p_by = table_segments(read_segments(pred_path))
+    t_by = table_segments(read_segments(truth_path))
     if not p_by:
         raise InputError(f"{pred_path}: the predicted segments table is empty")
+    if episodes is not None:
+        absent = sorted(set(episodes) - set(p_by))
+        if absent:
+            raise InputError(
+                f"{pred_path}: --episodes {absent} have no predicted segments (predicted: {sorted(p_by)})"
+            )
+        p_by = {e: p_by[e] for e in episodes}
     missing = sorted(set(p_by) - set(t_by))
     if missing:
         raise InputError(
             f"{truth_path}: no truth for predicted episode(s) {missing}; truth has {sorted(t_by)}"
         )
-    episodes: dict[str, dict[str, Any]] = {}
+    scores: dict[str, dict[str, Any]] = {}
     for ep in sorted(p_by):
         truth_segs = t_by[ep]
         length = max(s.end for s in truth_segs)
         check_cover(truth_segs, length, ep, str(truth_path))
         check_cover(p_by[ep], length, ep, str(pred_path))
-        episodes[str(ep)] = episode_metrics(p_by[ep], truth_segs, length)
-    vals = list(episodes.values())
+        scores[str(ep)] = episode_metrics(p_by[ep], truth_segs, length)
+    vals = list(scores.values())
     maes = [v["boundary_mae"] for v in vals if v["boundary_mae"] is not None]
     overall = {
         "episodes": len(vals),
@@ -169,4 +177,4 @@ def evaluate_segments(pred: Path, truth: Path) -> dict[str, Any]:
         "n_true": float(np.mean([v["n_true"] for v in vals])),
         "count_match": float(np.mean([v["count_match"] for v in vals])),
     }
-    return {"pred": str(pred_path), "truth": str(truth_path), "episodes": episodes, "overall": overall}
+    return {"pred": str(pred_path), "truth": str(truth_path), "episodes": scores, "overall": overall}

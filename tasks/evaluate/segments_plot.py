@@ -18,8 +18,8 @@ import polars as pl
 
 from tasks.errors import InputError
 from tasks.evaluate.segments import resolve_segments
-from tasks.schemas import RELATIONS_FILE, atomic_path, read_frame, read_table
-from tasks.segments import Segment, table_segments
+from tasks.schemas import RELATIONS_FILE, atomic_path, read_frame
+from tasks.segments import Segment, read_segments, table_segments
 
 COLOURS = {"casual": "#9ecae1", "precision": "#e6550d"}
 
@@ -53,8 +53,8 @@ def plot_segments(
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    pred = table_segments(read_table(resolve_segments(segments), "segments"))
-    true = table_segments(read_table(resolve_segments(truth), "segments")) if truth is not None else {}
+    pred = table_segments(read_segments(segments))
+    true = table_segments(read_segments(truth)) if truth is not None else {}
     rel = None
     if relations is not None:
         rpath = Path(relations) / RELATIONS_FILE if Path(relations).is_dir() else Path(relations)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,7 @@ import numpy as np
 import polars as pl
 import pyarrow as pa
 
-from tasks.contract import StageInputs, StageResult
+from tasks.contract import StageInputs, StageResult, failure_dir
 from tasks.dataset.reader import DatasetError, DatasetReader, gripper_dims
 from tasks.errors import InputError
 from tasks.gripper import (
@@ -344,6 +345,7 @@ def segment_seed(inputs: StageInputs, params: Params, out_dir: Path) -> StageRes
     fallbacks: dict[str, str] = {}
     extra: list[str] = []
     timings: dict[str, Any] = {}
+    failed = failure_dir(out_dir) / f"{time.strftime('%Y%m%d-%H%M%S')}-{EXCHANGES_FILE}"
     try:
         with TableWriter(out_dir / SEGMENTS_FILE, "segments") as w:
             for ep in todo:
@@ -357,9 +359,11 @@ def segment_seed(inputs: StageInputs, params: Params, out_dir: Path) -> StageRes
                         rows = finish_episode(seg, ev, sp, gripper, ep, "llm")
                     except LlmError as exc:
                         if sp.llm_fallback == "fail":
+                            failed.parent.mkdir(parents=True, exist_ok=True)
+                            llm.log.write(failed)
                             raise LlmError(
-                                f"seed_labels llm: {exc} (seed_labels.llm_fallback: fail; the exchanges are in "
-                                f"{out_dir / EXCHANGES_FILE})"
+                                f"seed_labels llm: {exc} (seed_labels.llm_fallback: fail; nothing was published; "
+                                f"the exchanges are in {failed})"
                             ) from None
                         log.warning("seed_labels llm: %s; segmenting episode %d with 'rules'", exc, ep)
                         fallbacks[str(ep)] = str(exc)
@@ -373,7 +377,7 @@ def segment_seed(inputs: StageInputs, params: Params, out_dir: Path) -> StageRes
                     **info,
                 }
     finally:
-        if llm is not None:
+        if llm is not None and out_dir.is_dir():
             extra = [p.name for p in llm.write(out_dir)]
             timings = llm.log.timings()
     backend = _backend_record(sp, llm, per_episode, fallbacks)

@@ -11,6 +11,7 @@ from flows.pipeline import STAGE_FLOWS
 from flows.runners import RunnerUnavailable, make_task_runner
 from tasks.manifest import read_manifest
 from tasks.params import load_params
+from tests.factories import seed_stage
 from tests.flows.conftest import TINY_PARAMS, write_params
 
 
@@ -33,12 +34,11 @@ def test_runner_choices() -> None:
 def test_propagate_on_a_local_dask_cluster_equals_threads(
     prefect_server: str, user_dataset: Path, tmp_path: Path
 ) -> None:
-    from tasks.seed_labels.stage import segment_seed
 
     write_params(tmp_path / "params.yaml", TINY_PARAMS)
     params = load_params(tmp_path / "params.yaml")
     seeds = tmp_path / "seed_labels"
-    segment_seed(user_dataset, None, seeds, params.seed_labels, params.propagate.gripper)
+    seed_stage(user_dataset, None, seeds, params.seed_labels, params.propagate.gripper)
     outputs = {}
     for kind in ("threads", "dask"):
         out = tmp_path / kind / "05_propagate"

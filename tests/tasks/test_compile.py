@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from tasks.compile import LabelsError, compile_dataset
+from tasks.compile import LabelsError
 from tasks.compile.rbd import (
     action_frames,
     chunk_horizons,
@@ -26,11 +26,20 @@ from tasks.compile.rbd import (
     recommend_horizon,
     replica_count,
 )
-from tasks.compile.stage import COMPILE_JSON, REPLICAS_FILE, MissingCameraWarning
+from tasks.compile.stage import COMPILE_JSON, REPLICAS_FILE, LeftOutWarning, MissingCameraWarning
+from tasks.contract import OutputError
 from tasks.dataset.reader import DatasetError, DatasetReader
 from tasks.params import CompileParams, parse_params
 from tasks.schemas import LABELS, read_table, write_table
-from tests.factories import make_v3_dataset
+from tests.factories import make_v3_dataset, params_with, run
+
+
+def compile_dataset(
+    dataset: Path, labels: Path, out: Path, cp: CompileParams, episodes: list[int] | None = None
+):  # type: ignore[no-untyped-def]
+    """The compile stage through the contract, as every entry point runs it."""
+    return run("compile", out, params_with(compile=cp), episodes, dataset=dataset, labels=labels)
+
 
 CASUAL, PRECISION = LABELS.index("casual"), LABELS.index("precision")
 
@@ -63,16 +72,16 @@ def test_rbd_replicas_partition_each_segment_and_cover_the_episode(
         union[rep.frames] += 1
     assert np.all(union >= 1), "the union over replicas is every original frame"
     assert len({rep.frames.tobytes() for rep in reps}) == len(reps), "no two replicas are identical"
-    for run in label_runs(codes):
-        n = factors[run.code]
+    for lr in label_runs(codes):
+        n = factors[lr.code]
         for rep in reps:
-            inside = rep.frames[(rep.frames >= run.start) & (rep.frames < run.end)]
+            inside = rep.frames[(rep.frames >= lr.start) & (rep.frames < lr.end)]
             # Replica m keeps exactly the frames with (t - s) mod N == m mod N in this segment.
-            assert np.array_equal(inside, np.arange(run.start + rep.m % n, run.end, n))
+            assert np.array_equal(inside, np.arange(lr.start + rep.m % n, lr.end, n))
         # Offsets with different residues keep disjoint frames of the segment.
         by_residue: dict[int, set[int]] = {}
         for rep in reps:
-            frames = {int(t) for t in rep.frames if run.start <= t < run.end}
+            frames = {int(t) for t in rep.frames if lr.start <= t < lr.end}
             by_residue.setdefault(rep.m % n, set()).update(frames)
         residues = list(by_residue.values())
         for i in range(len(residues)):
@@ -189,7 +198,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 def compiled(tiny: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
     ds, labels = tiny
     out = tmp_path_factory.mktemp("compiled") / "out"
-    compile_dataset(ds, labels, out, CompileParams(chunk_size=20), progress=False)
+    compile_dataset(ds, labels, out, CompileParams(chunk_size=20))
     return out
 
 
@@ -309,9 +318,7 @@ def test_bulk_writer_loads_identically_to_lerobots_add_frame_loop(
 ) -> None:
     ds, labels = tiny
     for writer in ("bulk", "add_frame"):
-        compile_dataset(
-            ds, labels, tmp_path / writer, CompileParams(chunk_size=20, writer=writer), progress=False
-        )
+        compile_dataset(ds, labels, tmp_path / writer, CompileParams(chunk_size=20, writer=writer))
     a, b = _load(tmp_path / "bulk"), _load(tmp_path / "add_frame")
     assert a.num_frames == b.num_frames and a.num_episodes == b.num_episodes
     for i in range(a.num_frames):
@@ -337,7 +344,7 @@ def test_replicas_only_mode_writes_no_dataset(
 ) -> None:
     ds, labels = tiny
     out = tmp_path / "scale"
-    man = compile_dataset(ds, labels, out, CompileParams(chunk_size=20, write_dataset=False), progress=False)
+    man = compile_dataset(ds, labels, out, CompileParams(chunk_size=20, write_dataset=False))
     assert sorted(p.name for p in out.iterdir()) == [COMPILE_JSON, "manifest.json", REPLICAS_FILE]
     assert read_table(out / REPLICAS_FILE, "replicas").equals(
         read_table(compiled / REPLICAS_FILE, "replicas")
@@ -366,13 +373,7 @@ def test_segments_labels_compile_like_frame_labels(
                 segs[key].append(v)
     write_table(segs, tmp_path / "phases.parquet", "segments")
     out = tmp_path / "out"
-    compile_dataset(
-        ds,
-        tmp_path / "phases.parquet",
-        out,
-        CompileParams(chunk_size=20, write_dataset=False),
-        progress=False,
-    )
+    compile_dataset(ds, tmp_path / "phases.parquet", out, CompileParams(chunk_size=20, write_dataset=False))
     assert read_table(out / REPLICAS_FILE, "replicas").equals(
         read_table(compiled / REPLICAS_FILE, "replicas")
     )
@@ -406,7 +407,6 @@ def _full_cover(skip: int | None = None) -> list[tuple[int, int, int, str]]:
             r"episode 2: segments overlap on frame\(s\) 25-29",
         ),
         ([*_full_cover(skip=0), (0, 0, 61, "casual")], r"episode 0: segment \[0, 61\) is outside"),
-        (_full_cover(skip=1), r"no labels for dataset episode\(s\) \[1\]"),
         ([*_full_cover(), (7, 0, 10, "casual")], r"episode\(s\) \[7\] that the dataset does not have"),
     ],
 )
@@ -414,12 +414,36 @@ def test_bad_segments_are_rejected_naming_episode_and_frames(
     tiny: tuple[Path, Path], tmp_path: Path, rows: list, message: str
 ) -> None:
     ds, _ = tiny
-    write_table(_segments(rows), tmp_path / "segments.parquet", "segments")
+    write_table(_segments(rows), tmp_path / "labels" / "segments.parquet", "segments")
     out = tmp_path / "out"
     with pytest.raises(LabelsError, match=message):
-        compile_dataset(ds, tmp_path, out, CompileParams(), progress=False)
+        compile_dataset(ds, tmp_path / "labels", out, CompileParams())
     assert not out.exists()
-    assert [p.name for p in tmp_path.iterdir()] == ["segments.parquet"], "no temporary folder is left behind"
+    assert not list(tmp_path.glob(".out.*")), "no temporary folder is left behind"
+
+
+def test_unlabelled_episodes_are_named_and_left_out_or_refused(
+    tiny: tuple[Path, Path], tmp_path: Path
+) -> None:
+    ds, _ = tiny
+    write_table(_segments(_full_cover(skip=1)), tmp_path / "labels" / "segments.parquet", "segments")
+    with pytest.raises(
+        LabelsError, match=r"1 of 3 episodes of .* are not compiled \(1\): compile.require_all"
+    ):
+        compile_dataset(ds, tmp_path / "labels", tmp_path / "strict", CompileParams(require_all=True))
+    assert not (tmp_path / "strict").exists()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        compile_dataset(ds, tmp_path / "labels", tmp_path / "out", CompileParams(write_dataset=False))
+    left = [w for w in caught if issubclass(w.category, LeftOutWarning)]
+    assert len(left) == 1 and "(1): no labels" in str(left[0].message)
+    summary = json.loads((tmp_path / "out" / COMPILE_JSON).read_text())
+    assert summary["episodes"] == [0, 2] and summary["source_episodes"] == 2
+    # --episodes: a labelled subset compiles; an unlabelled episode in it is an error naming it
+    compile_dataset(ds, tmp_path / "labels", tmp_path / "sub", CompileParams(write_dataset=False), [2])
+    assert json.loads((tmp_path / "sub" / COMPILE_JSON).read_text())["episodes"] == [2]
+    with pytest.raises(LabelsError, match=r"--episodes \[1\] have no labels"):
+        compile_dataset(ds, tmp_path / "labels", tmp_path / "sub2", CompileParams(), [1, 2])
 
 
 def test_bad_frame_labels_are_rejected(tiny: tuple[Path, Path], tmp_path: Path) -> None:
@@ -433,31 +457,39 @@ def test_bad_frame_labels_are_rejected(tiny: tuple[Path, Path], tmp_path: Path) 
     missing = {k: [v for i, v in enumerate(vals) if i not in set(drop)] for k, vals in rows.items()}
     write_table(missing, tmp_path / "missing" / "frame_labels.parquet", "frame_labels")
     with pytest.raises(LabelsError, match=r"episode 2: frame\(s\) 5-8 have no label"):
-        compile_dataset(ds, tmp_path / "missing", tmp_path / "out", CompileParams(), progress=False)
+        compile_dataset(ds, tmp_path / "missing", tmp_path / "out", CompileParams())
     dup = {k: [*vals, vals[3]] for k, vals in rows.items()}
     write_table(dup, tmp_path / "dup.parquet", "frame_labels")
     with pytest.raises(LabelsError, match=r"episode 0: frame\(s\) 3 are labelled more than once"):
-        compile_dataset(ds, tmp_path / "dup.parquet", tmp_path / "out", CompileParams(), progress=False)
+        compile_dataset(ds, tmp_path / "dup.parquet", tmp_path / "out", CompileParams())
     extra = _frame_labels([*LENGTHS, 5])
     write_table(extra, tmp_path / "extra.parquet", "frame_labels")
     with pytest.raises(LabelsError, match=r"episode\(s\) \[3\] that the dataset does not have"):
-        compile_dataset(ds, tmp_path / "extra.parquet", tmp_path / "out", CompileParams(), progress=False)
+        compile_dataset(ds, tmp_path / "extra.parquet", tmp_path / "out", CompileParams())
     (tmp_path / "empty").mkdir()
     with pytest.raises(LabelsError, match=r"expected frame_labels\.parquet or segments\.parquet"):
-        compile_dataset(ds, tmp_path / "empty", tmp_path / "out", CompileParams(), progress=False)
-    with pytest.raises(ValueError, match="would replace its input dataset"):
-        compile_dataset(ds, tmp_path / "extra.parquet", ds, CompileParams(), progress=False)
+        compile_dataset(ds, tmp_path / "empty", tmp_path / "out", CompileParams())
+    with pytest.raises(OutputError, match="is the dataset input"):
+        compile_dataset(ds, tmp_path / "dup.parquet", ds, CompileParams())
     assert not (tmp_path / "out").exists()
 
 
-def test_existing_output_is_replaced_whole(tiny: tuple[Path, Path], tmp_path: Path) -> None:
+def test_earlier_output_is_replaced_whole_and_a_foreign_folder_is_refused(
+    tiny: tuple[Path, Path], tmp_path: Path
+) -> None:
     ds, labels = tiny
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "stale.txt").write_text("from an older run")
-    compile_dataset(ds, labels, out, CompileParams(chunk_size=20, write_dataset=False), progress=False)
+    compile_dataset(ds, labels, out, CompileParams(chunk_size=20, write_dataset=False))
+    (out / "stale.txt").write_text("a file in an earlier compile output")
+    compile_dataset(ds, labels, out, CompileParams(chunk_size=10, write_dataset=False))
     assert not (out / "stale.txt").exists() and (out / REPLICAS_FILE).is_file()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert not list(tmp_path.glob(".out.*"))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("a person's file")
+    with pytest.raises(OutputError, match="not an espada stage output"):
+        compile_dataset(ds, labels, mine, CompileParams(write_dataset=False))
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
 
 
 def test_cli_compile(tiny: tuple[Path, Path], tmp_path: Path) -> None:
@@ -466,6 +498,7 @@ def test_cli_compile(tiny: tuple[Path, Path], tmp_path: Path) -> None:
     from flows.cli import app
 
     ds, labels = tiny
+    (tmp_path / "empty").mkdir()
     params = tmp_path / "params.yaml"
     params.write_text(
         "compile:\n  factors: {precision: 1, casual: 3}\n  chunk_size: 30\n  write_dataset: false\n"
@@ -483,7 +516,6 @@ def test_cli_compile(tiny: tuple[Path, Path], tmp_path: Path) -> None:
             str(tmp_path / "out"),
             "--params",
             str(params),
-            "--no-progress",
         ],
     )
     assert res.exit_code == 0, res.output
@@ -497,10 +529,9 @@ def test_cli_compile(tiny: tuple[Path, Path], tmp_path: Path) -> None:
             "--dataset",
             str(ds),
             "--labels",
-            str(tmp_path),
+            str(tmp_path / "empty"),
             "--out",
             str(tmp_path / "out2"),
-            "--no-progress",
         ],
     )
     assert res.exit_code == 2 and "frame_labels.parquet" in res.output
@@ -546,7 +577,7 @@ def video_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
 def test_cameras_are_reencoded_with_the_kept_frames(video_dataset: tuple[Path, Path], tmp_path: Path) -> None:
     ds, labels = video_dataset
     out = tmp_path / "out"
-    compile_dataset(ds, labels, out, CompileParams(chunk_size=10), progress=False)
+    compile_dataset(ds, labels, out, CompileParams(chunk_size=10))
     rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
     loaded = _load(out)
     assert loaded.meta.video_keys == [CAM] and loaded.num_frames == len(rep)
@@ -567,12 +598,10 @@ def test_missing_videos_skip_the_camera_or_fail(video_dataset: tuple[Path, Path]
     for mp4 in (broken / "videos").rglob("*.mp4"):
         mp4.unlink()
     with pytest.raises(DatasetError, match=r"camera 'observation.images.top': source video missing"):
-        compile_dataset(
-            broken, labels, tmp_path / "strict", CompileParams(require_video=True), progress=False
-        )
+        compile_dataset(broken, labels, tmp_path / "strict", CompileParams(require_video=True))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        compile_dataset(broken, labels, tmp_path / "out", CompileParams(chunk_size=10), progress=False)
+        compile_dataset(broken, labels, tmp_path / "out", CompileParams(chunk_size=10))
     assert any(issubclass(w.category, MissingCameraWarning) and CAM in str(w.message) for w in caught)
     summary = json.loads((tmp_path / "out" / COMPILE_JSON).read_text())
     assert summary["cameras"] == [] and CAM in summary["cameras_skipped"]
@@ -581,13 +610,12 @@ def test_missing_videos_skip_the_camera_or_fail(video_dataset: tuple[Path, Path]
 
 def test_simulated_sample_with_ground_truth_phases(tmp_path: Path) -> None:
     """The simulator's own output: 2 ALOHA episodes (state only) and its ``sim/phases.parquet``."""
-    aloha = pytest.importorskip("tasks.sample.aloha", reason="the sample generator is not in this checkout")
     from tasks.params import SampleParams
 
     raw = tmp_path / "raw"
-    aloha.generate_aloha(raw, SampleParams(episodes=2), progress=False)
+    run("sample", raw, params_with(sample=SampleParams(episodes=2)))
     out = tmp_path / "compiled"
-    compile_dataset(raw, raw / "sim" / "phases.parquet", out, CompileParams(), progress=False)
+    compile_dataset(raw, raw / "sim" / "phases.parquet", out, CompileParams())
     summary = json.loads((out / COMPILE_JSON).read_text())
     assert summary["frames_in"] == DatasetReader(raw).summary()["frames"]
     assert summary["frames_uncovered"] == 0 and summary["mean_speedup"] > 1.5

@@ -15,9 +15,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from tasks.params import Distortion, ParamsError, RelationsParams, TracksParams, load_params, parse_params
-from tasks.relations import back_project, camera_calibrations, compute_relations, normalised_rays
+from tasks.relations.compute import back_project, camera_calibrations, normalised_rays
 from tasks.schemas import read_frame, read_table, write_table
-from tasks.tracks import build_tracks
+from tests.factories import relations_stage, tracks_stage
 from tests.tasks.sim_fixtures import CAMERA, K, scripted_world, write_oracle
 from tests.tasks.test_relations import ENTITIES
 
@@ -328,11 +328,11 @@ def _distorted_dataset(root: Path, d: Distortion, length: int = 60) -> dict[str,
 def test_relations_stage_undistorts_with_the_dataset_calibration(tmp_path: Path) -> None:
     d = Distortion(model="opencv", coefficients=(-0.3, 0.1, 1e-3, -1e-3, -0.02))
     world = _distorted_dataset(tmp_path / "ds", d)
-    build_tracks(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
+    tracks_stage(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
     expected = np.linalg.norm(world["right_gripper"] - world["cube"], axis=1)
 
     def cube_distances(out: str, params: RelationsParams) -> tuple[np.ndarray, dict]:
-        man = compute_relations(tmp_path / "ds", tmp_path / "tracks", tmp_path / out, params)
+        man = relations_stage(tmp_path / "ds", tmp_path / "tracks", tmp_path / out, params)
         rel = read_frame(tmp_path / out / "relations.parquet", "relations")
         d_ = rel.filter(pl.col("object") == "cube").sort("frame_index")["distance"].to_numpy()
         return d_, man.backend["distortion"]
@@ -363,10 +363,10 @@ def test_relations_stage_undistorts_with_the_dataset_calibration(tmp_path: Path)
 def test_the_simulator_camera_stays_pinhole(tmp_path: Path) -> None:
     """The sim's cameras.json has no coefficients: the stage is exactly the pinhole one, recorded as such."""
     write_oracle(tmp_path / "ds", length=20)
-    build_tracks(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
-    man = compute_relations(
+    tracks_stage(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
+    man = relations_stage(
         tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel", RelationsParams(source="camera")
     )
     assert man.backend["distortion"] == {CAMERA: {"model": "none", "source": None}}
-    world = compute_relations(tmp_path / "ds", None, tmp_path / "w", RelationsParams(source="world"))
+    world = relations_stage(tmp_path / "ds", None, tmp_path / "w", RelationsParams(source="world"))
     assert "distortion" not in world.backend

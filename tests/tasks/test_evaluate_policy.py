@@ -225,7 +225,7 @@ def test_evaluate_policy_command_smoke(tmp_path: Path) -> None:
     from flows.cli import app
 
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"evaluate": TINY, "sample": {"workers": 1}}))
+    params.write_text(yaml.safe_dump({"evaluate": TINY}))
     out = tmp_path / "eval"
     res = CliRunner().invoke(
         app,
@@ -263,7 +263,7 @@ def test_evaluate_policy_command_smoke(tmp_path: Path) -> None:
     assert seeds == {(c, str(100_000 + i)) for c in rows for i in range(2)}
     assert (out / "results.png").stat().st_size > 1000
     assert "| act | espada |" in (out / "results.md").read_text()
-    man = json.loads((out / "manifest.json").read_text())
+    man = json.loads((out / "evaluation.json").read_text())
     names = {i["name"] for i in man["inputs"]}
     assert {
         "dataset:sample",

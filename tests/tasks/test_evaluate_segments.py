@@ -97,7 +97,7 @@ def test_bad_segment_tables(tmp_path: Path) -> None:
     other = _write(tmp_path / "e.parquet", {4: [Segment(0, 30, C)]}, "rules")
     with pytest.raises(ValueError, match=r"no truth for predicted episode\(s\) \[4\]"):
         evaluate_segments(other, truth)
-    with pytest.raises(FileNotFoundError, match="no segments table"):
+    with pytest.raises(FileNotFoundError, match="segments not found"):
         evaluate_segments(tmp_path / "missing", truth)
 
 
@@ -119,7 +119,7 @@ def test_cli_evaluate_and_plot(tmp_path: Path) -> None:
     res = runner.invoke(
         app, ["evaluate", "segments", "--pred", str(tmp_path / "nope"), "--truth", str(truth)]
     )
-    assert res.exit_code == 2 and "no segments table" in " ".join(res.output.split())
+    assert res.exit_code == 2 and "segments not found" in " ".join(res.output.split())
     png = tmp_path / "seg.png"
     res = runner.invoke(
         app,
@@ -147,13 +147,11 @@ def test_cli_evaluate_and_plot(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_end_to_end_generated_sample_to_seed_label_metrics(tmp_path: Path) -> None:
     """Simulated transfer-cube demonstration -> world relations -> rules seed labels -> metrics vs truth."""
-    aloha = pytest.importorskip("tasks.sample.aloha", reason="the sample generator is not in this checkout")
     from tasks.params import SampleParams
+    from tests.factories import sample_stage
 
     data = tmp_path / "raw"
-    aloha.generate_aloha(
-        data, SampleParams(task="transfer_cube", episodes=1, seed=0, jitter=0.3), progress=False
-    )
+    sample_stage(data, SampleParams(task="transfer_cube", episodes=1, seed=0, jitter=0.3))
     runner = CliRunner()
     for args in (
         ["stage", "relations", "--dataset", str(data), "--out", str(tmp_path / "rel")],

@@ -12,9 +12,7 @@ import pytest
 
 from tasks.manifest import read_manifest
 from tasks.params import GripperParams, RelationsParams, SeedLabelsParams
-from tasks.relations import compute_relations
 from tasks.schemas import read_table, write_table
-from tasks.seed_labels import segment_seed
 from tasks.seed_labels.chat import LlmConfigError, LlmError
 from tasks.seed_labels.llm import (
     AnswerError,
@@ -27,6 +25,7 @@ from tasks.seed_labels.llm import (
 from tasks.seed_labels.rules import EpisodeEvidence
 from tasks.seed_labels.vlm import parse_summary
 from tasks.segments import Segment, check_cover, table_segments
+from tests.factories import relations_stage, seed_stage
 from tests.tasks.llm_server import Reply, ScriptedServer
 from tests.tasks.sim_fixtures import write_oracle, write_v3_dataset
 
@@ -71,7 +70,7 @@ def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """2 scripted episodes of 150 frames with world relations (casual approach, slow descent 52..82, ...)."""
     root = write_v3_dataset(tmp_path_factory.mktemp("llm") / "ds", lengths=[150, 150], dim=4)
     write_oracle(root, episodes=2, length=150)
-    compute_relations(root, None, root.parent / "rel", RelationsParams(source="world"))
+    relations_stage(root, None, root.parent / "rel", RelationsParams(source="world"))
     return root
 
 
@@ -212,7 +211,7 @@ def test_valid_answer_is_used_logged_and_hashed(synthetic: Path, tmp_path: Path)
     rel = synthetic.parent / "rel"
     with ScriptedServer() as srv:
         srv.script = [Reply(VALID)]
-        man = segment_seed(synthetic, rel, tmp_path / "s", llm_params(srv.url), GripperParams())
+        man = seed_stage(synthetic, rel, tmp_path / "s", llm_params(srv.url), GripperParams())
     t = read_table(tmp_path / "s" / "segments.parquet", "segments")
     assert set(t.column("source").to_pylist()) == {"llm"}
     assert table_segments(t)[0] == parse_answer(VALID, 150)
@@ -251,7 +250,7 @@ def test_invalid_answers_are_retried_with_the_validation_error(
 ) -> None:
     with ScriptedServer() as srv:
         srv.script = [Reply(bad), Reply(VALID)]
-        man = segment_seed(
+        man = seed_stage(
             synthetic, synthetic.parent / "rel", tmp_path / "s", llm_params(srv.url), GripperParams()
         )
     assert len(srv.requests) == 2
@@ -266,10 +265,10 @@ def test_invalid_answers_are_retried_with_the_validation_error(
 
 def test_final_failure_falls_back_to_rules_and_says_so(synthetic: Path, tmp_path: Path) -> None:
     rel = synthetic.parent / "rel"
-    rules = segment_seed(synthetic, rel, tmp_path / "r", SeedLabelsParams(), GripperParams())
+    rules = seed_stage(synthetic, rel, tmp_path / "r", SeedLabelsParams(), GripperParams())
     with ScriptedServer() as srv:
         srv.script = [Reply("no idea")]
-        man = segment_seed(
+        man = seed_stage(
             synthetic, rel, tmp_path / "s", llm_params(srv.url, llm={"max_attempts": 2}), GripperParams()
         )
     assert len(srv.requests) == 2
@@ -293,16 +292,17 @@ def test_timeouts_fail_clearly_when_fallback_is_fail(synthetic: Path, tmp_path: 
         with pytest.raises(
             LlmError, match=r"no valid answer .* after 2 attempt\(s\): attempt 1: APITimeoutError"
         ):
-            segment_seed(synthetic, synthetic.parent / "rel", tmp_path / "s", p, GripperParams())
-    assert not (tmp_path / "s" / "segments.parquet").exists()
-    lines = [json.loads(x) for x in (tmp_path / "s" / "llm_exchanges.jsonl").read_text().splitlines()]
+            seed_stage(synthetic, synthetic.parent / "rel", tmp_path / "s", p, GripperParams())
+    assert not (tmp_path / "s").exists()  # nothing published; the exchanges are kept for the audit
+    (kept,) = (tmp_path / ".runs" / "s" / "failed").glob("*llm_exchanges.jsonl")
+    lines = [json.loads(x) for x in kept.read_text().splitlines()]
     assert len(lines) == 2 and all(x["answer"] is None and "Timeout" in x["error"] for x in lines)
 
 
 def test_http_errors_are_retried(synthetic: Path, tmp_path: Path) -> None:
     with ScriptedServer() as srv:
         srv.script = [Reply(status=500), Reply(VALID)]
-        man = segment_seed(
+        man = seed_stage(
             synthetic, synthetic.parent / "rel", tmp_path / "s", llm_params(srv.url), GripperParams()
         )
     assert man.backend["name"] == "llm" and "InternalServerError" in man.metrics["episodes"]["0"]["errors"][0]
@@ -312,10 +312,10 @@ def test_a_run_replays_from_its_exchange_cache_offline(synthetic: Path, tmp_path
     rel = synthetic.parent / "rel"
     with ScriptedServer() as srv:
         srv.script = [Reply("not json"), Reply(VALID)]
-        first = segment_seed(synthetic, rel, tmp_path / "a", llm_params(srv.url), GripperParams())
+        first = seed_stage(synthetic, rel, tmp_path / "a", llm_params(srv.url), GripperParams())
     # the server is gone: offline replay must reproduce the run from the cache alone
     p = llm_params("http://127.0.0.1:9/v1", llm={"replay": str(tmp_path / "a"), "offline": True})
-    again = segment_seed(synthetic, rel, tmp_path / "b", p, GripperParams())
+    again = seed_stage(synthetic, rel, tmp_path / "b", p, GripperParams())
     a = read_table(tmp_path / "a" / "segments.parquet", "segments")
     b = read_table(tmp_path / "b" / "segments.parquet", "segments")
     assert (
@@ -334,7 +334,7 @@ def test_a_run_replays_from_its_exchange_cache_offline(synthetic: Path, tmp_path
         llm_fallback="fail",
     )
     with pytest.raises(LlmError, match="not in the replay cache"):
-        segment_seed(synthetic, rel, tmp_path / "c", changed, GripperParams())
+        seed_stage(synthetic, rel, tmp_path / "c", changed, GripperParams())
 
 
 def test_missing_configuration_fails_before_any_work(
@@ -349,21 +349,21 @@ def test_missing_configuration_fails_before_any_work(
     with pytest.raises(
         LlmConfigError, match=r"seed_labels.llm.base_url in params.yaml or ESPADA_LLM_BASE_URL"
     ):
-        segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(backend="llm"), GripperParams())
+        seed_stage(synthetic, rel, tmp_path / "s", SeedLabelsParams(backend="llm"), GripperParams())
     p = SeedLabelsParams.model_validate({"backend": "llm", "llm": {"base_url": "http://127.0.0.1:9/v1"}})
     with pytest.raises(LlmConfigError, match=r"seed_labels.llm.model in params.yaml or ESPADA_LLM_MODEL"):
-        segment_seed(synthetic, rel, tmp_path / "s", p, GripperParams())
+        seed_stage(synthetic, rel, tmp_path / "s", p, GripperParams())
     monkeypatch.setenv("ESPADA_LLM_MODEL", "m")
     p = SeedLabelsParams.model_validate(
         {"backend": "llm", "llm": {"base_url": "http://127.0.0.1:9/v1"}, "vlm": {"backend": "internvl"}}
     )
     with pytest.raises(FileNotFoundError, match=r"vlm weights: .*seed_labels.vlm.model.*ESPADA_VLM"):
-        segment_seed(synthetic, rel, tmp_path / "s", p, GripperParams())
+        seed_stage(synthetic, rel, tmp_path / "s", p, GripperParams())
     assert not (tmp_path / "s").exists()
 
 
 def test_no_relations_falls_back_to_rules(synthetic: Path, tmp_path: Path) -> None:
-    man = segment_seed(synthetic, None, tmp_path / "s", llm_params("http://127.0.0.1:9/v1"), GripperParams())
+    man = seed_stage(synthetic, None, tmp_path / "s", llm_params("http://127.0.0.1:9/v1"), GripperParams())
     assert man.backend["name"] == "rules" and "needs relations" in man.backend["reason"]
     assert man.backend["input"] == "proprioception"
 
@@ -398,7 +398,7 @@ def g1_relations(g1_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
             ):
                 rows[k].append(v)
     write_table(rows, d / "tracks" / "tracks.parquet", "tracks")
-    compute_relations(g1_root, d / "tracks", d / "rel", RelationsParams(source="camera", fov_deg=90.0))
+    relations_stage(g1_root, d / "tracks", d / "rel", RelationsParams(source="camera", fov_deg=90.0))
     return d / "rel"
 
 
@@ -423,7 +423,7 @@ def test_vlm_summary_from_real_frames_goes_into_the_llm_prompt(
     with ScriptedServer() as srv:
         srv.script = [Reply("not a summary"), Reply(respond=vlm_reply)]
         p = llm_params(srv.url, seed_episode=1, vlm={"backend": "openai", "frames": 6, "image_size": 128})
-        man = segment_seed(g1_root, g1_relations, tmp_path / "s", p, GripperParams(dims=tuple(range(14, 26))))
+        man = seed_stage(g1_root, g1_relations, tmp_path / "s", p, GripperParams(dims=tuple(range(14, 26))))
     vlm_requests = [r for r in srv.requests if isinstance(r["messages"][0]["content"], list)]
     assert len(vlm_requests) == 2  # an invalid summary, retried with its error
     content = vlm_requests[0]["messages"][0]["content"]
@@ -471,7 +471,7 @@ def test_internvl_code_path_on_a_tiny_model(g1_root: Path, g1_relations: Path, t
                 "dtype": "float32",
             },
         )
-        man = segment_seed(g1_root, g1_relations, tmp_path / "s", p, GripperParams(dims=tuple(range(14, 26))))
+        man = seed_stage(g1_root, g1_relations, tmp_path / "s", p, GripperParams(dims=tuple(range(14, 26))))
         assert srv.requests == []  # the LLM is never asked without a valid summary
     lines = [json.loads(x) for x in (tmp_path / "s" / "llm_exchanges.jsonl").read_text().splitlines()]
     assert [x["kind"] for x in lines] == ["vlm", "vlm"] and all(isinstance(x["answer"], str) for x in lines)
@@ -596,4 +596,5 @@ def test_cli_seed_labels_llm_failure_is_one_clear_message(synthetic: Path, tmp_p
         ],
     )
     assert res.exit_code == 2 and "no valid answer" in res.output and "APIConnectionError" in res.output
-    assert "Traceback" not in res.output and (tmp_path / "s" / "llm_exchanges.jsonl").is_file()
+    assert "Traceback" not in res.output and not (tmp_path / "s").exists()
+    assert list((tmp_path / ".runs" / "s" / "failed").glob("*llm_exchanges.jsonl"))

@@ -14,15 +14,14 @@ import pytest
 from tasks.dataset.reader import DatasetReader
 from tasks.manifest import read_manifest
 from tasks.params import DepthParams, EntityPrompt, GroundedSam2Params, RelationsParams, TracksParams
-from tasks.relations import compute_relations
 from tasks.schemas import read_table
-from tasks.tracks import build_tracks
 from tasks.tracks.depth import smooth_depth
 from tasks.tracks.keyframes import Keyframe, load_keyframes
 from tasks.tracks.masks import box_iou, decode_rle, encode_rle, geometry, mask_depth, points_inside
 from tasks.tracks.tracker import Detections, MultiTracker, Prompt, assign_entities
 from tasks.tracks.weights import WeightsError, resolve_weights
 from tasks.video import evenly_spaced, iter_frame_chunks, quiet_libav_logging, sample_frames
+from tests.factories import relations_stage, tracks_stage
 from tests.tasks.perception_fixtures import save_tiny_depth, save_tiny_grounding_dino, save_tiny_sam2
 
 CAM = "observation.images.cam_high"
@@ -442,7 +441,6 @@ def g1_params(models: dict[str, Path], **kw: Any) -> TracksParams:
         "backend": "grounded_sam2",
         "entities": G1_ENTITIES,
         "cameras": (CAM,),
-        "episodes": (1,),
         "max_frames": 6,
         "grounded_sam2": {
             "detector": str(models["gdino"]),
@@ -461,7 +459,7 @@ def test_grounded_sam2_tracks_g1_with_keyframes_depth_and_rle(
 ) -> None:
     kf = tmp_path / "keyframes.yaml"
     kf.write_text("- {episode: 1, frame: 2, entity: bottle, box: [300, 200, 380, 330]}\n")
-    man = build_tracks(g1_root, tmp_path / "tracks", g1_params(tiny_models, keyframes=str(kf)))
+    man = tracks_stage(g1_root, tmp_path / "tracks", g1_params(tiny_models), episodes=[1], keyframes=kf)
     t = read_table(tmp_path / "tracks" / "tracks.parquet", "tracks")
     assert t.num_rows == 6 * 3
     assert t.column("frame_index").to_pylist() == [f for f in range(6) for _ in range(3)]
@@ -496,10 +494,10 @@ def test_grounded_sam2_tracks_g1_with_keyframes_depth_and_rle(
     b = man.backend
     assert b["name"] == "grounded_sam2" and set(b["models"]) == {"grounding_dino", "sam2", "depth"}
     assert b["models"]["depth"]["kind"] == "relative" and b["depth"]["units"] == "relative (1 / disparity)"
-    names = [i.name for i in read_manifest(tmp_path / "tracks").inputs]
-    assert f"video:1:{CAM}" in names and "keyframes" in names
+    refs = {i.name: i for i in read_manifest(tmp_path / "tracks").inputs}
+    assert set(refs) == {"dataset", "keyframes"} and "videos" in refs["dataset"].parts
     # relations back-project the tracked centroids with the sampled depth (pinhole K from the field of view)
-    rel = compute_relations(
+    rel = relations_stage(
         g1_root, tmp_path / "tracks", tmp_path / "rel", RelationsParams(source="camera", fov_deg=90.0)
     )
     r = read_table(tmp_path / "rel" / "relations.parquet", "relations")
@@ -519,19 +517,18 @@ def test_missing_weights_fail_before_any_frame_is_decoded(
     monkeypatch.delenv("ESPADA_SAM2", raising=False)
     p = g1_params(tiny_models, grounded_sam2={"detector": str(tiny_models["gdino"])})
     with pytest.raises(WeightsError, match=r"sam2 weights: .*tracks.grounded_sam2.segmenter.*ESPADA_SAM2"):
-        build_tracks(g1_root, tmp_path / "out", p)
+        tracks_stage(g1_root, tmp_path / "out", p, episodes=[1])
     monkeypatch.setenv("ESPADA_SAM2", str(tmp_path / "nowhere"))
     with pytest.raises(WeightsError, match=r"nowhere \(from \$ESPADA_SAM2\) is not a folder"):
-        build_tracks(g1_root, tmp_path / "out", p)
+        tracks_stage(g1_root, tmp_path / "out", p, episodes=[1])
     (tmp_path / "empty").mkdir()
     monkeypatch.setenv("ESPADA_DEPTH", str(tmp_path / "empty"))
     with pytest.raises(WeightsError, match=r"empty \(from \$ESPADA_DEPTH\) has no config.json"):
         resolve_weights("depth", None)
     assert not (tmp_path / "out" / "tracks.parquet").exists()
     # an explicit episode without its video is an error naming the file
-    p2 = g1_params(tiny_models, episodes=(0,))
     with pytest.raises(ValueError, match=r"episode_000000.mp4: video of episode 0"):
-        build_tracks(g1_root, tmp_path / "out", p2)
+        tracks_stage(g1_root, tmp_path / "out", g1_params(tiny_models), episodes=[0])
 
 
 def test_dataset_depth_stream_is_sampled_at_masks(
@@ -568,7 +565,7 @@ def test_dataset_depth_stream_is_sampled_at_masks(
         for pkt in s.encode():
             c.mux(pkt)
     p = g1_params(tiny_models, depth={"source": "dataset", "stream_scale": 0.01, "smoothing": "none"})
-    man = build_tracks(root, tmp_path / "tracks", p)
+    man = tracks_stage(root, tmp_path / "tracks", p, episodes=[1])
     assert man.backend["depth"]["source"] == "dataset" and "depth" not in man.backend["models"]
     rows = read_table(tmp_path / "tracks" / "tracks.parquet", "tracks").to_pylist()
     seen = [r for r in rows if r["mask_rle"] is not None]

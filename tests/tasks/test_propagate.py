@@ -15,6 +15,7 @@ from tasks.propagate.seeds import read_seed_labels
 from tasks.propagate.stage import Seed, propagate_episode
 from tasks.propagate.transfer import index_map, mapped_codes, transfer_segments
 from tasks.segments import Segment, SegmentError, check_cover, codes_to_segments, segments_to_codes
+from tests.factories import params_with, run
 
 
 def _warp(x: np.ndarray, rates: list[tuple[int, float]]) -> np.ndarray:
@@ -91,18 +92,23 @@ def test_seed_keeps_its_labels_and_forcing_overrides() -> None:
     segs = [Segment(0, 50, "casual"), Segment(50, 100, "casual")]
     g = np.zeros(100)
     g[70:] = 1.0  # a gripper closing at frame ~70
-    params = PropagateParams()
-    r = propagate_episode([Seed(3, x, segs)], x, 3, g, params)
+    # A seed keeps exactly the labels it was given (often a person's) ...
+    r = propagate_episode([Seed(3, x, segs)], x, 3, g, PropagateParams(), GripperParams())
     assert r.seed == 3 and r.cost == 0.0
+    assert not r.forced.any() and (r.codes == 0).all()
+    # ... unless forcing the seeds is asked for explicitly; a target is always forced.
+    r = propagate_episode([Seed(3, x, segs)], x, 3, g, PropagateParams(force_seeds=True), GripperParams())
     assert r.forced[64:72].all() and not r.forced[:60].any()
     assert (r.codes[r.forced] == 1).all() and (r.codes[~r.forced] == 0).all()
+    t = propagate_episode([Seed(3, x, segs)], x, 4, g, PropagateParams(), GripperParams())
+    assert t.forced[64:72].all() and (t.codes[t.forced] == 1).all()
 
 
 def test_target_takes_the_best_aligned_seed() -> None:
     a, b = _trajectory(200, 4, seed=1), _trajectory(200, 4, seed=2)
     target, _ = _warp(b, [(200, 0.9)])
     seeds = [Seed(0, a, [Segment(0, 200, "casual")]), Seed(1, b, [Segment(0, 200, "precision")])]
-    r = propagate_episode(seeds, target, 7, np.zeros(len(target)), PropagateParams(gripper=GripperParams()))
+    r = propagate_episode(seeds, target, 7, np.zeros(len(target)), PropagateParams(), GripperParams())
     assert r.seed == 1 and (r.codes == 1).all()
 
 
@@ -111,10 +117,20 @@ def test_auto_rho_widens_when_the_band_clips_the_alignment() -> None:
     # a phase played 2.5x slower: the true path leaves a 5 % band
     xk, _ = _warp(x0, [(60, 1 / 2.5), (340, 1.0)])
     fixed = propagate_episode(
-        [Seed(0, x0, [Segment(0, 400, "casual")])], xk, 1, np.zeros(len(xk)), PropagateParams(rho=0.05)
+        [Seed(0, x0, [Segment(0, 400, "casual")])],
+        xk,
+        1,
+        np.zeros(len(xk)),
+        PropagateParams(rho=0.05),
+        GripperParams(),
     )
     auto = propagate_episode(
-        [Seed(0, x0, [Segment(0, 400, "casual")])], xk, 1, np.zeros(len(xk)), PropagateParams(rho="auto")
+        [Seed(0, x0, [Segment(0, 400, "casual")])],
+        xk,
+        1,
+        np.zeros(len(xk)),
+        PropagateParams(rho="auto"),
+        GripperParams(),
     )
     assert auto.rho is not None and auto.rho > 0.05
     assert auto.cost < fixed.cost
@@ -184,18 +200,17 @@ HAND_LABELS = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_
 
 def test_stage_on_real_g1_from_one_hand_labelled_episode(tmp_path: Path, g1_root: Path) -> None:
     from tasks.manifest import read_manifest
-    from tasks.propagate.stage import propagate_labels
     from tasks.schemas import read_frame
 
     seed = tmp_path / "seed.csv"
     pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 1).write_csv(seed)
     out = tmp_path / "labels"
-    man = propagate_labels(g1_root, seed, out, PropagateParams(), progress=False)
+    man = run("propagate", out, dataset=g1_root, seed_labels=seed)
     labels = read_frame(out / "frame_labels.parquet", "frame_labels")
     segs = read_frame(out / "segments.parquet", "segments")
-    assert labels.height == 35_965
+    assert labels.height == 4_236
     per_ep = labels.group_by("episode_index").agg(pl.len(), pl.col("frame_index").max()).sort("episode_index")
-    assert per_ep.height == 100 and (per_ep["len"] == per_ep["frame_index"] + 1).all()
+    assert per_ep.height == 10 and (per_ep["len"] == per_ep["frame_index"] + 1).all()
     # segments and frame labels agree, and every episode is covered exactly
     from tasks.dataset.reader import DatasetReader
     from tasks.segments import validate_segments
@@ -204,40 +219,47 @@ def test_stage_on_real_g1_from_one_hand_labelled_episode(tmp_path: Path, g1_root
     validate_segments(segs.to_arrow(), lengths)
     ep1 = segs.filter(pl.col("episode_index") == 1)
     assert ep1["seed_episode"].unique().to_list() == [1]
-    # the seed keeps its hand labels where gripper forcing did not override them
+    # the seed comes back exactly as the person labelled it: no frame forced, every label equal
     hand = pl.read_csv(seed)
     lab1 = labels.filter(pl.col("episode_index") == 1)
     expected = np.concatenate([[r[3]] * (r[2] - r[1]) for r in hand.iter_rows()])
-    unforced = ~lab1["forced"].to_numpy()
-    assert (lab1["label"].to_numpy()[unforced] == expected[unforced]).all()
+    assert not lab1["forced"].to_numpy().any()
+    assert (lab1["label"].to_numpy() == expected).all()
+    assert ep1.select("start", "end", "label").rows() == hand.select("start", "end", "label").rows()
     assert man.stage == "propagate" and read_manifest(out).outputs[0].rows == segs.height
     assert 0.2 < man.metrics["precision_fraction"] < 0.8
     assert {o.path for o in man.outputs} == {"segments.parquet", "frame_labels.parquet"}
 
 
 def test_stage_fails_cleanly_and_publishes_nothing(tmp_path: Path, g1_root: Path) -> None:
-    from tasks.propagate.stage import propagate_labels
-
     seed = tmp_path / "seed.csv"
     pl.DataFrame(SEGS[:1]).write_csv(seed)  # does not cover episode 2
     out = tmp_path / "labels"
     with pytest.raises(SegmentError, match="episode 2: gap"):
-        propagate_labels(g1_root, seed, out, PropagateParams(), progress=False)
-    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == ["seed.csv"]
+        run("propagate", out, dataset=g1_root, seed_labels=seed)
+    assert not out.exists() and not list(tmp_path.glob(".labels.*")), sorted(
+        p.name for p in tmp_path.iterdir()
+    )
 
 
 def test_stage_rejects_unknown_seed_episode_choice(tmp_path: Path, g1_root: Path) -> None:
-    from tasks.propagate.stage import propagate_labels
-
     seed = tmp_path / "seed.csv"
     pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 1).write_csv(seed)
     with pytest.raises(ValueError, match=r"propagate\.seed_episodes lists \[4\], which have no labels"):
-        propagate_labels(g1_root, seed, tmp_path / "o", PropagateParams(seed_episodes=(4,)), progress=False)
+        run(
+            "propagate",
+            tmp_path / "o",
+            params_with(propagate=PropagateParams(seed_episodes=(4,))),
+            dataset=g1_root,
+            seed_labels=seed,
+        )
 
 
 def test_short_target_is_precision_throughout() -> None:
     x = _trajectory(100, 4)
-    r = propagate_episode([Seed(0, x, [Segment(0, 100, "casual")])], x[:6], 5, np.zeros(6), PropagateParams())
+    r = propagate_episode(
+        [Seed(0, x, [Segment(0, 100, "casual")])], x[:6], 5, np.zeros(6), PropagateParams(), GripperParams()
+    )
     assert (r.codes == 1).all() and np.isnan(r.cost)
 
 

@@ -17,14 +17,14 @@ def test_g1_v21_summary(g1_root: Path) -> None:
     reader = DatasetReader(g1_root)
     s = reader.summary()
     assert s["codebase_version"] == "v2.1"
-    assert s["episodes"] == 100
-    assert s["frames"] == 35_965
+    assert s["episodes"] == 10  # the repository's subset of the real dataset (episodes 0-9)
+    assert s["frames"] == 4_236
     assert s["fps"] == 30
     assert s["features"]["action"]["shape"] == [26]
     assert s["cameras"] == ["observation.images.cam_high"]
-    # Only episodes 1, 2, 4 and 5 have their video on disk.
+    # Only episodes 1 and 2 have their video on disk; the others are listed but absent.
     missing = s["missing_videos"]["observation.images.cam_high"]
-    assert len(missing) == 96 and {1, 2, 4, 5}.isdisjoint(missing)
+    assert missing == [0, 3, 4, 5, 6, 7, 8, 9]
 
 
 def test_g1_streams_every_episode(g1_root: Path) -> None:
@@ -36,7 +36,7 @@ def test_g1_streams_every_episode(g1_root: Path) -> None:
         assert np.array_equal(ep.frame_index, np.arange(len(ep)))
         assert len(ep) == reader.episode(ep.index).length
         total += len(ep)
-    assert total == 35_965
+    assert total == 4_236
     ep0 = pq.read_table(g1_root / "data/chunk-000/episode_000000.parquet").column("action").to_pylist()
     np.testing.assert_array_equal(reader.read_episode(0).action, np.asarray(ep0, dtype=np.float32))
 
@@ -53,7 +53,7 @@ def test_g1_gripper_dims_are_the_hand_joints(g1_root: Path) -> None:
 
 def test_missing_video_is_a_warning_until_needed(g1_root: Path) -> None:
     reader = DatasetReader(g1_root)
-    with pytest.warns(MissingVideoWarning, match="96 video file"):
+    with pytest.warns(MissingVideoWarning, match="8 video file"):
         reader.warn_missing_videos()
     assert reader.video(1, "observation.images.cam_high").exists
     with pytest.raises(
@@ -136,7 +136,7 @@ def test_non_finite_action(g1_copy: Path, bad: float) -> None:
 
 
 def test_unknown_episode(g1_root: Path) -> None:
-    with pytest.raises(DatasetError, match=r"episode 100 does not exist; the dataset has episodes 0-99"):
+    with pytest.raises(DatasetError, match=r"episode 100 does not exist; the dataset has episodes 0-9$"):
         DatasetReader(g1_root).read_episode(100)
 
 

@@ -8,10 +8,9 @@ import polars as pl
 import pytest
 
 from tasks.params import EntityPrompt, RelationsParams, TracksParams
-from tasks.relations import back_project, camera_matrices, compute_relations, select_camera
-from tasks.relations.compute import camera_order
+from tasks.relations.compute import back_project, camera_matrices, camera_order, select_camera
 from tasks.schemas import read_frame
-from tasks.tracks import build_tracks
+from tests.factories import relations_stage, tracks_stage
 from tests.tasks.sim_fixtures import CAMERA, K, project, write_oracle
 
 ENTITIES = (
@@ -41,7 +40,7 @@ def _rel(out: Path) -> pl.DataFrame:
 
 def test_world_relations_are_eq2_distances(tmp_path: Path) -> None:
     world = write_oracle(tmp_path / "ds", length=60)
-    man = compute_relations(tmp_path / "ds", None, tmp_path / "rel", RelationsParams(source="world"))
+    man = relations_stage(tmp_path / "ds", None, tmp_path / "rel", RelationsParams(source="world"))
     rel = _rel(tmp_path / "rel")
     assert set(rel["camera"]) == {"world"} and rel["selected"].all()
     assert rel.height == 60 * 2  # one gripper x two objects
@@ -60,8 +59,8 @@ def test_world_relations_are_eq2_distances(tmp_path: Path) -> None:
 
 def test_camera_relations_back_project_tracks_with_nulls_for_missing(tmp_path: Path) -> None:
     world = write_oracle(tmp_path / "ds", length=60, hidden={"cube": (20, 30)})
-    build_tracks(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
-    man = compute_relations(
+    tracks_stage(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
+    man = relations_stage(
         tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel", RelationsParams(source="camera")
     )
     rel = _rel(tmp_path / "rel").filter(pl.col("object") == "cube").sort("frame_index")
@@ -77,11 +76,11 @@ def test_camera_relations_back_project_tracks_with_nulls_for_missing(tmp_path: P
     # explicit intrinsics give the same answer as sim/cameras.json
     (tmp_path / "ds" / "sim" / "cameras.json").unlink()
     with pytest.raises(FileNotFoundError, match=r"cameras.json: no camera intrinsics.*relations.intrinsics"):
-        compute_relations(
+        relations_stage(
             tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel2", RelationsParams(source="camera")
         )
     params = RelationsParams(source="camera", intrinsics=tuple(tuple(r) for r in K.tolist()))  # type: ignore[arg-type]
-    compute_relations(tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel2", params)
+    relations_stage(tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel2", params)
     assert _rel(tmp_path / "rel2").equals(_rel(tmp_path / "rel"))
 
 
@@ -127,17 +126,15 @@ def test_camera_selection_prefers_the_head_camera_when_valid() -> None:
 
 def test_bad_relations_inputs(tmp_path: Path) -> None:
     write_oracle(tmp_path / "ds", length=20, hidden={"right_gripper": (0, 20)})
-    build_tracks(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
+    tracks_stage(tmp_path / "ds", tmp_path / "tracks", TracksParams(entities=ENTITIES))
     with pytest.raises(ValueError, match="no frame of any episode has a valid gripper–object distance"):
-        compute_relations(
+        relations_stage(
             tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel", RelationsParams(source="camera")
         )
     assert not (tmp_path / "rel" / "relations.parquet").exists()  # nothing published
     with pytest.raises(ValueError, match="no tracks were given"):
-        compute_relations(tmp_path / "ds", None, tmp_path / "rel", RelationsParams(source="camera"))
+        relations_stage(tmp_path / "ds", None, tmp_path / "rel", RelationsParams(source="camera"))
     with pytest.raises(ValueError, match=r"none of the gripper entities \['left_gripper'\]"):
-        compute_relations(
-            tmp_path / "ds", None, tmp_path / "rel", RelationsParams(grippers=("left_gripper",))
-        )
+        relations_stage(tmp_path / "ds", None, tmp_path / "rel", RelationsParams(grippers=("left_gripper",)))
     with pytest.raises(ValueError, match=r"object\(s\) \['peg'\] \(relations.objects\) absent"):
-        compute_relations(tmp_path / "ds", None, tmp_path / "rel", RelationsParams(objects=("peg",)))
+        relations_stage(tmp_path / "ds", None, tmp_path / "rel", RelationsParams(objects=("peg",)))

@@ -8,15 +8,18 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
-from tasks.sample.aloha import SampleError, generate_aloha
 
+from tasks.contract import OutputError
 from tasks.dataset.reader import DatasetReader, gripper_dims
+from tasks.execution import execution
 from tasks.manifest import read_manifest
 from tasks.params import SampleParams
-from tasks.sample import aloha, policies
+from tasks.sample import policies
+from tasks.sample import sim as aloha
 from tasks.sample.camera import CameraModel, back_project
 from tasks.sample.policies import KEYS, episode_rngs, jitter_key_times
 from tasks.schemas import read_frame
+from tests.factories import sample_stage
 
 T = policies.EPISODE_LEN
 # The labelling rules of the brief, written out independently of the code under test.
@@ -44,8 +47,9 @@ EXPECTED_LABELS = {
 
 def _generate(tmp_path_factory: pytest.TempPathFactory, **kw: object) -> Path:
     out = tmp_path_factory.mktemp("sample") / "out"
-    params = SampleParams(**{"episodes": 2, "seed": 3, "jitter": 0.3, "workers": 1, **kw})
-    generate_aloha(out, params, progress=False)
+    params = SampleParams(**{"episodes": 2, "seed": 3, "jitter": 0.3, **kw})
+    with execution(workers=1):
+        sample_stage(out, params)
     return out
 
 
@@ -111,10 +115,12 @@ def test_project_reader_reads_v3_output(transfer: Path) -> None:
 def test_manifest_lists_outputs(transfer: Path) -> None:
     man = read_manifest(transfer)
     paths = {o.path: o for o in man.outputs}
-    for p in ("meta/info.json", "data", "sim/phases.parquet", "sim/oracle.parquet", "sim/cameras.json"):
-        assert p in paths
-    assert paths["sim/oracle.parquet"].rows == 3 * T * 3
-    assert man.stage == "sample" and man.params["episodes"] == 3
+    assert set(paths) == {"meta", "data", "sim"}
+    import pyarrow.parquet as pq
+
+    assert pq.read_metadata(transfer / "sim" / "oracle.parquet").num_rows == 3 * T * 3
+    assert all((transfer / "sim" / f).is_file() for f in ("phases.parquet", "cameras.json", "episodes.json"))
+    assert man.stage == "sample" and man.params["sample"]["episodes"] == 3
     assert man.metrics["episodes"] == 3 and 0 < man.metrics["success_rate"] <= 1
 
 
@@ -281,17 +287,17 @@ def test_existing_output_is_refused_and_failures_publish_nothing(
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "keep.txt").write_text("x")
-    with pytest.raises(SampleError, match="not empty"):
-        generate_aloha(busy, SampleParams(episodes=1, workers=1), progress=False)
+    with pytest.raises(OutputError, match="not an espada stage output"):
+        sample_stage(busy, SampleParams(episodes=1))
     assert (busy / "keep.txt").read_text() == "x"
 
     def boom(job: aloha.EpisodeJob) -> aloha.EpisodeRecord:
         raise RuntimeError("simulator exploded")
 
     monkeypatch.setattr(aloha, "simulate_episode", boom)
-    with pytest.raises(RuntimeError, match="exploded"):
-        generate_aloha(tmp_path / "new", SampleParams(episodes=1, workers=1), progress=False)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["busy"]
+    with execution(workers=1), pytest.raises(RuntimeError, match="exploded"):
+        sample_stage(tmp_path / "new", SampleParams(episodes=1))
+    assert not (tmp_path / "new").exists() and not list(tmp_path.glob(".new.*"))
 
 
 def test_cli_rejects_bad_input(tmp_path: Path) -> None:

@@ -12,9 +12,8 @@ from hypothesis import strategies as st
 from tasks.dataset.reader import DatasetError
 from tasks.manifest import read_manifest
 from tasks.params import GripperParams, RelationsParams, RulesParams, SeedLabelsParams
-from tasks.relations import compute_relations
 from tasks.schemas import read_frame, read_table, write_table
-from tasks.seed_labels import EpisodeEvidence, segment_episode, segment_seed
+from tasks.seed_labels import EpisodeEvidence, segment_episode
 from tasks.seed_labels.rules import (
     NEUTRAL,
     UNKNOWN,
@@ -27,6 +26,7 @@ from tasks.seed_labels.rules import (
     segment_codes,
 )
 from tasks.segments import Segment, check_cover, codes_to_segments, table_segments
+from tests.factories import relations_stage, seed_stage
 from tests.tasks.sim_fixtures import scripted_world, write_oracle, write_v3_dataset
 
 C, P, N, U = 0, 1, NEUTRAL, UNKNOWN
@@ -180,13 +180,13 @@ def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 2-episode LeRobot dataset of 150 frames with a scripted oracle (world and camera rows)."""
     root = write_v3_dataset(tmp_path_factory.mktemp("seed") / "ds", lengths=[150, 150], dim=4)
     write_oracle(root, episodes=2, length=150)
-    compute_relations(root, None, root.parent / "rel", RelationsParams(source="world"))
+    relations_stage(root, None, root.parent / "rel", RelationsParams(source="world"))
     return root
 
 
 def test_segment_seed_from_world_relations(synthetic: Path, tmp_path: Path) -> None:
     rel = synthetic.parent / "rel"
-    man = segment_seed(synthetic, rel, tmp_path / "seed", SeedLabelsParams(), GripperParams())
+    man = seed_stage(synthetic, rel, tmp_path / "seed", SeedLabelsParams(), GripperParams())
     table = read_table(tmp_path / "seed" / "segments.parquet", "segments")
     segs = table_segments(table)
     assert list(segs) == [0]
@@ -200,13 +200,13 @@ def test_segment_seed_from_world_relations(synthetic: Path, tmp_path: Path) -> N
     assert man.backend["input"] == "relations" and not man.backend["proprioception_only"]
     assert read_manifest(tmp_path / "seed").inputs[1].name == "relations"
     # several episodes, each on its own
-    segment_seed(synthetic, rel, tmp_path / "both", SeedLabelsParams(), GripperParams(), episodes=[0, 1])
+    seed_stage(synthetic, rel, tmp_path / "both", SeedLabelsParams(), GripperParams(), episodes=[0, 1])
     both = table_segments(read_table(tmp_path / "both" / "segments.parquet", "segments"))
     assert both[0] == segs[0] and both[1] == segs[0]  # identical scripted episodes
 
 
 def test_proprioception_fallback_is_recorded(synthetic: Path, tmp_path: Path) -> None:
-    man = segment_seed(synthetic, None, tmp_path / "seed", SeedLabelsParams(), GripperParams())
+    man = seed_stage(synthetic, None, tmp_path / "seed", SeedLabelsParams(), GripperParams())
     table = read_table(tmp_path / "seed" / "segments.parquet", "segments")
     check_cover(table_segments(table)[0], 150, 0)
     assert "proprioception only" in table.column("note")[0].as_py()
@@ -214,7 +214,7 @@ def test_proprioception_fallback_is_recorded(synthetic: Path, tmp_path: Path) ->
 
 
 def test_g1_without_perception_segments_from_proprioception(g1_root: Path, tmp_path: Path) -> None:
-    man = segment_seed(g1_root, None, tmp_path / "seed", SeedLabelsParams(seed_episode=1), GripperParams())
+    man = seed_stage(g1_root, None, tmp_path / "seed", SeedLabelsParams(seed_episode=1), GripperParams())
     table = read_table(tmp_path / "seed" / "segments.parquet", "segments")
     length = 0
     import json
@@ -233,12 +233,12 @@ def test_g1_without_perception_segments_from_proprioception(g1_root: Path, tmp_p
 def test_bad_seed_inputs(synthetic: Path, tmp_path: Path) -> None:
     rel = synthetic.parent / "rel"
     with pytest.raises(DatasetError, match=r"episode 7 does not exist; the dataset has episodes 0-1"):
-        segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(seed_episode=7), GripperParams())
+        seed_stage(synthetic, rel, tmp_path / "s", SeedLabelsParams(seed_episode=7), GripperParams())
     with pytest.raises(DatasetError, match=r"gripper dimension\(s\) \[9\] out of range"):
-        segment_seed(synthetic, rel, tmp_path / "s", SeedLabelsParams(), GripperParams(dims=(9,)))
+        seed_stage(synthetic, rel, tmp_path / "s", SeedLabelsParams(), GripperParams(dims=(9,)))
     # the llm backend without an endpoint is a configuration error (tests/tasks/test_llm.py has the rest)
     with pytest.raises(ValueError, match=r"seed_labels\.llm: no endpoint"):
-        segment_seed(
+        seed_stage(
             synthetic,
             rel,
             tmp_path / "s",
@@ -255,10 +255,13 @@ def test_bad_seed_inputs(synthetic: Path, tmp_path: Path) -> None:
     with pytest.raises(
         ValueError, match=r"relations.parquet: episode 0 has no valid gripper–object distance"
     ):
-        segment_seed(synthetic, bad, tmp_path / "s2", SeedLabelsParams(), GripperParams())
+        seed_stage(synthetic, bad, tmp_path / "s2", SeedLabelsParams(), GripperParams())
     assert not (tmp_path / "s2" / "segments.parquet").exists()
+    with pytest.raises(FileNotFoundError, match=r"--relations .*nothing: no such file or folder"):
+        seed_stage(synthetic, tmp_path / "nothing", tmp_path / "s3", SeedLabelsParams(), GripperParams())
+    (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"relations\.parquet: expected a relations table"):
-        segment_seed(synthetic, tmp_path / "nothing", tmp_path / "s3", SeedLabelsParams(), GripperParams())
+        seed_stage(synthetic, tmp_path / "empty", tmp_path / "s3", SeedLabelsParams(), GripperParams())
 
 
 def test_world_fixture_is_what_the_tests_assume() -> None:
@@ -362,6 +365,6 @@ def test_g1_proprioception_fallback_against_hand_labels(g1_root: Path, tmp_path:
         pytest.skip(f"{labels}: hand labels not in this checkout")
     truth = pl.read_csv(labels).with_columns(pl.lit("manual").alias("source"))
     write_table(truth, tmp_path / "truth.parquet", "segments")
-    segment_seed(g1_root, None, tmp_path / "seed", SeedLabelsParams(), GripperParams(), episodes=[1, 2, 4, 5])
+    seed_stage(g1_root, None, tmp_path / "seed", SeedLabelsParams(), GripperParams(), episodes=[1, 2, 4, 5])
     overall = evaluate_segments(tmp_path / "seed", tmp_path / "truth.parquet")["overall"]
     assert overall["frame_accuracy"] >= 0.70  # measured 0.79 when written

@@ -10,7 +10,7 @@ from tasks.dataset.cameras import camera_matches
 from tasks.manifest import read_manifest
 from tasks.params import EntityPrompt, TracksParams
 from tasks.schemas import read_table, write_table
-from tasks.tracks import build_tracks
+from tests.factories import tracks_stage
 from tests.tasks.sim_fixtures import CAMERA, write_oracle
 
 ENTITIES = (
@@ -22,7 +22,7 @@ ENTITIES = (
 
 def test_oracle_tracks_keep_missing_detections_as_nulls(tmp_path: Path) -> None:
     write_oracle(tmp_path / "ds", episodes=2, length=40, hidden={"cube": (10, 15)})
-    man = build_tracks(tmp_path / "ds", tmp_path / "out", TracksParams(entities=ENTITIES))
+    man = tracks_stage(tmp_path / "ds", tmp_path / "out", TracksParams(entities=ENTITIES))
     t = read_table(tmp_path / "out" / "tracks.parquet", "tracks")
     assert t.num_rows == 2 * 40 * 2  # episodes x frames x found entities (peg is absent), one camera
     assert set(t.column("camera").to_pylist()) == {CAMERA}
@@ -63,7 +63,7 @@ def test_world_only_oracle_is_a_clear_error(tmp_path: Path) -> None:
         t.filter(pc.equal(t.column("camera"), "world")), tmp_path / "ds" / "sim" / "oracle.parquet", "oracle"
     )
     with pytest.raises(ValueError, match=r"only camera='world' rows.*--render top"):
-        build_tracks(tmp_path / "ds", tmp_path / "out", TracksParams(entities=ENTITIES))
+        tracks_stage(tmp_path / "ds", tmp_path / "out", TracksParams(entities=ENTITIES))
     assert not (tmp_path / "out" / "tracks.parquet").exists()
 
 
@@ -71,12 +71,12 @@ def test_bad_backend_camera_and_entities(tmp_path: Path) -> None:
     write_oracle(tmp_path / "ds", length=10)
     # grounded_sam2 reads the camera videos of a LeRobot dataset (tests/tasks/test_perception.py)
     with pytest.raises(ValueError, match=r"meta/info.json: missing; expected a LeRobot dataset root"):
-        build_tracks(tmp_path / "ds", tmp_path / "out", TracksParams(backend="grounded_sam2"))
+        tracks_stage(tmp_path / "ds", tmp_path / "out", TracksParams(backend="grounded_sam2"))
     with pytest.raises(
         ValueError,
         match=r"cameras \['observation.images.wrist'\].*available cameras: \['observation.images.top'\]",
     ):
-        build_tracks(
+        tracks_stage(
             tmp_path / "ds",
             tmp_path / "out",
             TracksParams(entities=ENTITIES, cameras=("observation.images.wrist",)),
@@ -86,9 +86,12 @@ def test_bad_backend_camera_and_entities(tmp_path: Path) -> None:
         ValueError,
         match=r"none of the entities \['peg'\].*entities present: \['box', 'cube', 'right_gripper'\]",
     ):
-        build_tracks(tmp_path / "ds", tmp_path / "out", TracksParams(entities=only_peg))
+        tracks_stage(tmp_path / "ds", tmp_path / "out", TracksParams(entities=only_peg))
+    with pytest.raises(FileNotFoundError, match=r"--dataset .*nowhere: no such file or folder"):
+        tracks_stage(tmp_path / "nowhere", tmp_path / "out", TracksParams())
+    (tmp_path / "bare" / "meta").mkdir(parents=True)
     with pytest.raises(FileNotFoundError, match=r"oracle.parquet: expected a oracle table"):
-        build_tracks(tmp_path / "nowhere", tmp_path / "out", TracksParams())
+        tracks_stage(tmp_path / "bare", tmp_path / "out", TracksParams())
 
 
 def test_oracle_table_with_wrong_schema_names_the_column(tmp_path: Path) -> None:
@@ -100,4 +103,4 @@ def test_oracle_table_with_wrong_schema_names_the_column(tmp_path: Path) -> None
         tmp_path / "ds" / "sim" / "oracle.parquet",
     )
     with pytest.raises(ValueError, match=r"oracle.parquet: missing required column 'entity'"):
-        build_tracks(tmp_path / "ds", tmp_path / "out", TracksParams())
+        tracks_stage(tmp_path / "ds", tmp_path / "out", TracksParams())

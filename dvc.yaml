@@ -37,7 +37,7 @@ stages:
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
-    - tasks/dataset/reader.py
+    - tasks/dataset/cameras.py
     - tasks/errors.py
     - tasks/execution.py
     - tasks/hashing.py
@@ -48,17 +48,6 @@ stages:
     - tasks/relations/compute.py
     - tasks/schemas.py
     - tasks/stages.py
-    - tasks/tracks/__init__.py
-    - tasks/tracks/backend.py
-    - tasks/tracks/build.py
-    - tasks/tracks/depth.py
-    - tasks/tracks/grounded_sam2.py
-    - tasks/tracks/keyframes.py
-    - tasks/tracks/masks.py
-    - tasks/tracks/models.py
-    - tasks/tracks/tracker.py
-    - tasks/tracks/video.py
-    - tasks/tracks/weights.py
     - data/01_sample/meta
     - data/01_sample/sim/oracle.parquet
     - data/01_sample/sim/cameras.json
@@ -73,15 +62,16 @@ stages:
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
+    - tasks/dataset/cameras.py
+    - tasks/dataset/frames.py
     - tasks/dataset/reader.py
     - tasks/errors.py
     - tasks/execution.py
+    - tasks/gripper.py
     - tasks/hashing.py
     - tasks/locks.py
     - tasks/manifest.py
     - tasks/params.py
-    - tasks/relations/__init__.py
-    - tasks/relations/compute.py
     - tasks/schemas.py
     - tasks/seed_labels/__init__.py
     - tasks/seed_labels/chat.py
@@ -92,16 +82,8 @@ stages:
     - tasks/segments.py
     - tasks/stages.py
     - tasks/tracks/__init__.py
-    - tasks/tracks/backend.py
-    - tasks/tracks/build.py
-    - tasks/tracks/depth.py
-    - tasks/tracks/grounded_sam2.py
-    - tasks/tracks/keyframes.py
-    - tasks/tracks/masks.py
-    - tasks/tracks/models.py
-    - tasks/tracks/tracker.py
-    - tasks/tracks/video.py
     - tasks/tracks/weights.py
+    - tasks/video.py
     - data/01_sample/meta
     - data/01_sample/data
     - data/03_relations
@@ -120,6 +102,7 @@ stages:
     - tasks/dataset/reader.py
     - tasks/errors.py
     - tasks/execution.py
+    - tasks/gripper.py
     - tasks/hashing.py
     - tasks/locks.py
     - tasks/manifest.py
@@ -151,7 +134,6 @@ stages:
     - tasks/compile/labels.py
     - tasks/compile/rbd.py
     - tasks/compile/stage.py
-    - tasks/compile/video.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
     - tasks/dataset/reader.py
@@ -163,7 +145,9 @@ stages:
     - tasks/manifest.py
     - tasks/params.py
     - tasks/schemas.py
+    - tasks/segments.py
     - tasks/stages.py
+    - tasks/video.py
     - data/01_sample/meta
     - data/01_sample/data
     - data/05_propagate

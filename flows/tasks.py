@@ -116,7 +116,7 @@ def shard_task_with_cache(store: Path) -> Any:
     folder is gone or changed."""
     return shard_task.with_options(
         cache_policy=ShardCachePolicy(),
-        result_storage=str(store / "results"),
+        result_storage=Path(store) / "results",
     )
 
 

@@ -403,16 +403,48 @@ def staging(out_dir: Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); ``False`` where unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import ctypes.util
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    fn = getattr(libc, "renameat2", None)
+    if fn is None:
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: the file system cannot exchange
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 def publish(src: Path, out_dir: Path) -> None:
-    """Replace ``out_dir`` by the complete folder ``src`` (same file system): old aside, new in, old gone."""
+    """Replace ``out_dir`` by the complete folder ``src`` (same file system).
+
+    Where the kernel can, the two folders are exchanged in one atomic rename, so a reader sees the old
+    complete folder or the new complete one and nothing in between; elsewhere the old one moves aside
+    first (for that instant ``out_dir`` is absent, and :func:`sweep` restores the old folder if the
+    process dies right then). The old folder is then deleted.
+    """
     src, out_dir = Path(src), Path(out_dir)
-    if out_dir.exists():
-        old = _tmp_name(out_dir, "old")
+    if not out_dir.exists():
+        os.replace(src, out_dir)
+        return
+    old = _tmp_name(out_dir, "old")
+    if _exchange(src, out_dir):
+        os.replace(src, old)  # src now holds the previous output
+    else:
         os.replace(out_dir, old)
         os.replace(src, out_dir)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(src, out_dir)
+    fault = os.environ.get("ESPADA_FAULT_PUBLISH_DELAY", "")  # "NAME:SECONDS", for the kill tests
+    if fault.partition(":")[0] == out_dir.name:
+        time.sleep(float(fault.partition(":")[2]))  # die between publishing and cleaning up
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def failure_dir(staging_dir: Path) -> Path:
@@ -435,7 +467,16 @@ def leftovers(out_dir: Path) -> list[Path]:
 
 
 def sweep(out_dir: Path) -> int:
-    """Delete the leftovers of killed runs beside ``out_dir`` (call it holding the output's lock)."""
+    """Delete the leftovers of killed runs beside ``out_dir`` (call it holding the output's lock).
+
+    A run killed between the two renames of a non-atomic publish leaves no ``out_dir`` and the previous
+    output set aside as ``.NAME.old-*``: that folder is complete, so it is put back first.
+    """
+    out_dir = Path(out_dir)
+    if not out_dir.exists():
+        aside = [p for p in leftovers(out_dir) if ".old-" in p.name and (p / MANIFEST).is_file()]
+        if aside:
+            os.replace(max(aside, key=lambda p: p.stat().st_mtime_ns), out_dir)
     removed = 0
     for p in leftovers(out_dir):
         if p.is_dir():

@@ -40,7 +40,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 BASE_PARAMS = (ROOT / "params.yaml").read_text()
 """The repository's params.yaml as it was when the session started (others may edit the tree)."""
 
-TINY_PARAMS = {"sample": {"episodes": 2, "workers": 2}}
+TINY_PARAMS = {"sample": {"episodes": 2}}
 """Overrides of params.yaml for the tests' sample: two episodes keep every end-to-end run short."""
 
 
@@ -63,7 +63,8 @@ def api(url: str, path: str, body: dict | None = None, timeout: float = 10) -> o
 
 
 def stop_group(proc: subprocess.Popen[bytes], timeout: float = 20) -> None:
-    """Stop a process started with ``start_new_session`` and its children, by its process group id."""
+    """Stop a process started with ``start_new_session`` and its children, by its process group id
+    (a bounded wait on its exit, then SIGKILL)."""
     if proc.poll() is not None:
         return
     try:
@@ -192,7 +193,7 @@ def make_project(dest: Path, overrides: dict | None = None, source: Path = ROOT)
     dest.mkdir(parents=True)
     for rel in files:
         src = source / rel
-        if not src.is_file() or rel.startswith(("benchmarks/data", "data/")):
+        if not src.is_file() or rel.startswith(("benchmarks/data", "data/", "tests/data/")):
             continue
         (dest / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(src, dest / rel)

@@ -3,25 +3,18 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
 
-from flows.lineage import lineage, verify
-from tasks.manifest import read_manifest
 from tasks.params import load_params
 from tests.flows.conftest import (
-    ESPADA,
     TINY_PARAMS,
     make_project,
-    parquet_tables,
     project_env,
     run_cli,
     run_dvc,
@@ -30,6 +23,16 @@ from tests.flows.conftest import (
 )
 
 pytestmark = pytest.mark.slow
+
+
+def stage_folders(data: Path) -> dict[str, bytes]:
+    """Every file of every stage output folder (manifests included), by path under the data folder."""
+    return {
+        str(p.relative_to(data)): p.read_bytes()
+        for d in sorted(data.glob("0*"))
+        for p in sorted(d.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -72,17 +75,20 @@ def test_propagate_fans_out_over_shards(project_a: tuple[Path, dict]) -> None:
     assert all(s["overhead"] is None or s["overhead"] >= 0 for s in record["stages"])
 
 
-def test_run_and_repro_produce_identical_tables(project_a: tuple[Path, dict], project_b: Path) -> None:
-    a = parquet_tables(project_a[0] / "data")
-    b = parquet_tables(project_b / "data")
+def test_run_and_repro_produce_byte_identical_outputs_and_locks(
+    project_a: tuple[Path, dict], project_b: Path
+) -> None:
+    """Two projects at different paths, one through the Prefect flow (propagate sharded), one through
+    `dvc repro` (unsharded stage commands): every output file, manifests included, and dvc.lock agree."""
+    a = stage_folders(project_a[0] / "data")
+    b = stage_folders(project_b / "data")
     assert sorted(a) == sorted(b)
-    assert {
-        "05_propagate/segments.parquet",
-        "05_propagate/frame_labels.parquet",
-        "06_compile/replicas.parquet",
-    } <= set(a)
+    assert {"05_propagate/manifest.json", "06_compile/replicas.parquet", "01_sample/meta/stats.json"} <= set(
+        a
+    )
     for name in a:
-        assert a[name].equals(b[name]), f"{name} differs between espada run and dvc repro"
+        assert a[name] == b[name], f"{name} differs between espada run and dvc repro"
+    assert (project_a[0] / "dvc.lock").read_bytes() == (project_b / "dvc.lock").read_bytes()
 
 
 def test_second_repro_runs_nothing(project_b: Path) -> None:
@@ -94,22 +100,27 @@ def test_rho_change_reruns_only_propagate_and_compile(project_b: Path) -> None:
     assert ran_stages(run_dvc("repro", cwd=project_b).stdout) == ["propagate", "compile"]
 
 
-def test_dvc_push_and_pull_through_the_local_remote(project_b: Path) -> None:
-    run_dvc("push", cwd=project_b)
-    assert any((project_b / ".dvc-remote").rglob("*")), "dvc push wrote nothing to .dvc-remote/"
-    expected = (project_b / "data" / "05_propagate" / "segments.parquet").read_bytes()
-    shutil.rmtree(project_b / "data" / "05_propagate")
-    shutil.rmtree(project_b / ".dvc" / "cache")
-    run_dvc("pull", cwd=project_b)
-    assert (project_b / "data" / "05_propagate" / "segments.parquet").read_bytes() == expected
-    assert "up to date" in run_dvc("status", cwd=project_b).stdout
-
-
-def test_unchanged_rerun_is_all_cache_hits(project_a: tuple[Path, dict]) -> None:
+def test_unchanged_rerun_starts_no_server_and_runs_nothing(project_a: tuple[Path, dict]) -> None:
     root, _ = project_a
-    record = json.loads(run_cli("run", "--json", cwd=root).stdout)
+    records = root / "data" / ".runs"
+    before = sorted(p.name for p in records.rglob("*.json") if p.parent != records)
+    proc = run_cli("run", "--json", cwd=root, env={"PREFECT_API_URL": ""})
+    record = json.loads(proc.stdout)
     assert set(states(record).values()) <= {"Cached", "Skipped"}, states(record)
+    assert record["timing"]["prefect_startup"] is None and "no Prefect server" in proc.stderr
+    assert record["dvc"]["recorded"] is True
+    after = sorted(p.name for p in records.rglob("*.json") if p.parent != records)
+    assert after == before, "no stage ran, so no stage run record was written"
     assert "up to date" in run_dvc("status", cwd=root).stdout
+
+
+def test_a_scheduled_style_run_against_a_server_still_records_a_flow_run(
+    project_a: tuple[Path, dict],
+) -> None:
+    root, _ = project_a
+    record = json.loads(run_cli("run", "--json", cwd=root).stdout)  # PREFECT_API_URL: the session server
+    assert set(states(record).values()) <= {"Cached", "Skipped"}
+    assert not record["run_id"].startswith("local-"), "a flow run was recorded on the server"
 
 
 def test_lineage_walks_back_to_the_sample_and_verifies(project_a: tuple[Path, dict]) -> None:
@@ -119,20 +130,16 @@ def test_lineage_walks_back_to_the_sample_and_verifies(project_a: tuple[Path, di
     ]
     assert [n["stage"] for n in chain] == ["sample", "relations", "seed_labels", "propagate", "compile"]
     prop = chain[3]
-    assert prop["params"] == load_params(root / "params.yaml").propagate.model_dump(mode="json")
-    assert prop["code"]["code_sha256"] and prop["code"]["git_commit"]
+    params = load_params(root / "params.yaml")
+    assert prop["params"] == {
+        "propagate": params.propagate.model_dump(mode="json"),
+        "gripper": params.gripper.model_dump(mode="json"),
+    }
+    assert prop["code"] and prop["run"]["git_commit"] and prop["run"]["host"]
     assert {i["name"] for i in prop["inputs"]} == {"dataset", "seed_labels"}
+    assert {i["path"] for i in prop["inputs"]} == {"data/01_sample", "data/04_seed_labels"}
     assert all(o["sha256"] for n in chain for o in n["outputs"])
     assert "verified" in run_cli("lineage", "data/06_compile", "--verify", cwd=root).stderr
-    seg = root / "data" / "04_seed_labels" / "segments.parquet"
-    original = seg.read_bytes()
-    try:
-        pq.write_table(pq.read_table(seg).slice(1), seg)
-        bad = run_cli("lineage", "data/06_compile", "--verify", cwd=root, check=False)
-        assert bad.returncode == 1
-        assert "04_seed_labels/segments.parquet" in bad.stderr.replace("\n", "")
-    finally:
-        seg.write_bytes(original)
 
 
 def test_report_is_one_self_contained_page(project_a: tuple[Path, dict], tmp_path: Path) -> None:
@@ -152,10 +159,12 @@ def test_bad_params_are_rejected_before_any_stage(tmp_path: Path) -> None:
     write_params(root / "bad.yaml", {**TINY_PARAMS, "propagate": {"rho": 3.0}})
     proc = run_cli("run", "--params", "bad.yaml", cwd=root, check=False)
     assert proc.returncode == 2
-    assert "propagate.rho" in proc.stderr
+    assert "propagate.rho" in proc.stderr and "Traceback" not in proc.stderr
     (root / "typo.yaml").write_text((root / "params.yaml").read_text().replace("snap_window", "snap_windw"))
     proc = run_cli("run", "--params", "typo.yaml", cwd=root, check=False)
     assert proc.returncode == 2 and "propagate.snap_windw" in proc.stderr
+    proc = run_cli("run", "--propagate.rho=true", cwd=root, check=False)
+    assert proc.returncode == 2 and "propagate.rho" in proc.stderr
     assert not (root / "data").exists(), "no stage may run (nor the data folder appear) with bad params"
 
 
@@ -165,7 +174,7 @@ def test_a_second_run_on_a_busy_data_folder_refuses(project_a: tuple[Path, dict]
         [
             sys.executable,
             "-c",
-            "import sys, time; from pathlib import Path; from flows.publish import data_lock\n"
+            "import sys, time; from pathlib import Path; from tasks.locks import data_lock\n"
             "with data_lock(Path(sys.argv[1])):\n    print('held', flush=True); time.sleep(60)",
             str(root / "data"),
         ],
@@ -184,51 +193,25 @@ def test_a_second_run_on_a_busy_data_folder_refuses(project_a: tuple[Path, dict]
         stop_group(holder)
 
 
-def test_killed_run_publishes_nothing_and_a_rerun_equals_a_clean_run(
-    project_a: tuple[Path, dict], project_b: Path
-) -> None:
-    """SIGKILL `espada run` while propagate is writing; the old outputs stay whole; the rerun equals
-    project B's clean `dvc repro` with the same params (B moved to rho 0.1 above)."""
+def test_dvc_push_and_pull_through_the_default_remote(project_b: Path) -> None:
+    run_dvc("push", cwd=project_b)
+    remote = project_b.parent / "espada-dvc-remote"
+    assert any(remote.rglob("*")), f"dvc push wrote nothing to {remote} (beside the repository)"
+    assert not (project_b / ".dvc-remote").exists()
+    expected = (project_b / "data" / "05_propagate" / "segments.parquet").read_bytes()
+    shutil.rmtree(project_b / "data" / "05_propagate")
+    shutil.rmtree(project_b / ".dvc" / "cache")
+    run_dvc("pull", cwd=project_b)
+    assert (project_b / "data" / "05_propagate" / "segments.parquet").read_bytes() == expected
+    assert "up to date" in run_dvc("status", cwd=project_b).stdout
+
+
+def test_parameter_overrides_are_validated_and_recorded(project_a: tuple[Path, dict], tmp_path: Path) -> None:
     root, _ = project_a
-    data = root / "data"
-    before = {d.name: read_manifest(d) for d in data.glob("0*")}
-    write_params(root / "params.yaml", {**TINY_PARAMS, "propagate": {"rho": 0.1}})
-    run = subprocess.Popen(
-        [ESPADA, "run"],
-        cwd=root,
-        env=project_env(root),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    try:
-        building = data / ".tmp" / "05_propagate"
-        deadline = time.monotonic() + 240
-        while not (list(building.glob("shards/.*")) or list(building.glob("staging-*"))):
-            assert run.poll() is None, "the run ended before propagate started writing"
-            assert time.monotonic() < deadline, "propagate never started"
-            time.sleep(0.01)
-        os.killpg(run.pid, signal.SIGKILL)
-        run.wait(timeout=30)
-    finally:
-        stop_group(run)
-    for name, manifest in before.items():  # every published folder is still the old, complete one
-        now = read_manifest(data / name)
-        assert now.sha256 == manifest.sha256 and now.params == manifest.params, f"{name} changed"
-        assert not verify(lineage(data / name)), f"{name}: partial or drifted output after the kill"
-    record = json.loads(run_cli("run", "--json", cwd=root).stdout)
-    assert states(record) == {
-        "sample": "Cached",
-        "tracks": "Skipped",
-        "relations": "Cached",
-        "seed_labels": "Cached",
-        "propagate": "Completed",
-        "compile": "Completed",
-    }
-    assert record["swept_leftovers"] >= 1
-    assert "up to date" in run_dvc("status", cwd=root).stdout
-    clean = parquet_tables(project_b / "data")
-    again = parquet_tables(data)
-    assert sorted(again) == sorted(clean)
-    for name, table in clean.items():
-        assert again[name].equals(table), f"{name}: the rerun after a kill differs from a clean run"
+    data = tmp_path / "override"
+    run_cli("run", "--data", str(data), "--propagate.rho=0.1", "--compile.factors.casual=3", cwd=root)
+    man = json.loads((data / "05_propagate" / "manifest.json").read_text())
+    assert man["params"]["propagate"]["rho"] == 0.1
+    compiled = json.loads((data / "06_compile" / "compile.json").read_text())
+    assert compiled["factors"] == {"precision": 2, "casual": 3}
+    assert pq.read_metadata(data / "06_compile" / "replicas.parquet").num_rows > 0

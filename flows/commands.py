@@ -403,3 +403,9 @@ def dvc_yaml_cmd(
         return
     target.write_text(text)
     console.print(f"wrote {target}")
+
+
+# `espada studio`: the label studio's command lives in its own package.
+from flows.studio.command import register as _register_studio  # noqa: E402
+
+_register_studio(app)

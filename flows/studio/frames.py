@@ -1,0 +1,108 @@
+"""Camera frames for the episode view, as JPEGs, frame-accurate.
+
+An episode's video is decoded once, front to back, with PyAV (:func:`tasks.tracks.video.iter_decoded`:
+frame ``i`` is the frame at ``from_timestamp + i / fps``, so v2.1 and v3.0 files both work), each frame
+encoded to JPEG with OpenCV as it arrives. A request for a frame waits only until the decoder reaches
+it; later requests are served from memory. The most recently used ``max_videos`` episode-cameras are
+kept (a 400-frame 480x640 episode is about 10 MB of JPEG).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from tasks.dataset.reader import DatasetReader
+from tasks.tracks.video import iter_decoded
+
+JPEG_QUALITY = 85
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY, max_width: int | None = None) -> bytes:
+    img = rgb if rgb.ndim == 3 else np.repeat(rgb[..., None], 3, axis=2)
+    if img.dtype != np.uint8:  # 16-bit depth streams: scale to 8 bits for display
+        img = (img.astype(np.float32) * (255.0 / max(float(img.max()), 1.0))).astype(np.uint8)
+    bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    if max_width is not None and bgr.shape[1] > max_width:
+        h = round(bgr.shape[0] * max_width / bgr.shape[1])
+        bgr = cv2.resize(bgr, (max_width, h), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return bytes(buf)
+
+
+@dataclass
+class EpisodeVideo:
+    """The JPEG frames of one episode and camera, filled by a decoding thread."""
+
+    length: int
+    frames: list[bytes | None] = field(default_factory=list)
+    error: str | None = None
+    done: bool = False
+    cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def get(self, i: int, timeout: float = 30.0) -> bytes:
+        with self.cond:
+            ok = self.cond.wait_for(lambda: self.frames[i] is not None or self.done, timeout)
+            img = self.frames[i]
+            if img is not None:
+                return img
+            if not ok:
+                raise TimeoutError(f"frame {i} not decoded after {timeout:.0f} s")
+            raise ValueError(self.error or f"frame {i} is not in the video")
+
+
+class FrameCache:
+    def __init__(self, reader: DatasetReader, max_videos: int = 8) -> None:
+        self.reader = reader
+        self.max_videos = max_videos
+        self._videos: OrderedDict[tuple[int, str], EpisodeVideo] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def cameras(self, episode: int) -> list[dict[str, object]]:
+        """Every camera of the episode and whether its video is on disk."""
+        meta = self.reader.episode(episode)
+        return [{"key": cam, "video": ref.exists} for cam, ref in meta.videos.items()]
+
+    def video(self, episode: int, camera: str) -> EpisodeVideo:
+        key = (episode, camera)
+        with self._lock:
+            v = self._videos.get(key)
+            if v is not None:
+                self._videos.move_to_end(key)
+                return v
+            ref = self.reader.video(episode, camera)  # raises naming the file when absent
+            length = self.reader.episode(episode).length
+            v = EpisodeVideo(length, [None] * length)
+            self._videos[key] = v
+            while len(self._videos) > self.max_videos:
+                self._videos.popitem(last=False)
+        threading.Thread(
+            target=self._decode, args=(v, ref, length), name=f"decode-{episode}-{camera}", daemon=True
+        ).start()
+        return v
+
+    def _decode(self, v: EpisodeVideo, ref: object, length: int) -> None:
+        try:
+            for i, img in iter_decoded(ref, self.reader.info.fps, length):  # type: ignore[arg-type]
+                jpg = encode_jpeg(img)
+                with v.cond:
+                    v.frames[i] = jpg
+                    v.cond.notify_all()
+        except Exception as exc:  # reported to every waiting request, naming the file
+            v.error = str(exc)
+        finally:
+            with v.cond:
+                v.done = True
+                v.cond.notify_all()
+
+    def frame(self, episode: int, camera: str, index: int) -> bytes:
+        v = self.video(episode, camera)
+        if not 0 <= index < v.length:
+            raise ValueError(f"episode {episode}: frame {index} out of range [0, {v.length})")
+        return v.get(index)

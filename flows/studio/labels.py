@@ -1,0 +1,149 @@
+"""Saving a person's labels from the page: the seed labels table, additional seeds, reviewed episodes.
+
+Each is a folder written whole (:func:`tasks.schemas.atomic_dir`): ``segments.parquet`` in the
+``segments`` schema (``source = manual``) and a ``manifest.json`` in the stage-manifest format
+(stage ``seed_labels`` or ``reviewed_labels``) whose ``backend`` names the tool and, per episode,
+when it was saved. The seed folder is checked with the very function ``espada stage propagate
+--seed-labels`` reads it with (:func:`tasks.propagate.seeds.read_seed_labels`) before it is published,
+so the folder can be handed to propagate, ``espada run`` or ``dvc repro`` as it is.
+
+A folder the studio did not write (no manifest naming ``espada studio``) is never replaced: a
+person's or the pipeline's file is the truth.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import pyarrow as pa
+
+from tasks.manifest import MANIFEST, code_sha256, input_ref, write_manifest
+from tasks.propagate.seeds import read_seed_labels
+from tasks.schemas import LABELS, atomic_dir, write_table
+from tasks.segments import Segment, SegmentError, check_cover, merge_adjacent, segments_table
+
+TOOL = "espada studio"
+SaveMode = Literal["seed", "add_seed", "reviewed", "remove_seed"]
+
+
+class LabelsWriteError(ValueError):
+    """The labels cannot be saved; the message names the folder or the episode."""
+
+
+def parse_segments(raw: Any, episode: int, length: int) -> list[Segment]:
+    """Segments sent by the page (``[{start, end, label}, ...]``), merged and checked to cover the episode."""
+    if not isinstance(raw, list) or not raw:
+        raise SegmentError(f"episode {episode}: expected a non-empty list of segments {{start, end, label}}")
+    segs = []
+    for i, item in enumerate(raw):
+        try:
+            start, end, label = int(item["start"]), int(item["end"]), str(item["label"])
+        except (KeyError, TypeError, ValueError):
+            raise SegmentError(
+                f"episode {episode}: segment {i} is {item!r}; expected {{start: int, end: int, label}}"
+            ) from None
+        if label not in LABELS:
+            raise SegmentError(f"episode {episode}: segment {i} has label {label!r}; expected one of {LABELS}")
+        segs.append(Segment(start, end, label))
+    segs = merge_adjacent(segs)
+    check_cover(segs, length, episode, "labels from the page")
+    return segs
+
+
+def _check_ours(folder: Path) -> dict[str, Any]:
+    """The folder's manifest when the studio wrote it (``{}`` when it does not exist); else an error."""
+    if not folder.exists():
+        return {}
+    man = folder / MANIFEST
+    try:
+        doc = json.loads(man.read_text())
+    except (OSError, ValueError):
+        doc = {}
+    if doc.get("backend", {}).get("tool") != TOOL:
+        raise LabelsWriteError(
+            f"{folder}: exists and was not written by {TOOL} (no manifest.json naming it); "
+            "move it away or pass another --labels folder"
+        )
+    return dict(doc)
+
+
+def save_table(
+    folder: Path,
+    stage: str,
+    episodes: Mapping[int, Sequence[Segment]],
+    dataset: Path,
+    lengths: Mapping[int, int],
+    saved: Mapping[int, str],
+    validate_seed: bool,
+) -> Path:
+    """Write ``episodes`` as ``folder/segments.parquet`` + manifest, whole; return ``folder``."""
+    tables = [
+        segments_table(ep, list(segs), "manual", seed_episode=ep if validate_seed else None)
+        for ep, segs in sorted(episodes.items())
+    ]
+    with atomic_dir(folder) as tmp:
+        write_table(pa.concat_tables(tables), tmp / "segments.parquet", "segments")
+        if validate_seed:
+            read_seed_labels(tmp, lengths)  # what `espada stage propagate --seed-labels` runs
+        frames = sum(int(lengths[ep]) for ep in episodes)
+        write_manifest(
+            tmp,
+            stage,
+            [tmp / "segments.parquet"],
+            {},
+            code_sha256(Path(__file__)),
+            inputs=[input_ref("dataset", Path(dataset) / "meta" / "info.json")],
+            backend={
+                "name": "manual",
+                "tool": TOOL,
+                "episodes": sorted(int(e) for e in episodes),
+                "saved": {str(ep): saved[ep] for ep in sorted(episodes)},
+            },
+            metrics={
+                "episodes": len(episodes),
+                "segments": sum(len(s) for s in episodes.values()),
+                "frames": frames,
+            },
+            publish_as=folder,
+        )
+    return folder
+
+
+def update_labels(
+    folder: Path,
+    mode: SaveMode,
+    episode: int,
+    segments: Sequence[Segment] | None,
+    current: Mapping[int, Sequence[Segment]],
+    dataset: Path,
+    lengths: Mapping[int, int],
+) -> Path | None:
+    """Apply one save from the page to a labels folder; return the folder (``None`` when it became empty).
+
+    ``seed``: the seed table becomes this episode alone. ``add_seed``: this episode joins the current
+    seeds (``current``: the seeds propagate reads now, a person's or the pipeline's). ``reviewed``:
+    this episode's row set in the reviewed table is replaced. ``remove_seed``: the episode leaves
+    the seed table.
+    """
+    doc = _check_ours(folder)
+    previous = {int(k): str(v) for k, v in doc.get("backend", {}).get("saved", {}).items()}
+    now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    if mode == "remove_seed":
+        table = {ep: list(s) for ep, s in current.items() if ep != episode}
+        if episode not in current:
+            raise LabelsWriteError(f"episode {episode} is not a seed (seeds: {sorted(current)})")
+        if not table:
+            raise LabelsWriteError(f"episode {episode} is the only seed; save another seed first")
+    else:
+        assert segments is not None
+        table = {} if mode == "seed" else {ep: list(s) for ep, s in current.items()}
+        table[episode] = list(segments)
+    saved = {ep: previous.get(ep, now) for ep in table}
+    if mode != "remove_seed":
+        saved[episode] = now
+    stage = "reviewed_labels" if mode == "reviewed" else "seed_labels"
+    return save_table(folder, stage, table, dataset, lengths, saved, validate_seed=mode != "reviewed")

@@ -1,0 +1,284 @@
+"""Where the studio reads and writes, and the label tables it shows.
+
+Folders (``--labels DIR`` defaults to ``DATA/labels``, ``DATA`` being the data folder ``espada run``
+uses for the dataset: ``data/`` for the project's sample ``data/01_sample``, else
+``data/<dataset name>/``)::
+
+    LABELS/seed/segments.parquet + manifest.json       a person's seed labels (what propagate reads)
+    LABELS/reviewed/segments.parquet + manifest.json   a person's corrected labels of other episodes
+    LABELS/propagated/                                 propagate runs started from the page
+    LABELS/keyframes.yaml                              tracking keyframes (unless tracks.keyframes names a file)
+
+Read-only, from the pipeline's data folder: ``04_seed_labels`` (the seed when no person's seed exists),
+``05_propagate`` (propagated labels, when newer than ``LABELS/propagated``), ``03_relations`` (``r_t``);
+from the dataset: ``sim/phases.parquet`` (ground truth of simulated data). The studio never writes
+into a stage folder the pipeline wrote.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from tasks.dataset.reader import DatasetError, DatasetReader
+from tasks.manifest import MANIFEST
+from tasks.params import Params, load_params
+from tasks.schemas import LABELS, read_table
+from tasks.segments import Segment, codes_to_segments, table_segments
+
+SEED_DIR = "seed"
+REVIEWED_DIR = "reviewed"
+PROPAGATED_DIR = "propagated"
+KEYFRAMES_FILE = "keyframes.yaml"
+SEGMENTS_FILE = "segments.parquet"
+FRAME_LABELS_FILE = "frame_labels.parquet"
+PIPELINE_FOLDERS = {
+    "relations": "03_relations",
+    "seed_labels": "04_seed_labels",
+    "propagate": "05_propagate",
+    "compile": "06_compile",
+}
+SAMPLE_FOLDER = "01_sample"
+
+
+def resolve_dataset(spec: str | Path) -> Path:
+    """The dataset root behind ``--dataset``: a folder with ``meta/info.json``, or a hub id already on disk.
+
+    A hub id (``owner/name``) is looked up where lerobot keeps downloaded datasets
+    (``$HF_LEROBOT_HOME/owner/name``); downloading is not done here.
+    """
+    path = Path(spec).expanduser()
+    if (path / "meta" / "info.json").is_file():
+        return path.resolve()
+    if path.exists():
+        raise DatasetError(f"{path}: not a LeRobot dataset (no meta/info.json)")
+    text = str(spec)
+    if text.count("/") == 1 and not text.startswith((".", "/", "~")):
+        import os
+
+        home = Path(os.environ.get("HF_LEROBOT_HOME", Path.home() / ".cache" / "huggingface" / "lerobot"))
+        local = home / text
+        if (local / "meta" / "info.json").is_file():
+            return local.resolve()
+        raise DatasetError(
+            f"{text}: no such folder, and the hub id is not in the local lerobot cache ({local}); "
+            "download it first (e.g. with lerobot) or pass the dataset folder"
+        )
+    raise DatasetError(f"{path}: no such dataset folder")
+
+
+def default_data_dir(project: Path, dataset: Path) -> Path:
+    """The data folder ``espada run`` uses for ``dataset`` (see :class:`flows.pipeline.RunConfig`)."""
+    project = Path(project).resolve()
+    dataset = Path(dataset).resolve()
+    if dataset == project / "data" / SAMPLE_FOLDER:
+        return project / "data"
+    return project / "data" / dataset.name
+
+
+@dataclass(frozen=True)
+class StudioPaths:
+    dataset: Path
+    labels: Path
+    data: Path
+    """The pipeline's data folder (read-only for the studio)."""
+    project: Path
+    params_path: Path | None
+    keyframes: Path
+    """The ``tracks.keyframes`` file the studio edits."""
+
+    @classmethod
+    def make(
+        cls,
+        dataset: str | Path,
+        labels: Path | None = None,
+        data: Path | None = None,
+        project: Path = Path("."),
+        params_path: Path | None = None,
+    ) -> StudioPaths:
+        root = Path(project).resolve()
+        ds = resolve_dataset(dataset)
+        if params_path is None and (root / "params.yaml").is_file():
+            params_path = root / "params.yaml"
+        data_dir = Path(data).resolve() if data is not None else default_data_dir(root, ds)
+        labels_dir = Path(labels).resolve() if labels is not None else data_dir / "labels"
+        if labels_dir == ds or ds in labels_dir.parents:
+            raise ValueError(f"{labels_dir}: the labels folder must not be inside the dataset {ds}")
+        for stage, folder in PIPELINE_FOLDERS.items():
+            if labels_dir == data_dir / folder:
+                raise ValueError(f"{labels_dir}: that is the pipeline's {stage} folder; pick another --labels")
+        params = load_params(params_path)
+        kf = params.tracks.keyframes
+        keyframes = (
+            (Path(kf) if Path(kf).is_absolute() else root / kf) if kf else labels_dir / KEYFRAMES_FILE
+        )
+        return cls(ds, labels_dir, data_dir, root, params_path and Path(params_path).resolve(), keyframes)
+
+    def pipeline(self, stage: str) -> Path:
+        return self.data / PIPELINE_FOLDERS[stage]
+
+    @property
+    def seed_dir(self) -> Path:
+        return self.labels / SEED_DIR
+
+    @property
+    def reviewed_dir(self) -> Path:
+        return self.labels / REVIEWED_DIR
+
+    @property
+    def propagated_dir(self) -> Path:
+        return self.labels / PROPAGATED_DIR
+
+    def seed_source(self) -> Path | None:
+        """The seed labels propagate reads: a person's (``LABELS/seed``), else the pipeline's seed stage."""
+        for folder in (self.seed_dir, self.pipeline("seed_labels")):
+            if (folder / SEGMENTS_FILE).is_file():
+                return folder
+        return None
+
+    def propagated_source(self) -> Path | None:
+        """The newest propagate output: the page's (``LABELS/propagated``) or the pipeline's."""
+        found = []
+        for folder in (self.propagated_dir, self.pipeline("propagate")):
+            if (folder / FRAME_LABELS_FILE).is_file():
+                found.append((_finished(folder), folder))
+        return max(found)[1] if found else None
+
+
+def _finished(folder: Path) -> float:
+    try:
+        return float(json.loads((folder / MANIFEST).read_text()).get("finished", 0.0))
+    except (OSError, ValueError):
+        return (folder / FRAME_LABELS_FILE).stat().st_mtime
+
+
+def runs(segments: list[Segment]) -> list[int]:
+    """Segments as a flat ``[start, end, code, ...]`` list (what the pages draw)."""
+    out: list[int] = []
+    for s in segments:
+        out += [int(s.start), int(s.end), LABELS.index(s.label)]
+    return out
+
+
+def spans(mask: np.ndarray) -> list[int]:
+    """True runs of a boolean mask as a flat ``[start, end, ...]`` list."""
+    m = np.asarray(mask, dtype=np.int8)
+    if m.size == 0 or not m.any():
+        return []
+    d = np.diff(np.concatenate([[0], m, [0]]))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return [int(v) for pair in zip(starts, ends, strict=True) for v in pair]
+
+
+def _segments(path: Path) -> dict[int, list[Segment]]:
+    return table_segments(read_table(path, "segments")) if path.is_file() else {}
+
+
+@dataclass
+class Propagated:
+    folder: Path
+    segments: dict[int, list[Segment]]
+    forced: dict[int, list[int]]
+    seed_episode: dict[int, int]
+    dtw_cost: dict[int, float | None]
+    codes: dict[int, np.ndarray]
+
+
+def load_propagated(folder: Path | None) -> Propagated | None:
+    if folder is None:
+        return None
+    labels = read_table(folder / FRAME_LABELS_FILE, "frame_labels")
+    ep_col = labels.column("episode_index").to_numpy()
+    order = np.argsort(ep_col, kind="stable")
+    ep_sorted = ep_col[order]
+    codes_all = np.asarray(pc.equal(labels.column("label"), LABELS[1]).to_numpy(zero_copy_only=False), np.int8)
+    forced_all = labels.column("forced").to_numpy(zero_copy_only=False)
+    frames_all = labels.column("frame_index").to_numpy()
+    codes: dict[int, np.ndarray] = {}
+    forced: dict[int, list[int]] = {}
+    segments: dict[int, list[Segment]] = {}
+    bounds = np.flatnonzero(np.diff(ep_sorted)) + 1
+    for part in np.split(order, bounds) if order.size else []:
+        ep = int(ep_col[part[0]])
+        idx = part[np.argsort(frames_all[part], kind="stable")]
+        c = codes_all[idx]
+        codes[ep] = c
+        forced[ep] = spans(forced_all[idx])
+        segments[ep] = codes_to_segments(c)
+    seed_episode: dict[int, int] = {}
+    dtw_cost: dict[int, float | None] = {}
+    seg_path = folder / SEGMENTS_FILE
+    if seg_path.is_file():
+        t = pq.read_table(seg_path, columns=["episode_index", "seed_episode", "dtw_cost"]).to_pydict()
+        for ep, s, c in zip(t["episode_index"], t["seed_episode"], t["dtw_cost"], strict=True):
+            if s is not None:
+                seed_episode[int(ep)] = int(s)
+            dtw_cost[int(ep)] = None if c is None else float(c)
+    return Propagated(folder, segments, forced, seed_episode, dtw_cost, codes)
+
+
+@dataclass
+class LabelTables:
+    """Every label table the studio shows, keyed by episode."""
+
+    seed: dict[int, list[Segment]] = field(default_factory=dict)
+    seed_folder: Path | None = None
+    reviewed: dict[int, list[Segment]] = field(default_factory=dict)
+    truth: dict[int, list[Segment]] = field(default_factory=dict)
+    propagated: Propagated | None = None
+
+    @classmethod
+    def load(cls, paths: StudioPaths) -> LabelTables:
+        seed_folder = paths.seed_source()
+        phases = paths.dataset / "sim" / "phases.parquet"
+        return cls(
+            seed=_segments(seed_folder / SEGMENTS_FILE) if seed_folder else {},
+            seed_folder=seed_folder,
+            reviewed=_segments(paths.reviewed_dir / SEGMENTS_FILE),
+            truth=_segments(phases),
+            propagated=load_propagated(paths.propagated_source()),
+        )
+
+
+def speedup(codes: np.ndarray, factors: dict[str, int]) -> float | None:
+    """Speed-up of one episode under RBD: its length over the mean length of its replicas."""
+    from tasks.compile.rbd import plan_replicas
+
+    if codes.size == 0:
+        return None
+    reps = plan_replicas(codes, [factors[name] for name in LABELS])
+    mean_len = float(np.mean([len(r.frames) for r in reps])) if reps else 0.0
+    return codes.size / mean_len if mean_len else None
+
+
+def load_relations(paths: StudioPaths, episode: int) -> list[dict[str, Any]]:
+    """``r_t`` on the selected camera for every gripper–object pair of one episode (empty without relations)."""
+    path = paths.pipeline("relations") / "relations.parquet"
+    if not path.is_file():
+        return []
+    t = pq.read_table(path, filters=[("episode_index", "=", episode)])
+    if t.num_rows == 0:
+        return []
+    t = t.filter(t.column("selected"))
+    out = []
+    pairs = sorted(set(zip(t.column("gripper").to_pylist(), t.column("object").to_pylist(), strict=True)))
+    for g, o in pairs:
+        rr = t.filter(pc.and_(pc.equal(t.column("gripper"), g), pc.equal(t.column("object"), o)))
+        out.append(
+            {
+                "name": f"r({g}, {o})",
+                "frames": rr.column("frame_index").to_pylist(),
+                "values": [None if v is None else round(float(v), 5) for v in rr.column("distance").to_pylist()],
+            }
+        )
+    return out
+
+
+def open_reader(paths: StudioPaths) -> tuple[DatasetReader, Params]:
+    return DatasetReader(paths.dataset), load_params(paths.params_path)

@@ -23,6 +23,10 @@ def studio_cmd(
     ] = None,
     params: Annotated[Path | None, typer.Option("--params", help="params.yaml (default: the project's).")] = None,
     project: Annotated[Path, typer.Option("--project", help="Project root (params.yaml, .espada-cache/).")] = Path("."),
+    truth: Annotated[
+        Path | None,
+        typer.Option("--truth", help="Reference labels to show (segments .csv/.json/.parquet; default sim/phases.parquet)."),
+    ] = None,
     shards: Annotated[int, typer.Option("--shards", min=1, help="Episode shards of the propagate flow.")] = 4,
     open_browser: Annotated[bool, typer.Option("--open/--no-open", help="Open the page in a browser.")] = False,
 ) -> None:
@@ -34,7 +38,7 @@ def studio_cmd(
 
     prefect_environment(project)
     try:
-        paths = StudioPaths.make(dataset, labels, data, project, params)
+        paths = StudioPaths.make(dataset, labels, data, project, params, truth)
         server = make_server(paths, port, shards)
     except (*USER_ERRORS, OSError) as exc:
         fail(exc)

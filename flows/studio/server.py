@@ -144,7 +144,7 @@ class Studio:
         self._overview: bytes | None = None
         self.costs: dict[int, cov.Coverage] | None = None
         self.costs_key: str | None = None
-        self.tables = LabelTables.load(paths)
+        self.tables = LabelTables.load(paths, self.lengths)
         self.videos = {
             ep: any(ref.exists for ref in m.videos.values()) for ep, m in self.reader.episodes.items()
         }
@@ -176,7 +176,7 @@ class Studio:
 
     def reload(self) -> None:
         with self._lock:
-            self.tables = LabelTables.load(self.paths)
+            self.tables = LabelTables.load(self.paths, self.lengths)
             self._overview = None
 
     def costs_current(self) -> dict[int, cov.Coverage] | None:

@@ -92,6 +92,8 @@ class StudioPaths:
     params_path: Path | None
     keyframes: Path
     """The ``tracks.keyframes`` file the studio edits."""
+    truth: Path | None = None
+    """Reference labels to show as ground truth (default: the dataset's ``sim/phases.parquet``)."""
 
     @classmethod
     def make(
@@ -101,6 +103,7 @@ class StudioPaths:
         data: Path | None = None,
         project: Path = Path("."),
         params_path: Path | None = None,
+        truth: Path | None = None,
     ) -> StudioPaths:
         root = Path(project).resolve()
         ds = resolve_dataset(dataset)
@@ -118,7 +121,12 @@ class StudioPaths:
         keyframes = (
             (Path(kf) if Path(kf).is_absolute() else root / kf) if kf else labels_dir / KEYFRAMES_FILE
         )
-        return cls(ds, labels_dir, data_dir, root, params_path and Path(params_path).resolve(), keyframes)
+        phases = ds / "sim" / "phases.parquet"
+        truth_path = Path(truth).resolve() if truth is not None else (phases if phases.is_file() else None)
+        if truth_path is not None and not truth_path.exists():
+            raise FileNotFoundError(f"{truth_path}: --truth labels not found")
+        params_file = Path(params_path).resolve() if params_path else None
+        return cls(ds, labels_dir, data_dir, root, params_file, keyframes, truth_path)
 
     def pipeline(self, stage: str) -> Path:
         return self.data / PIPELINE_FOLDERS[stage]
@@ -234,14 +242,19 @@ class LabelTables:
     propagated: Propagated | None = None
 
     @classmethod
-    def load(cls, paths: StudioPaths) -> LabelTables:
+    def load(cls, paths: StudioPaths, lengths: dict[int, int]) -> LabelTables:
         seed_folder = paths.seed_source()
-        phases = paths.dataset / "sim" / "phases.parquet"
+        truth: dict[int, list[Segment]] = {}
+        if paths.truth is not None:
+            # any segments file a person wrote (CSV/JSON/Parquet), checked like seed labels
+            from tasks.propagate.seeds import read_seed_labels
+
+            truth = read_seed_labels(paths.truth, lengths)
         return cls(
             seed=_segments(seed_folder / SEGMENTS_FILE) if seed_folder else {},
             seed_folder=seed_folder,
             reviewed=_segments(paths.reviewed_dir / SEGMENTS_FILE),
-            truth=_segments(phases),
+            truth=truth,
             propagated=load_propagated(paths.propagated_source()),
         )
 

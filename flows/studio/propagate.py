@@ -7,9 +7,10 @@ shard finished, then the merge), so the page shows what the flow is doing rather
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,16 +61,34 @@ def run_propagate_flow(
     try:
         if progress is not None:
             progress(0, shards + 1, "propagate: starting the flow")
-        result: dict[str, Any] = STAGE_FLOWS["propagate"](
-            out=str(Path(out).resolve()),
-            inputs={"dataset": str(Path(dataset).resolve()), "seed_labels": str(Path(seed_labels).resolve())},
-            params=str(Path(params).resolve()) if params else None,
-            project=str(Path(project).resolve()),
-            shards=shards,
-        )
+        with _api_settings():
+            result: dict[str, Any] = STAGE_FLOWS["propagate"](
+                out=str(Path(out).resolve()),
+                inputs={"dataset": str(Path(dataset).resolve()), "seed_labels": str(Path(seed_labels).resolve())},
+                params=str(Path(params).resolve()) if params else None,
+                project=str(Path(project).resolve()),
+                shards=shards,
+            )
     finally:
         logger.removeHandler(handler)
     return result
+
+
+@contextlib.contextmanager
+def _api_settings() -> Iterator[None]:
+    """Point this thread's Prefect settings at ``PREFECT_API_URL`` when it was set after Prefect loaded.
+
+    Prefect reads its settings once, at import; the studio may start the API server (or be handed one)
+    later, and the flow runs on a worker thread, which does not inherit a caller's settings context.
+    """
+    url = os.environ.get("PREFECT_API_URL")
+    if not url:
+        yield
+        return
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    with temporary_settings(updates={PREFECT_API_URL: url}):
+        yield
 
 
 def start_prefect_server() -> Callable[[], None] | None:

@@ -785,7 +785,10 @@
   function init() {
     $("btn-propagate").onclick = propagate;
     $("btn-suggest").onclick = suggest;
-    ["f-episodes", "f-pmin", "f-pmax", "f-cost"].forEach(function (id) { $(id).addEventListener("input", applyFilters); });
+    ["f-episodes", "f-pmin", "f-pmax", "f-cost"].forEach(function (id) {
+      $(id).addEventListener("input", applyFilters);
+      $(id).addEventListener("change", applyFilters);
+    });
     ["f-sort", "f-video"].forEach(function (id) { $(id).addEventListener("change", applyFilters); });
     $("ov-scroll").addEventListener("scroll", function () { renderRows(); });
     $("btn-back").onclick = function () { go("#/"); };
@@ -816,6 +819,12 @@
       }
     }).catch(function (e) { notice("cannot load the overview: " + e.message); });
   }
-  window.__studio = { state: state, seek: seek, save: save, propagate: propagate };
+  // for tests and benchmarks: the timeline's geometry in CSS pixels of the canvas
+  window.__studio = {
+    state: state,
+    xAtFrame: function (f) { return xAtFrame(f); },
+    editRow: function () { return state.tlLayout && state.tlLayout.rows[0]; },
+    segments: function () { return state.edit && JSON.parse(JSON.stringify(state.edit)); },
+  };
   init();
 })();

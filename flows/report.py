@@ -1,36 +1,34 @@
-"""``espada report``: one self-contained HTML page per pipeline run.
+"""``espada report``: one self-contained HTML page per pipeline run, for a person to read in a minute.
 
 From a run record (``DATA/.runs/*.json``, written by every ``espada run``) and the stage folders it
-names: stage timings, cache hits and Prefect overhead; per-episode label timelines (propagated labels,
-gripper-forced frames, the seed episode's own labels) with the ``r_t`` gripper–object distances under
-them, as PNGs embedded in the page; the compile stage's compression figures (``compile.json``); and the
-lineage table of the final artefact. Nothing is fetched from outside the file.
+names: one sentence on what the run produced and what it cost; the stages that ran, came from the
+cache or were skipped (with the reason), with their time inside the stage and orchestration overhead;
+label timelines of the seed and the worst-aligned episodes, drawn by the studio's own timeline code
+(``flows/studio/static/timeline.js``, inlined); the distributions of per-episode speed-up and of the
+chunk horizon ``K'`` (a matplotlib PNG) with the ``lerobot-train`` command; and the lineage of the
+final artefact. The page is rendered from ``flows/studio/templates/report.html`` (Jinja2); nothing is
+fetched from outside the file.
 """
 
 from __future__ import annotations
 
 import base64
-import html
 import io
 import json
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from flows.lineage import lineage
 from tasks.schemas import LABELS
 
-COLOURS = {"casual": "#9ecae1", "precision": "#e6550d"}
-CSS = """
-body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
-table{border-collapse:collapse;margin:1em 0;font-size:14px}td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}
-th{background:#f3f3f3}.Cached{color:#31a354}.Completed{color:#3182bd}.Skipped{color:#999}
-code{font-size:12px}.mono{font-family:monospace;font-size:12px}img{max-width:100%}
-"""
+STUDIO = Path(__file__).resolve().parent / "studio"
+TEMPLATES = STUDIO / "templates"
+TIMELINE_JS = STUDIO / "static" / "timeline.js"
 
 
 def latest_run(data: Path) -> Path:
@@ -41,232 +39,282 @@ def latest_run(data: Path) -> Path:
 
 
 def _png(fig: Any) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
     import matplotlib.pyplot as plt
 
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=96, bbox_inches="tight")
     plt.close(fig)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
 
 
-def _esc(v: Any) -> str:
-    return html.escape(str(v))
+def _secs(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[Any]], raw: Sequence[int] = ()) -> str:
-    out = ["<table><tr>", *(f"<th>{_esc(h)}</th>" for h in header), "</tr>"]
-    for row in rows:
-        out.append(
-            "<tr>" + "".join(f"<td>{c if i in raw else _esc(c)}</td>" for i, c in enumerate(row)) + "</tr>"
-        )
-    out.append("</table>")
-    return "".join(out)
-
-
-def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.2f}"
-
-
-def stage_section(record: Mapping[str, Any]) -> str:
+def stage_rows(record: Mapping[str, Any]) -> list[dict[str, Any]]:
+    longest = max((s.get("seconds") or 0.0 for s in record["stages"]), default=0.0) or 1.0
     rows = []
     for s in record["stages"]:
-        tasks = ", ".join(f"{t['name']}: {t['state']}" for t in s.get("tasks", []))
+        seconds = s.get("seconds") or 0.0
+        inside = s.get("stage_seconds")
+        overhead = s.get("overhead") or 0.0
+        rows_text = ", ".join(f"{k}: {v:,}" for k, v in (s.get("rows") or {}).items() if v is not None)
+        if s["state"] == "Skipped":
+            note = s.get("reason") or ""
+        elif s["state"] == "Cached":
+            note = "cache hit: inputs, params and code unchanged"
+        else:
+            shards = [t for t in s.get("tasks", []) if "shard" in t.get("name", "")]
+            note = f"{len(shards)} shards + merge" if shards else ""
         rows.append(
-            [
-                s["stage"],
-                f"<span class='{s['state']}'>{s['state']}</span>",
-                _fmt(s.get("seconds")),
-                _fmt(s.get("stage_seconds")),
-                _fmt(s.get("overhead")),
-                ", ".join(f"{k}: {v}" for k, v in (s.get("rows") or {}).items()),
-                s.get("reason") or tasks,
-            ]
+            {
+                "stage": s["stage"],
+                "state": s["state"],
+                "seconds_text": "" if s["state"] == "Skipped" else _secs(seconds),
+                "bar_stage": round(220 * (inside or 0.0) / longest),
+                "bar_overhead": round(220 * (overhead if inside is not None else seconds) / longest),
+                "rows_text": rows_text,
+                "note": note,
+            }
         )
-    hits = sum(s["state"] == "Cached" for s in record["stages"])
-    ran = sum(s["state"] == "Completed" for s in record["stages"])
-    startup = record["started"] - record.get("process_started", record["started"])
-    head = (
-        f"<p>{ran} stage(s) ran, {hits} cache hit(s), "
-        f"{sum(s['state'] == 'Skipped' for s in record['stages'])} skipped; flow body "
-        f"{record['finished'] - record['started']:.2f} s after {startup:.2f} s of start-up "
-        "(imports and Prefect's API).</p>"
+    return rows
+
+
+def timeline_rows(
+    prop: Path, seed: Path | None, max_episodes: int, truth: Path | None = None
+) -> dict[str, Any] | None:
+    """The seed episodes, then the episodes with the highest DTW cost, as the studio's strip rows."""
+    from flows.studio.sources import load_propagated, runs
+    from tasks.schemas import read_table
+    from tasks.segments import merge_adjacent, table_segments
+
+    p = load_propagated(prop)
+    if p is None or not p.codes:
+        return None
+    seeds = table_segments(read_table(seed / "segments.parquet", "segments")) if seed else {}
+    true = table_segments(read_table(truth, "segments")) if truth is not None and truth.is_file() else {}
+    by_cost = sorted(
+        (e for e in p.codes if e not in seeds),
+        key=lambda e: -(p.dtw_cost.get(e) or 0.0) / max(len(p.codes[e]), 1),
     )
-    return head + _table(
-        ["stage", "state", "wall s", "in stage s", "overhead s", "rows", "tasks / reason"], rows, raw=(1,)
+    chosen = [e for e in sorted(seeds) if e in p.codes][:max_episodes]
+    chosen += by_cost[: max(0, max_episodes - len(chosen))]
+    rows = []
+    for ep in chosen:
+        cost = p.dtw_cost.get(ep)
+        title = f"ep {ep} · seed" if ep in seeds else f"ep {ep} · cost/frame {((cost or 0.0) / len(p.codes[ep])):.3g}"
+        rows.append(
+            {
+                "title": title,
+                "length": len(p.codes[ep]),
+                "seed": runs(seeds[ep]) if ep in seeds else None,
+                "truth": runs(merge_adjacent(true[ep])) if ep in true else None,
+                "prop": runs(p.segments[ep]),
+                "forced": p.forced.get(ep),
+            }
+        )
+    n = len(p.codes)
+    caption = (
+        f"{len(rows)} of {n} episodes: the seed episode(s) (top strip: the seed's labels), then the episodes "
+        "with the highest DTW cost to their seed per frame, the ones most worth a look "
+        "(`espada studio` shows them all). Strips: seed labels, ground truth where the dataset has it, "
+        "propagated labels."
     )
+    return {
+        "json": json.dumps({"rows": rows, "frames": max(r["length"] for r in rows)}),
+        "caption": caption,
+    }
 
 
-def _episode_frames(table: Any, ep: int) -> Any:
-    return table.filter(pc.equal(table.column("episode_index"), ep))
+def compile_section(folder: Path) -> dict[str, Any] | None:
+    doc_path = folder / "compile.json"
+    if not doc_path.is_file():
+        return None
+    doc = json.loads(doc_path.read_text())
+    k = doc.get("chunk_horizon", {})
+    text = (
+        f"{doc.get('source_episodes')} episodes ({doc.get('frames_in'):,} frames) became {doc.get('replicas')} "
+        f"replicas ({doc.get('frames_out'):,} frames) with RBD factors "
+        + ", ".join(f"{lab} {doc['factors'][lab]}" for lab in LABELS if lab in doc.get("factors", {}))
+        + f"; mean speed-up {doc.get('mean_speedup', 0):.2f}×. Recommended chunk horizon K' = {k.get('recommended')} "
+        f"(median of the per-frame K' that keeps the original horizon K = {doc.get('chunk_size')}'s joint-space "
+        "displacement, Eq. 4)."
+    )
+    figure = None
+    replicas = folder / "replicas.parquet"
+    if replicas.is_file():
+        figure = _compile_figure(replicas, k.get("recommended"))
+    return {
+        "text": text,
+        "figure": figure,
+        "command": doc.get("lerobot_train", {}).get("command", ""),
+        "mean_speedup": doc.get("mean_speedup"),
+        "recommended": k.get("recommended"),
+        "doc": doc,
+    }
 
 
-def timeline_figure(
-    frame_labels: Path, relations: Path | None, seed_segments: Path | None, episodes: Sequence[int]
-) -> str:
-    """Per episode: the label strip (forced frames hatched) above ``r_t`` for every gripper–object pair."""
+def per_episode_speedup(replicas: Path) -> dict[int, float]:
+    """Source episode -> its length over the mean length of its replicas."""
+    t = pq.read_table(replicas, columns=["replica_episode", "source_episode", "source_frame"]).to_pydict()
+    src = np.asarray(t["source_episode"])
+    rep = np.asarray(t["replica_episode"])
+    frame = np.asarray(t["source_frame"])
+    out = {}
+    for ep in np.unique(src):
+        m = src == ep
+        length = int(frame[m].max()) + 1
+        out[int(ep)] = length / (m.sum() / len(np.unique(rep[m])))
+    return out
+
+
+def _compile_figure(replicas: Path, recommended: int | None) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Patch
 
-    labels = pq.read_table(frame_labels)
-    rel = pq.read_table(relations) if relations is not None and relations.is_file() else None
-    seeds = pq.read_table(seed_segments) if seed_segments is not None and seed_segments.is_file() else None
-    n = len(episodes)
-    fig, axes = plt.subplots(
-        2 * n, 1, figsize=(11, 2.2 * n), squeeze=False, gridspec_kw={"height_ratios": [1, 2] * n}
-    )
-    for k, ep in enumerate(episodes):
-        ax_l, ax_r = axes[2 * k, 0], axes[2 * k + 1, 0]
-        t = _episode_frames(labels, ep)
-        frames = t.column("frame_index").to_numpy()
-        lab = np.array(t.column("label").to_pylist())
-        forced = t.column("forced").to_numpy(zero_copy_only=False)
-        for name in LABELS:
-            m = lab == name
-            ax_l.bar(frames[m], np.ones(m.sum()), width=1.0, color=COLOURS[name], linewidth=0)
-        if forced.any():
-            ax_l.bar(frames[forced], np.full(forced.sum(), 0.35), width=1.0, color="black", linewidth=0)
-        if seeds is not None:
-            s = _episode_frames(seeds, ep)
-            for a, b, name in zip(
-                s.column("start").to_pylist(),
-                s.column("end").to_pylist(),
-                s.column("label").to_pylist(),
-                strict=True,
-            ):
-                ax_l.plot([a, b], [1.15, 1.15], color=COLOURS[name], linewidth=6, solid_capstyle="butt")
-        ax_l.set_ylim(0, 1.3)
-        ax_l.set_yticks([])
-        ax_l.set_xticks([])
-        ax_l.set_ylabel(f"ep {ep}", rotation=0, ha="right", va="center")
-        ax_l.set_xlim(0, max(int(frames.max()) + 1 if frames.size else 1, 1))
-        if rel is not None:
-            r = _episode_frames(rel, ep)
-            r = r.filter(r.column("selected"))
-            pairs = sorted(
-                set(zip(r.column("gripper").to_pylist(), r.column("object").to_pylist(), strict=True))
-            )
-            for g, o in pairs:
-                m = pc.and_(pc.equal(r.column("gripper"), g), pc.equal(r.column("object"), o))
-                rr = r.filter(m)
-                d = rr.column("distance").to_numpy(zero_copy_only=False).astype(float)
-                ax_r.plot(rr.column("frame_index").to_numpy(), d, linewidth=1, label=f"r_t({g}, {o})")
-            if pairs:
-                ax_r.legend(fontsize=7, loc="upper right")
-        else:
-            ax_r.text(
-                0.5, 0.5, "no relations (skipped stage)", ha="center", va="center", transform=ax_r.transAxes
-            )
-        ax_r.set_xlim(ax_l.get_xlim())
-        ax_r.set_ylabel("r_t")
-    axes[-1, 0].set_xlabel("frame")
-    handles = [Patch(color=COLOURS[n], label=n) for n in LABELS] + [
-        Patch(color="black", label="gripper-forced")
-    ]
-    fig.legend(handles=handles, loc="upper center", ncol=3, fontsize=8)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    speed = np.asarray(list(per_episode_speedup(replicas).values()))
+    k = pq.read_table(replicas, columns=["chunk_horizon"]).column("chunk_horizon").to_numpy(zero_copy_only=False)
+    k = np.asarray([v for v in k if v is not None and np.isfinite(v)], dtype=float)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 2.8))
+    a.hist(speed, bins=min(30, max(5, len(speed))), color="#9ecae1", edgecolor="#3182bd")
+    a.axvline(float(np.mean(speed)), color="#e6550d", linewidth=1.5, label=f"mean {np.mean(speed):.2f}×")
+    a.set_xlabel("speed-up per episode (length / mean replica length)")
+    a.set_ylabel("episodes")
+    a.legend(fontsize=8)
+    if k.size:
+        b.hist(k, bins=30, color="#c7e9c0", edgecolor="#31a354")
+        if recommended is not None:
+            b.axvline(recommended, color="#e6550d", linewidth=1.5, label=f"recommended K' = {recommended}")
+            b.legend(fontsize=8)
+    b.set_xlabel("K' per compiled frame")
+    b.set_ylabel("frames")
+    fig.tight_layout()
     return _png(fig)
 
 
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
-    out: list[tuple[str, Any]] = []
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            out += _flatten(v, key + ".")
-        elif isinstance(v, list) and len(v) > 12:
-            out.append((key, f"[{len(v)} values]"))
-        else:
-            out.append((key, v))
+def lineage_rows(final: Path, data: Path | None) -> list[dict[str, Any]]:
+    out = []
+    for node in lineage(final):
+        m = node.manifest
+        path = node.path
+        if data is not None:
+            try:
+                path = Path(node.path).resolve().relative_to(Path(data).resolve())
+            except ValueError:
+                pass
+        if m is None:
+            out.append({"stage": "raw", "path": str(path), "sha": node.sha256[:12], "code": "", "time": "", "params": ""})
+            continue
+        params = json.dumps(m.params, indent=1, sort_keys=True, default=str) if m.params else ""
+        short = ", ".join(list(m.params)[:4]) + ("…" if len(m.params) > 4 else "")
+        out.append(
+            {
+                "stage": m.stage,
+                "path": str(path),
+                "sha": m.sha256[:12],
+                "code": f"{(m.git_commit or '?')[:10]} / {m.code_sha256[:10]}",
+                "time": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(m.finished))
+                + f" ({m.finished - m.started:.1f} s)",
+                "params": params,
+                "params_short": short or "params",
+            }
+        )
     return out
 
 
-def compression_section(compile_json: Path) -> str:
-    if not compile_json.is_file():
-        return "<p>No compile.json (the compile stage did not run).</p>"
-    doc = json.loads(compile_json.read_text())
-    return _table(["figure", "value"], _flatten(doc))
-
-
-def lineage_section(final: Path) -> str:
-    rows = []
-    for node in lineage(final):
-        m = node.manifest
-        if m is None:
-            rows.append(["raw", _esc(node.path), node.sha256[:12], "", "", "", ""])
-            continue
-        params = json.dumps(m.params, sort_keys=True)
-        inputs = "<br>".join(f"{_esc(i.name)}: {i.sha256[:12]}" for i in m.inputs)
-        backend = _esc(json.dumps(m.backend, sort_keys=True)[:300])
-        rows.append(
-            [
-                m.stage,
-                _esc(node.path),
-                m.sha256[:12],
-                f"{(m.git_commit or '?')[:10]} / {m.code_sha256[:12]}",
-                f"<span class='mono'>{_esc(params[:400])}</span>",
-                f"<span class='mono'>{backend}</span>",
-                inputs + f"<br>{m.finished - m.started:.2f} s",
-            ]
+def _summary(record: Mapping[str, Any], comp: dict[str, Any] | None) -> str:
+    stages = record["stages"]
+    ran = [s["stage"] for s in stages if s["state"] == "Completed"]
+    cached = [s["stage"] for s in stages if s["state"] == "Cached"]
+    skipped = [s["stage"] for s in stages if s["state"] == "Skipped"]
+    timing = record.get("timing") or {}
+    total = timing.get("total", record["finished"] - record["started"])
+    body = record["finished"] - record["started"]
+    name = Path(str(record.get("dataset"))).name
+    if comp is not None:
+        d = comp["doc"]
+        what = (
+            f"This run turned {name} ({d.get('source_episodes')} episodes, {d.get('frames_in'):,} frames) into an "
+            f"accelerated dataset of {d.get('replicas')} replicas ({d.get('frames_out'):,} frames): mean speed-up "
+            f"{d.get('mean_speedup', 0):.2f}×, train with chunk horizon K' = {comp['recommended']}."
         )
-    return _table(
-        ["stage", "folder", "output sha256", "git / code sha256", "params", "backend", "inputs, time"],
-        rows,
-        raw=(1, 4, 5, 6),
+    else:
+        what = f"This run processed {name}; the compile stage did not run."
+    cost = (
+        f" It took {total:.1f} s: stages {body:.1f} s"
+        + (f", Prefect start-up {timing['prefect_startup']:.1f} s" if "prefect_startup" in timing else "")
+        + f". {len(ran)} stage(s) ran ({', '.join(ran) or 'none'}), {len(cached)} came from the cache"
+        + (f" ({', '.join(cached)})" if cached else "")
+        + (f", {len(skipped)} skipped ({', '.join(skipped)})" if skipped else "")
+        + "."
     )
+    return what + cost
 
 
 def render_report(record_path: Path, out: Path, max_episodes: int = 4) -> Path:
     """Write the HTML page of the run recorded at ``record_path`` to ``out``; return ``out``."""
+    from jinja2 import Environment, FileSystemLoader, select_autoescape
+
     record = json.loads(Path(record_path).read_text())
     stages = {s["stage"]: s for s in record["stages"]}
 
     def folder(name: str) -> Path | None:
         s = stages.get(name)
-        return Path(s["out_dir"]) if s and s.get("out_dir") else None
+        return Path(s["out_dir"]) if s and s.get("out_dir") and Path(s["out_dir"]).exists() else None
 
-    parts = [
-        f"<html><head><meta charset='utf-8'><title>ESPADA run {_esc(record['run_id'][:8])}</title>"
-        f"<style>{CSS}</style></head><body>",
-        f"<h1>ESPADA pipeline run <code>{_esc(record['run_id'])}</code></h1>",
-        f"<p>dataset <code>{_esc(record['dataset'])}</code>, data folder <code>{_esc(record['data'])}</code>, "
-        f"params <code>{_esc(record.get('params'))}</code>, {record.get('shards')} shard(s); "
-        f"DVC: {_esc(record.get('dvc'))}</p>",
-        "<h2>Stages</h2>",
-        stage_section(record),
-    ]
-    prop = folder("propagate")
-    if prop is not None and (prop / "frame_labels.parquet").is_file():
-        eps = sorted(
-            set(
-                pq.read_table(prop / "frame_labels.parquet", columns=["episode_index"])
-                .column("episode_index")
-                .to_pylist()
-            )
-        )[:max_episodes]
-        rel = folder("relations")
-        seed = folder("seed_labels")
-        img = timeline_figure(
-            prop / "frame_labels.parquet",
-            rel / "relations.parquet" if rel else None,
-            seed / "segments.parquet" if seed else None,
-            eps,
-        )
-        parts += [
-            "<h2>Labels and r_t</h2>",
-            "<p>Per episode: propagated labels (forced frames in black, seed labels as the top line), "
-            "and the gripper–object distances r_t on the selected camera.</p>",
-            f"<img src='{img}'>",
-        ]
-    comp = folder("compile")
-    parts += ["<h2>Compression</h2>", compression_section(comp / "compile.json") if comp else "<p>-</p>"]
+    prop, seed, comp_dir = folder("propagate"), folder("seed_labels"), folder("compile")
+    comp = compile_section(comp_dir) if comp_dir else None
+    phases = Path(str(record.get("dataset"))) / "sim" / "phases.parquet"
+    timelines = timeline_rows(prop, seed, max_episodes, phases) if prop is not None else None
     final = Path(record["final"]) if record.get("final") else None
-    if final is not None and final.exists():
-        parts += ["<h2>Lineage</h2>", lineage_section(final)]
-    parts.append("</body></html>")
+    cards = []
+    if comp is not None:
+        d = comp["doc"]
+        cards += [
+            {"name": "mean speed-up", "value": f"{d.get('mean_speedup', 0):.2f}×"},
+            {"name": "chunk horizon K'", "value": comp["recommended"]},
+            {"name": "frames in → out", "value": f"{d.get('frames_in'):,} → {d.get('frames_out'):,}"},
+        ]
+    timing = record.get("timing") or {}
+    cards.append({"name": "seconds in all", "value": f"{timing.get('total', record['finished'] - record['started']):.1f}"})
+    cards.append(
+        {"name": "stages ran / cached", "value": f"{sum(s['state'] == 'Completed' for s in record['stages'])} / "
+         f"{sum(s['state'] == 'Cached' for s in record['stages'])}"}
+    )
+    env = Environment(loader=FileSystemLoader(str(TEMPLATES)), autoescape=select_autoescape(["html"]))
+    page = env.get_template("report.html").render(
+        run={
+            "id8": record["run_id"][:8],
+            "record": record.get("record", str(record_path)),
+            "started_text": time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(record["started"])),
+            "final": record.get("final"),
+        },
+        summary=_summary(record, comp),
+        cards=cards,
+        stages=stage_rows(record),
+        cost_note=_cost_note(record),
+        timelines=timelines,
+        timeline_js=TIMELINE_JS.read_text(),
+        compile=comp,
+        lineage=lineage_rows(final, record.get("data")) if final is not None and final.exists() else None,
+    )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(parts))
+    from tasks.schemas import atomic_path
+
+    with atomic_path(out) as tmp:
+        tmp.write_text(page)
     return out
+
+
+def _cost_note(record: Mapping[str, Any]) -> str:
+    timing = record.get("timing") or {}
+    parts: Sequence[tuple[str, str]] = (
+        ("python start and imports", "process_to_command"),
+        ("Prefect start-up", "prefect_startup"),
+        ("shutdown", "flow_shutdown"),
+    )
+    known = [f"{name} {timing[key]:.1f} s" for name, key in parts if key in timing]
+    return ("Outside the stages: " + ", ".join(known) + ".") if known else ""

@@ -30,7 +30,7 @@ from tasks.dataset.reader import DatasetError, DatasetReader
 from tasks.manifest import MANIFEST
 from tasks.params import Params, load_params
 from tasks.schemas import LABELS, read_table
-from tasks.segments import Segment, codes_to_segments, table_segments
+from tasks.segments import Segment, codes_to_segments, merge_adjacent, table_segments
 
 SEED_DIR = "seed"
 REVIEWED_DIR = "reviewed"
@@ -249,7 +249,7 @@ class LabelTables:
             # any segments file a person wrote (CSV/JSON/Parquet), checked like seed labels
             from tasks.propagate.seeds import read_seed_labels
 
-            truth = read_seed_labels(paths.truth, lengths)
+            truth = {ep: merge_adjacent(s) for ep, s in read_seed_labels(paths.truth, lengths).items()}
         return cls(
             seed=_segments(seed_folder / SEGMENTS_FILE) if seed_folder else {},
             seed_folder=seed_folder,

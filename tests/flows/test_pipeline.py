@@ -143,7 +143,7 @@ def test_report_is_one_self_contained_page(project_a: tuple[Path, dict], tmp_pat
     assert page.count("data:image/png;base64,") >= 1
     for stage in ("sample", "relations", "seed_labels", "propagate", "compile"):
         assert f"<td>{stage}</td>" in page
-    assert "mean_speedup" in page and "Lineage" in page
+    assert "mean speed-up" in page and "Lineage" in page and "EspadaTimeline.drawEpisodeStrips" in page
     assert "http://" not in page and "https://" not in page
 
 

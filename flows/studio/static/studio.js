@@ -51,6 +51,7 @@
     box.className = job.state === "running" || job.state === "queued" ? "running" : job.state;
     var pct = job.total ? Math.round((100 * job.done) / job.total) : 0;
     $("job-text").textContent = job.error ? job.kind + " failed: " + job.error : job.message;
+    $("job-text").title = $("job-text").textContent;
     $("job-bar").firstChild.style.width = pct + "%";
   }
   function watchJob(job, then) {
@@ -457,7 +458,7 @@
     var y = 6;
     rows.push({ kind: "edit", name: "edit (your labels)", y: y, h: EDIT_H }); y += EDIT_H + 6;
     [["reviewed", "reviewed"], ["seed", "seed"], ["truth", "ground truth"], ["prop", "propagated"]].forEach(function (k) {
-      if (ep[k[0]]) { rows.push({ kind: "strip", key: k[0], name: k[1], y: y, h: 11 }); y += k[0] === "prop" ? 15 : 14; }
+      if (ep[k[0]]) { rows.push({ kind: "strip", key: k[0], name: k[1], y: y, h: 12 }); y += k[0] === "prop" ? 19 : 16; }
     });
     ep.signals.forEach(function (s) { rows.push({ kind: "signal", sig: s, name: s.name, y: y + 4, h: 40 }); y += 48; });
     return { rows: rows, height: y + 16 };
@@ -677,7 +678,7 @@
       var same = state.ep && state.ep.ep === ep.ep;
       var oldEdit = state.edit;
       state.ep = ep;
-      if (!same) { state.cursor = 0; state.history = []; state.future = []; }
+      if (!same) { state.cursor = 0; state.history = []; state.future = []; $("save-msg").textContent = ""; }
       if (same && keepEdits && oldEdit && state.dirty) {
         state.edit = oldEdit;
       } else {

@@ -826,6 +826,8 @@
     xAtFrame: function (f) { return xAtFrame(f); },
     editRow: function () { return state.tlLayout && state.tlLayout.rows[0]; },
     segments: function () { return state.edit && JSON.parse(JSON.stringify(state.edit)); },
+    frameStores: function () { return cams.map(function (c) { return c.store; }); },
+    seekTo: function (f) { seek(f); },
   };
   init();
 })();

@@ -74,7 +74,11 @@ def overview_case(n: int, work: Path, driver: Any) -> dict[str, Any]:
         for _ in range(5):
             driver.get("about:blank")
             driver.get(server.url)
-            wait_for(lambda: driver.execute_script("return window.__studioStats && window.__studioStats.firstRender"))
+            wait_for(
+                lambda: driver.execute_script(
+                    "return window.__studioStats && window.__studioStats.firstRender"
+                )
+            )
             renders.append(driver.execute_script("return window.__studioStats.firstRender") / 1000)
             driver.set_script_timeout(30)
             scrolls.append(
@@ -146,22 +150,33 @@ def g1_case(work: Path, driver: Any, screenshots: Path | None) -> dict[str, Any]
     with running_studio(ds, project, truth=HAND_LABELS) as server:
         studio = server.studio
         if screenshots is not None:
-            hand = [(0, 145, "casual"), (145, 192, "precision"), (192, 245, "casual"), (245, 330, "precision"), (330, 393, "casual")]
-            studio.save_labels(1, {"mode": "seed", "segments": [{"start": a, "end": b, "label": c} for a, b, c in hand]})
+            hand = [
+                (0, 145, "casual"),
+                (145, 192, "precision"),
+                (192, 245, "casual"),
+                (245, 330, "precision"),
+                (330, 393, "casual"),
+            ]
+            studio.save_labels(
+                1, {"mode": "seed", "segments": [{"start": a, "end": b, "label": c} for a, b, c in hand]}
+            )
             job = studio.start_propagate()
             wait_for(lambda: job.state in ("done", "failed"), timeout=600, every=0.5, what="propagate")
             assert job.state == "done", job.error
         # cold: open an episode and step at once, while its frames are still being decoded and fetched
         driver.get(server.url + "#/episode/4")
-        wait_for(lambda: driver.execute_script("return !!(window.__studio.state.ep && window.__studio.editRow())"))
+        wait_for(
+            lambda: driver.execute_script("return !!(window.__studio.state.ep && window.__studio.editRow())")
+        )
         driver.find_element(By.TAG_NAME, "body").click()
         cold = step(driver, 150)
         # warm: the same episode from the start, its frames now in the page's memory
         n_frames = driver.execute_script("return window.__studio.state.ep.length")
         wait_for(
-            lambda: driver.execute_script(
-                "return Object.keys(window.__studio.frameStores()[0].blobs).length"
-            ) >= n_frames,
+            lambda: (
+                driver.execute_script("return Object.keys(window.__studio.frameStores()[0].blobs).length")
+                >= n_frames
+            ),
             timeout=120,
             what="every frame in the page's memory",
         )
@@ -176,7 +191,11 @@ def g1_case(work: Path, driver: Any, screenshots: Path | None) -> dict[str, Any]
             time.sleep(0.5)
             driver.save_screenshot(str(screenshots / "overview.png"))
             driver.get(server.url + "#/episode/5")
-            wait_for(lambda: driver.execute_script("return !!(window.__studio.state.ep && window.__studio.editRow())"))
+            wait_for(
+                lambda: driver.execute_script(
+                    "return !!(window.__studio.state.ep && window.__studio.editRow())"
+                )
+            )
             driver.find_element(By.TAG_NAME, "body").click()
             step(driver, 160)
             time.sleep(0.5)

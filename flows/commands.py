@@ -311,7 +311,9 @@ def report_cmd(
     out: Annotated[
         Path | None, typer.Option("--out", help="HTML file (default reports/run-<id>.html).")
     ] = None,
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to draw (seeds, then worst-aligned).")] = 12,
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Episodes to draw (seeds, then worst-aligned).")
+    ] = 12,
 ) -> None:
     """A self-contained HTML page of one run: what ran and cost, label timelines, speed-up and K', lineage."""
     from flows.report import latest_run, render_report

@@ -13,6 +13,7 @@ fetched from outside the file.
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import json
 import time
@@ -99,10 +100,14 @@ def timeline_rows(
     )
     chosen = [e for e in sorted(seeds) if e in p.codes][:max_episodes]
     chosen += by_cost[: max(0, max_episodes - len(chosen))]
-    rows = []
+    rows: list[dict[str, Any]] = []
     for ep in chosen:
         cost = p.dtw_cost.get(ep)
-        title = f"ep {ep} · seed" if ep in seeds else f"ep {ep} · cost/frame {((cost or 0.0) / len(p.codes[ep])):.3g}"
+        title = (
+            f"ep {ep} · seed"
+            if ep in seeds
+            else f"ep {ep} · cost/frame {((cost or 0.0) / len(p.codes[ep])):.3g}"
+        )
         rows.append(
             {
                 "title": title,
@@ -121,7 +126,7 @@ def timeline_rows(
         "propagated labels."
     )
     return {
-        "json": json.dumps({"rows": rows, "frames": max(r["length"] for r in rows)}),
+        "json": json.dumps({"rows": rows, "frames": max(int(r["length"]) for r in rows)}),
         "caption": caption,
     }
 
@@ -175,7 +180,11 @@ def _compile_figure(replicas: Path, recommended: int | None) -> str:
     import matplotlib.pyplot as plt
 
     speed = np.asarray(list(per_episode_speedup(replicas).values()))
-    k = pq.read_table(replicas, columns=["chunk_horizon"]).column("chunk_horizon").to_numpy(zero_copy_only=False)
+    k = (
+        pq.read_table(replicas, columns=["chunk_horizon"])
+        .column("chunk_horizon")
+        .to_numpy(zero_copy_only=False)
+    )
     k = np.asarray([v for v in k if v is not None and np.isfinite(v)], dtype=float)
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 2.8))
     a.hist(speed, bins=min(30, max(5, len(speed))), color="#9ecae1", edgecolor="#3182bd")
@@ -200,12 +209,19 @@ def lineage_rows(final: Path, data: Path | None) -> list[dict[str, Any]]:
         m = node.manifest
         path = node.path
         if data is not None:
-            try:
+            with contextlib.suppress(ValueError):
                 path = Path(node.path).resolve().relative_to(Path(data).resolve())
-            except ValueError:
-                pass
         if m is None:
-            out.append({"stage": "raw", "path": str(path), "sha": node.sha256[:12], "code": "", "time": "", "params": ""})
+            out.append(
+                {
+                    "stage": "raw",
+                    "path": str(path),
+                    "sha": node.sha256[:12],
+                    "code": "",
+                    "time": "",
+                    "params": "",
+                }
+            )
             continue
         params = json.dumps(m.params, indent=1, sort_keys=True, default=str) if m.params else ""
         short = ", ".join(list(m.params)[:4]) + ("…" if len(m.params) > 4 else "")
@@ -278,10 +294,18 @@ def render_report(record_path: Path, out: Path, max_episodes: int = 4) -> Path:
             {"name": "frames in → out", "value": f"{d.get('frames_in'):,} → {d.get('frames_out'):,}"},
         ]
     timing = record.get("timing") or {}
-    cards.append({"name": "seconds in all", "value": f"{timing.get('total', record['finished'] - record['started']):.1f}"})
     cards.append(
-        {"name": "stages ran / cached", "value": f"{sum(s['state'] == 'Completed' for s in record['stages'])} / "
-         f"{sum(s['state'] == 'Cached' for s in record['stages'])}"}
+        {
+            "name": "seconds in all",
+            "value": f"{timing.get('total', record['finished'] - record['started']):.1f}",
+        }
+    )
+    cards.append(
+        {
+            "name": "stages ran / cached",
+            "value": f"{sum(s['state'] == 'Completed' for s in record['stages'])} / "
+            f"{sum(s['state'] == 'Cached' for s in record['stages'])}",
+        }
     )
     env = Environment(loader=FileSystemLoader(str(TEMPLATES)), autoescape=select_autoescape(["html"]))
     page = env.get_template("report.html").render(

@@ -12,23 +12,38 @@ log = logging.getLogger(__name__)
 
 
 def studio_cmd(
-    dataset: Annotated[str, typer.Option("--dataset", help="LeRobot dataset folder (v2.1 or v3.0) or hub id on disk.")],
+    dataset: Annotated[
+        str, typer.Option("--dataset", help="LeRobot dataset folder (v2.1 or v3.0) or hub id on disk.")
+    ],
     labels: Annotated[
         Path | None, typer.Option("--labels", help="Folder for a person's labels (default DATA/labels).")
     ] = None,
-    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="Port on 127.0.0.1 (0: any free one).")] = 8765,
+    port: Annotated[
+        int, typer.Option("--port", min=0, max=65535, help="Port on 127.0.0.1 (0: any free one).")
+    ] = 8765,
     data: Annotated[
         Path | None,
-        typer.Option("--data", help="The pipeline's data folder to read stage outputs from (default as espada run)."),
+        typer.Option(
+            "--data", help="The pipeline's data folder to read stage outputs from (default as espada run)."
+        ),
     ] = None,
-    params: Annotated[Path | None, typer.Option("--params", help="params.yaml (default: the project's).")] = None,
-    project: Annotated[Path, typer.Option("--project", help="Project root (params.yaml, .espada-cache/).")] = Path("."),
+    params: Annotated[
+        Path | None, typer.Option("--params", help="params.yaml (default: the project's).")
+    ] = None,
+    project: Annotated[
+        Path, typer.Option("--project", help="Project root (params.yaml, .espada-cache/).")
+    ] = Path("."),
     truth: Annotated[
         Path | None,
-        typer.Option("--truth", help="Reference labels to show (segments .csv/.json/.parquet; default sim/phases.parquet)."),
+        typer.Option(
+            "--truth",
+            help="Reference labels to show (segments .csv/.json/.parquet; default sim/phases.parquet).",
+        ),
     ] = None,
     shards: Annotated[int, typer.Option("--shards", min=1, help="Episode shards of the propagate flow.")] = 4,
-    open_browser: Annotated[bool, typer.Option("--open/--no-open", help="Open the page in a browser.")] = False,
+    open_browser: Annotated[
+        bool, typer.Option("--open/--no-open", help="Open the page in a browser.")
+    ] = False,
 ) -> None:
     """A local web app to see, correct and seed the labels, and propagate them from the page."""
     from flows.cli import USER_ERRORS, console, fail

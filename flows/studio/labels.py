@@ -47,7 +47,9 @@ def parse_segments(raw: Any, episode: int, length: int) -> list[Segment]:
                 f"episode {episode}: segment {i} is {item!r}; expected {{start: int, end: int, label}}"
             ) from None
         if label not in LABELS:
-            raise SegmentError(f"episode {episode}: segment {i} has label {label!r}; expected one of {LABELS}")
+            raise SegmentError(
+                f"episode {episode}: segment {i} has label {label!r}; expected one of {LABELS}"
+            )
         segs.append(Segment(start, end, label))
     segs = merge_adjacent(segs)
     check_cover(segs, length, episode, "labels from the page")
@@ -121,8 +123,8 @@ def update_labels(
     current: Mapping[int, Sequence[Segment]],
     dataset: Path,
     lengths: Mapping[int, int],
-) -> Path | None:
-    """Apply one save from the page to a labels folder; return the folder (``None`` when it became empty).
+) -> Path:
+    """Apply one save from the page to a labels folder; return the folder.
 
     ``seed``: the seed table becomes this episode alone. ``add_seed``: this episode joins the current
     seeds (``current``: the seeds propagate reads now, a person's or the pipeline's). ``reviewed``:

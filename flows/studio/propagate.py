@@ -31,7 +31,9 @@ class _TaskProgress(logging.Handler):
         msg = record.getMessage()
         if name.startswith("propagate") and msg.startswith("Finished in state"):
             self.done += 1
-            what = "merged" if "merge" in name else f"shard {min(self.done, self.total - 1)} of {self.total - 1}"
+            what = (
+                "merged" if "merge" in name else f"shard {min(self.done, self.total - 1)} of {self.total - 1}"
+            )
             self.report(min(self.done, self.total), self.total, f"propagate: {what}")
 
 
@@ -64,7 +66,10 @@ def run_propagate_flow(
         with _api_settings():
             result: dict[str, Any] = STAGE_FLOWS["propagate"](
                 out=str(Path(out).resolve()),
-                inputs={"dataset": str(Path(dataset).resolve()), "seed_labels": str(Path(seed_labels).resolve())},
+                inputs={
+                    "dataset": str(Path(dataset).resolve()),
+                    "seed_labels": str(Path(seed_labels).resolve()),
+                },
                 params=str(Path(params).resolve()) if params else None,
                 project=str(Path(project).resolve()),
                 shards=shards,

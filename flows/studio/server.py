@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 from urllib.parse import parse_qs, urlparse
 
 import numpy as np
@@ -50,12 +50,27 @@ from flows.studio.propagate import run_propagate_flow
 from flows.studio.sources import LabelTables, StudioPaths, load_relations, open_reader, runs, speedup
 from tasks.dataset.reader import DatasetError, gripper_dims
 from tasks.schemas import LABELS, SchemaError
-from tasks.segments import Segment, SegmentError, gripper_groups, gripper_range, hand_signal, normalise_gripper
+from tasks.segments import (
+    Segment,
+    SegmentError,
+    gripper_groups,
+    gripper_range,
+    hand_signal,
+    normalise_gripper,
+)
 
 log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).parent / "static"
-USER_ERRORS = (ValueError, SegmentError, SchemaError, DatasetError, LabelsWriteError, FileNotFoundError, KeyError)
+USER_ERRORS = (
+    ValueError,
+    SegmentError,
+    SchemaError,
+    DatasetError,
+    LabelsWriteError,
+    FileNotFoundError,
+    KeyError,
+)
 
 
 # -- jobs ---------------------------------------------------------------------------------------------
@@ -104,7 +119,9 @@ class JobQueue:
             return job
 
     def active(self, kind: str) -> Job | None:
-        return next((j for j in self.jobs.values() if j.kind == kind and j.state in ("queued", "running")), None)
+        return next(
+            (j for j in self.jobs.values() if j.kind == kind and j.state in ("queued", "running")), None
+        )
 
     def _run(self) -> None:
         while True:
@@ -219,7 +236,7 @@ class Studio:
         t = self.tables
         prop = t.propagated
         costs = self.costs_current()
-        factors = dict(self.params.compile.factors)
+        factors: dict[str, int] = {str(k): int(v) for k, v in self.params.compile.factors.items()}
         rows = []
         for ep in sorted(self.lengths):
             length = self.lengths[ep]
@@ -327,9 +344,10 @@ class Studio:
 
     # -- changes -----------------------------------------------------------------------------------
     def save_labels(self, ep: int, body: dict[str, Any]) -> dict[str, Any]:
-        mode = str(body.get("mode", ""))
-        if mode not in ("seed", "add_seed", "reviewed", "remove_seed"):
-            raise ValueError(f"mode {mode!r}: expected seed, add_seed, reviewed or remove_seed")
+        raw_mode = str(body.get("mode", ""))
+        if raw_mode not in ("seed", "add_seed", "reviewed", "remove_seed"):
+            raise ValueError(f"mode {raw_mode!r}: expected seed, add_seed, reviewed or remove_seed")
+        mode = cast(SaveMode, raw_mode)
         self.reader.episode(ep)
         segs = None if mode == "remove_seed" else parse_segments(body.get("segments"), ep, self.lengths[ep])
         with self._lock:
@@ -338,7 +356,13 @@ class Studio:
             else:
                 folder, current = self.paths.seed_dir, self.tables.seed
             written = update_labels(
-                folder, mode, ep, segs, current, self.paths.dataset, self.lengths  # type: ignore[arg-type]
+                folder,
+                mode,
+                ep,
+                segs,
+                current,
+                self.paths.dataset,
+                self.lengths,
             )
             self.reload()
         if mode != "reviewed" and self.costs_current() is None:
@@ -447,7 +471,7 @@ class StudioHandler(BaseHTTPRequestHandler):
     server: StudioServer
     protocol_version = "HTTP/1.1"
 
-    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (the stdlib's name)
+    def log_message(self, format: str, *args: Any) -> None:
         log.debug("%s - %s", self.address_string(), format % args)
 
     # -- responses ---------------------------------------------------------------------------------
@@ -521,7 +545,9 @@ class StudioHandler(BaseHTTPRequestHandler):
             cams = studio.frames.cameras(ep)
             if not 0 <= cam < len(cams):
                 raise ValueError(f"episode {ep}: camera {cam} out of range (cameras: {len(cams)})")
-            return self._send(200, studio.frames.frame(ep, str(cams[cam]["key"]), i), "image/jpeg", cache=True)
+            return self._send(
+                200, studio.frames.frame(ep, str(cams[cam]["key"]), i), "image/jpeg", cache=True
+            )
         if m := JOB_RE.match(path):
             job = studio.jobs.jobs.get(int(m.group(1)))
             if job is None:
@@ -530,8 +556,8 @@ class StudioHandler(BaseHTTPRequestHandler):
         if path == "/api/suggest":
             return self._json(studio.suggest(query.get("video", ["0"])[0] in ("1", "true")))
         if path == "/api/keyframes":
-            ep = query.get("episode", [None])[0]
-            return self._json(studio.keyframes(int(ep) if ep is not None else None))
+            ep_arg = query.get("episode", [None])[0]
+            return self._json(studio.keyframes(int(ep_arg) if ep_arg is not None else None))
         self._error(HTTPStatus.NOT_FOUND, f"no route {path}")
 
     def _post(self) -> None:

@@ -115,12 +115,12 @@ class StudioPaths:
             raise ValueError(f"{labels_dir}: the labels folder must not be inside the dataset {ds}")
         for stage, folder in PIPELINE_FOLDERS.items():
             if labels_dir == data_dir / folder:
-                raise ValueError(f"{labels_dir}: that is the pipeline's {stage} folder; pick another --labels")
+                raise ValueError(
+                    f"{labels_dir}: that is the pipeline's {stage} folder; pick another --labels"
+                )
         params = load_params(params_path)
         kf = params.tracks.keyframes
-        keyframes = (
-            (Path(kf) if Path(kf).is_absolute() else root / kf) if kf else labels_dir / KEYFRAMES_FILE
-        )
+        keyframes = (Path(kf) if Path(kf).is_absolute() else root / kf) if kf else labels_dir / KEYFRAMES_FILE
         phases = ds / "sim" / "phases.parquet"
         truth_path = Path(truth).resolve() if truth is not None else (phases if phases.is_file() else None)
         if truth_path is not None and not truth_path.exists():
@@ -205,7 +205,9 @@ def load_propagated(folder: Path | None) -> Propagated | None:
     ep_col = labels.column("episode_index").to_numpy()
     order = np.argsort(ep_col, kind="stable")
     ep_sorted = ep_col[order]
-    codes_all = np.asarray(pc.equal(labels.column("label"), LABELS[1]).to_numpy(zero_copy_only=False), np.int8)
+    codes_all = np.asarray(
+        pc.equal(labels.column("label"), LABELS[1]).to_numpy(zero_copy_only=False), np.int8
+    )
     forced_all = labels.column("forced").to_numpy(zero_copy_only=False)
     frames_all = labels.column("frame_index").to_numpy()
     codes: dict[int, np.ndarray] = {}
@@ -287,7 +289,9 @@ def load_relations(paths: StudioPaths, episode: int) -> list[dict[str, Any]]:
             {
                 "name": f"r({g}, {o})",
                 "frames": rr.column("frame_index").to_pylist(),
-                "values": [None if v is None else round(float(v), 5) for v in rr.column("distance").to_pylist()],
+                "values": [
+                    None if v is None else round(float(v), 5) for v in rr.column("distance").to_pylist()
+                ],
             }
         )
     return out

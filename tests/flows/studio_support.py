@@ -137,7 +137,9 @@ def write_synthetic_labels(
     from tasks.schemas import write_table
 
     rng = np.random.default_rng(rng_seed)
-    seg_rows: dict[str, list[Any]] = {k: [] for k in ("episode_index", "start", "end", "label", "source", "seed_episode", "dtw_cost")}
+    seg_rows: dict[str, list[Any]] = {
+        k: [] for k in ("episode_index", "start", "end", "label", "source", "seed_episode", "dtw_cost")
+    }
     fr: dict[str, list[np.ndarray]] = {k: [] for k in ("episode_index", "frame_index", "label", "forced")}
     seed_segments = None
     for ep, n in sorted(lengths.items()):
@@ -148,10 +150,14 @@ def write_synthetic_labels(
         for k in range(len(bounds) - 1):
             lab = "precision" if k % 2 else "casual"
             codes[bounds[k] : bounds[k + 1]] = k % 2
-            for col, v in zip(seg_rows, (ep, bounds[k], bounds[k + 1], lab, "propagate", seed_episode, cost), strict=True):
+            for col, v in zip(
+                seg_rows, (ep, bounds[k], bounds[k + 1], lab, "propagate", seed_episode, cost), strict=True
+            ):
                 seg_rows[col].append(v)
         if ep == seed_episode:
-            seed_segments = [(bounds[k], bounds[k + 1], "precision" if k % 2 else "casual") for k in range(len(bounds) - 1)]
+            seed_segments = [
+                (bounds[k], bounds[k + 1], "precision" if k % 2 else "casual") for k in range(len(bounds) - 1)
+            ]
         forced = np.zeros(n, dtype=bool)
         forced[bounds[1] : bounds[1] + 5] = True
         fr["episode_index"].append(np.full(n, ep, np.int64))
@@ -163,7 +169,11 @@ def write_synthetic_labels(
     write_table(pa.table(seg_rows), prop / "segments.parquet", "segments")
     write_table({k: np.concatenate(v) for k, v in fr.items()}, prop / "frame_labels.parquet", "frame_labels")
     write_manifest(
-        prop, "propagate", [prop / "segments.parquet", prop / "frame_labels.parquet"], {}, code_sha256(Path(__file__)),
+        prop,
+        "propagate",
+        [prop / "segments.parquet", prop / "frame_labels.parquet"],
+        {},
+        code_sha256(Path(__file__)),
         inputs=[input_ref("dataset", dataset / "meta" / "info.json")],
     )
     assert seed_segments is not None
@@ -180,7 +190,9 @@ def write_synthetic_labels(
         seed / "segments.parquet",
         "segments",
     )
-    (seed / "manifest.json").write_text(json.dumps({"stage": "seed_labels", "backend": {"tool": "espada studio"}}))
+    (seed / "manifest.json").write_text(
+        json.dumps({"stage": "seed_labels", "backend": {"tool": "espada studio"}})
+    )
 
 
 def write_state_dataset(root: Path, lengths: list[int], dim: int = 8, fps: int = 30, seed: int = 0) -> Path:
@@ -212,9 +224,22 @@ def write_state_dataset(root: Path, lengths: list[int], dim: int = 8, fps: int =
         "features": feats,
     }
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("episode_index", "frame_index", "timestamp", "index", "task_index")}
+    cols: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("episode_index", "frame_index", "timestamp", "index", "task_index")
+    }
     state, action = [], []
-    meta: dict[str, list[Any]] = {k: [] for k in ("episode_index", "length", "tasks", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index")}
+    meta: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "episode_index",
+            "length",
+            "tasks",
+            "data/chunk_index",
+            "data/file_index",
+            "dataset_from_index",
+            "dataset_to_index",
+        )
+    }
     start = 0
     for ep, n in enumerate(lengths):
         q = np.cumsum(rng.normal(scale=0.02, size=(n + 1, dim)), axis=0).astype(np.float32)

@@ -37,7 +37,13 @@ from tests.flows.studio_support import (
     write_synthetic_labels,
 )
 
-EP1 = [(0, 145, "casual"), (145, 192, "precision"), (192, 245, "casual"), (245, 330, "precision"), (330, 393, "casual")]
+EP1 = [
+    (0, 145, "casual"),
+    (145, 192, "precision"),
+    (192, 245, "casual"),
+    (245, 330, "precision"),
+    (330, 393, "casual"),
+]
 
 
 def segs(rows: list[tuple[int, int, str]]) -> list[dict[str, object]]:
@@ -60,7 +66,7 @@ def studio(g1: Path, tmp_path: Path) -> Studio:
 def test_resolve_dataset(g1: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert resolve_dataset(g1) == g1.resolve()
     (tmp_path / "empty").mkdir()
-    with pytest.raises(DatasetError, match="no meta/info.json"):
+    with pytest.raises(DatasetError, match=r"no meta/info\.json"):
         resolve_dataset(tmp_path / "empty")
     monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hub"))
     with pytest.raises(DatasetError, match="not in the local lerobot cache"):
@@ -142,7 +148,9 @@ def test_pipeline_seed_is_the_base_of_add_seed(studio: Studio) -> None:
 
     stage = studio.paths.pipeline("seed_labels")
     stage.mkdir(parents=True)
-    write_table(segments_table(2, [Segment(0, 343, "casual")], "rules"), stage / "segments.parquet", "segments")
+    write_table(
+        segments_table(2, [Segment(0, 343, "casual")], "rules"), stage / "segments.parquet", "segments"
+    )
     before = (stage / "segments.parquet").read_bytes()
     studio.reload()
     assert studio.tables.seed_folder == stage and sorted(studio.seeds) == [2]
@@ -162,7 +170,10 @@ def test_coverage_and_suggestion(studio: Studio) -> None:
     assert set(costs) == set(reader.episode_indices)
     assert costs[1].cost == 0.0 and costs[2].cost == 0.0
     stats = fit_stats(reader, params)
-    x = {e: stats.apply(episode_features(reader.read_episode(e).action, reader.read_episode(e).state, None)) for e in (1, 2, 7)}
+    x = {
+        e: stats.apply(episode_features(reader.read_episode(e).action, reader.read_episode(e).state, None))
+        for e in (1, 2, 7)
+    }
     direct = min(mean_sq_cost(align(x[s], x[7], params)[0]) for s in (1, 2))
     assert costs[7].cost == pytest.approx(direct, rel=1e-9)
     worst = cov.suggest_seed(costs, [1, 2])
@@ -204,7 +215,7 @@ def test_keyframes_file(tmp_path: Path) -> None:
     assert len(kfs) == 2
     assert kfs.at(1, "observation.images.cam_high")[5][0].box == (12.0, 20.0, 110.0, 220.0)
     assert kfs.at(2, "observation.images.cam_high")[10][0].points == ((3.0, 4.0),)  # a person's record kept
-    with pytest.raises(ValueError, match="not one of tracks.entities"):
+    with pytest.raises(ValueError, match=r"not one of tracks\.entities"):
         save_box(path, names, 1, 6, "cube", None, [0, 0, 5, 5])
     with pytest.raises(ValueError, match="x1 > x0"):
         save_box(path, names, 1, 6, "bottle", None, [5, 0, 5, 5])

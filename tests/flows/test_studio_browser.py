@@ -39,7 +39,13 @@ pytestmark = pytest.mark.skipif(
     not (Path(CHROMIUM).is_file() and Path(CHROMEDRIVER).is_file()),
     reason="needs Debian's chromium and chromium-driver (.ci/run installs them)",
 )
-HAND = [(0, 145, "casual"), (145, 192, "precision"), (192, 245, "casual"), (245, 330, "precision"), (330, 393, "casual")]
+HAND = [
+    (0, 145, "casual"),
+    (145, 192, "precision"),
+    (192, 245, "casual"),
+    (245, 330, "precision"),
+    (330, 393, "casual"),
+]
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +87,9 @@ def seek_with_keys(driver: Any, target: int) -> None:
 
 
 def segments(driver: Any) -> list[tuple[int, int, str]]:
-    return [(s["start"], s["end"], s["label"]) for s in driver.execute_script("return window.__studio.segments()")]
+    return [
+        (s["start"], s["end"], s["label"]) for s in driver.execute_script("return window.__studio.segments()")
+    ]
 
 
 def shot(driver: Any, folder: Path, name: str) -> Path:
@@ -90,7 +98,9 @@ def shot(driver: Any, folder: Path, name: str) -> Path:
     return path
 
 
-def test_label_save_propagate_review(dataset: Path, tmp_path: Path, browser: Any, prefect_server: str) -> None:
+def test_label_save_propagate_review(
+    dataset: Path, tmp_path: Path, browser: Any, prefect_server: str
+) -> None:
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
@@ -110,7 +120,9 @@ def test_label_save_propagate_review(dataset: Path, tmp_path: Path, browser: Any
 
         # -- open episode 1 from its row and label it with the keyboard ----------------------------
         d.find_element(By.CSS_SELECTOR, '.ov-row[data-ep="1"]').click()
-        wait_for(lambda: d.execute_script("return window.__studio.state.ep && window.__studio.state.ep.ep") == 1)
+        wait_for(
+            lambda: d.execute_script("return window.__studio.state.ep && window.__studio.state.ep.ep") == 1
+        )
         wait_for(lambda: d.execute_script("return window.__studio.editRow() !== undefined"), what="timeline")
         # the person's labels (--truth) are shown; the edit strip starts from them: start blank instead
         d.find_element(By.CSS_SELECTOR, "#start-from option[value=blank]").click()
@@ -135,7 +147,9 @@ def test_label_save_propagate_review(dataset: Path, tmp_path: Path, browser: Any
         ActionChains(d).key_down(Keys.CONTROL).send_keys("z").key_up(Keys.CONTROL).perform()
         ActionChains(d).key_down(Keys.CONTROL).send_keys("z").key_up(Keys.CONTROL).perform()
         assert segments(d) == HAND
-        ActionChains(d).key_down(Keys.CONTROL).key_down(Keys.SHIFT).send_keys("z").key_up(Keys.SHIFT).key_up(Keys.CONTROL).perform()
+        ActionChains(d).key_down(Keys.CONTROL).key_down(Keys.SHIFT).send_keys("z").key_up(Keys.SHIFT).key_up(
+            Keys.CONTROL
+        ).perform()
         assert segments(d)[-2:] == [(330, 360, "casual"), (360, 393, "casual")]
         ActionChains(d).key_down(Keys.CONTROL).send_keys("z").key_up(Keys.CONTROL).perform()
         assert segments(d) == HAND
@@ -147,14 +161,20 @@ def test_label_save_propagate_review(dataset: Path, tmp_path: Path, browser: Any
         x200 = d.execute_script("return window.__studio.xAtFrame(200)")
         w, h = canvas.size["width"], canvas.size["height"]
         y = row["y"] + row["h"] / 2
-        ActionChains(d).move_to_element_with_offset(canvas, int(x192 - w / 2), int(y - h / 2)).click_and_hold().move_by_offset(
-            int(round(x200 - x192)), 0
-        ).release().perform()
+        ActionChains(d).move_to_element_with_offset(
+            canvas, int(x192 - w / 2), int(y - h / 2)
+        ).click_and_hold().move_by_offset(round(x200 - x192), 0).release().perform()
         dragged = segments(d)
         assert dragged[1][1] == dragged[2][0] and abs(dragged[1][1] - 200) <= 1, dragged
-        assert [s for i, s in enumerate(dragged) if i not in (1, 2)] == [s for i, s in enumerate(HAND) if i not in (1, 2)]
+        assert [s for i, s in enumerate(dragged) if i not in (1, 2)] == [
+            s for i, s in enumerate(HAND) if i not in (1, 2)
+        ]
         assert d.find_element(By.ID, "ep-dirty").is_displayed()
-        wait_for(lambda: d.execute_script("return window.__studio.state.ep && document.querySelector('.cam canvas') !== null"))
+        wait_for(
+            lambda: d.execute_script(
+                "return window.__studio.state.ep && document.querySelector('.cam canvas') !== null"
+            )
+        )
         shot(d, shots, "episode-edit")
 
         # -- save as the seed ----------------------------------------------------------------------
@@ -184,13 +204,24 @@ def test_label_save_propagate_review(dataset: Path, tmp_path: Path, browser: Any
         assert pman["stage"] == "propagate" and pman["backend"]["seed_episodes"] == [1]
         seed_input = next(i for i in pman["inputs"] if i["name"] == "seed_labels")
         assert Path(seed_input["path"]) == paths.seed_dir
-        ep1 = pq.read_table(paths.propagated_dir / "frame_labels.parquet", filters=[("episode_index", "=", 1)]).to_pydict()
+        ep1 = pq.read_table(
+            paths.propagated_dir / "frame_labels.parquet", filters=[("episode_index", "=", 1)]
+        ).to_pydict()
         mine = {f: lab for a, b, lab in dragged for f in range(a, b)}
-        kept = [lab == mine[f] for f, lab, forced in zip(ep1["frame_index"], ep1["label"], ep1["forced"], strict=True) if not forced]
+        kept = [
+            lab == mine[f]
+            for f, lab, forced in zip(ep1["frame_index"], ep1["label"], ep1["forced"], strict=True)
+            if not forced
+        ]
         assert len(kept) > 200 and all(kept), "a seed keeps its own labels outside gripper-forced frames"
 
-        wait_for(lambda: d.execute_script("return window.__studioStats.overviewLoads") >= 3, what="overview refresh")
-        wait_for(lambda: d.find_element(By.CSS_SELECTOR, ".ov-row .c-cost").text not in ("–", ""), what="costs")
+        wait_for(
+            lambda: d.execute_script("return window.__studioStats.overviewLoads") >= 3,
+            what="overview refresh",
+        )
+        wait_for(
+            lambda: d.find_element(By.CSS_SELECTOR, ".ov-row .c-cost").text not in ("–", ""), what="costs"
+        )
         ov = server.studio.overview()
         worst = max((r for r in ov["episodes"] if r["cost"] is not None), key=lambda r: r["cost"])
         top = d.find_elements(By.CSS_SELECTOR, ".ov-row")
@@ -211,27 +242,38 @@ def test_label_save_propagate_review(dataset: Path, tmp_path: Path, browser: Any
 
         # -- suggest the next seed among the episodes with video -----------------------------------
         d.find_element(By.ID, "btn-suggest").click()
-        wait_for(lambda: "Next seed to label: episode" in d.find_element(By.ID, "notice").text, what="suggestion")
+        wait_for(
+            lambda: "Next seed to label: episode" in d.find_element(By.ID, "notice").text, what="suggestion"
+        )
         costs = {r["ep"]: r["cost"] for r in ov["episodes"] if r["ep"] in (2, 4, 5)}
         expected = max(costs, key=lambda e: costs[e])
         assert f"episode {expected} " in d.find_element(By.ID, "notice").text
 
         # -- open the suggested episode from the notice; draw a tracking keyframe on it --------------
         d.find_element(By.CSS_SELECTOR, "#notice button").click()
-        wait_for(lambda: d.execute_script("return window.__studio.state.ep && window.__studio.state.ep.ep") == expected)
+        wait_for(
+            lambda: (
+                d.execute_script("return window.__studio.state.ep && window.__studio.state.ep.ep") == expected
+            )
+        )
         cam = wait_for(lambda: d.find_elements(By.CSS_SELECTOR, ".cam canvas"), what="camera canvas")[0]
         seek_with_keys(d, 30)
         d.find_element(By.CSS_SELECTOR, "#kf-entity option[value=bottle]").click()
         d.find_element(By.TAG_NAME, "body").click()
         keys(d, "b")
         cw, ch = cam.size["width"], cam.size["height"]
-        ActionChains(d).move_to_element_with_offset(cam, int(-cw * 0.1), int(-ch * 0.3)).click_and_hold().move_by_offset(
-            int(cw * 0.2), int(ch * 0.4)
-        ).release().perform()
+        ActionChains(d).move_to_element_with_offset(
+            cam, int(-cw * 0.1), int(-ch * 0.3)
+        ).click_and_hold().move_by_offset(int(cw * 0.2), int(ch * 0.4)).release().perform()
         wait_for(lambda: d.find_elements(By.CSS_SELECTOR, "#kf-list li"), what="keyframe listed")
         kfs = load_keyframes(paths.keyframes, [e["name"] for e in G1_ENTITIES])
         (k,) = kfs.items
-        assert (k.episode, k.frame, k.entity, k.camera) == (expected, 30, "bottle", "observation.images.cam_high")
+        assert (k.episode, k.frame, k.entity, k.camera) == (
+            expected,
+            30,
+            "bottle",
+            "observation.images.cam_high",
+        )
         x0, y0, x1, y1 = k.box  # type: ignore[misc]
         assert 640 * 0.35 < x0 < 640 * 0.45 and 480 * 0.15 < y0 < 480 * 0.25, k.box
         assert 640 * 0.17 < x1 - x0 < 640 * 0.23 and 480 * 0.36 < y1 - y0 < 480 * 0.44, k.box
@@ -249,9 +291,13 @@ def test_episode_without_video_shows_signals(tmp_path: Path, browser: Any) -> No
     ds = copy_dataset(g1_source(), tmp_path / "g1_novideo", set())
     with running_studio(ds, project) as server:
         browser.get(server.url + "#/episode/3")
-        wait_for(lambda: browser.execute_script("return window.__studio.editRow() !== undefined"), what="timeline")
+        wait_for(
+            lambda: browser.execute_script("return window.__studio.editRow() !== undefined"), what="timeline"
+        )
         assert "no video on disk" in browser.find_element(By.ID, "cameras").text
-        names = browser.execute_script("return window.__studio.state.ep.signals.map(function (s) { return s.name; })")
+        names = browser.execute_script(
+            "return window.__studio.state.ep.signals.map(function (s) { return s.name; })"
+        )
         assert names == ["gripper left", "gripper right", "joint speed"]
         assert browser.find_element(By.ID, "timeline").size["height"] > 150
         assert not [e for e in js_errors(browser) if "favicon" not in e]

@@ -265,3 +265,56 @@ def write_state_dataset(root: Path, lengths: list[int], dim: int = 8, fps: int =
     pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet")
     pq.write_table(pa.table(meta), root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
     return root
+
+
+FIREFOX = "/usr/bin/firefox-esr"
+
+
+@contextlib.contextmanager
+def firefox(width: int = 1500, height: int = 950) -> Iterator[Any]:
+    """Debian's Firefox ESR, headless, driven over its own Marionette protocol (no geckodriver needed)."""
+    import socket
+    import subprocess
+
+    from marionette_driver.marionette import Marionette
+
+    profile = tempfile.mkdtemp(prefix="espada-firefox-")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    prefs = {
+        "marionette.port": port,
+        "network.dns.disableIPv6": True,
+        "browser.shell.checkDefaultBrowser": False,
+        "datareporting.policy.dataSubmissionEnabled": False,
+        "toolkit.telemetry.enabled": False,
+        "app.update.enabled": False,
+        "browser.safebrowsing.malware.enabled": False,
+        "browser.safebrowsing.phishing.enabled": False,
+        "network.captive-portal-service.enabled": False,
+    }
+    (Path(profile) / "user.js").write_text(
+        "".join(f"user_pref({json.dumps(k)}, {json.dumps(v)});\n" for k, v in prefs.items())
+    )
+    proc = subprocess.Popen(
+        [FIREFOX, "--headless", "--marionette", "--no-remote", "--profile", profile],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        m = Marionette(host="127.0.0.1", port=port, startup_timeout=120)
+        m.start_session()
+        m.set_window_rect(width=width, height=height)
+        try:
+            yield m
+        finally:
+            m.delete_session()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+        shutil.rmtree(profile, ignore_errors=True)

@@ -280,3 +280,17 @@ def test_http_api(g1: Path, tmp_path: Path) -> None:
         assert not server.studio.paths.seed_dir.exists()
         sug = json.loads(_get(url + "api/suggest?video=1")[1])
         assert sug["episode"] is None and "no seeds" in sug["reason"]
+
+
+def test_cli(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    runner = CliRunner()
+    out = runner.invoke(app, ["studio", "--help"])
+    assert out.exit_code == 0
+    for opt in ("--dataset", "--labels", "--port", "--truth", "--data"):
+        assert opt in out.output
+    bad = runner.invoke(app, ["studio", "--dataset", str(tmp_path / "nothing"), "--project", str(tmp_path)])
+    assert bad.exit_code == 2 and "no such dataset folder" in bad.output.replace("\n", "")

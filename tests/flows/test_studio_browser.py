@@ -135,6 +135,14 @@ def test_label_save_propagate_review(
         frame_label = d.find_element(By.ID, "frame-label").text
         assert frame_label.startswith("frame 330 / 392")
 
+        # Space plays (the cursor moves on its own), Space again pauses
+        keys(d, " ")
+        wait_for(lambda: d.execute_script("return window.__studio.state.cursor") > 335, what="playback")
+        keys(d, " ")
+        stopped = d.execute_script("return window.__studio.state.cursor")
+        assert not d.execute_script("return window.__studio.state.playing")
+        assert d.execute_script("return window.__studio.state.cursor") == stopped
+
         # split, merge, flip, undo, redo with keys
         seek_with_keys(d, 360)
         keys(d, "s")

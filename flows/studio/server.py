@@ -150,7 +150,7 @@ def _round(values: np.ndarray, digits: int = 4) -> list[float | None]:
 class Studio:
     """What the pages show and change, for one dataset and one labels folder."""
 
-    def __init__(self, paths: StudioPaths, shards: int = 4) -> None:
+    def __init__(self, paths: StudioPaths, shards: int = 4, score_on_start: bool = True) -> None:
         self.paths = paths
         self.shards = shards
         self.reader, self.params = open_reader(paths)
@@ -166,7 +166,7 @@ class Studio:
             ep: any(ref.exists for ref in m.videos.values()) for ep, m in self.reader.episodes.items()
         }
         self._gripper: tuple[tuple[int, ...], tuple[np.ndarray, np.ndarray], list[list[int]]] | None = None
-        self._restore_costs()
+        self._restore_costs(score_on_start)
 
     # -- label tables and costs --------------------------------------------------------------------
     @property
@@ -181,14 +181,15 @@ class Studio:
             return None
         return cov.coverage_key(self.paths.dataset, self.seeds, self.params.propagate)
 
-    def _restore_costs(self) -> None:
+    def _restore_costs(self, score: bool) -> None:
+        """Costs cached for the current seeds, else (with ``score``) a background job computing them."""
         key = self._current_key()
         if key is None:
             return
         found = cov.load_costs(self._costs_path(), key)
         if found is not None:
             self.costs, self.costs_key = found, key
-        else:
+        elif score:
             self.start_coverage()
 
     def reload(self) -> None:

@@ -59,7 +59,7 @@ def g1(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture
 def studio(g1: Path, tmp_path: Path) -> Studio:
     project = write_project(tmp_path / "project", G1_ENTITIES)
-    return Studio(StudioPaths.make(g1, None, None, project))
+    return Studio(StudioPaths.make(g1, None, None, project), score_on_start=False)
 
 
 # -- where things live -------------------------------------------------------------------------------
@@ -231,7 +231,7 @@ def test_overview_of_1000_synthetic_episodes(tmp_path: Path) -> None:
     project = write_project(tmp_path / "project")
     paths = StudioPaths.make(ds, None, None, project)
     write_synthetic_labels(ds, paths.labels, dict(enumerate(lengths)))
-    studio = Studio(paths)
+    studio = Studio(paths, score_on_start=False)
     ov = studio.overview()
     assert len(ov["episodes"]) == 1000 and ov["seeds"] == [0]
     row = ov["episodes"][17]

@@ -72,6 +72,8 @@ stages:
     - tasks/locks.py
     - tasks/manifest.py
     - tasks/params.py
+    - tasks/propagate/__init__.py
+    - tasks/propagate/seeds.py
     - tasks/schemas.py
     - tasks/seed_labels/__init__.py
     - tasks/seed_labels/chat.py

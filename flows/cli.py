@@ -36,6 +36,7 @@ from flows.cli_common import (
     set_verbose,
 )
 from flows.stage_cli import stage_app
+from flows.studio.command import studio_cmd
 from tasks.errors import InputError
 
 app = typer.Typer(
@@ -55,6 +56,7 @@ app.command("report")(commands.report_cmd)
 app.command("serve", context_settings=EXTRA_ARGS)(commands.serve_cmd)
 app.command("dvc-yaml")(commands.dvc_yaml_cmd)
 app.command("push")(commands.push_cmd)
+app.command("studio")(studio_cmd)
 
 DatasetOpt = Annotated[
     str, typer.Option("--dataset", help="LeRobot dataset root, or a hub repo id (user/name).")

@@ -425,9 +425,11 @@ def report_cmd(
     out: Annotated[
         Path | None, typer.Option("--out", help="HTML file (default reports/run-<id>.html).")
     ] = None,
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to plot.")] = 4,
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Episodes to draw (seeds, then worst-aligned).")
+    ] = 12,
 ) -> None:
-    """A self-contained HTML page of one run: timings, label timelines and r_t, compression, lineage."""
+    """A self-contained HTML page of one run: what ran and cost, label timelines, speed-up and K', lineage."""
     from flows.report import latest_run, render_report
 
     record = run_record or guarded(latest_run, data)
@@ -508,7 +510,10 @@ def dvc_yaml_cmd(
     from flows.dvc import render_dvc_yaml
 
     params_path = _params_path(project, params)
-    text = render_dvc_yaml(load(params_path))
+    from flows.plan import PERSON_SEED
+
+    person = (Path(project) / "data" / PERSON_SEED / "segments.parquet").is_file()
+    text = render_dvc_yaml(load(params_path), person_seed=person)
     target = Path(project) / "dvc.yaml"
     if check:
         if not target.is_file() or target.read_text() != text:

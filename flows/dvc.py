@@ -59,8 +59,11 @@ def _exists_in(part: str, produced: set[str]) -> bool:
     return part in produced or any(p.startswith(part + "/") or part.startswith(p + "/") for p in produced)
 
 
-def dvc_yaml(params: Params, data: str = "data", params_file: str = "params.yaml") -> dict[str, Any]:
-    """The ``dvc.yaml`` document for the default (sample) pipeline under ``params``."""
+def dvc_yaml(
+    params: Params, data: str = "data", params_file: str = "params.yaml", person_seed: bool = False
+) -> dict[str, Any]:
+    """The ``dvc.yaml`` document for the default (sample) pipeline under ``params``; ``person_seed``: a
+    person's seed labels exist in ``data/labels/seed`` (the seed_labels stage then publishes them)."""
     plan = plan_stages(params, True, (True, params.sample.render != "none"))
     produced = _produced(params)
     stages: dict[str, Any] = {}
@@ -81,6 +84,10 @@ def dvc_yaml(params: Params, data: str = "data", params_file: str = "params.yaml
                 if params.tracks.keyframes:
                     args.append(f"{inp.option} {params.tracks.keyframes}")
                     upstream.append(params.tracks.keyframes)
+            elif inp.name == "manual":
+                if person_seed:
+                    args.append(f"{inp.option} {data}/labels/seed")
+                    upstream.append(f"{data}/labels/seed")
             elif inp.upstream in ran:
                 args.append(f"{inp.option} {ran[inp.upstream]}")
                 upstream.append(ran[inp.upstream])
@@ -97,8 +104,8 @@ def dvc_yaml(params: Params, data: str = "data", params_file: str = "params.yaml
     return {"stages": stages}
 
 
-def render_dvc_yaml(params: Params) -> str:
-    return HEADER + yaml.safe_dump(dvc_yaml(params), sort_keys=False, width=1000)
+def render_dvc_yaml(params: Params, person_seed: bool = False) -> str:
+    return HEADER + yaml.safe_dump(dvc_yaml(params, person_seed=person_seed), sort_keys=False, width=1000)
 
 
 def dvc_stage_names(path: Path) -> set[str]:

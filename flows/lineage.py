@@ -27,6 +27,7 @@ from tasks.contract import project_root, read_run_record, resolve_recorded
 from tasks.errors import EspadaError
 from tasks.hashing import MANIFEST, parts_sha256, tree_sha256
 from tasks.manifest import InputRef, ManifestError, StageManifest, fingerprint, read_manifest
+from tasks.segments import PERSON_LABELS
 from tasks.stages import STAGES
 
 
@@ -42,10 +43,12 @@ class LineageNode:
     """The run record of the execution that produced this folder (times, host, git commit)."""
     problem: str | None = None
     """Why this node is not what the chain expects (a stage folder without a readable manifest)."""
+    kind: str = "raw"
+    """What a node without a manifest is: ``raw`` (a dataset or file) or ``labels`` (a person's labels)."""
 
     @property
     def stage(self) -> str:
-        return self.manifest.stage if self.manifest else "raw"
+        return self.manifest.stage if self.manifest else self.kind
 
     def to_json(self) -> dict[str, Any]:
         m = self.manifest
@@ -156,6 +159,9 @@ def lineage(path: Path) -> list[LineageNode]:
                 except ManifestError as exc:
                     node.upstream.append(visit_other(target, str(exc)))
                     continue
+            if target.is_dir() and (target / PERSON_LABELS).is_file():
+                node.upstream.append(visit_other(target, None, "labels"))  # a person's labels: an input
+                continue
             if target.is_dir() and _expects_manifest(manifest.stage, ref):
                 node.upstream.append(
                     visit_other(
@@ -171,10 +177,10 @@ def lineage(path: Path) -> list[LineageNode]:
         order.append(node)
         return str(folder)
 
-    def visit_other(target: Path, problem: str | None) -> str:
+    def visit_other(target: Path, problem: str | None, kind: str = "raw") -> str:
         if target not in nodes:
             sha = tree_sha256(target) if problem is None else None
-            node = LineageNode(target, None, sha, problem=problem)
+            node = LineageNode(target, None, sha, problem=problem, kind=kind)
             nodes[target] = node
             order.append(node)
         return str(target)

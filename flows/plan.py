@@ -25,6 +25,9 @@ from tasks.params import Params
 from tasks.stages import ORDER, STAGES, oracle_rows, plan_stages
 
 DEFAULT_SHARDS = 2
+PERSON_SEED = "labels/seed"
+"""A person's seed labels inside the data folder (``espada studio`` saves them here): when present, the
+seed_labels stage publishes them as they are instead of segmenting."""
 
 
 @dataclass(frozen=True)
@@ -150,6 +153,9 @@ def stage_inputs(cfg: RunConfig, params: Params, stage: str, ran: Sequence[str])
         elif inp.name == "keyframes":
             kf = params.tracks.keyframes
             inputs[inp.name] = under(cfg.project, kf) if kf else None
+        elif inp.name == "manual":
+            person = cfg.data / PERSON_SEED
+            inputs[inp.name] = person if (person / "segments.parquet").is_file() else None
         elif inp.upstream is not None and inp.upstream in ran:
             inputs[inp.name] = cfg.out(inp.upstream)
         elif not inp.required:

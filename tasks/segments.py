@@ -186,6 +186,9 @@ def validate_segments(table: pa.Table, lengths: Mapping[int, int], where: str = 
 
 # -- reading a segments table from wherever a person or a stage put it --------------------------------
 PHASES_FILE = "sim/phases.parquet"
+PERSON_LABELS = "labels.json"
+"""Beside ``segments.parquet`` in a folder of a person's labels (written by ``espada studio``): who wrote
+them, which episodes, when. Such a folder is an input of the pipeline, not a stage output."""
 REQUIRED = ("episode_index", "start", "end", "label")
 
 

@@ -165,6 +165,13 @@ STAGES: dict[str, Stage] = {
                     "relations stage folder; omit for proprioception only.",
                     required=False,
                 ),
+                Input(
+                    "manual",
+                    None,
+                    "a person's seed labels (an espada studio labels/seed folder, or a .csv/.json/.parquet "
+                    "segments file): published as given instead of segmenting (espada run passes DATA/labels/seed).",
+                    required=False,
+                ),
             ),
             params=("seed_labels", "gripper"),
             outputs=("segments.parquet",),

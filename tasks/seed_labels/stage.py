@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from tasks.contract import StageInputs, StageResult, failure_dir
 from tasks.dataset.reader import DatasetError, DatasetReader, gripper_dims
@@ -46,6 +47,7 @@ from tasks.gripper import (
     normalise_gripper,
 )
 from tasks.params import GripperParams, Params, SeedLabelsParams
+from tasks.propagate.seeds import read_seed_labels
 from tasks.schemas import CENTERS_FILE, RELATIONS_FILE, SEGMENTS_FILE, TableWriter, read_frame
 from tasks.seed_labels.chat import (
     EXCHANGES_FILE,
@@ -56,7 +58,14 @@ from tasks.seed_labels.chat import (
     sha256_json,
 )
 from tasks.seed_labels.rules import EpisodeEvidence, Segmentation, segment_episode
-from tasks.segments import check_cover, codes_to_segments, segments_table, segments_to_codes
+from tasks.segments import (
+    check_cover,
+    codes_to_segments,
+    read_segments,
+    segments_path,
+    segments_table,
+    segments_to_codes,
+)
 
 log = logging.getLogger(__name__)
 
@@ -328,8 +337,39 @@ def seed_episodes(
     return todo
 
 
+def person_seed(inputs: StageInputs, out_dir: Path) -> StageResult:
+    """A person's seed labels (the ``manual`` input), validated like ``--seed-labels`` and published as
+    they are: the labels a person gave are the truth. ``--episodes`` keeps only those episodes."""
+    manual = inputs["manual"]
+    reader = DatasetReader(inputs["dataset"])
+    lengths = {i: m.length for i, m in reader.episodes.items()}
+    by_ep = read_seed_labels(manual, lengths)
+    table = read_segments(manual)
+    if inputs.episodes is not None:
+        absent = sorted(set(inputs.episodes) - set(by_ep))
+        if absent:
+            raise InputError(
+                f"{segments_path(manual)}: --episodes {absent} have no labels (labelled: {sorted(by_ep)})"
+            )
+        table = table.filter(
+            pc.is_in(table.column("episode_index"), pa.array(list(inputs.episodes), pa.int64()))
+        )
+    order = pc.sort_indices(table, sort_keys=[("episode_index", "ascending"), ("start", "ascending")])
+    with TableWriter(out_dir / SEGMENTS_FILE, "segments") as w:
+        w.write(table.take(order))
+    episodes = sorted(set(table.column("episode_index").to_pylist()))
+    return StageResult(
+        outputs=[SEGMENTS_FILE],
+        backend={"name": "manual", "input": "a person's labels", "episodes": episodes},
+        metrics={"episodes": {str(e): {"segments": len(by_ep[e]), "input": "manual"} for e in episodes}},
+    )
+
+
 def segment_seed(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
-    """The seed_labels stage: segment ``seed_labels.seed_episode`` (or each of ``--episodes``, independently)."""
+    """The seed_labels stage: segment ``seed_labels.seed_episode`` (or each of ``--episodes``, independently),
+    or publish a person's seed labels (the ``manual`` input) as they are."""
+    if inputs.get("manual") is not None:
+        return person_seed(inputs, out_dir)
     sp, gripper = params.seed_labels, params.gripper
     dataset, relations = inputs["dataset"], inputs.get("relations")
     llm = LlmBackend(sp) if sp.backend == "llm" else None  # configuration errors: before any work

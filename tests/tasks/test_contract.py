@@ -127,7 +127,9 @@ def test_a_foreign_or_other_stage_folder_is_refused_and_left_untouched(ds: Path,
     seed(ds, tmp_path / "seed")
     seed(ds, tmp_path / "seed2")
     with pytest.raises(OutputError, match="holds the output of stage 'seed_labels', not 'propagate'"):
-        run_stage("propagate", {"dataset": ds, "seed_labels": tmp_path / "seed"}, Params(), tmp_path / "seed2")
+        run_stage(
+            "propagate", {"dataset": ds, "seed_labels": tmp_path / "seed"}, Params(), tmp_path / "seed2"
+        )
     empty = tmp_path / "empty"
     empty.mkdir()
     assert seed(ds, empty)[0] == "ran"  # an empty folder is fine

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
+from tasks.contract import run_stage
 from tasks.dataset.reader import DatasetReader
 from tasks.evaluate.segments import episode_metrics
-from tasks.params import PropagateParams
-from tasks.propagate.stage import propagate_labels
+from tasks.params import Params, PropagateParams
 from tasks.schemas import read_table
 from tasks.segments import Segment, table_segments
 
@@ -50,7 +50,9 @@ def run(
     seed_file = work / f"seed_{'_'.join(map(str, seeds))}.csv"
     pl.read_csv(LABELS).filter(pl.col("episode_index").is_in(list(seeds))).write_csv(seed_file)
     out = work / f"out_{'_'.join(map(str, seeds))}_{params.rho}"
-    propagate_labels(dataset, seed_file, out, params, episodes=targets, progress=False)
+    run_stage(
+        "propagate", {"dataset": dataset, "seed_labels": seed_file}, Params(propagate=params), out, targets
+    )
     pred = table_segments(read_table(out / "segments.parquet", "segments"))
     return {ep: episode_metrics(pred[ep], truth[ep], max(s.end for s in truth[ep])) for ep in targets}
 
@@ -103,9 +105,13 @@ def main() -> None:
     # End to end: one hand-labelled seed to all 100 episodes.
     seed_file = args.out / "seed_1.csv"
     t = time.perf_counter()
-    man = propagate_labels(
-        args.dataset, seed_file, args.out / "all_from_1", PropagateParams(rho="auto"), progress=False
-    )
+    man = run_stage(
+        "propagate",
+        {"dataset": args.dataset, "seed_labels": seed_file},
+        Params(propagate=PropagateParams(rho="auto")),
+        args.out / "all_from_1",
+        force=True,
+    ).manifest
     dt = time.perf_counter() - t
     n = DatasetReader(args.dataset).summary()["episodes"]
     print(

@@ -42,13 +42,12 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tasks.tracks.video import evenly_spaced, sample_frames  # noqa: E402
-
 from tasks.dataset.frames import fit_longest, jpeg_data_url, resize_longest  # noqa: E402
 from tasks.dataset.reader import DatasetReader  # noqa: E402
 from tasks.params import Distortion  # noqa: E402
 from tasks.relations.compute import back_project  # noqa: E402
 from tasks.tracks.masks import decode_rle, encode_rle, geometry, geometry_numpy  # noqa: E402
+from tasks.video import evenly_spaced, sample_frames  # noqa: E402
 
 G1 = ROOT.parent / "shared" / "datasets" / "g1_pick_bottle"
 H, W = 480, 640

@@ -63,9 +63,9 @@ def main() -> int:
             "no CUDA device: this benchmark is for a GPU (use --allow-cpu for a smoke test)", file=sys.stderr
         )
         return 2
+    from tasks.contract import run_stage
     from tasks.dataset.reader import DatasetReader
-    from tasks.params import RelationsParams, SeedLabelsParams, TracksParams
-    from tasks.relations import compute_relations
+    from tasks.params import Params, RelationsParams, SeedLabelsParams, TracksParams
     from tasks.schemas import TableWriter
     from tasks.tracks.grounded_sam2 import load_models, track_episode
     from tasks.tracks.keyframes import Keyframes
@@ -155,11 +155,12 @@ def main() -> int:
     # r_t from the tracks, rules seed labels, against the hand labels
     quality: dict[str, dict] = {}
     try:
-        compute_relations(
-            args.dataset,
-            tracks_dir,
+        run_stage(
+            "relations",
+            {"dataset": args.dataset, "tracks": tracks_dir},
+            Params(relations=RelationsParams(source="camera", fov_deg=args.fov)),
             args.out / "relations",
-            RelationsParams(source="camera", fov_deg=args.fov),
+            force=True,
         )
         from benchmarks.g1_propagation import hand_labels
         from tasks.evaluate.segments import episode_metrics

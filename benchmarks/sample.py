@@ -24,16 +24,14 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
 def time_generator(episodes: int, render: str) -> float:
-    from tasks.sample.aloha import generate_aloha
-
-    from tasks.params import SampleParams
+    from tasks.contract import run_stage
+    from tasks.params import Params, SampleParams
 
     tmp = Path(tempfile.mkdtemp(prefix="espada-bench-sample-"))
     try:
         t = time.perf_counter()
-        generate_aloha(
-            tmp / "ds", SampleParams(episodes=episodes, seed=0, jitter=0.3, render=render), progress=False
-        )  # type: ignore[arg-type]
+        sp = SampleParams(episodes=episodes, seed=0, jitter=0.3, render=render)  # type: ignore[arg-type]
+        run_stage("sample", {}, Params(sample=sp), tmp / "ds")
         return time.perf_counter() - t
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

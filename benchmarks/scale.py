@@ -247,7 +247,7 @@ def main() -> None:
         help="propagate episode shards (mapped tasks); each shard re-fits the dataset's feature "
         "statistics, so on 2 cores one shard with 2 threads is fastest",
     )
-    ap.add_argument("--workers", type=int, default=2, help="propagate.workers (threads per shard)")
+    ap.add_argument("--workers", type=int, default=2, help="propagate worker threads (an execution option)")
     ap.add_argument("--rho", default=None, help="propagate.rho (default: params.yaml's)")
     ap.add_argument("--direct", action="store_true", help="call the stage functions without Prefect")
     ap.add_argument("--keep", type=Path, default=None, help="work in this folder and keep it")
@@ -264,7 +264,6 @@ def main() -> None:
     from tasks.params import load_params
 
     doc = yaml.safe_load((ROOT / "params.yaml").read_text())
-    doc["propagate"]["workers"] = args.workers
     if args.rho is not None:
         doc["propagate"]["rho"] = args.rho if args.rho == "auto" else float(args.rho)
     doc["compile"]["write_dataset"] = False
@@ -296,17 +295,20 @@ def main() -> None:
         shutil.rmtree(d, ignore_errors=True)
     times: dict[str, float] = {}
     if args.direct:
-        from tasks.compile.stage import compile_dataset
-        from tasks.propagate.stage import propagate_labels
+        from tasks.contract import run_stage
+        from tasks.execution import execution
 
-        t = time.perf_counter()
-        propagate_labels(dataset, seed.parent, data / "05_propagate", params.propagate, progress=False)
-        times["propagate"] = time.perf_counter() - t
-        t = time.perf_counter()
-        man = compile_dataset(
-            dataset, data / "05_propagate", data / "06_compile", params.compile, progress=False
-        )
-        times["compile"] = time.perf_counter() - t
+        with execution(workers=args.workers):
+            t = time.perf_counter()
+            run_stage(
+                "propagate", {"dataset": dataset, "seed_labels": seed.parent}, params, data / "05_propagate"
+            )
+            times["propagate"] = time.perf_counter() - t
+            t = time.perf_counter()
+            man = run_stage(
+                "compile", {"dataset": dataset, "labels": data / "05_propagate"}, params, data / "06_compile"
+            ).manifest
+            times["compile"] = time.perf_counter() - t
     else:
         from flows.pipeline import STAGE_FLOWS
 
@@ -317,13 +319,14 @@ def main() -> None:
             params=str(params_path),
             project=str(work),
             shards=args.shards,
+            workers=args.workers,
         )
         times["propagate (flow, incl. Prefect start-up)"] = time.perf_counter() - t
         times["  of which in stage code"] = r["stage_seconds"] or 0.0
         t = time.perf_counter()
         r = STAGE_FLOWS["compile"](
             out=str(data / "06_compile"),
-            inputs={"dataset": str(dataset), "propagate": str(data / "05_propagate")},
+            inputs={"dataset": str(dataset), "labels": str(data / "05_propagate")},
             params=str(params_path),
             project=str(work),
         )

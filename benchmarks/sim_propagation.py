@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.compute as pc
 
+from tasks.contract import run_stage
 from tasks.evaluate.segments import episode_metrics
 from tasks.params import Params, PropagateParams, SampleParams
-from tasks.propagate.stage import propagate_labels
 from tasks.schemas import read_table, write_table
 from tasks.segments import table_segments
 
@@ -30,19 +30,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def sample(task: str, episodes: int) -> Path:
     out = ROOT / "data" / "bench" / f"sim_{task}_{episodes}"
     if not (out / "sim" / "phases.parquet").is_file():
-        from tasks.sample.aloha import generate_aloha
-
-        generate_aloha(out, SampleParams(task=task, episodes=episodes, seed=0, jitter=0.3))  # type: ignore[arg-type]
+        sp = SampleParams(task=task, episodes=episodes, seed=0, jitter=0.3)  # type: ignore[arg-type]
+        run_stage("sample", {}, Params(sample=sp), out)
     return out
 
 
 def rules_seed(dataset: Path, work: Path) -> Path:
-    from tasks.relations.compute import compute_relations
-    from tasks.seed_labels.stage import segment_seed
-
-    p = Params()
-    compute_relations(dataset, None, work / "relations", p.relations.model_copy(update={"source": "world"}))
-    segment_seed(dataset, work / "relations", work / "seed_labels", p.seed_labels, p.propagate.gripper)
+    run_stage("relations", {"dataset": dataset}, Params(), work / "relations")
+    run_stage(
+        "seed_labels", {"dataset": dataset, "relations": work / "relations"}, Params(), work / "seed_labels"
+    )
     return work / "seed_labels" / "segments.parquet"
 
 
@@ -72,7 +69,13 @@ def main() -> None:
             for rho in (0.08, "auto"):
                 out = work / f"{seed_name.replace(' ', '_')}_{rho}"
                 t = time.perf_counter()
-                propagate_labels(ds, seed, out, PropagateParams(rho=rho), progress=False)
+                run_stage(
+                    "propagate",
+                    {"dataset": ds, "seed_labels": seed},
+                    Params(propagate=PropagateParams(rho=rho)),
+                    out,
+                    force=True,
+                )
                 dt = time.perf_counter() - t
                 acc, mae = score(out / "segments.parquet", truth, skip=0)
                 rows.append((task, seed_name, acc0, rho, acc, mae, dt))

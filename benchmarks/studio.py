@@ -130,7 +130,7 @@ def step(driver: Any, n: int) -> list[float]:
 
 def pyav_seek_ms(dataset: Path, episode: int, frames: list[int]) -> list[float]:
     from tasks.dataset.reader import DatasetReader
-    from tasks.tracks.video import sample_frames
+    from tasks.video import sample_frames
 
     reader = DatasetReader(dataset)
     ref = reader.video(episode, "observation.images.cam_high")

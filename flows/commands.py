@@ -208,6 +208,7 @@ def run(
 def _no_op_run(cfg: Any, plan: Any, t0: float) -> dict[str, Any]:
     """Every stage is up to date: record that, like a flow run would, without starting Prefect."""
     from flows.pipeline import StageRun, finish_run
+    from tasks.contract import tidy
 
     t_body = time.time()
     runs = []
@@ -216,6 +217,7 @@ def _no_op_run(cfg: Any, plan: Any, t0: float) -> dict[str, Any]:
             runs.append(StageRun(s.stage, "Skipped", reason=s.reason))
             continue
         man = s.prepared.current
+        tidy(s.prepared.out_dir)
         runs.append(
             StageRun(
                 s.stage,

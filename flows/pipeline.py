@@ -33,7 +33,7 @@ from prefect.utilities.annotations import unmapped
 from flows.dvc import record_outputs
 from flows.plan import DEFAULT_SHARDS, PlannedStage, RunConfig, plan_run, stage_episodes, stage_inputs
 from flows.tasks import merge_task, shard_task_with_cache, stage_task
-from tasks.contract import Prepared, prepare
+from tasks.contract import Prepared, prepare, tidy
 from tasks.locks import data_lock
 from tasks.params import Params, load_params
 from tasks.stages import STAGES
@@ -99,6 +99,7 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
     tasks: list[dict[str, Any]]
     if p.up_to_date:
         assert p.current is not None
+        tidy(p.out_dir)
         man = p.current.to_json()
         tasks = [{"name": name, "state": "Cached"}]
         state, stage_s = "Cached", None

@@ -455,6 +455,14 @@ def failure_dir(staging_dir: Path) -> Path:
     return staging_dir.parent / RUNS / name / "failed"
 
 
+def tidy(out_dir: Path) -> int:
+    """Sweep ``out_dir``'s leftovers holding its lock (for a stage that is up to date and does not run)."""
+    if not leftovers(out_dir):
+        return 0
+    with output_lock(out_dir):
+        return sweep(out_dir)
+
+
 def leftovers(out_dir: Path) -> list[Path]:
     """Staging and set-aside folders a killed run left beside ``out_dir``."""
     out_dir = Path(out_dir)

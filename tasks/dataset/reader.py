@@ -520,6 +520,6 @@ def gripper_dims(info: DatasetInfo, explicit: Sequence[int] | None = None) -> tu
     if not found:
         raise DatasetError(
             f"{info.root}: cannot tell which 'action' dimensions are grippers from the feature names "
-            f"{list(names)[:8]}...; set propagate.gripper.dims in params.yaml"
+            f"{list(names)[:8]}...; set gripper.dims in params.yaml"
         )
     return found

@@ -63,9 +63,10 @@ def copy_dataset(src: Path, dst: Path, video_episodes: set[int] | None = None) -
 
 
 def write_project(root: Path, entities: list[dict[str, str]] | None = None) -> Path:
-    """A project folder with a params.yaml (propagate workers 2; the G1's entities for keyframes)."""
+    """A project folder with a params.yaml (the G1's entities for keyframes) and a git marker (its root)."""
     root.mkdir(parents=True, exist_ok=True)
-    doc: dict[str, Any] = {"propagate": {"workers": 2}}
+    (root / ".git").mkdir(exist_ok=True)
+    doc: dict[str, Any] = {"propagate": {"snap_window": 12}}
     if entities:
         doc["tracks"] = {"entities": entities}
     (root / "params.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))

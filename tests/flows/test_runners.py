@@ -38,7 +38,7 @@ def test_propagate_on_a_local_dask_cluster_equals_threads(
     write_params(tmp_path / "params.yaml", TINY_PARAMS)
     params = load_params(tmp_path / "params.yaml")
     seeds = tmp_path / "seed_labels"
-    seed_stage(user_dataset, None, seeds, params.seed_labels, params.propagate.gripper)
+    seed_stage(user_dataset, None, seeds, params.seed_labels, params.gripper)
     outputs = {}
     for kind in ("threads", "dask"):
         out = tmp_path / kind / "05_propagate"

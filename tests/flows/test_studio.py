@@ -13,7 +13,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from tasks.tracks.video import sample_frames
 
 from flows.studio import coverage as cov
 from flows.studio.frames import FrameCache, encode_jpeg
@@ -26,6 +25,7 @@ from tasks.propagate.seeds import read_seed_labels
 from tasks.schemas import read_table
 from tasks.segments import Segment, SegmentError
 from tasks.tracks.keyframes import load_keyframes
+from tasks.video import sample_frames
 from tests.flows.studio_support import (
     G1_ENTITIES,
     HAND_LABELS,
@@ -69,7 +69,7 @@ def test_resolve_dataset(g1: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPat
     with pytest.raises(DatasetError, match=r"no meta/info\.json"):
         resolve_dataset(tmp_path / "empty")
     monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hub"))
-    with pytest.raises(DatasetError, match="not in the local lerobot cache"):
+    with pytest.raises(FileNotFoundError, match=r"someone/some_dataset: not found in .*HF_LEROBOT_HOME"):
         resolve_dataset("someone/some_dataset")
     (tmp_path / "hub" / "someone").mkdir(parents=True)
     (tmp_path / "hub" / "someone" / "some_dataset").symlink_to(g1)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -168,21 +169,42 @@ def load_info(root: Path) -> DatasetInfo:
     for key in ("fps", "features", "data_path"):
         if key not in raw:
             raise DatasetError(f"{path}: missing key {key!r}")
+    fps = raw["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not math.isfinite(fps) or fps <= 0:
+        raise DatasetError(
+            f"{path}: key 'fps' is {fps!r}; expected a positive finite number of frames per second"
+        )
+    if not isinstance(raw["features"], dict):
+        raise DatasetError(
+            f"{path}: key 'features' is a {type(raw['features']).__name__}; expected a mapping"
+        )
     features = {}
     for name, spec in raw["features"].items():
+        if not isinstance(spec, dict):
+            raise DatasetError(
+                f"{path}: feature {name!r} is {spec!r}; expected a mapping with 'dtype' and 'shape'"
+            )
         dtype = spec.get("dtype")
         shape = spec.get("shape")
         if dtype is None or shape is None:
             raise DatasetError(f"{path}: feature {name!r} needs 'dtype' and 'shape'")
+        if (
+            not isinstance(shape, list | tuple)
+            or not shape
+            or any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in shape)
+        ):
+            raise DatasetError(
+                f"{path}: feature {name!r} has shape {shape!r}; expected a list of positive integers, e.g. [26]"
+            )
         names = _flat_names(spec.get("names")) if dtype not in ("video", "image") else None
-        features[name] = Feature(name, dtype, tuple(int(s) for s in shape), names)
+        features[name] = Feature(name, str(dtype), tuple(int(s) for s in shape), names)
     for needed in (ACTION, STATE):
         if needed not in features:
             raise DatasetError(f"{path}: feature {needed!r} is required by ESPADA and is not declared")
     return DatasetInfo(
         root=root,
         codebase_version=version,
-        fps=float(raw["fps"]),
+        fps=float(fps),
         robot_type=raw.get("robot_type"),
         total_episodes=int(raw.get("total_episodes", 0)),
         total_frames=int(raw.get("total_frames", 0)),
@@ -366,7 +388,14 @@ class DatasetReader:
             yield from self._read_file(data_file, group)
 
     def _columns(self, path: Path) -> list[str]:
-        names = pq.read_schema(path).names
+        try:
+            names = pq.read_schema(path).names
+        except (pa.ArrowInvalid, OSError) as exc:
+            size = path.stat().st_size if path.exists() else 0
+            raise DatasetError(
+                f"{path}: not a readable Parquet file ({size} bytes; {' '.join(str(exc).split())}); "
+                "expected the episode's data table (truncated or empty?)"
+            ) from None
         cols = ["episode_index", "frame_index", "timestamp"]
         missing = [c for c in [*cols, ACTION, STATE] if c not in names]
         if missing:
@@ -378,11 +407,19 @@ class DatasetReader:
             ep = metas[0].episode_index
             raise DatasetError(f"{path}: data file of episode {ep} is listed in the metadata but absent")
         cols = self._columns(path)
-        if len(metas) == 1 and metas[0].dataset_from_index is None:
+        try:
             table = pq.read_table(path, columns=cols)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise DatasetError(f"{path}: cannot read the data table ({' '.join(str(exc).split())})") from None
+        if len(metas) == 1 and metas[0].dataset_from_index is None:
+            others = sorted(set(table.column("episode_index").to_pylist()) - {metas[0].episode_index})
+            if others:
+                raise DatasetError(
+                    f"{path}: column 'episode_index' holds episode(s) {others[:10]}; this file is episode "
+                    f"{metas[0].episode_index}'s (expected only {metas[0].episode_index})"
+                )
             yield self._episode_from(table, metas[0], path)
             return
-        table = pq.read_table(path, columns=cols)
         ep_col = table.column("episode_index").to_numpy()
         contiguous = bool(ep_col.size == 0 or (np.diff(ep_col) >= 0).all())
         for meta in metas:
@@ -435,20 +472,41 @@ class DatasetReader:
         if not np.array_equal(order, np.arange(order.size)):
             table = table.take(pa.array(order))
             frame_index = frame_index[order]
-        if table.num_rows != meta.length:
-            log.warning(
-                "%s: episode %d has %d rows but the metadata says length %d",
-                path,
-                meta.episode_index,
-                table.num_rows,
-                meta.length,
+        ep = meta.episode_index
+        dup = np.unique(frame_index[1:][frame_index[1:] == frame_index[:-1]])
+        if dup.size:
+            raise DatasetError(
+                f"{path}: episode {ep}, column 'frame_index': frame(s) {_ranges(dup.tolist())} appear more than "
+                "once; expected each frame once"
             )
+        expected = np.arange(meta.length)
+        if frame_index.size != meta.length or not np.array_equal(frame_index, expected):
+            missing = np.setdiff1d(expected, frame_index)
+            extra = np.setdiff1d(frame_index, expected)
+            what = []
+            if missing.size:
+                what.append(f"frame(s) {_ranges(missing.tolist())} missing")
+            if extra.size:
+                what.append(f"frame(s) {_ranges(extra.tolist())} beyond the episode")
+            raise DatasetError(
+                f"{path}: episode {ep}, column 'frame_index': {table.num_rows} rows ({'; '.join(what)}); expected "
+                f"frames 0..{meta.length - 1} (length {meta.length} in the episode metadata)"
+            )
+        timestamp = table.column("timestamp").to_numpy().astype(np.float64)
+        if timestamp.size > 1:
+            step = float(np.median(np.diff(timestamp)))
+            if not math.isfinite(step) or abs(step * self.info.fps - 1.0) > 0.05:
+                raise DatasetError(
+                    f"{path}: episode {ep}, column 'timestamp' advances by {step:.6g} s per frame "
+                    f"({1 / step if step > 0 else float('nan'):.4g} fps) but meta/info.json says fps "
+                    f"{self.info.fps:g}; expected 1/fps = {1 / self.info.fps:.6g} s"
+                )
         names = table.column_names
         return Episode(
             meta=meta,
             fps=self.info.fps,
             frame_index=frame_index.astype(np.int64),
-            timestamp=table.column("timestamp").to_numpy().astype(np.float64),
+            timestamp=timestamp,
             action=self._array(table, ACTION, meta, path),
             state=self._array(table, STATE, meta, path),
             env_state=self._array(table, ENV_STATE, meta, path) if ENV_STATE in names else None,

@@ -1,0 +1,114 @@
+"""Lineage audits that cannot be fooled: a missing manifest, a swapped upstream folder, edited params,
+an edited episode file and an edited output are each a drift `espada lineage --verify` names."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from flows.cli import app
+from flows.lineage import lineage, verify
+from tasks.contract import run_stage
+from tasks.params import CompileParams, Params, PropagateParams
+from tests.factories import make_v3_dataset
+
+
+@pytest.fixture
+def chain(tmp_path: Path) -> Path:
+    """raw -> seed_labels -> propagate -> compile in a project folder; returns the data folder."""
+    (tmp_path / ".git").mkdir()
+    data = tmp_path / "data"
+    raw = make_v3_dataset(data / "raw", lengths=[50, 60, 55], dim=4)
+    p = Params(compile=CompileParams(chunk_size=20, write_dataset=False))
+    run_stage("seed_labels", {"dataset": raw}, p, data / "seed")
+    run_stage("propagate", {"dataset": raw, "seed_labels": data / "seed"}, p, data / "prop")
+    run_stage("compile", {"dataset": raw, "labels": data / "prop"}, p, data / "compiled")
+    return data
+
+
+def drifts(data: Path) -> list[str]:
+    return [str(d) for d in verify(lineage(data / "compiled"))]
+
+
+def verify_cli(data: Path) -> tuple[int, str]:
+    res = CliRunner().invoke(app, ["lineage", str(data / "compiled"), "--verify"])
+    return res.exit_code, " ".join(res.output.split())
+
+
+def test_an_intact_chain_verifies(chain: Path) -> None:
+    nodes = lineage(chain / "compiled")
+    assert [n.stage for n in nodes] == ["raw", "seed_labels", "propagate", "compile"]
+    assert nodes[0].path == (chain / "raw").resolve() and all(n.run for n in nodes[1:])
+    assert drifts(chain) == []
+    code, out = verify_cli(chain)
+    assert code == 0 and "verified: 4 artefact(s)" in out
+
+
+def test_a_missing_stage_manifest_is_a_drift_not_a_raw_input(chain: Path) -> None:
+    (chain / "seed" / "manifest.json").unlink()
+    found = drifts(chain)
+    assert any("seed/manifest.json: missing; 'seed_labels' should be a stage output" in d for d in found), (
+        found
+    )
+    code, out = verify_cli(chain)
+    assert code == 1 and "should be a stage output" in out
+
+
+def test_an_upstream_folder_replaced_by_another_runs_output_is_caught(chain: Path, tmp_path: Path) -> None:
+    other = tmp_path / "other"
+    run_stage(
+        "propagate",
+        {"dataset": chain / "raw", "seed_labels": chain / "seed"},
+        Params(propagate=PropagateParams(rho=0.2)),
+        other / "prop",
+    )
+    shutil.rmtree(chain / "prop")
+    shutil.copytree(other / "prop", chain / "prop")
+    found = drifts(chain)
+    assert any(d.startswith("input 'labels' = data/prop (stage compile)") for d in found), found
+    assert verify_cli(chain)[0] == 1
+
+
+def test_edited_params_in_a_manifest_are_caught(chain: Path) -> None:
+    path = chain / "prop" / "manifest.json"
+    doc = json.loads(path.read_text())
+    doc["params"]["propagate"]["rho"] = 0.08  # claim another setting than the one that ran
+    path.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    found = drifts(chain)
+    assert any("prop/manifest.json (stage propagate): its fingerprint does not follow" in d for d in found), (
+        found
+    )
+
+
+def test_an_edited_episode_file_is_caught(chain: Path) -> None:
+    data_file = next((chain / "raw" / "data").rglob("*.parquet"))
+    t = pq.read_table(data_file)
+    pq.write_table(t, data_file, compression="snappy")  # same rows, other bytes: the file changed
+    found = drifts(chain)
+    assert any(d.startswith("input 'dataset' = data/raw (stage propagate)") for d in found), found
+
+
+def test_an_edited_output_is_caught(chain: Path) -> None:
+    seg = chain / "prop" / "segments.parquet"
+    pq.write_table(pq.read_table(seg).slice(1), seg)
+    found = drifts(chain)
+    assert any("prop/segments.parquet (stage propagate)" in d for d in found), found
+    code, out = verify_cli(chain)
+    assert code == 1 and "segments.parquet" in out
+
+
+def test_a_cached_run_shows_the_params_in_effect(chain: Path) -> None:
+    run = run_stage(
+        "propagate",
+        {"dataset": chain / "raw", "seed_labels": chain / "seed"},
+        Params(compile=CompileParams(chunk_size=77)),  # a section propagate does not read
+        chain / "prop",
+    )
+    assert run.state == "up_to_date"
+    assert run.manifest.params["propagate"] == PropagateParams().model_dump(mode="json")
+    assert "compile" not in run.manifest.params

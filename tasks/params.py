@@ -408,10 +408,18 @@ class CompileParams(_Section):
     instead of naming them in one warning."""
     write_dataset: bool = True
     """False: write only ``replicas.parquet`` and ``compile.json`` (no LeRobot dataset; streams)."""
-    video: bool = True
-    """Re-encode the source's video cameras into the compiled dataset (False: state-only output)."""
-    require_video: bool = False
-    """Fail when a camera's source video is missing, instead of leaving that camera out with a warning."""
+    video: Literal["reference", "reencode", "none"] = "reference"
+    """Cameras of the compiled dataset. ``reference``: the source video files themselves (linked), each
+    row keeping its source frame's timestamp, so every frame lerobot returns is the source frame, bit for
+    bit, and nothing is decoded or encoded (:mod:`tasks.compile.reference`); ``reencode``: the kept frames
+    decoded and encoded again with ``vcodec`` (evenly spaced timestamps, for tools that need them);
+    ``none``: no cameras."""
+    missing_video: Literal["drop_camera", "drop_episodes", "fail"] = "drop_camera"
+    """When some compiled episodes have no video for a camera (lerobot needs every episode to have every
+    camera): leave the camera out, leave those episodes out, or fail; the choice is named in one warning."""
+    val_fraction: float = Field(0.0, ge=0.0, lt=1.0)
+    """Share of source episodes (the last ones) whose replicas form ``meta/info.json``'s ``val`` split; all
+    replicas of a source episode are on one side, so no source leaks between train and validation."""
     min_replica_frames: int = Field(2, ge=1)
     """Replicas keeping fewer frames than this are not written (only very short episodes have them)."""
     writer: Literal["bulk", "add_frame"] = "bulk"
@@ -523,6 +531,7 @@ MOVED = {
     ("propagate", "workers"): "is an execution option now (the --workers flag), not a parameter",
     ("sample", "workers"): "is an execution option now (the --workers flag), not a parameter",
     ("tracks", "episodes"): "is the --episodes option now (every stage and espada run take it)",
+    ("compile", "require_video"): "is compile.missing_video now (drop_camera, drop_episodes or fail)",
 }
 """Keys that moved or became execution options (``--workers``), with a message instead of 'extra input'."""
 
@@ -532,6 +541,12 @@ def _moved_keys(data: dict[str, Any], where: str) -> None:
         if isinstance(data.get(section), dict) and key in data[section]:
             what = target if " " in target else f"moved to the top-level section {target!r}"
             raise ParamsError(f"{where}: {section}.{key} {what}")
+    video = data.get("compile", {}).get("video") if isinstance(data.get("compile"), dict) else None
+    if isinstance(video, bool):
+        raise ParamsError(
+            f"{where}: compile.video is {video!r}; it is one of reference, reencode or none now "
+            "(true was reencode, false none)"
+        )
 
 
 def parse_params(data: dict[str, Any] | None, where: str = "params.yaml") -> Params:

@@ -54,9 +54,11 @@ from tasks.compile.rbd import (
     recommend_horizon,
     replica_count,
 )
+from tasks.compile.reference import attach_reference_videos
 from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
 from tasks.dataset.writer import EpisodeWriter
+from tasks.errors import InputError
 from tasks.execution import current
 from tasks.params import CompileParams, Params
 from tasks.schemas import LABELS, REPLICAS_FILE, TableWriter
@@ -73,66 +75,103 @@ class MissingCameraWarning(UserWarning):
     """A camera is left out of the compiled dataset because its source videos are missing."""
 
 
-def compiled_features(info: DatasetInfo, cameras: tuple[str, ...]) -> dict[str, dict[str, Any]]:
-    """lerobot feature spec of the compiled dataset: the source's state, action, env state and cameras."""
+PROVENANCE = {
+    "source_episode_index": "the source episode this compiled frame's observation comes from",
+    "source_frame_index": "the source frame whose observation this compiled frame is",
+    "espada_label": "0 casual, 1 precision (the label that chose the frame's downsampling factor)",
+}
+"""Per-frame provenance features of a compiled dataset (int64, shape (1,)), visible to any training
+script and to ``lerobot-dataset-viz``."""
+
+
+def compiled_features(
+    info: DatasetInfo, cameras: tuple[str, ...], reencode: bool = True
+) -> dict[str, dict[str, Any]]:
+    """lerobot feature spec of the compiled dataset: the source's state, action and env state, the
+    provenance features and (re-encoded) cameras; reference cameras are attached after writing."""
     out: dict[str, dict[str, Any]] = {}
     for key in (STATE, ACTION, ENV_STATE):
         if key in info.features:
             f = info.features[key]
             names = list(f.names) if f.names and len(f.names) == info.dim(key) else None
             out[key] = {"dtype": "float32", "shape": tuple(f.shape), "names": names}
-    for cam in cameras:
-        out[cam] = {
-            "dtype": "video",
-            "shape": tuple(info.features[cam].shape),
-            "names": ["height", "width", "channels"],
-        }
+    for key in PROVENANCE:
+        out[key] = {"dtype": "int64", "shape": (1,), "names": None}
+    if reencode:
+        for cam in cameras:
+            out[cam] = {
+                "dtype": "video",
+                "shape": tuple(info.features[cam].shape),
+                "names": ["height", "width", "channels"],
+            }
     return out
 
 
 def select_cameras(
-    reader: DatasetReader, params: CompileParams, episodes: list[int] | None = None
-) -> tuple[tuple[str, ...], dict[str, str]]:
-    """Cameras of the compiled dataset, and the ones left out with the reason.
+    reader: DatasetReader, params: CompileParams, episodes: list[int]
+) -> tuple[tuple[str, ...], list[int], dict[str, str]]:
+    """Cameras of the compiled dataset, the episodes compiled, and what was left out (with the reason).
 
-    A camera is left out (with a :class:`MissingCameraWarning`) when any compiled episode's video of it
-    is absent on disk, since every compiled episode needs every camera; with ``require_video`` that is an
-    error. ``image``-dtype cameras (frames inside Parquet) are not supported.
+    lerobot needs every episode to have every camera: when some compiled episodes have no video of a
+    camera, ``compile.missing_video`` says whether the camera (``drop_camera``) or those episodes
+    (``drop_episodes``) are left out, or the compile fails; the choice is named in one warning line.
+    ``image``-dtype cameras (frames inside Parquet) are not supported.
     """
-    metas = {i: reader.episodes[i] for i in (episodes if episodes is not None else reader.episode_indices)}
     info = reader.info
     skipped: dict[str, str] = {}
     if not params.write_dataset:
-        return (), {cam: "write_dataset is false" for cam in info.cameras}
-    if not params.video:
-        return (), {cam: "compile.video is false" for cam in info.cameras}
-    keep = []
+        return (), episodes, {cam: "compile.write_dataset is false" for cam in info.cameras}
+    if params.video == "none":
+        return (), episodes, {cam: "compile.video is none" for cam in info.cameras}
+    keep: list[str] = []
+    chosen = list(episodes)
     for cam in info.cameras:
         if info.features[cam].dtype != "video":
             reason = "image-dtype camera (frames stored in Parquet) is not supported by compile"
-        else:
-            missing = [i for i, m in metas.items() if cam not in m.videos or not m.videos[cam].exists]
-            if not missing:
-                keep.append(cam)
-                continue
-            ex = metas[missing[0]].videos.get(cam)
-            where = (
-                ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
+            warnings.warn(
+                f"{reader.root}: camera {cam!r} left out: {reason}", MissingCameraWarning, stacklevel=3
             )
-            reason = (
-                f"source video missing for {len(missing)} of {len(metas)} compiled episodes "
-                f"(first: episode {missing[0]}, {where})"
+            skipped[cam] = reason
+            continue
+        missing = [
+            e
+            for e in chosen
+            if cam not in reader.episodes[e].videos or not reader.episodes[e].videos[cam].exists
+        ]
+        if not missing:
+            keep.append(cam)
+            continue
+        ex = reader.episodes[missing[0]].videos.get(cam)
+        where = ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
+        reason = (
+            f"source video missing for {len(missing)} of {len(chosen)} compiled episodes "
+            f"(episodes {_ranges(missing)}; first: {where})"
+        )
+        if params.missing_video == "fail" or (
+            params.missing_video == "drop_episodes" and len(missing) == len(chosen)
+        ):
+            raise DatasetError(
+                f"{reader.root}: camera {cam!r}: {reason}; compile.missing_video is {params.missing_video}"
             )
-        if params.require_video:
-            raise DatasetError(f"{reader.root}: camera {cam!r}: {reason}; compile.require_video is true")
+        if params.missing_video == "drop_episodes":
+            chosen = [e for e in chosen if e not in set(missing)]
+            keep.append(cam)
+            skipped[f"{cam}:episodes"] = reason
+            warnings.warn(
+                f"{reader.root}: camera {cam!r}: {reason}; those episodes are left out (compile.missing_video: "
+                f"drop_episodes), {len(chosen)} compiled with the camera",
+                MissingCameraWarning,
+                stacklevel=3,
+            )
+            continue
         skipped[cam] = reason
         warnings.warn(
-            f"{reader.root}: camera {cam!r} left out of the compiled dataset: {reason}. Set "
-            "compile.require_video: true to fail instead.",
+            f"{reader.root}: camera {cam!r} left out of the compiled dataset: {reason}; every episode is compiled "
+            "without it (compile.missing_video: drop_episodes keeps the camera for the episodes that have it)",
             MissingCameraWarning,
             stacklevel=3,
         )
-    return tuple(keep), skipped
+    return tuple(keep), chosen, skipped
 
 
 _LABEL_NAMES = pa.array(LABELS, pa.string())
@@ -306,7 +345,7 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
     """Compile an accelerated LeRobot dataset from the ``dataset`` input and its casual/precision ``labels``.
 
     ``labels`` is a propagate output folder (``frame_labels.parquet`` preferred, else
-    ``segments.parquet``) or one Parquet file of either schema. The episodes compiled are those with
+    ``segments.parquet``) or one segments/frame_labels file. The episodes compiled are those with
     labels (all of ``--episodes`` when given, each labelled on every frame); labelled-but-left-out and
     unlabelled episodes are named in one warning (an error with ``compile.require_all``).
     """
@@ -320,15 +359,23 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
     lengths = {i: m.length for i, m in reader.episodes.items()}
     codes, labels_path, labels_schema = load_frame_codes(labels, lengths)
     episodes = select_episodes(dataset, labels_path, sorted(codes), sorted(lengths), inputs.episodes, cp)
+    cameras, episodes, skipped_cameras = select_cameras(reader, cp, episodes)
+    reference = cp.video == "reference" and bool(cameras)
+    if reference and cp.writer != "bulk":
+        raise InputError(
+            "compile.video: reference keeps each row's source timestamp, which only the bulk writer can write; "
+            "set compile.writer: bulk (or compile.video: reencode)"
+        )
     factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
-    cameras, skipped_cameras = select_cameras(reader, cp, episodes)
-    features = compiled_features(info, cameras)
+    features = compiled_features(info, cameras, reencode=cp.video == "reencode")
     repo_id = cp.repo_id or f"{dataset.name}_espada"
     tally = _Tally(cp.chunk_size)
-    seconds = dict.fromkeys(("read", "plan", "decode", "write", "finalize"), 0.0)
+    seconds = dict.fromkeys(("read", "plan", "decode", "write", "finalize", "videos"), 0.0)
     progress = current().progress
     tmp = out_dir
     writer = None
+    sources: list[int] = []
+    replica_lengths: list[int] = []
     if cp.write_dataset:
         tmp.rmdir()  # LeRobotDataset.create makes its root itself
         writer = EpisodeWriter(
@@ -341,6 +388,7 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             vcodec=cp.vcodec,
             max_episode_frames=max(lengths[e] for e in episodes),
         )
+    reencoded = cameras if cp.video == "reencode" else ()
     with writer or nullcontext(), TableWriter(tmp / REPLICAS_FILE, "replicas") as rows:
         stream = _timed(reader.iter_episodes(episodes), seconds, "read")
         for ep in track(
@@ -353,11 +401,9 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
         ):
             t0 = time.perf_counter()
             c = codes[ep.index]
-            if c.size != len(ep) or not np.array_equal(ep.frame_index, np.arange(len(ep))):
+            if c.size != len(ep):
                 raise LabelsError(
-                    f"{dataset}: episode {ep.index} has {len(ep)} rows (frame_index "
-                    f"{int(ep.frame_index[0])}..{int(ep.frame_index[-1])}) but its metadata length, which "
-                    f"the labels were checked against, is {c.size}; expected frame_index 0..{c.size - 1}"
+                    f"{dataset}: episode {ep.index} has {len(ep)} rows but its labels cover {c.size} frames"
                 )
             compiled, skipped, short = plan_episode(c, ep.state, factor_of, cp)
             first = tally.counts["replicas"]
@@ -376,7 +422,7 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
                 cam: decode_episode_frames(
                     reader.video(ep.index, cam), info.fps, len(ep), needed, info.features[cam].shape
                 )
-                for cam in cameras
+                for cam in reencoded
             }
             seconds["decode"] += time.perf_counter() - t0
 
@@ -384,11 +430,25 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             task = _episode_task(ep.meta.tasks, ep.index)
             for cr in compiled:
                 kept = cr.replica.frames
-                columns = {STATE: ep.state[kept], ACTION: ep.action[cr.action_frames]}
+                n = kept.size
+                columns = {
+                    STATE: ep.state[kept],
+                    ACTION: ep.action[cr.action_frames],
+                    "source_episode_index": np.full((n, 1), ep.index, dtype=np.int64),
+                    "source_frame_index": kept.astype(np.int64).reshape(n, 1),
+                    "espada_label": cr.codes.astype(np.int64).reshape(n, 1),
+                }
                 if ENV_STATE in features:
                     assert ep.env_state is not None
                     columns[ENV_STATE] = ep.env_state[kept]
-                writer.write_episode(task, columns, {cam: images[cam][kept] for cam in cameras})
+                writer.write_episode(
+                    task,
+                    columns,
+                    {cam: images[cam][kept] for cam in reencoded},
+                    timestamps=ep.timestamp[kept] if reference else None,
+                )
+                sources.append(ep.index)
+                replica_lengths.append(n)
             del images
             seconds["write"] += time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -398,8 +458,14 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             f"{dataset}: no replica keeps at least compile.min_replica_frames={cp.min_replica_frames} "
             "frames; nothing to compile"
         )
+    videos: dict[str, Any] = {}
+    if writer is not None and reference:
+        t0 = time.perf_counter()
+        videos = attach_reference_videos(tmp, reader, cameras, sources, replica_lengths)
+        seconds["videos"] = time.perf_counter() - t0
+    split = write_splits(tmp, sources, cp.val_fraction) if writer is not None else None
     summary = _summary(
-        labels_path.name, labels_schema, repo_id, cp, fps, tally, cameras, skipped_cameras, episodes
+        labels_path.name, labels_schema, repo_id, cp, fps, tally, cameras, skipped_cameras, episodes, split
     )
     (tmp / COMPILE_JSON).write_text(json.dumps(summary, indent=2) + "\n")
     outputs = [REPLICAS_FILE, COMPILE_JSON]
@@ -412,15 +478,45 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
         backend={
             "lerobot": lerobot.__version__,
             "writer": cp.writer if cp.write_dataset else None,
-            "vcodec": cp.vcodec if cameras else None,
+            "video": cp.video if cameras else None,
+            "vcodec": cp.vcodec if reencoded else None,
         },
         metrics={
             key: summary[key]
             for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
         }
         | {"chunk_horizon": summary["chunk_horizon"]["recommended"]},
-        timings={"seconds": {key: round(v, 3) for key, v in seconds.items()}},
+        timings={"seconds": {key: round(v, 3) for key, v in seconds.items()}, "videos": videos},
     )
+
+
+def write_splits(root: Path, sources: list[int], val_fraction: float) -> dict[str, Any]:
+    """``meta/info.json`` ``splits`` with every replica of a source episode on the same side: the last
+    ``ceil(val_fraction * sources)`` source episodes' replicas (contiguous, at the end) are ``val``."""
+    import math
+
+    order = list(dict.fromkeys(sources))
+    n_val = math.ceil(val_fraction * len(order)) if val_fraction > 0 else 0
+    if val_fraction > 0 and n_val >= len(order):
+        raise InputError(
+            f"compile.val_fraction {val_fraction} leaves no source episode for training ({len(order)} in all)"
+        )
+    val_sources = set(order[len(order) - n_val :])
+    first_val = next((i for i, s in enumerate(sources) if s in val_sources), len(sources))
+    if any(s not in val_sources for s in sources[first_val:]):
+        raise RuntimeError("replicas of one source episode are not contiguous; cannot split without leaking")
+    splits = {"train": f"0:{first_val}"}
+    if n_val:
+        splits["val"] = f"{first_val}:{len(sources)}"
+    info_path = root / "meta" / "info.json"
+    doc = json.loads(info_path.read_text())
+    doc["splits"] = splits
+    info_path.write_text(json.dumps(doc, indent=4) + "\n")
+    return {
+        "splits": splits,
+        "train_episodes": list(range(first_val)),
+        "val_source_episodes": sorted(val_sources),
+    }
 
 
 def select_episodes(
@@ -486,6 +582,7 @@ def _summary(
     cameras: tuple[str, ...],
     skipped_cameras: dict[str, str],
     episodes: list[int],
+    split: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     body = tally.summary()
     recommended = body["chunk_horizon"]["recommended"]
@@ -499,6 +596,9 @@ def _summary(
         f"--policy.chunk_size={k}",
         f"--policy.n_action_steps={k}",
     ]
+    if split is not None and "val" in split["splits"]:
+        # lerobot-train has no split option: train on the train side's replica episodes only.
+        flags.append(f"--dataset.episodes=[{','.join(str(e) for e in split['train_episodes'])}]")
     return {
         "labels": labels_file,
         "labels_schema": labels_schema,
@@ -511,6 +611,9 @@ def _summary(
         "dataset_written": params.write_dataset,
         "repo_id": repo_id if params.write_dataset else None,
         "cameras": list(cameras),
+        "video": params.video if cameras else None,
         "cameras_skipped": skipped_cameras,
+        "splits": split["splits"] if split else None,
+        "val_source_episodes": split["val_source_episodes"] if split else [],
         "lerobot_train": {"flags": flags},
     }

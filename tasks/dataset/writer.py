@@ -188,8 +188,9 @@ class EpisodeWriter:
             raise ValueError(f"episode columns must have one equal, non-zero length; got {sizes}")
         for k, v in columns.items():
             want = (n, *self.features[k]["shape"])
-            if v.shape != want or v.dtype != np.float32:
-                raise ValueError(f"column {k!r}: got {v.dtype} {v.shape}, expected float32 {want}")
+            dtype = np.dtype(self.features[k]["dtype"])
+            if v.shape != want or v.dtype != dtype:
+                raise ValueError(f"column {k!r}: got {v.dtype} {v.shape}, expected {dtype} {want}")
         for k, v in images.items():
             want = (n, *self.features[k]["shape"])
             if v.shape != want or v.dtype != np.uint8:
@@ -197,11 +198,19 @@ class EpisodeWriter:
         return n
 
     def write_episode(
-        self, task: str, columns: Mapping[str, np.ndarray], images: Mapping[str, np.ndarray] | None = None
+        self,
+        task: str,
+        columns: Mapping[str, np.ndarray],
+        images: Mapping[str, np.ndarray] | None = None,
+        timestamps: np.ndarray | None = None,
     ) -> None:
-        """Append one episode: ``columns`` are ``(n, *shape)`` float32, ``images`` ``(n, H, W, 3)`` uint8."""
+        """Append one episode: ``columns`` are ``(n, *shape)`` arrays of their feature's dtype, ``images``
+        ``(n, H, W, 3)`` uint8. ``timestamps`` (bulk mode, no images): each row's own timestamp instead of
+        ``frame_index / fps`` (compile's reference videos keep the source frames' timestamps)."""
         images = dict(images or {})
         n = self._check(columns, images)
+        if timestamps is not None and (self.mode != "bulk" or images or len(timestamps) != n):
+            raise ValueError("row timestamps are written by the bulk writer, without images, one per row")
         ds = self.dataset
         if self.mode == "add_frame" or images:
             for i in range(n):
@@ -216,7 +225,11 @@ class EpisodeWriter:
             buffer["task"] = [task] * n
             buffer["frame_index"] = np.arange(n, dtype=np.int64)
             # What add_frame stores: frame_index / fps (cast to the float32 feature on write).
-            buffer["timestamp"] = np.arange(n, dtype=np.float64) / self.fps
+            buffer["timestamp"] = (
+                np.arange(n, dtype=np.float64) / self.fps
+                if timestamps is None
+                else np.asarray(timestamps, dtype=np.float64)
+            )
             for k, v in columns.items():
                 buffer[k] = np.ascontiguousarray(v)
             ds.save_episode(episode_data=buffer)

@@ -577,7 +577,7 @@ def video_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
 def test_cameras_are_reencoded_with_the_kept_frames(video_dataset: tuple[Path, Path], tmp_path: Path) -> None:
     ds, labels = video_dataset
     out = tmp_path / "out"
-    compile_dataset(ds, labels, out, CompileParams(chunk_size=10))
+    compile_dataset(ds, labels, out, CompileParams(chunk_size=10, video="reencode"))
     rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
     loaded = _load(out)
     assert loaded.meta.video_keys == [CAM] and loaded.num_frames == len(rep)
@@ -598,7 +598,7 @@ def test_missing_videos_skip_the_camera_or_fail(video_dataset: tuple[Path, Path]
     for mp4 in (broken / "videos").rglob("*.mp4"):
         mp4.unlink()
     with pytest.raises(DatasetError, match=r"camera 'observation.images.top': source video missing"):
-        compile_dataset(broken, labels, tmp_path / "strict", CompileParams(require_video=True))
+        compile_dataset(broken, labels, tmp_path / "strict", CompileParams(missing_video="fail"))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         compile_dataset(broken, labels, tmp_path / "out", CompileParams(chunk_size=10))

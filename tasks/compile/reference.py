@@ -1,0 +1,194 @@
+"""``compile.video: reference``: the compiled dataset's cameras are the source videos themselves.
+
+No frame is decoded or encoded. Stock lerobot (0.4.4) decodes the frame of a row at
+``episode["videos/<cam>/from_timestamp"] + row["timestamp"]`` in the episode's video file
+(``LeRobotDataset._query_videos``), and the frames of a delta-timestamp query through the queried rows'
+own ``timestamp`` (``_get_query_timestamps``). So a compiled replica whose rows keep their source
+frames' ``timestamp`` and whose episode metadata points at the source episode's video file and
+``from_timestamp`` returns, for every kept frame, the source frame itself, bit for bit.
+``tests/tasks/test_compile_video.py`` fails if a lerobot upgrade changes that.
+
+After the state/action part of the dataset is written through lerobot's API (with the rows' source
+timestamps), :func:`attach_reference_videos`:
+
+1. links every source video file a compiled episode uses into ``videos/<cam>/chunk-XXX/file-YYY.mp4``
+   (hard links where the file system allows, else copies; never symlinks, so the folder stays
+   self-contained for ``push_to_hub`` and DVC, whose cache stores each video once);
+2. adds the camera features (shape, names and the source's video ``info``) and lerobot's v3.0
+   ``video_path`` template to ``meta/info.json``;
+3. adds ``videos/<cam>/{chunk_index,file_index,from_timestamp,to_timestamp}`` and the per-episode
+   ``stats/<cam>/*`` columns (the source episode's) to ``meta/episodes``, and the camera's aggregated
+   statistics to ``meta/stats.json`` (what policies normalise images with).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tasks.dataset.reader import DatasetReader, VideoRef
+from tasks.errors import InputError
+
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+STAT_KEYS = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
+
+
+def link_or_copy(src: Path, dst: Path) -> str:
+    """Hard-link ``src`` at ``dst`` (same file system), else copy it; returns ``"link"`` or ``"copy"``."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+        return "link"
+    except OSError:
+        shutil.copy2(src, dst)
+        return "copy"
+
+
+def source_camera_stats(reader: DatasetReader, camera: str) -> dict[int, dict[str, np.ndarray]]:
+    """Per source episode, lerobot's statistics of ``camera`` (v3.0: ``meta/episodes``; v2.1:
+    ``meta/episodes_stats.jsonl``); episodes without them are absent."""
+    out: dict[int, dict[str, np.ndarray]] = {}
+    root = reader.root
+    if reader.info.codebase_version == "v3.0":
+        for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+            names = pq.read_schema(f).names
+            cols = [f"stats/{camera}/{k}" for k in STAT_KEYS if f"stats/{camera}/{k}" in names]
+            if not cols:
+                continue
+            t = pq.read_table(f, columns=["episode_index", *cols]).to_pydict()
+            for i, ep in enumerate(t["episode_index"]):
+                out[int(ep)] = {c.rsplit("/", 1)[1]: np.asarray(t[c][i], dtype=np.float64) for c in cols}
+    else:
+        path = root / "meta" / "episodes_stats.jsonl"
+        if path.is_file():
+            for line in path.read_text().splitlines():
+                if not line.strip():
+                    continue
+                rec = json.loads(line)
+                stats = (rec.get("stats") or {}).get(camera)
+                if stats:
+                    out[int(rec["episode_index"])] = {
+                        k: np.asarray(v, dtype=np.float64) for k, v in stats.items()
+                    }
+    return out
+
+
+def _file_slots(refs: Sequence[VideoRef], chunks_size: int) -> dict[Path, tuple[int, int]]:
+    """(chunk_index, file_index) of each distinct source video file, in first-use order."""
+    slots: dict[Path, tuple[int, int]] = {}
+    for ref in refs:
+        if ref.path not in slots:
+            k = len(slots)
+            slots[ref.path] = (k // chunks_size, k % chunks_size)
+    return slots
+
+
+def attach_reference_videos(
+    root: Path,
+    reader: DatasetReader,
+    cameras: Sequence[str],
+    sources: Sequence[int],
+    lengths: Sequence[int],
+) -> dict[str, Any]:
+    """Point the compiled dataset at ``root`` to the source videos (see the module docstring).
+
+    ``sources[i]`` is the source episode of compiled episode ``i`` and ``lengths[i]`` its frame count.
+    Returns what was linked (for the manifest's backend and the run record).
+    """
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    chunks_size = int(info.get("chunks_size", 1000))
+    src_info = json.loads((reader.root / "meta" / "info.json").read_text())
+    linked: dict[str, Any] = {"files": 0, "bytes": 0, "copies": 0}
+    columns: dict[str, list[Any]] = {}
+    stats_rows: dict[str, list[dict[str, np.ndarray]]] = {}
+    for cam in cameras:
+        refs = [reader.video(ep, cam) for ep in sources]
+        slots = _file_slots(refs, chunks_size)
+        for path, (chunk, file) in slots.items():
+            dst = root / VIDEO_PATH.format(video_key=cam, chunk_index=chunk, file_index=file)
+            how = link_or_copy(path, dst)
+            linked["files"] += 1
+            linked["bytes"] += dst.stat().st_size
+            linked["copies"] += how == "copy"
+        fps = float(reader.info.fps)
+        columns[f"videos/{cam}/chunk_index"] = [slots[r.path][0] for r in refs]
+        columns[f"videos/{cam}/file_index"] = [slots[r.path][1] for r in refs]
+        columns[f"videos/{cam}/from_timestamp"] = [float(r.from_timestamp or 0.0) for r in refs]
+        columns[f"videos/{cam}/to_timestamp"] = [
+            float(r.to_timestamp)
+            if r.to_timestamp is not None
+            else float(r.from_timestamp or 0.0) + reader.episode(ep).length / fps
+            for r, ep in zip(refs, sources, strict=True)
+        ]
+        per_source = source_camera_stats(reader, cam)
+        if all(ep in per_source for ep in sources):
+            stats_rows[cam] = [
+                {**per_source[ep], "count": np.asarray([n], dtype=np.float64)}
+                for ep, n in zip(sources, lengths, strict=True)
+            ]
+        feature = dict(src_info["features"][cam])
+        info["features"][cam] = {
+            "dtype": "video",
+            "shape": list(feature["shape"]),
+            "names": feature.get("names") or ["height", "width", "channels"],
+            "info": feature.get("info") or {"video.fps": reader.info.fps},
+        }
+    info["video_path"] = VIDEO_PATH
+    info_path.write_text(json.dumps(info, indent=4) + "\n")
+    _add_episode_columns(root, columns, stats_rows)
+    _add_aggregate_stats(root, stats_rows)
+    linked["cameras"] = list(cameras)
+    linked["stats"] = sorted(stats_rows)
+    return linked
+
+
+def _add_episode_columns(
+    root: Path, columns: Mapping[str, list[Any]], stats: Mapping[str, list[dict[str, np.ndarray]]]
+) -> None:
+    """Append the video and camera-stats columns to every ``meta/episodes`` file, rows in episode order."""
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    offset = 0
+    for f in files:
+        t = pq.read_table(f)
+        n = t.num_rows
+        eps = t.column("episode_index").to_numpy()
+        if not np.array_equal(eps, np.arange(offset, offset + n)):
+            raise InputError(
+                f"{f}: episodes are not in order {offset}..{offset + n - 1}; cannot attach the videos"
+            )
+        for name, values in columns.items():
+            typ = pa.int64() if name.endswith("_index") else pa.float64()
+            t = t.append_column(name, pa.array(values[offset : offset + n], typ))
+        for cam, rows in stats.items():
+            for key in STAT_KEYS:
+                if key not in rows[0]:
+                    continue
+                vals = [r[key].tolist() for r in rows[offset : offset + n]]
+                t = t.append_column(f"stats/{cam}/{key}", pa.array(vals))
+        tmp = f.with_name(f".{f.name}.tmp")
+        pq.write_table(t, tmp)
+        os.replace(tmp, f)
+        offset += n
+
+
+def _add_aggregate_stats(root: Path, stats: Mapping[str, list[dict[str, np.ndarray]]]) -> None:
+    """The cameras' dataset-level statistics (lerobot's own aggregation) in ``meta/stats.json``."""
+    if not stats:
+        return
+    from lerobot.datasets.compute_stats import aggregate_stats
+
+    path = root / "meta" / "stats.json"
+    doc = json.loads(path.read_text()) if path.is_file() else {}
+    for cam, rows in stats.items():
+        agg = aggregate_stats([{cam: r} for r in rows])[cam]
+        doc[cam] = {k: np.asarray(v).tolist() for k, v in agg.items()}
+    path.write_text(json.dumps(doc, indent=4, sort_keys=True))

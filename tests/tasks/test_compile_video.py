@@ -1,0 +1,272 @@
+"""compile.video: reference: the compiled cameras are the source videos, every frame the source frame.
+
+These tests are also the guard on the lerobot behaviour the mode relies on (tasks.compile.reference):
+stock ``LeRobotDataset`` decoding a row's frame at ``from_timestamp + timestamp`` and a delta query
+through the queried rows' timestamps. If an upgrade changes that, the pixel comparisons fail.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow.parquet as pq
+import pytest
+
+from tasks.compile.stage import COMPILE_JSON, REPLICAS_FILE, MissingCameraWarning
+from tasks.dataset.reader import DatasetReader
+from tasks.params import CompileParams
+from tasks.schemas import read_table, write_table
+from tasks.video import sample_frames
+from tests.factories import params_with, run
+
+CAM = "observation.images.top"
+G1_CAM = "observation.images.cam_high"
+LENGTHS = [24, 18]
+HAND_LABELS = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_hand_labels.csv"
+
+
+def _load(root: Path, **kwargs):  # type: ignore[no-untyped-def]
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(f"espada/{root.name}", root=root, video_backend="pyav", **kwargs)
+
+
+def _frame_labels(lengths: list[int], precision: tuple[int, int]) -> dict[str, list]:
+    rows: dict[str, list] = {"episode_index": [], "frame_index": [], "label": [], "forced": []}
+    for e, n in enumerate(lengths):
+        for t in range(n):
+            rows["episode_index"].append(e)
+            rows["frame_index"].append(t)
+            rows["label"].append("precision" if precision[0] <= t < precision[1] else "casual")
+            rows["forced"].append(False)
+    return rows
+
+
+@pytest.fixture(scope="module")
+def v3(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A v3.0 dataset (both episodes in one MP4) whose frames differ from one another (noise)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path_factory.mktemp("v3")
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        CAM: {"dtype": "video", "shape": (32, 48, 3), "names": ["height", "width", "channels"]},
+    }
+    ds = LeRobotDataset.create("test/v3video", fps=50, features=features, root=root / "raw", use_videos=True)
+    rng = np.random.default_rng(0)
+    for n in LENGTHS:
+        for t in range(n):
+            ds.add_frame(
+                {
+                    "observation.state": np.array([t, 0], np.float32),
+                    "action": np.array([t + 1, 0], np.float32),
+                    CAM: rng.integers(0, 256, (32, 48, 3), dtype=np.uint8),
+                    "task": "video task",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    write_table(_frame_labels(LENGTHS, (6, 12)), root / "labels" / "frame_labels.parquet", "frame_labels")
+    return root / "raw", root / "labels"
+
+
+@pytest.fixture(scope="module")
+def compiled_v3(v3: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    ds, labels = v3
+    out = tmp_path_factory.mktemp("c3") / "compiled"
+    run("compile", out, params_with(compile=CompileParams(chunk_size=10)), dataset=ds, labels=labels)
+    return out
+
+
+def test_every_frame_is_the_source_frame_bit_for_bit(v3: tuple[Path, Path], compiled_v3: Path) -> None:
+    ds, _ = v3
+    source, compiled = _load(ds), _load(compiled_v3)
+    rep = read_table(compiled_v3 / REPLICAS_FILE, "replicas").to_pandas()
+    assert compiled.num_frames == len(rep) and compiled.meta.video_keys == [CAM]
+    starts = np.cumsum([0, *LENGTHS])
+    for i, r in enumerate(rep.itertuples()):
+        item = compiled[i]
+        want = source[int(starts[r.source_episode] + r.source_frame)][CAM]
+        assert np.array_equal(item[CAM].numpy(), want.numpy()), f"row {i}: not the source frame"
+        assert int(item["source_episode_index"]) == r.source_episode
+        assert int(item["source_frame_index"]) == r.source_frame
+        assert int(item["espada_label"]) == (r.label == "precision")
+        assert float(item["timestamp"]) == pytest.approx(r.source_frame / 50, abs=1e-6)
+
+
+def test_a_delta_timestamp_query_returns_the_previous_kept_source_frame(
+    v3: tuple[Path, Path], compiled_v3: Path
+) -> None:
+    """n_obs_steps = 2 (Diffusion Policy): the camera at the previous compiled frame and this one."""
+    ds, _ = v3
+    source = _load(ds)
+    compiled = _load(compiled_v3, delta_timestamps={CAM: [-1 / 50, 0.0]})
+    rep = read_table(compiled_v3 / REPLICAS_FILE, "replicas").to_pandas()
+    starts = np.cumsum([0, *LENGTHS])
+    for i, r in enumerate(rep.itertuples()):
+        item = compiled[i]
+        prev = i - 1 if r.replica_frame > 0 else i  # lerobot clamps to the episode's first frame
+        for k, row in enumerate((rep.iloc[prev], r)):
+            want = source[int(starts[row.source_episode] + row.source_frame)][CAM]
+            assert np.array_equal(item[CAM][k].numpy(), want.numpy()), f"row {i}, step {k}"
+        assert bool(item[f"{CAM}_is_pad"][0]) == (r.replica_frame == 0)
+
+
+def test_videos_are_linked_once_and_the_folder_is_self_contained(
+    v3: tuple[Path, Path], compiled_v3: Path
+) -> None:
+    ds, _ = v3
+    src = sorted((ds / "videos").rglob("*.mp4"))
+    dst = sorted((compiled_v3 / "videos").rglob("*.mp4"))
+    assert len(dst) == len(src) == 1
+    assert not dst[0].is_symlink() and os.stat(dst[0]).st_ino == os.stat(src[0]).st_ino, "a hard link"
+    assert sum(f.stat().st_size for f in dst) <= 1.01 * sum(f.stat().st_size for f in src)
+    stats = json.loads((compiled_v3 / "meta" / "stats.json").read_text())
+    assert CAM in stats and np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1)
+    summary = json.loads((compiled_v3 / COMPILE_JSON).read_text())
+    assert summary["cameras"] == [CAM] and summary["video"] == "reference"
+
+
+def test_reencode_keeps_the_old_behaviour_and_is_lossy(v3: tuple[Path, Path], tmp_path: Path) -> None:
+    ds, labels = v3
+    out = tmp_path / "re"
+    run(
+        "compile",
+        out,
+        params_with(compile=CompileParams(chunk_size=10, video="reencode")),
+        dataset=ds,
+        labels=labels,
+    )
+    compiled, source = _load(out), _load(ds)
+    rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
+    starts = np.cumsum([0, *LENGTHS])
+    err = [
+        float((compiled[i][CAM] - source[int(starts[r.source_episode] + r.source_frame)][CAM]).abs().mean())
+        for i, r in enumerate(rep.itertuples())
+    ]
+    assert 0 < np.mean(err) < 0.5, "re-encoding changes pixels"
+    ts = pq.read_table(next((out / "data").rglob("*.parquet")), columns=["timestamp", "frame_index"])
+    np.testing.assert_allclose(ts["timestamp"].to_numpy(), ts["frame_index"].to_numpy() / 50, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def g1_two(tmp_path_factory: pytest.TempPathFactory, g1_root: Path) -> tuple[Path, Path]:
+    """The G1 subset (v2.1, one MP4 per episode, AV1) and hand labels of episodes 1 and 2 (with video)."""
+    root = tmp_path_factory.mktemp("g1v")
+    ds = root / "g1"
+    for part in ("meta", "data", "videos"):
+        shutil.copytree(g1_root / part, ds / part)
+    labels = root / "hand.csv"
+    pl.read_csv(HAND_LABELS).filter(pl.col("episode_index").is_in([1, 2])).write_csv(labels)
+    return ds, labels
+
+
+def test_v21_source_episodes_with_video_compile_with_their_camera(
+    g1_two: tuple[Path, Path], tmp_path: Path
+) -> None:
+    ds, labels = g1_two
+    out = tmp_path / "g1c"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the 8 other episodes have no labels: named in one warning
+        run("compile", out, params_with(compile=CompileParams()), episodes=[1, 2], dataset=ds, labels=labels)
+    compiled = _load(out)
+    assert compiled.meta.video_keys == [G1_CAM]
+    rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
+    reader = DatasetReader(ds)
+    fps = reader.info.fps
+    for ep in (1, 2):
+        rows = rep[rep.source_episode == ep]
+        pick = rows.iloc[:: max(1, len(rows) // 12)]  # a dozen frames per episode, decoded from the source
+        want = sample_frames(
+            reader.video(ep, G1_CAM), fps, reader.episode(ep).length, pick.source_frame.tolist()
+        )
+        for r in pick.itertuples():
+            got = (compiled[int(r.Index)][G1_CAM].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+            assert np.array_equal(got, want[r.source_frame]), f"source episode {ep}, frame {r.source_frame}"
+    assert len(list((out / "videos").rglob("*.mp4"))) == 2
+
+
+def test_missing_videos_drop_the_camera_or_the_episodes(g1_two: tuple[Path, Path], tmp_path: Path) -> None:
+    ds, _ = g1_two
+    labels = tmp_path / "all.csv"
+    pl.DataFrame(
+        [
+            {"episode_index": e, "start": 0, "end": m.length, "label": "casual"}
+            for e, m in DatasetReader(ds).episodes.items()
+        ]
+    ).write_csv(labels)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run(
+            "compile",
+            tmp_path / "nocam",
+            params_with(compile=CompileParams()),
+            episodes=[0, 1, 2],
+            dataset=ds,
+            labels=labels,
+        )
+    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    assert len(lines) == 1 and "left out of the compiled dataset" in lines[0] and "episodes 0" in lines[0]
+    assert _load(tmp_path / "nocam").meta.video_keys == []
+    keep = CompileParams(missing_video="drop_episodes")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run(
+            "compile",
+            tmp_path / "some",
+            params_with(compile=keep),
+            episodes=[0, 1, 2],
+            dataset=ds,
+            labels=labels,
+        )
+    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    assert len(lines) == 1 and "those episodes are left out" in lines[0]
+    summary = json.loads((tmp_path / "some" / COMPILE_JSON).read_text())
+    assert summary["episodes"] == [1, 2] and summary["cameras"] == [G1_CAM]
+
+
+@pytest.mark.slow
+def test_stock_lerobot_train_runs_an_image_act_on_the_compiled_dataset(
+    compiled_v3: Path, tmp_path: Path
+) -> None:
+    """The training command compile recommends, as printed, with a tiny image ACT for two CPU steps."""
+    summary = json.loads((compiled_v3 / COMPILE_JSON).read_text())
+    train = Path(sys.executable).with_name("lerobot-train")
+    cmd = [
+        str(train),
+        f"--dataset.root={compiled_v3}",
+        *summary["lerobot_train"]["flags"],
+        "--dataset.video_backend=pyav",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.dim_model=32",
+        "--policy.dim_feedforward=64",
+        "--policy.n_heads=2",
+        "--policy.n_encoder_layers=1",
+        "--policy.n_decoder_layers=1",
+        "--policy.latent_dim=8",
+        "--steps=2",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        "--save_checkpoint=false",
+        "--eval_freq=0",
+        f"--output_dir={tmp_path / 'train'}",
+    ]
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(tmp_path / "home"))
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, check=False)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert (
+        "step:2" in (proc.stdout + proc.stderr).replace(" ", "")
+        or "End of training" in proc.stdout + proc.stderr
+    )

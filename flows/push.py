@@ -65,12 +65,19 @@ def push_compiled(
         )
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from huggingface_hub.errors import HfHubHTTPError, OfflineModeIsEnabled
+
     ds: Any = LeRobotDataset(repo_id, root=folder, video_backend="pyav")
-    ds.push_to_hub(
-        branch=branch,
-        tags=["espada", "accelerated"],
-        license=license or "apache-2.0",
-        private=private,
-        dataset_description=card_description(folder),
-    )
+    try:
+        ds.push_to_hub(
+            branch=branch,
+            tags=["espada", "accelerated"],
+            license=license or "apache-2.0",
+            private=private,
+            dataset_description=card_description(folder),
+        )
+    except OfflineModeIsEnabled as exc:
+        raise InputError(f"espada push {repo_id}: {exc}") from None
+    except HfHubHTTPError as exc:
+        raise InputError(f"espada push {repo_id}: the hub refused: {' '.join(str(exc).split())}") from None
     return f"https://huggingface.co/datasets/{repo_id}"

@@ -624,3 +624,25 @@ def test_simulated_sample_with_ground_truth_phases(tmp_path: Path) -> None:
     assert 1 <= chunk <= 100
     loaded = _load(out, delta_timestamps={"action": [i / 50 for i in range(chunk)]})
     assert loaded.num_frames == summary["frames_out"] and loaded[0]["action"].shape == (chunk, 14)
+
+
+def test_splits_keep_every_replica_of_a_source_on_one_side(tiny: tuple[Path, Path], tmp_path: Path) -> None:
+    ds, labels = tiny
+    out = tmp_path / "split"
+    compile_dataset(ds, labels, out, CompileParams(chunk_size=20, val_fraction=0.3))
+    info = json.loads((out / "meta" / "info.json").read_text())
+    rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
+    n = int(rep.replica_episode.max()) + 1
+    first_val = int(rep[rep.source_episode == 2].replica_episode.min())
+    assert info["splits"] == {"train": f"0:{first_val}", "val": f"{first_val}:{n}"}
+    train = set(rep[rep.replica_episode < first_val].source_episode)
+    val = set(rep[rep.replica_episode >= first_val].source_episode)
+    assert train == {0, 1} and val == {2} and not train & val
+    summary = json.loads((out / COMPILE_JSON).read_text())
+    assert summary["val_source_episodes"] == [2]
+    assert f"--dataset.episodes=[{','.join(str(e) for e in range(first_val))}]" in summary["lerobot_train"]["flags"]
+    loaded = _load(out)
+    assert loaded.meta.info["splits"] == info["splits"]
+    default = tmp_path / "all_train"
+    compile_dataset(ds, labels, default, CompileParams(chunk_size=20))
+    assert json.loads((default / "meta" / "info.json").read_text())["splits"] == {"train": f"0:{n}"}

@@ -1,0 +1,87 @@
+"""`espada push`: a compiled dataset goes to the hub through lerobot's own push_to_hub, with a card that
+states its source, factors, K' and lineage hash. Only the network calls are replaced."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import huggingface_hub
+import pytest
+from typer.testing import CliRunner
+
+from flows.cli import app
+from tasks.contract import run_stage
+from tasks.manifest import read_manifest
+from tasks.params import CompileParams, Params
+from tasks.schemas import write_table
+from tests.factories import make_v3_dataset
+
+
+@pytest.fixture
+def compiled(tmp_path: Path) -> Path:
+    raw = make_v3_dataset(tmp_path / "raw", lengths=[40, 50], dim=4)
+    rows: dict[str, list[Any]] = {"episode_index": [], "start": [], "end": [], "label": [], "source": []}
+    for e, n in enumerate((40, 50)):
+        for a, b, lab in ((0, 10, "casual"), (10, 25, "precision"), (25, n, "casual")):
+            for k, v in zip(rows, (e, a, b, lab, "manual"), strict=True):
+                rows[k].append(v)
+    write_table(rows, tmp_path / "labels" / "segments.parquet", "segments")
+    out = tmp_path / "compiled"
+    run_stage(
+        "compile",
+        {"dataset": raw, "labels": tmp_path / "labels"},
+        Params(compile=CompileParams(chunk_size=20)),
+        out,
+    )
+    return out
+
+
+def test_push_goes_through_lerobot_with_a_card(compiled: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[tuple[str, dict[str, Any]]] = []
+
+    def record(name: str) -> Any:
+        def fake(self: Any, *args: Any, **kwargs: Any) -> Any:
+            calls.append((name, {"args": args, **kwargs}))
+
+        return fake
+
+    for name in ("create_repo", "create_branch", "upload_folder", "delete_tag", "create_tag"):
+        monkeypatch.setattr(huggingface_hub.HfApi, name, record(name))
+    monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "validate", lambda self, repo_type=None: None)
+    cards: list[str] = []
+    def card_upload(**kw: Any) -> None:  # the card's own network call: keep what it would send
+        body = kw["path_or_fileobj"]
+        cards.append(body.decode() if isinstance(body, bytes) else Path(body).read_text())
+
+    monkeypatch.setattr(huggingface_hub.repocard, "upload_file", card_upload)
+    res = CliRunner().invoke(app, ["push", str(compiled), "--repo-id", "me/raw_espada", "--private"])
+    assert res.exit_code == 0, res.output
+    names = [c[0] for c in calls]
+    assert names[:2] == ["create_repo", "upload_folder"] and "create_tag" in names
+    create = calls[0][1]
+    assert (
+        create["repo_id"] == "me/raw_espada"
+        and create["private"] is True
+        and create["repo_type"] == "dataset"
+    )
+    upload = calls[1][1]
+    assert Path(upload["folder_path"]) == compiled.resolve() and upload["repo_type"] == "dataset"
+    (card,) = cards
+    man = read_manifest(compiled)
+    summary = json.loads((compiled / "compile.json").read_text())
+    assert "`raw` (a local dataset)" in card and man.inputs[0].sha256 in card
+    assert "precision 2, casual 4" in card and f"K' = {summary['chunk_horizon']['recommended']}" in card
+    assert man.sha256 in card and man.fingerprint in card and "LeRobot" in card
+
+
+def test_push_refuses_what_is_not_a_compiled_dataset(compiled: Path, tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["push", str(tmp_path / "raw"), "--repo-id", "me/x"])
+    assert res.exit_code == 2 and "no stage manifest" in res.output
+
+
+def test_push_offline_is_one_clear_line(compiled: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    res = CliRunner().invoke(app, ["push", str(compiled), "--repo-id", "me/x"])
+    assert res.exit_code == 2 and "offline mode is enabled" in res.output and "Traceback" not in res.output

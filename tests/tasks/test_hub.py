@@ -1,0 +1,69 @@
+"""Datasets named by hub repo id, found the way lerobot finds them, offline: HF_LEROBOT_HOME, then the
+Hugging Face hub cache; the repo id and revision reach the manifest (and so the lineage)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import huggingface_hub.constants
+import pytest
+from typer.testing import CliRunner
+
+from flows.cli import app
+from tasks.dataset.hub import resolve_dataset
+from tasks.manifest import read_manifest
+
+SHA = "0123456789abcdef0123456789abcdef01234567"
+
+
+@pytest.fixture
+def homes(tmp_path: Path, g1_root: Path, monkeypatch: pytest.MonkeyPatch) -> dict[str, Path]:
+    """``user/g1`` in HF_LEROBOT_HOME (lerobot's layout) and ``user/cached`` in the hub cache (a snapshot)."""
+    home, cache = tmp_path / "lerobot_home", tmp_path / "hub"
+    for dst in (home / "user" / "g1", cache / "datasets--user--cached" / "snapshots" / SHA):
+        shutil.copytree(g1_root / "meta", dst / "meta")
+        shutil.copytree(g1_root / "data", dst / "data")
+    (cache / "datasets--user--cached" / "refs").mkdir()
+    (cache / "datasets--user--cached" / "refs" / "main").write_text(SHA)
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(home))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(cache))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    return {"home": home, "cache": cache}
+
+
+def test_a_repo_id_resolves_through_lerobot_home_then_the_hub_cache(homes: dict[str, Path]) -> None:
+    root, origin = resolve_dataset("user/g1")
+    assert root == (homes["home"] / "user" / "g1").resolve() and origin == {"repo_id": "user/g1"}
+    root, origin = resolve_dataset("user/cached")
+    assert root.name == SHA and origin == {"repo_id": "user/cached", "revision": SHA}
+    root, origin = resolve_dataset("user/cached", revision="main")
+    assert origin["revision"] == SHA
+
+
+def test_offline_and_not_cached_is_one_line_saying_where_it_looked(homes: dict[str, Path]) -> None:
+    with pytest.raises(FileNotFoundError) as err:
+        resolve_dataset("user/elsewhere")
+    text = str(err.value)
+    assert (
+        "user/elsewhere: not found in" in text and str(homes["home"]) in text and str(homes["cache"]) in text
+    )
+    assert "HF_HUB_OFFLINE=1, so nothing was downloaded" in text
+    res = CliRunner().invoke(app, ["info", "user/elsewhere"])
+    assert res.exit_code == 2 and "Traceback" not in res.output and "not found in" in res.output
+    with pytest.raises(FileNotFoundError, match="not a hub repo id"):
+        resolve_dataset("no/such/folder/either")
+
+
+def test_cli_takes_repo_ids_and_records_them_in_the_manifest(homes: dict[str, Path], tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["info", "user/g1", "--json"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["episodes"] == 10
+    out = tmp_path / "seed"
+    res = CliRunner().invoke(app, ["stage", "seed_labels", "--dataset", "user/cached", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    ref = next(i for i in read_manifest(out).inputs if i.name == "dataset")
+    assert ref.origin == {"repo_id": "user/cached", "revision": SHA}
+    chain = json.loads(CliRunner().invoke(app, ["lineage", str(out), "--json"]).stdout)["chain"]
+    assert chain[-1]["inputs"][0]["origin"]["repo_id"] == "user/cached"

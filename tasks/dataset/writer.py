@@ -49,6 +49,25 @@ def _identity(dataset: Any) -> Any:
     return dataset
 
 
+@contextlib.contextmanager
+def _cheap_fingerprints() -> Iterator[None]:
+    """Skip ``datasets``' fingerprint of each episode's in-memory table (a dill pickle of the whole table,
+    about a third of ``save_episode``'s time for a short episode). The fingerprint only names ``datasets``'
+    cache entries; it is not written to the dataset (the Parquet schema metadata holds the features only),
+    so a counter serves."""
+    import itertools
+
+    import datasets.arrow_dataset as ad
+
+    original = ad.generate_fingerprint
+    counter = itertools.count()
+    ad.generate_fingerprint = lambda dataset: f"espada-{next(counter):016x}"  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        ad.generate_fingerprint = original
+
+
 def canonical_stats(root: Path) -> None:
     """Re-write ``meta/stats.json`` with sorted keys: lerobot 0.4.4 writes it in the iteration order of a
     set of feature names, which depends on the interpreter's hash seed, so two identical runs would
@@ -144,6 +163,7 @@ class EpisodeWriter:
         self._stack.enter_context(quiet_datasets())
         if self.mode == "bulk":
             self._stack.enter_context(self._skip_image_embedding())
+            self._stack.enter_context(_cheap_fingerprints())
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:

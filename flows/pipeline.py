@@ -103,6 +103,9 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
         man = p.current.to_json()
         tasks = [{"name": name, "state": "Cached"}]
         state, stage_s = "Cached", None
+        from flows.artifacts import publish_stage
+
+        publish_stage(name, man, state, str(p.out_dir))
     elif p.stage.shardable and cfg.shards > 1:
         from tasks.dataset.reader import DatasetReader
 
@@ -169,7 +172,11 @@ def execute_pipeline(cfg: RunConfig, params: Params) -> dict[str, Any]:
         p = step.prepared or _prepare_now(cfg, params, step, ran)
         runs.append(run_stage_tasks(cfg, p, params))
         ran.append(step.stage)
-    return finish_run(cfg, runs, t_start, "espada-pipeline", _flow_run_id())
+    record = finish_run(cfg, runs, t_start, "espada-pipeline", _flow_run_id())
+    from flows.artifacts import publish_run
+
+    publish_run(record)
+    return record
 
 
 def _prepare_now(cfg: RunConfig, params: Params, step: PlannedStage, ran: list[str]) -> Prepared:
@@ -302,6 +309,9 @@ def _stage_flow(stage: str) -> Any:
             prepared = prepare(stage, given, p, out_dir, episodes)
             run = run_stage_tasks(cfg, prepared, p)
             record = finish_run(cfg, [run], t0, f"espada-{stage}", _flow_run_id())
+        from flows.artifacts import publish_run
+
+        publish_run(record)
         return record["stages"][0] | {"record": record["record"]}
 
     body.__name__ = f"{stage}_flow"

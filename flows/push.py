@@ -63,9 +63,8 @@ def push_compiled(
         raise InputError(
             f"{folder}: no LeRobot dataset in this compile output (compile.write_dataset was false)"
         )
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from huggingface_hub.errors import HfHubHTTPError, OfflineModeIsEnabled
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds: Any = LeRobotDataset(repo_id, root=folder, video_backend="pyav")
     try:

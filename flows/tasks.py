@@ -66,10 +66,14 @@ def stage_task(
     workers: int = 2,
 ) -> dict[str, Any]:
     """Run one stage through the contract (up-to-date check, staging, manifest, publish)."""
+    from flows.artifacts import progress_sink, publish_stage
+
     t0 = time.perf_counter()
-    with execution(workers=workers, progress=False):
+    with execution(workers=workers, progress=False), progress_sink(name):
         run = run_prepared(_prepare(name, inputs, params, out_dir, episodes, origins))
-    return _run_summary(run, time.perf_counter() - t0)
+    summary = _run_summary(run, time.perf_counter() - t0)
+    publish_stage(name, summary["manifest"], summary["state"], out_dir)
+    return summary
 
 
 def part_dir(out_dir: Path, fingerprint: str, index: int) -> Path:
@@ -96,8 +100,10 @@ def shard_task(
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.{os.getpid()}-{uuid.uuid4().hex[:6]}")
     tmp.mkdir()
+    from flows.artifacts import progress_sink
+
     try:
-        with execution(workers=workers, progress=False):
+        with execution(workers=workers, progress=False), progress_sink(f"{name}-shard-{index}"):
             result: StageResult = p.stage.resolve()(
                 type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins), p.params, tmp
             )
@@ -141,4 +147,8 @@ def merge_task(
 
     run = run_prepared(p, produce=produce, force=True)
     shutil.rmtree(p.out_dir.parent / f".{p.out_dir.name}.parts", ignore_errors=True)
-    return _run_summary(run, time.perf_counter() - t0)
+    summary = _run_summary(run, time.perf_counter() - t0)
+    from flows.artifacts import publish_stage
+
+    publish_stage(name, summary["manifest"], summary["state"], out_dir)
+    return summary

@@ -11,9 +11,10 @@ logged at most every 10 % (Prefect shows those log lines on the task run).
 
 from __future__ import annotations
 
+import contextvars
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -21,17 +22,33 @@ from tasks.execution import current
 
 log = logging.getLogger("espada.progress")
 
+Sink = Callable[[int, "int | None", str], None]
+_SINK: contextvars.ContextVar[Sink | None] = contextvars.ContextVar("espada_progress_sink", default=None)
+
+
+@contextmanager
+def sink(fn: Sink) -> Iterator[None]:
+    """Also report every bar's progress to ``fn(done, total, description)`` (a flow's progress artifact)."""
+    token = _SINK.set(fn)
+    try:
+        yield
+    finally:
+        _SINK.reset(token)
+
 
 class Bar:
     def __init__(self, description: str, total: int | None, rich: Any = None) -> None:
         self.description, self.total, self.done = description, total, 0
         self._rich = rich
+        self._sink = _SINK.get()
         self._id = rich.add_task(description, total=total) if rich is not None else None
         self._next_log = 0.1
         self._t0 = time.perf_counter()
 
     def advance(self, n: int = 1) -> None:
         self.done += n
+        if self._sink is not None:
+            self._sink(self.done, self.total, self.description)
         if self._rich is not None:
             self._rich.advance(self._id, n)
         elif self.total and self.done / self.total >= self._next_log:

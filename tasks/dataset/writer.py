@@ -61,7 +61,7 @@ def _cheap_fingerprints() -> Iterator[None]:
 
     original = ad.generate_fingerprint
     counter = itertools.count()
-    ad.generate_fingerprint = lambda dataset: f"espada-{next(counter):016x}"  # type: ignore[assignment]
+    ad.generate_fingerprint = lambda dataset: f"espada-{next(counter):016x}"
     try:
         yield
     finally:

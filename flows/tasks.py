@@ -55,7 +55,7 @@ def _run_summary(run: Any, call_seconds: float) -> dict[str, Any]:
     }
 
 
-@task(name="stage", persist_result=False)
+@task(name="stage", task_run_name="{name}", persist_result=False)
 def stage_task(
     name: str,
     inputs: dict[str, str | None],
@@ -81,7 +81,7 @@ def part_dir(out_dir: Path, fingerprint: str, index: int) -> Path:
     return out_dir.parent / f".{out_dir.name}.parts" / f"{fingerprint[:16]}-{index:03d}"
 
 
-@task(name="stage-shard", persist_result=True, result_serializer="json")
+@task(name="stage-shard", task_run_name="{name}-shard-{index}", persist_result=True, result_serializer="json")
 def shard_task(
     name: str,
     inputs: dict[str, str | None],
@@ -126,7 +126,7 @@ def shard_task_with_cache(store: Path) -> Any:
     )
 
 
-@task(name="stage-merge", persist_result=False)
+@task(name="stage-merge", task_run_name="{name}-merge", persist_result=False)
 def merge_task(
     name: str,
     inputs: dict[str, str | None],

@@ -135,6 +135,7 @@ stages:
     - tasks/compile/__init__.py
     - tasks/compile/labels.py
     - tasks/compile/rbd.py
+    - tasks/compile/reference.py
     - tasks/compile/stage.py
     - tasks/contract.py
     - tasks/dataset/__init__.py

@@ -16,7 +16,7 @@ relations:
 
 seed_labels:
   backend: rules
-  seed_episode: 0
+  seed_episode: null   # null: the first episode (of --episodes when given)
 
 gripper:             # gripper-event precision forcing (paper §C); seed_labels and propagate read it
   lookahead: 4

@@ -147,6 +147,13 @@ def run(
     wait: WaitOpt = 0.0,
     no_dvc: Annotated[bool, typer.Option("--no-dvc", help="Do not record the outputs with DVC.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the run record as JSON on stdout.")] = False,
+    always_flow: Annotated[
+        bool,
+        typer.Option(
+            "--flow",
+            help="Start a Prefect flow run even when every stage is up to date (as when PREFECT_API_URL is set).",
+        ),
+    ] = False,
 ) -> None:
     """The whole pipeline in one Prefect flow: sample -> tracks -> relations -> seed_labels -> propagate -> compile.
 
@@ -179,7 +186,7 @@ def run(
     try:
         with data_lock(cfg.data, wait):
             plan = guarded(plan_run, cfg, p)
-            if plan.up_to_date and not os.environ.get("PREFECT_API_URL"):
+            if plan.up_to_date and not always_flow and not os.environ.get("PREFECT_API_URL"):
                 record = _no_op_run(cfg, plan, t0)
             else:
                 record = _flow_run(cfg, runner, workers, dask_address, t0)
@@ -201,13 +208,27 @@ def run(
         soft_wrap=True,
         highlight=False,
     )
+    _print_train_command(record.get("final"))
     if as_json:
         sys.stdout.write(json.dumps(record, indent=2, default=str) + "\n")
 
 
+def _print_train_command(compiled: str | None) -> None:
+    """The ``lerobot-train`` command for the compiled dataset, as it runs on this machine."""
+    from flows.stage_cli import train_command, video_backend_here
+
+    summary = Path(compiled) / "compile.json" if compiled else None
+    if summary is None or not summary.is_file():
+        return
+    doc = json.loads(summary.read_text())
+    if doc.get("dataset_written"):
+        cmd = train_command(Path(compiled or "."), doc["lerobot_train"]["flags"], video_backend_here())
+        console.print(f"train with: {cmd}", soft_wrap=True, highlight=False, markup=False)
+
+
 def _no_op_run(cfg: Any, plan: Any, t0: float) -> dict[str, Any]:
     """Every stage is up to date: record that, like a flow run would, without starting Prefect."""
-    from flows.pipeline import StageRun, finish_run
+    from flows.records import StageRun, finish_run
     from tasks.contract import tidy
 
     t_body = time.time()

@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from tasks.manifest import StageManifest
+    from tasks.params import Params
 
 
 def make_v3_dataset(
     root: Path,
-    lengths: list[int] = (30, 45, 38),  # type: ignore[assignment]
+    lengths: Sequence[int] = (30, 45, 38),
     dim: int = 4,
     fps: int = 50,
     env_state: bool = True,
@@ -47,44 +53,46 @@ def make_v3_dataset(
 
 
 # -- running stages the way every entry point does (tasks.contract.run_stage) --------------------------
-def run(stage: str, out: Path, params: object = None, episodes: list[int] | None = None, **inputs: object):  # type: ignore[no-untyped-def]
+def run(
+    stage: str, out: Path, params: Params | None = None, episodes: list[int] | None = None, **inputs: Any
+) -> StageManifest:
     """Run ``stage`` through the contract into ``out``; return its manifest."""
     from tasks.contract import run_stage
     from tasks.params import Params
 
     p = params if params is not None else Params()
-    return run_stage(stage, {k: v for k, v in inputs.items()}, p, out, episodes).manifest  # type: ignore[arg-type]
+    return run_stage(stage, dict(inputs), p, out, episodes).manifest
 
 
-def params_with(**sections: object):  # type: ignore[no-untyped-def]
+def params_with(**sections: Any) -> Params:
     """``Params`` with the given sections replaced (``params_with(propagate=PropagateParams(rho=0.1))``)."""
     from tasks.params import Params
 
     return Params().model_copy(update=sections)
 
 
-def sample_stage(out: Path, sp: object):  # type: ignore[no-untyped-def]
+def sample_stage(out: Path, sp: Any) -> StageManifest:
     return run("sample", out, params_with(sample=sp))
 
 
 def tracks_stage(
-    dataset: Path, out: Path, tp: object, episodes: list[int] | None = None, keyframes: Path | None = None
-):  # type: ignore[no-untyped-def]
+    dataset: Path, out: Path, tp: Any, episodes: list[int] | None = None, keyframes: Path | None = None
+) -> StageManifest:
     return run("tracks", out, params_with(tracks=tp), episodes, dataset=dataset, keyframes=keyframes)
 
 
-def relations_stage(dataset: Path, tracks: Path | None, out: Path, rp: object):  # type: ignore[no-untyped-def]
+def relations_stage(dataset: Path, tracks: Path | None, out: Path, rp: Any) -> StageManifest:
     return run("relations", out, params_with(relations=rp), dataset=dataset, tracks=tracks)
 
 
-def seed_stage(  # type: ignore[no-untyped-def]
+def seed_stage(
     dataset: Path,
     relations: Path | None,
     out: Path,
-    sp: object,
-    gp: object = None,
+    sp: Any,
+    gp: Any = None,
     episodes: list[int] | None = None,
-):
+) -> StageManifest:
     from tasks.params import GripperParams
 
     sections = {"seed_labels": sp, "gripper": gp if gp is not None else GripperParams()}
@@ -92,8 +100,8 @@ def seed_stage(  # type: ignore[no-untyped-def]
 
 
 def propagate_stage(
-    dataset: Path, seed_labels: Path, out: Path, pp: object = None, episodes: list[int] | None = None
-):  # type: ignore[no-untyped-def]
+    dataset: Path, seed_labels: Path, out: Path, pp: Any = None, episodes: list[int] | None = None
+) -> StageManifest:
     from tasks.params import PropagateParams
 
     return run(

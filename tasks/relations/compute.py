@@ -46,6 +46,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -131,7 +132,7 @@ def _undistort(uv: np.ndarray, K: np.ndarray, d: Distortion) -> np.ndarray:
 
 
 def normalised_rays(
-    u: np.ndarray, v: np.ndarray, K: np.ndarray, distortion: Distortion | None = None
+    u: npt.ArrayLike, v: npt.ArrayLike, K: np.ndarray, distortion: Distortion | None = None
 ) -> np.ndarray:
     """``(N, 3)`` rays ``[x_n, y_n, 1]`` of pixels: ``K^{-1} [u, v, 1]^T`` after undistorting ``(u, v)``.
 
@@ -151,9 +152,9 @@ def normalised_rays(
 
 
 def back_project(
-    u: np.ndarray,
-    v: np.ndarray,
-    depth: np.ndarray,
+    u: npt.ArrayLike,
+    v: npt.ArrayLike,
+    depth: npt.ArrayLike,
     K: np.ndarray,
     z_scale: float = 1.0,
     distortion: Distortion | None = None,

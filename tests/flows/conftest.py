@@ -21,6 +21,7 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -62,7 +63,7 @@ def api(url: str, path: str, body: dict | None = None, timeout: float = 10) -> o
         return json.loads(r.read() or b"null")
 
 
-def stop_group(proc: subprocess.Popen[bytes], timeout: float = 20) -> None:
+def stop_group(proc: subprocess.Popen[Any], timeout: float = 20) -> None:
     """Stop a process started with ``start_new_session`` and its children, by its process group id
     (a bounded wait on its exit, then SIGKILL)."""
     if proc.poll() is not None:

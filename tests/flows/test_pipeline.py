@@ -13,6 +13,7 @@ import pytest
 
 from tasks.params import load_params
 from tests.flows.conftest import (
+    ESPADA,
     TINY_PARAMS,
     make_project,
     project_env,
@@ -104,10 +105,25 @@ def test_unchanged_rerun_starts_no_server_and_runs_nothing(project_a: tuple[Path
     root, _ = project_a
     records = root / "data" / ".runs"
     before = sorted(p.name for p in records.rglob("*.json") if p.parent != records)
-    proc = run_cli("run", "--json", cwd=root, env={"PREFECT_API_URL": ""})
+    # -X importtime lists every module the process imports: the no-op path needs no torch or transformers
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", ESPADA, "run", "--json"],
+        cwd=root,
+        env=project_env(root, {"PREFECT_API_URL": ""}),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
     record = json.loads(proc.stdout)
     assert set(states(record).values()) <= {"Cached", "Skipped"}, states(record)
     assert record["timing"]["prefect_startup"] is None and "no Prefect server" in proc.stderr
+    imported = {
+        line.split("|")[-1].strip().split(".")[0]
+        for line in proc.stderr.splitlines()
+        if "import time:" in line
+    }
+    assert "prefect" not in imported and not {"torch", "transformers", "lerobot"} & imported
     assert record["dvc"]["recorded"] is True
     after = sorted(p.name for p in records.rglob("*.json") if p.parent != records)
     assert after == before, "no stage ran, so no stage run record was written"

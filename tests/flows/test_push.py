@@ -17,6 +17,7 @@ from tasks.manifest import read_manifest
 from tasks.params import CompileParams, Params
 from tasks.schemas import write_table
 from tests.factories import make_v3_dataset
+from tests.flows.hub_fakes import fake_hub
 
 
 @pytest.fixture
@@ -39,23 +40,8 @@ def compiled(tmp_path: Path) -> Path:
 
 
 def test_push_goes_through_lerobot_with_a_card(compiled: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    calls: list[tuple[str, dict[str, Any]]] = []
-
-    def record(name: str) -> Any:
-        def fake(self: Any, *args: Any, **kwargs: Any) -> Any:
-            calls.append((name, {"args": args, **kwargs}))
-
-        return fake
-
-    for name in ("create_repo", "create_branch", "upload_folder", "delete_tag", "create_tag"):
-        monkeypatch.setattr(huggingface_hub.HfApi, name, record(name))
-    monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "validate", lambda self, repo_type=None: None)
-    cards: list[str] = []
-    def card_upload(**kw: Any) -> None:  # the card's own network call: keep what it would send
-        body = kw["path_or_fileobj"]
-        cards.append(body.decode() if isinstance(body, bytes) else Path(body).read_text())
-
-    monkeypatch.setattr(huggingface_hub.repocard, "upload_file", card_upload)
+    hub = fake_hub(monkeypatch)
+    calls, cards = hub.calls, hub.cards
     res = CliRunner().invoke(app, ["push", str(compiled), "--repo-id", "me/raw_espada", "--private"])
     assert res.exit_code == 0, res.output
     names = [c[0] for c in calls]

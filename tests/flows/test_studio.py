@@ -196,7 +196,7 @@ def test_frames_are_frame_accurate(g1: Path) -> None:
         jpg = frames.frame(1, cam, i)
         assert jpg == encode_jpeg(truth[i]), f"frame {i} is not the video's frame {i}"
         img = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
-        assert img.shape == (480, 640, 3)
+        assert img is not None and img.shape == (480, 640, 3)
         assert np.abs(img[..., ::-1].astype(int) - truth[i].astype(int)).mean() < 3.0
     assert len({frames.frame(1, cam, i) for i in wanted}) == len(wanted)
     with pytest.raises(ValueError, match="out of range"):

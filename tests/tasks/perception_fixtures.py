@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -73,7 +74,7 @@ def save_tiny_grounding_dino(path: Path, words: list[str], seed: int = 0) -> Pat
     return path
 
 
-def tiny_sam2_config() -> object:
+def tiny_sam2_config() -> Any:
     from transformers import Sam2VideoConfig
 
     s = SAM2_SIZE
@@ -242,6 +243,7 @@ def save_tiny_internvl(path: Path, seed: int = 0) -> Path:
     )
     torch.manual_seed(seed)
     model = InternVLForConditionalGeneration(cfg)
+    assert model.generation_config is not None
     model.generation_config.eos_token_id = vocab["<|im_end|>"]
     model.generation_config.pad_token_id = vocab["<|endoftext|>"]
     model.save_pretrained(path)

@@ -55,7 +55,7 @@ def _table(ds: Path, change: Callable[[pa.Table], pa.Table]) -> None:
     pq.write_table(change(pq.read_table(path)), path)
 
 
-BREAKS: dict[str, tuple[Callable[[Path], None], str]] = {
+BREAKS: dict[str, tuple[Callable[[Path], object], str]] = {
     "fps zero": (
         lambda ds: _info(ds, lambda d: d.update(fps=0)),
         r"meta/info.json: key 'fps' is 0; expected a positive",

@@ -29,6 +29,7 @@ from tasks.compile.rbd import (
 from tasks.compile.stage import COMPILE_JSON, REPLICAS_FILE, LeftOutWarning, MissingCameraWarning
 from tasks.contract import OutputError
 from tasks.dataset.reader import DatasetError, DatasetReader
+from tasks.manifest import StageManifest
 from tasks.params import CompileParams, parse_params
 from tasks.schemas import LABELS, read_table, write_table
 from tests.factories import make_v3_dataset, params_with, run
@@ -36,7 +37,7 @@ from tests.factories import make_v3_dataset, params_with, run
 
 def compile_dataset(
     dataset: Path, labels: Path, out: Path, cp: CompileParams, episodes: list[int] | None = None
-):  # type: ignore[no-untyped-def]
+) -> StageManifest:
     """The compile stage through the contract, as every entry point runs it."""
     return run("compile", out, params_with(compile=cp), episodes, dataset=dataset, labels=labels)
 
@@ -242,6 +243,7 @@ def test_compiled_dataset_maps_every_frame_to_its_source(tiny: tuple[Path, Path]
         src = episodes[r.source_episode]
         np.testing.assert_array_equal(state[i], src.state[r.source_frame])
         np.testing.assert_array_equal(action[i], src.action[r.action_frame])
+        assert src.env_state is not None
         np.testing.assert_array_equal(env[i], src.env_state[r.source_frame])
     # Stride-end actions: within a replica, action_frame is the next kept frame minus one.
     for _, g in rep.groupby("replica_episode"):
@@ -640,7 +642,10 @@ def test_splits_keep_every_replica_of_a_source_on_one_side(tiny: tuple[Path, Pat
     assert train == {0, 1} and val == {2} and not train & val
     summary = json.loads((out / COMPILE_JSON).read_text())
     assert summary["val_source_episodes"] == [2]
-    assert f"--dataset.episodes=[{','.join(str(e) for e in range(first_val))}]" in summary["lerobot_train"]["flags"]
+    assert (
+        f"--dataset.episodes=[{','.join(str(e) for e in range(first_val))}]"
+        in summary["lerobot_train"]["flags"]
+    )
     loaded = _load(out)
     assert loaded.meta.info["splits"] == info["splits"]
     default = tmp_path / "all_train"

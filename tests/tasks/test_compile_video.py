@@ -14,6 +14,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import polars as pl
@@ -27,13 +28,16 @@ from tasks.schemas import read_table, write_table
 from tasks.video import sample_frames
 from tests.factories import params_with, run
 
+if TYPE_CHECKING:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
 CAM = "observation.images.top"
 G1_CAM = "observation.images.cam_high"
 LENGTHS = [24, 18]
 HAND_LABELS = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_hand_labels.csv"
 
 
-def _load(root: Path, **kwargs):  # type: ignore[no-untyped-def]
+def _load(root: Path, **kwargs: Any) -> LeRobotDataset:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     return LeRobotDataset(f"espada/{root.name}", root=root, video_backend="pyav", **kwargs)

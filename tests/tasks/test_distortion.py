@@ -299,11 +299,11 @@ def test_distortion_from_cameras_json_info_json_and_params(tmp_path: Path) -> No
             }
         )
     )
-    cal = camera_calibrations(tmp_path, ["observation.images.wrist"], RelationsParams())[
+    wrist = camera_calibrations(tmp_path, ["observation.images.wrist"], RelationsParams())[
         "observation.images.wrist"
     ]
-    np.testing.assert_allclose(cal.K, K_WIDE)
-    assert cal.distortion == Distortion(model="fisheye", coefficients=tuple(coeffs[:4]))
+    np.testing.assert_allclose(wrist.K, K_WIDE)
+    assert wrist.distortion == Distortion(model="fisheye", coefficients=tuple(coeffs[:4]))
 
 
 # -- the stage, end to end ---------------------------------------------------------------------------------

@@ -39,7 +39,7 @@ VALID = json.dumps(
         ]
     }
 )
-SUMMARY = {
+SUMMARY: dict[str, Any] = {
     "task": "pick up the yellow bottle",
     "objects": ["yellow bottle"],
     "steps": [

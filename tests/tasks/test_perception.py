@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -194,7 +195,7 @@ class FakeSegmenter:
     def refine(self, handle: dict[str, Any], frame_index: int, prompt: Prompt) -> None:
         handle.update(target=self._target(prompt), hidden_for=0, lost=False)
 
-    def step(self, handles: list[dict[str, Any]], frame_index: int) -> list[tuple[np.ndarray, float]]:
+    def step(self, handles: Sequence[dict[str, Any]], frame_index: int) -> list[tuple[np.ndarray, float]]:
         out = []
         for h in handles:
             visible = self.scene.visible(h["target"], frame_index)
@@ -254,7 +255,7 @@ def test_initial_detection_then_propagation_without_redetection() -> None:
     assert det.calls == [0]  # every entity stays live: no re-detection
     assert [[o.track_id for o in fo] for fo in obs] == [[0, 1]] * 12
     assert all(o.source == "grounded_sam2" and o.mask is not None for fo in obs for o in fo)
-    assert obs[7][0].geometry.bbox == (12.0, 5.0, 22.0, 15.0)  # type: ignore[union-attr]
+    assert obs[7][0].geometry.bbox == (12.0, 5.0, 22.0, 15.0)
 
 
 def test_keep_alive_holds_geometry_through_a_short_outage() -> None:
@@ -314,15 +315,15 @@ def test_keyframe_relabel_moves_the_track_id_to_the_user_label() -> None:
     scene = Scene({"A": (5, 5), "B": (5, 40)})
     # frame 0: the detector swaps the labels (a on B, b on A); afterwards it is right
     det = FakeDetector(scene, {0: {"A": 1, "B": 0}, -1: {"A": 0, "B": 1}}, 2)
-    kf = Keyframe(episode=0, frame=3, entity="a", box=tuple(scene.box("A", 3)))  # type: ignore[arg-type]
+    kf = Keyframe(episode=0, frame=3, entity="a", box=tuple(scene.box("A", 3)))
     tr = MultiTracker(["a", "b"], FakeSegmenter(scene), det, gparams(redetect_every=2), {3: [kf]})
     obs = run(tr, 8)
     assert (obs[0][0].track_id, obs[0][1].track_id) == (0, 1)
-    assert obs[0][0].geometry.bbox[1] == 40  # type: ignore[union-attr]  # a was on B
+    assert obs[0][0].geometry.bbox[1] == 40  # a was on B
     # frame 3: track 1 (labelled b, following A) becomes a's; b is released and re-found at frame 4
-    assert obs[3][0].track_id == 1 and obs[3][0].source == "keyframe" and obs[3][0].geometry.bbox[1] == 5  # type: ignore[union-attr]
+    assert obs[3][0].track_id == 1 and obs[3][0].source == "keyframe" and obs[3][0].geometry.bbox[1] == 5
     assert obs[3][1].track_id == -1 and obs[3][1].status == "pending"
-    assert obs[4][1].track_id == 2 and obs[4][1].geometry.bbox[1] == 40  # type: ignore[union-attr]
+    assert obs[4][1].track_id == 2 and obs[4][1].geometry.bbox[1] == 40
     assert tr.stats.keyframe_relabels == 1 and det.calls == [0, 4]
     events = [(e["frame"], e["entity"], e["track_id"], e["event"]) for e in tr.stats.history]
     assert (
@@ -336,7 +337,7 @@ def test_keyframe_refines_its_own_track_or_starts_one() -> None:
     scene = Scene({"A": (5, 5), "B": (5, 40)})
     det = FakeDetector(scene, {-1: {"A": 0}}, 2)
     refine = Keyframe(episode=0, frame=2, entity="a", points=((scene.box("A", 2)[0] + 3, 8.0),))
-    start = Keyframe(episode=0, frame=3, entity="b", box=tuple(scene.box("B", 3)))  # type: ignore[arg-type]
+    start = Keyframe(episode=0, frame=3, entity="b", box=tuple(scene.box("B", 3)))
     seg = FakeSegmenter(scene)
     tr = MultiTracker(["a", "b"], seg, det, gparams(redetect_every=100), {2: [refine], 3: [start]})
     obs = run(tr, 6)
@@ -478,11 +479,13 @@ def test_grounded_sam2_tracks_g1_with_keyframes_depth_and_rle(
         assert r["depth"] is None or r["depth"] > 0
     with_mask = [r for r in rows if r["mask_rle"] is not None]
     assert with_mask and any(r["depth"] is not None for r in with_mask)
-    m = man.metrics
+    metrics = man.metrics
     auto = sum(r["source"] == "grounded_sam2" and r["mask_rle"] is not None for r in rows) / len(rows)
-    assert m["tracked_fraction"] == pytest.approx(auto) and m["keyframe_fraction"] == pytest.approx(1 / 18)
-    assert m["per_episode"]["1"]["frames"] == 6 and m["frames"] == 6
-    by_entity = m["per_episode"]["1"]["tracked_fraction_by_entity"]
+    assert metrics["tracked_fraction"] == pytest.approx(auto) and metrics[
+        "keyframe_fraction"
+    ] == pytest.approx(1 / 18)
+    assert metrics["per_episode"]["1"]["frames"] == 6 and metrics["frames"] == 6
+    by_entity = metrics["per_episode"]["1"]["tracked_fraction_by_entity"]
     assert by_entity["bottle"] == pytest.approx(
         sum(
             r["entity"] == "bottle" and r["source"] == "grounded_sam2" and r["mask_rle"] is not None
@@ -490,7 +493,9 @@ def test_grounded_sam2_tracks_g1_with_keyframes_depth_and_rle(
         )
         / 6
     )
-    assert any(e["event"] in ("refine", "relabel", "init") and e["frame"] == 2 for e in m["label_map"]["1"])
+    assert any(
+        e["event"] in ("refine", "relabel", "init") and e["frame"] == 2 for e in metrics["label_map"]["1"]
+    )
     b = man.backend
     assert b["name"] == "grounded_sam2" and set(b["models"]) == {"grounding_dino", "sam2", "depth"}
     assert b["models"]["depth"]["kind"] == "relative" and b["depth"]["units"] == "relative (1 / disparity)"

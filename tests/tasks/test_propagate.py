@@ -18,16 +18,16 @@ from tasks.segments import Segment, SegmentError, check_cover, codes_to_segments
 from tests.factories import params_with, run
 
 
-def _warp(x: np.ndarray, rates: list[tuple[int, float]]) -> np.ndarray:
+def _warp(x: np.ndarray, rates: list[tuple[int, float]]) -> tuple[np.ndarray, np.ndarray]:
     """Resample x with piecewise tempo: each (n_src_frames, speed) block plays at 1/speed."""
-    t = []
+    times: list[float] = []
     pos = 0.0
     for n, speed in rates:
         end = pos + n
         while pos < end:
-            t.append(pos)
+            times.append(pos)
             pos += speed
-    t = np.clip(np.asarray(t), 0, len(x) - 1)
+    t = np.clip(np.asarray(times), 0, len(x) - 1)
     idx = np.arange(len(x))
     return np.stack([np.interp(t, idx, x[:, d]) for d in range(x.shape[1])], 1), t
 

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -105,7 +106,7 @@ def test_listed_episode_file_absent(g1_copy: Path) -> None:
         list(reader.iter_episodes())
 
 
-def _rewrite_action(path: Path, fn) -> None:  # type: ignore[no-untyped-def]
+def _rewrite_action(path: Path, fn: Callable[[np.ndarray], np.ndarray]) -> None:
     table = pq.read_table(path)
     action = np.asarray(table.column("action").to_pylist(), dtype=np.float32)
     new = fn(action)

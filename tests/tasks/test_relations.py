@@ -79,7 +79,7 @@ def test_camera_relations_back_project_tracks_with_nulls_for_missing(tmp_path: P
         relations_stage(
             tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel2", RelationsParams(source="camera")
         )
-    params = RelationsParams(source="camera", intrinsics=tuple(tuple(r) for r in K.tolist()))  # type: ignore[arg-type]
+    params = RelationsParams(source="camera", intrinsics=tuple(tuple(r) for r in K.tolist()))
     relations_stage(tmp_path / "ds", tmp_path / "tracks", tmp_path / "rel2", params)
     assert _rel(tmp_path / "rel2").equals(_rel(tmp_path / "rel"))
 
@@ -96,7 +96,7 @@ def test_camera_matrix_formats(tmp_path: Path) -> None:
     )
     mats = camera_matrices(tmp_path, ["observation.images.top", "side"], RelationsParams())
     np.testing.assert_allclose(mats["observation.images.top"], K)
-    np.testing.assert_allclose(mats["side"], [[240.5, 0, 320], [0, 240.5, 240], [0, 0, 1]])
+    np.testing.assert_allclose(mats["side"], np.array([[240.5, 0, 320], [0, 240.5, 240], [0, 0, 1]]))
     with pytest.raises(ValueError, match=r"no entry for camera 'wrist'"):
         camera_matrices(tmp_path, ["wrist"], RelationsParams())
     (tmp_path / "sim" / "cameras.json").write_text(

@@ -17,7 +17,7 @@ from tasks.params import SampleParams
 from tasks.sample import policies
 from tasks.sample import sim as aloha
 from tasks.sample.camera import CameraModel, back_project
-from tasks.sample.policies import KEYS, episode_rngs, jitter_key_times
+from tasks.sample.policies import KEYS, Task, episode_rngs, jitter_key_times
 from tasks.schemas import read_frame
 from tests.factories import sample_stage
 
@@ -148,7 +148,7 @@ def test_phases_are_the_jittered_schedule(fixture: str, request: pytest.FixtureR
 
 
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
-def test_jitter_zero_is_nominal_and_seeds_differ(task: str) -> None:
+def test_jitter_zero_is_nominal_and_seeds_differ(task: Task) -> None:
     assert jitter_key_times(task, episode_rngs(0, 0).timing, 0.0) == KEYS[task]
     a = jitter_key_times(task, episode_rngs(0, 0).timing, 0.3)
     b = jitter_key_times(task, episode_rngs(1, 0).timing, 0.3)
@@ -158,7 +158,7 @@ def test_jitter_zero_is_nominal_and_seeds_differ(task: str) -> None:
 
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
 @pytest.mark.parametrize("jitter", [0.1, 0.3, 0.6])
-def test_jittered_intervals_stay_in_range(task: str, jitter: float) -> None:
+def test_jittered_intervals_stay_in_range(task: Task, jitter: float) -> None:
     nominal = np.array(sorted(KEYS[task].values()))
     gaps = np.diff(nominal)
     for seed in range(40):

@@ -121,8 +121,9 @@ def test_a_running_stage_imports_only_modules_in_its_code_hash(tmp_path: Path) -
     for stage, out, inputs in runs:
         loaded = _imported(stage, out, inputs)
         declared = set(code_mod.closure(STAGES[stage].module)) | set(code_mod.closure("tasks.contract"))
-        if STAGES[stage].merge:
-            declared |= set(code_mod.closure(STAGES[stage].merge.split(":")[0]))
+        merge = STAGES[stage].merge
+        if merge:
+            declared |= set(code_mod.closure(merge.split(":")[0]))
         assert loaded <= declared, (
             f"{stage} ran modules missing from its code hash: {sorted(loaded - declared)}"
         )

@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import yaml
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 HEAVY = ("torch", "transformers", "lerobot", "prefect", "dvc")
@@ -38,7 +40,9 @@ HEAVY = ("torch", "transformers", "lerobot", "prefect", "dvc")
 def clone(rev: str, dest: Path) -> Path:
     subprocess.run(["git", "clone", "-q", "--shared", str(ROOT), str(dest)], check=True)
     subprocess.run(["git", "-C", str(dest), "checkout", "-q", rev], check=True)
-    (dest / "params.yaml").write_text("sample:\n  episodes: 2\n")
+    params = yaml.safe_load((dest / "params.yaml").read_text())
+    params["sample"]["episodes"] = 2  # the tiny sample; every other section as the version ships it
+    (dest / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     return dest
 
 

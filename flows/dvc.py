@@ -115,6 +115,24 @@ def dvc_stage_names(path: Path) -> set[str]:
     return set((doc.get("stages") or {}).keys())
 
 
+def missing_param_sections(project: Path, stages: Sequence[str]) -> dict[str, list[str]]:
+    """Per stage of ``dvc.yaml``, the ``params:`` sections its ``params.yaml`` lacks (DVC cannot record
+    a stage whose parameters are missing from the file, even where espada uses their defaults)."""
+    doc = yaml.safe_load((Path(project) / "dvc.yaml").read_text()) or {}
+    path = Path(project) / "params.yaml"
+    try:
+        present = set((yaml.safe_load(path.read_text()) or {}).keys()) if path.is_file() else set()
+    except yaml.YAMLError:
+        return {}  # the params loader has already reported a malformed file
+    missing: dict[str, list[str]] = {}
+    for name in stages:
+        wanted = [p for p in (doc.get("stages", {}).get(name, {}).get("params") or []) if isinstance(p, str)]
+        lacking = [p for p in wanted if p not in present]
+        if lacking:
+            missing[name] = lacking
+    return missing
+
+
 def dvc_executable() -> list[str]:
     """``dvc`` of this interpreter's environment (the venv), else the one on PATH."""
     beside = Path(sys.executable).with_name("dvc")
@@ -218,6 +236,17 @@ def record_outputs(cfg: RunConfig, runs: Sequence[Any]) -> dict[str, Any]:
             "recorded": False,
             "reason": f"dvc.yaml has no stage(s) {missing}; regenerate it with 'espada dvc-yaml'",
         }
+    lacking = missing_param_sections(cfg.project, applied)
+    if lacking:
+        sections = sorted({s for v in lacking.values() for s in v})
+        return {
+            "recorded": False,
+            "reason": (
+                f"params.yaml has no section(s) {sections}, which dvc.yaml's stages "
+                f"{sorted(lacking)} depend on, so DVC cannot record them; write the sections out "
+                "(an empty mapping such as 'relations: {}' takes the defaults)"
+            ),
+        }
     hashes = {r.stage: r.sha256 for r in runs if r.state != "Skipped"}
     nothing_ran = all(r.state in ("Cached", "Skipped") for r in runs)
     if nothing_ran and already_recorded(cfg.project, hashes):
@@ -236,6 +265,6 @@ def record_outputs(cfg: RunConfig, runs: Sequence[Any]) -> dict[str, Any]:
             "seconds": round(time.perf_counter() - t0, 3),
             "note": "dvc.lock already records these outputs",
         }
-    run_dvc(cfg.project, ["commit", "--force", "--quiet", *applied])
+    run_dvc(cfg.project, ["commit", "--force", *applied])
     remember_recorded(cfg.project, hashes)
     return {"recorded": True, "stages": applied, "seconds": round(time.perf_counter() - t0, 3)}

@@ -11,6 +11,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+from tasks.manifest import read_manifest
 from tasks.params import load_params
 from tests.flows.conftest import (
     ESPADA,
@@ -99,6 +100,17 @@ def test_second_repro_runs_nothing(project_b: Path) -> None:
 def test_rho_change_reruns_only_propagate_and_compile(project_b: Path) -> None:
     write_params(project_b / "params.yaml", {**TINY_PARAMS, "propagate": {"rho": 0.1}})
     assert ran_stages(run_dvc("repro", cwd=project_b).stdout) == ["propagate", "compile"]
+
+
+def test_dvc_exp_run_sets_a_parameter_the_dvc_way(project_b: Path) -> None:
+    """`dvc exp run -S propagate.rho=0.15` (DVC's own override convention, as the README documents):
+    only propagate and compile rerun, the manifest records the value, the experiment is listed."""
+    proc = run_dvc("exp", "run", "-S", "propagate.rho=0.15", cwd=project_b)
+    assert ran_stages(proc.stdout) == ["propagate", "compile"]
+    assert read_manifest(project_b / "data" / "05_propagate").params["propagate"]["rho"] == 0.15
+    assert load_params(project_b / "params.yaml").propagate.rho == 0.15
+    shown = json.loads(run_dvc("exp", "show", "--json", cwd=project_b).stdout)
+    assert "0.15" in json.dumps(shown), "dvc exp show does not list the experiment's rho"
 
 
 def test_unchanged_rerun_starts_no_server_and_runs_nothing(project_a: tuple[Path, dict]) -> None:

@@ -23,10 +23,13 @@ from tests.flows.studio_support import (
     write_project,
 )
 
-pytestmark = pytest.mark.skipif(
-    not Path(FIREFOX).is_file() or importlib.util.find_spec("marionette_driver") is None,
-    reason="needs Debian's firefox-esr and marionette-driver (.ci/run installs them)",
-)
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not Path(FIREFOX).is_file() or importlib.util.find_spec("marionette_driver") is None,
+        reason="needs Debian's firefox-esr and marionette-driver (.ci/run installs them)",
+    ),
+]
 
 
 def js(m: Any, script: str) -> Any:

@@ -7,9 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from flows.stage_cli import train_command, video_backend_here
 
 
+@pytest.mark.slow
 def test_video_backend_agrees_with_importing_torchcodec() -> None:
     """Without importing torch, the same answer as torchcodec's own loader on this machine."""
     loads = (

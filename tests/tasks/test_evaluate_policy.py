@@ -219,6 +219,7 @@ def test_env_reads_state_and_object_pose_without_rendering() -> None:
 
 
 # -- the whole command ------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_evaluate_policy_command_smoke(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 

@@ -238,6 +238,7 @@ def test_oracle_insertion_is_physically_consistent(insertion: Path) -> None:
 
 
 # -- rendering ---------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_render_camera_rows_back_project_onto_world(rendered: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -110,6 +110,7 @@ def _imported(stage: str, out: Path, inputs: dict[str, Path]) -> set[str]:
     return set(json.loads(proc.stdout.strip().splitlines()[-1]))
 
 
+@pytest.mark.slow
 def test_a_running_stage_imports_only_modules_in_its_code_hash(tmp_path: Path) -> None:
     """Run stages in fresh interpreters; every project module they load is part of their declared code."""
     ds = make_v3_dataset(tmp_path / "raw", lengths=[40, 50], dim=4)

@@ -13,7 +13,7 @@ export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
 
-.PHONY: setup demo test lint format bench clean
+.PHONY: setup demo test test-fast lint format bench clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -37,6 +37,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# The inner loop: everything but the end-to-end tests marked slow (under a minute on 2 cores).
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow" -x
 
 lint: setup
 	$(VENV)/bin/ruff check .

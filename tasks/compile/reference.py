@@ -27,6 +27,7 @@ import json
 import os
 import shutil
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -91,35 +92,48 @@ def _file_slots(refs: Sequence[VideoRef], chunks_size: int) -> dict[Path, tuple[
     return slots
 
 
-def attach_reference_videos(
-    root: Path,
+@dataclass(frozen=True)
+class ReferencePlan:
+    """What :func:`attach_reference_videos` adds to a compiled dataset, computed before it is written."""
+
+    links: dict[str, dict[Path, tuple[int, int]]]
+    """Per camera, each source video file and its ``(chunk_index, file_index)`` in the compiled dataset."""
+    features: dict[str, dict[str, Any]]
+    """The camera features of ``meta/info.json``."""
+    columns: dict[str, list[Any]]
+    """``videos/<cam>/*`` columns of ``meta/episodes``, one value per compiled episode."""
+    stats: dict[str, list[dict[str, np.ndarray]]]
+    """Per camera with source statistics, each compiled episode's ``stats/<cam>/*``."""
+
+    def episode_columns(self) -> dict[str, list[Any]]:
+        """Every column :func:`attach_reference_videos` appends to ``meta/episodes``, in its order, as
+        ``pyarrow`` infers them from Python lists (what the direct writer writes)."""
+        out = dict(self.columns)
+        for cam, rows in self.stats.items():
+            for key in STAT_KEYS:
+                if key in rows[0]:
+                    out[f"stats/{cam}/{key}"] = [r[key].tolist() for r in rows]
+        return out
+
+
+def plan_reference_videos(
     reader: DatasetReader,
     cameras: Sequence[str],
     sources: Sequence[int],
     lengths: Sequence[int],
-) -> dict[str, Any]:
-    """Point the compiled dataset at ``root`` to the source videos (see the module docstring).
-
-    ``sources[i]`` is the source episode of compiled episode ``i`` and ``lengths[i]`` its frame count.
-    Returns what was linked (for the manifest's backend and the run record).
-    """
-    info_path = root / "meta" / "info.json"
-    info = json.loads(info_path.read_text())
-    chunks_size = int(info.get("chunks_size", 1000))
+    chunks_size: int = 1000,
+) -> ReferencePlan:
+    """The links, camera features and episode columns that point compiled episode ``i`` (from source
+    episode ``sources[i]``, ``lengths[i]`` frames) at its source video (see the module docstring)."""
     src_info = json.loads((reader.root / "meta" / "info.json").read_text())
-    linked: dict[str, Any] = {"files": 0, "bytes": 0, "copies": 0}
+    fps = float(reader.info.fps)
+    links: dict[str, dict[Path, tuple[int, int]]] = {}
+    features: dict[str, dict[str, Any]] = {}
     columns: dict[str, list[Any]] = {}
     stats_rows: dict[str, list[dict[str, np.ndarray]]] = {}
     for cam in cameras:
         refs = [reader.video(ep, cam) for ep in sources]
-        slots = _file_slots(refs, chunks_size)
-        for path, (chunk, file) in slots.items():
-            dst = root / VIDEO_PATH.format(video_key=cam, chunk_index=chunk, file_index=file)
-            how = link_or_copy(path, dst)
-            linked["files"] += 1
-            linked["bytes"] += dst.stat().st_size
-            linked["copies"] += how == "copy"
-        fps = float(reader.info.fps)
+        slots = links[cam] = _file_slots(refs, chunks_size)
         columns[f"videos/{cam}/chunk_index"] = [slots[r.path][0] for r in refs]
         columns[f"videos/{cam}/file_index"] = [slots[r.path][1] for r in refs]
         columns[f"videos/{cam}/from_timestamp"] = [float(r.from_timestamp or 0.0) for r in refs]
@@ -136,18 +150,52 @@ def attach_reference_videos(
                 for ep, n in zip(sources, lengths, strict=True)
             ]
         feature = dict(src_info["features"][cam])
-        info["features"][cam] = {
+        features[cam] = {
             "dtype": "video",
             "shape": list(feature["shape"]),
             "names": feature.get("names") or ["height", "width", "channels"],
             "info": feature.get("info") or {"video.fps": reader.info.fps},
         }
+    return ReferencePlan(links, features, columns, stats_rows)
+
+
+def attach_reference_videos(
+    root: Path,
+    reader: DatasetReader,
+    cameras: Sequence[str],
+    sources: Sequence[int],
+    lengths: Sequence[int],
+    plan: ReferencePlan | None = None,
+    columns_written: bool = False,
+) -> dict[str, Any]:
+    """Point the compiled dataset at ``root`` to the source videos (see the module docstring).
+
+    ``sources[i]`` is the source episode of compiled episode ``i`` and ``lengths[i]`` its frame count;
+    ``plan`` is :func:`plan_reference_videos`' for them (computed here if not given). With
+    ``columns_written``, the dataset's writer already wrote the plan's ``meta/episodes`` columns
+    (:meth:`ReferencePlan.episode_columns`), else they are appended here.
+    Returns what was linked (for the manifest's backend and the run record).
+    """
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    if plan is None:
+        plan = plan_reference_videos(reader, cameras, sources, lengths, int(info.get("chunks_size", 1000)))
+    linked: dict[str, Any] = {"files": 0, "bytes": 0, "copies": 0}
+    for cam in cameras:
+        for path, (chunk, file) in plan.links[cam].items():
+            dst = root / VIDEO_PATH.format(video_key=cam, chunk_index=chunk, file_index=file)
+            how = link_or_copy(path, dst)
+            linked["files"] += 1
+            linked["bytes"] += dst.stat().st_size
+            linked["copies"] += how == "copy"
+        info["features"][cam] = plan.features[cam]
     info["video_path"] = VIDEO_PATH
     info_path.write_text(json.dumps(info, indent=4) + "\n")
-    _add_episode_columns(root, columns, stats_rows)
-    _add_aggregate_stats(root, stats_rows)
+    if not columns_written:
+        _add_episode_columns(root, plan.columns, plan.stats)
+    _add_aggregate_stats(root, plan.stats)
     linked["cameras"] = list(cameras)
-    linked["stats"] = sorted(stats_rows)
+    linked["stats"] = sorted(plan.stats)
     return linked
 
 

@@ -54,7 +54,7 @@ from tasks.compile.rbd import (
     recommend_horizon,
     replica_count,
 )
-from tasks.compile.reference import attach_reference_videos
+from tasks.compile.reference import ReferencePlan, attach_reference_videos, plan_reference_videos
 from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
 from tasks.dataset.writer import EpisodeWriter
@@ -387,6 +387,7 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             mode=cp.writer,
             vcodec=cp.vcodec,
             max_episode_frames=max(lengths[e] for e in episodes),
+            direct=True,  # no camera to encode: the direct writer (lerobot's files, without its cost)
         )
     reencoded = cameras if cp.video == "reencode" else ()
     with writer or nullcontext(), TableWriter(tmp / REPLICAS_FILE, "replicas") as rows:
@@ -451,6 +452,13 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
                 replica_lengths.append(n)
             del images
             seconds["write"] += time.perf_counter() - t0
+        plan: ReferencePlan | None = None
+        if writer is not None and reference and sources:
+            t0 = time.perf_counter()
+            plan = plan_reference_videos(reader, cameras, sources, replica_lengths, writer.chunks_size)
+            if writer.direct:  # its meta/episodes rows carry the video columns: no rewrite afterwards
+                writer.add_episode_columns(plan.episode_columns())
+            seconds["videos"] += time.perf_counter() - t0
         t0 = time.perf_counter()
     seconds["finalize"] = time.perf_counter() - t0
     if tally.counts["replicas"] == 0:
@@ -461,8 +469,10 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
     videos: dict[str, Any] = {}
     if writer is not None and reference:
         t0 = time.perf_counter()
-        videos = attach_reference_videos(tmp, reader, cameras, sources, replica_lengths)
-        seconds["videos"] = time.perf_counter() - t0
+        videos = attach_reference_videos(
+            tmp, reader, cameras, sources, replica_lengths, plan=plan, columns_written=writer.direct
+        )
+        seconds["videos"] += time.perf_counter() - t0
     split = write_splits(tmp, sources, cp.val_fraction) if writer is not None else None
     summary = _summary(
         labels_path.name, labels_schema, repo_id, cp, fps, tally, cameras, skipped_cameras, episodes, split

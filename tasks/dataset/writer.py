@@ -25,6 +25,13 @@ paths, chosen by ``compile.writer`` in ``params.yaml``, write datasets that load
     already has an index from a memo (indices never change once assigned; unknown tasks still go to
     lerobot).
 
+``direct`` (``EpisodeWriter(direct=True)``, what compile asks for)
+    A ``bulk`` dataset without cameras (compile's ``video: reference`` and ``none``) is written by
+    :class:`tasks.dataset.direct_writer.DirectWriter` instead of lerobot: the same files, byte for
+    byte, written straight with pyarrow (see that module; its test compares the two paths). Datasets
+    with cameras, ``add_frame`` mode, and a lerobot version the direct writer was not checked against
+    keep lerobot's writer.
+
 Measured on the 50-episode ALOHA sample (20,000 source frames, 29,326 compiled, state only, 2 busy
 cores): lerobot's loop 65 s of writing, ``bulk`` about 10 s; see the commit message for the command.
 """
@@ -117,14 +124,45 @@ class EpisodeWriter:
         mode: Mode = "bulk",
         vcodec: str = "libsvtav1",
         max_episode_frames: int = 1,
+        direct: bool = False,
+        chunks_size: int | None = None,
+        data_files_size_in_mb: int | None = None,
     ) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from tasks.dataset import direct_writer
 
         self.mode = mode
         self.fps = int(fps)
         self.features = {k: dict(v) for k, v in features.items()}
         self.video_keys = [k for k, f in self.features.items() if f["dtype"] == "video"]
         self.numeric_keys = [k for k, f in self.features.items() if f["dtype"] != "video"]
+        self.episodes = 0
+        self.frames = 0
+        self._stack = contextlib.ExitStack()
+        self._direct: direct_writer.DirectWriter | None = None
+        if direct and mode == "bulk" and direct_writer.supports(self.features):
+            if direct_writer.lerobot_checked():
+                self._direct = direct_writer.DirectWriter(
+                    Path(root),
+                    repo_id,
+                    self.fps,
+                    self.features,
+                    robot_type=robot_type,
+                    chunks_size=chunks_size,
+                    data_files_size_in_mb=data_files_size_in_mb,
+                )
+                self.root = Path(root)
+                self.dataset: Any = None  # no LeRobotDataset object on this path
+                return
+            import lerobot
+
+            log.warning(
+                "lerobot %s: the direct writer reproduces lerobot %s's files only; writing through "
+                "lerobot's own (slower) writer",
+                lerobot.__version__,
+                ", ".join(direct_writer.CHECKED_LEROBOT),
+            )
         kwargs: dict[str, Any] = {}
         if mode == "bulk" and self.video_keys:
             kwargs = {"streaming_encoding": True, "encoder_queue_maxsize": int(max_episode_frames) + 1}
@@ -138,11 +176,13 @@ class EpisodeWriter:
             vcodec=vcodec,
             **kwargs,
         )
+        self.root = Path(self.dataset.root)
+        if chunks_size is not None or data_files_size_in_mb is not None:
+            self.dataset.meta.update_chunk_settings(
+                chunks_size=chunks_size, data_files_size_in_mb=data_files_size_in_mb
+            )
         if mode == "bulk":
             self._memoise_task_index()
-        self.episodes = 0
-        self.frames = 0
-        self._stack = contextlib.ExitStack()
 
     def _memoise_task_index(self) -> None:
         meta = self.dataset.meta
@@ -159,7 +199,28 @@ class EpisodeWriter:
 
         meta.get_task_index = get_task_index
 
+    @property
+    def direct(self) -> bool:
+        """Whether this dataset is written by the direct writer (else by lerobot's)."""
+        return self._direct is not None
+
+    @property
+    def chunks_size(self) -> int:
+        """Files per ``chunk-XXX`` folder (``meta/info.json`` ``chunks_size``)."""
+        if self._direct is not None:
+            return int(self._direct.info["chunks_size"])
+        return int(self.dataset.meta.chunks_size)
+
+    def add_episode_columns(self, columns: Mapping[str, list[Any]]) -> None:
+        """Extra ``meta/episodes`` columns, one value per episode written (direct writer only; see
+        :meth:`tasks.dataset.direct_writer.DirectWriter.add_episode_columns`)."""
+        if self._direct is None:
+            raise RuntimeError("only the direct writer takes extra episode columns")
+        self._direct.add_episode_columns(columns)
+
     def __enter__(self) -> EpisodeWriter:
+        if self._direct is not None:
+            return self
         self._stack.enter_context(quiet_datasets())
         if self.mode == "bulk":
             self._stack.enter_context(self._skip_image_embedding())
@@ -167,6 +228,12 @@ class EpisodeWriter:
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if self._direct is not None:
+            if exc_type is None:
+                self._direct.finalize()  # stats.json already canonical
+            else:
+                self._direct.close()
+            return
         try:
             if exc_type is None:
                 self.dataset.finalize()
@@ -231,6 +298,11 @@ class EpisodeWriter:
         n = self._check(columns, images)
         if timestamps is not None and (self.mode != "bulk" or images or len(timestamps) != n):
             raise ValueError("row timestamps are written by the bulk writer, without images, one per row")
+        if self._direct is not None:
+            self._direct.write_episode(task, columns, timestamps)
+            self.episodes += 1
+            self.frames += n
+            return
         ds = self.dataset
         if self.mode == "add_frame" or images:
             for i in range(n):

@@ -9,6 +9,7 @@ stages:
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
+    - tasks/dataset/direct_writer.py
     - tasks/dataset/writer.py
     - tasks/errors.py
     - tasks/execution.py
@@ -139,6 +140,7 @@ stages:
     - tasks/compile/stage.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
+    - tasks/dataset/direct_writer.py
     - tasks/dataset/reader.py
     - tasks/dataset/writer.py
     - tasks/errors.py

@@ -496,7 +496,11 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
         }
         | {"chunk_horizon": summary["chunk_horizon"]["recommended"]},
-        timings={"seconds": {key: round(v, 3) for key, v in seconds.items()}, "videos": videos},
+        timings={
+            "seconds": {key: round(v, 3) for key, v in seconds.items()},
+            "videos": videos,
+            "dataset_writer": None if writer is None else ("direct" if writer.direct else "lerobot"),
+        },
     )
 
 

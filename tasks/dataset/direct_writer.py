@@ -350,6 +350,9 @@ class StatsFold:
             self._first = {k: dict(v) for k, v in stats.items()}
             return
         total = self._first  # the statistics so far, as lerobot holds them, unless they are vectors
+        if total is not None and set(total) == set(stats):
+            # aggregate_stats returns its features in a set's order: lay them out in the episode's
+            total = {key: total[key] for key in stats}
         if total is not None:
             if not self._start(total):
                 self._first = aggregate_stats([total, dict(stats)])

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -160,6 +161,69 @@ def test_reencode_keeps_the_old_behaviour_and_is_lossy(v3: tuple[Path, Path], tm
     assert 0 < np.mean(err) < 0.5, "re-encoding changes pixels"
     ts = pq.read_table(next((out / "data").rglob("*.parquet")), columns=["timestamp", "frame_index"])
     np.testing.assert_allclose(ts["timestamp"].to_numpy(), ts["frame_index"].to_numpy() / 50, atol=1e-6)
+
+
+def _plain(t: pa.DataType) -> pa.DataType:
+    """``t`` with every list's item field named alike (a Parquet round trip renames them)."""
+    return pa.list_(_plain(t.value_type)) if pa.types.is_list(t) else t
+
+
+def _compile_both_ways(
+    ds: Path, labels: Path, out: Path, monkeypatch: pytest.MonkeyPatch, **run_kwargs: Any
+) -> tuple[Path, Path]:
+    """Compile with the direct writer (the default) and with lerobot's writer plus the step that used to
+    append the video columns to meta/episodes afterwards."""
+    from tasks.dataset import direct_writer
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run(
+            "compile",
+            out / "direct",
+            params_with(compile=CompileParams()),
+            dataset=ds,
+            labels=labels,
+            **run_kwargs,
+        )
+        with monkeypatch.context() as m:
+            m.setattr(direct_writer, "lerobot_checked", lambda: False)
+            run(
+                "compile",
+                out / "lerobot",
+                params_with(compile=CompileParams()),
+                dataset=ds,
+                labels=labels,
+                **run_kwargs,
+            )
+    return out / "direct", out / "lerobot"
+
+
+@pytest.mark.parametrize("source", ["v3", "g1_two"])
+def test_reference_compile_equals_lerobots_writer_and_the_old_attach_step(
+    source: str, request: pytest.FixtureRequest, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every file as lerobot's writer wrote it; meta/episodes equal column by column (the direct writer
+    writes the video columns with the rows: one pass, row groups of 10 episodes, no rewrite)."""
+    ds, labels = request.getfixturevalue(source)
+    kwargs: dict[str, Any] = {"episodes": [1, 2]} if source == "g1_two" else {}
+    a, b = _compile_both_ways(ds, labels, tmp_path, monkeypatch, **kwargs)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    episodes = [f for f in files if f.parts[:2] == ("meta", "episodes")]
+    assert episodes
+    for rel in files:
+        if rel in episodes or rel.name == "manifest.json":  # the manifest hashes meta/episodes
+            continue
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    for rel in episodes:
+        x, y = pq.read_table(a / rel), pq.read_table(b / rel)
+        assert x.column_names == y.column_names
+        assert any(c.startswith("videos/") for c in x.column_names)
+        for name in x.column_names:
+            assert _plain(x.schema.field(name).type) == _plain(y.schema.field(name).type), name
+            assert repr(x[name].to_pylist()) == repr(y[name].to_pylist()), name
+    ma, mb = (json.loads((p / "manifest.json").read_text()) for p in (a, b))
+    assert ma["backend"] == mb["backend"] and ma["metrics"] == mb["metrics"]
 
 
 @pytest.fixture(scope="module")

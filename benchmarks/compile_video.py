@@ -7,7 +7,13 @@ episodes per MP4) with its ground-truth phases as labels, and the real G1 episod
 (v2.1, one AV1 MP4 per episode) with the hand labels. For each, the compile stage runs twice on the same
 labels, ``compile.video: reference`` and ``reencode`` (libsvtav1), in this process, and reports:
 
-* wall and CPU seconds of each, and their ratio (target: reference at least 100x faster);
+* wall and CPU seconds of each (reference: the median of ``--repeat`` runs, each listed, as a
+  0.1 s timing on a shared machine is noisy; reencode: one run of tens of seconds), and their ratio
+  (target: reference at least 100x faster), both timed
+  in a warm process: before them one untimed reference compile of the same dataset (into a scratch
+  folder) pays what the first compile of a process pays once, whatever its mode: importing the
+  compile modules and hashing the stage's code for its fingerprint (``tasks.code``: parsing the
+  import closure, ~0.25 s). That first call's time is reported beside them (``first_call_wall_s``);
 * video bytes of the compiled dataset over the source's (target: at most 1.01x for reference, links);
 * frames: every frame stock ``LeRobotDataset`` (pyav backend) returns for the compiled dataset against
   the source frame (v3.0: stock ``LeRobotDataset`` on the source; v2.1, which lerobot 0.4.4 does not load:
@@ -127,6 +133,7 @@ def bench(
     episodes: list[int] | None,
     v21: bool,
     limit: int | None,
+    repeat: int = 1,
 ) -> dict:
     print(f"\n== {name}: {dataset}", flush=True)
     res: dict = {"dataset": name, "source_video_bytes": None}
@@ -142,10 +149,24 @@ def bench(
     )
     res["source_frames"] = sum(reader.episode(e).length for e in eps)
     frame_of = source_frames_v21(dataset) if v21 else source_frames_v3(dataset)
+    warm = work / f"{name}_warmup"
+    shutil.rmtree(warm, ignore_errors=True)
+    res["first_call_wall_s"] = compile_once(dataset, labels, warm, "reference", episodes)["wall_s"]
+    shutil.rmtree(warm, ignore_errors=True)
+    print(f"  first call (untimed warm-up, reference) {res['first_call_wall_s']:.2f} s", flush=True)
     for mode in ("reference", "reencode"):
         out = work / f"{name}_{mode}"
-        shutil.rmtree(out, ignore_errors=True)
-        timing = compile_once(dataset, labels, out, mode, episodes)
+        runs = []
+        for _ in range(repeat if mode == "reference" else 1):
+            shutil.rmtree(out, ignore_errors=True)
+            runs.append(compile_once(dataset, labels, out, mode, episodes))
+        timing = {
+            "wall_s": float(np.median([r["wall_s"] for r in runs])),
+            "cpu_s": float(np.median([r["cpu_s"] for r in runs])),
+            "video_bytes": runs[-1]["video_bytes"],
+            "runs": len(runs),
+            "wall_s_runs": [round(r["wall_s"], 4) for r in runs],
+        }
         check = compare(out, frame_of, limit)
         res[mode] = {
             **timing,
@@ -173,6 +194,7 @@ def main() -> int:
     ap.add_argument(
         "--limit", type=int, default=None, help="check at most this many frames per dataset (default all)"
     )
+    ap.add_argument("--repeat", type=int, default=5, help="reference runs per dataset (median reported)")
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "compile_video.json")
     args = ap.parse_args()
@@ -189,14 +211,23 @@ def main() -> int:
         with execution(workers=2, progress=False):
             run_stage("sample", {}, Params(sample=sp), sample)
         results.append(
-            bench(f"sim_{task}", sample, sample / "sim" / "phases.parquet", work, None, False, args.limit)
+            bench(
+                f"sim_{task}",
+                sample,
+                sample / "sim" / "phases.parquet",
+                work,
+                None,
+                False,
+                args.limit,
+                args.repeat,
+            )
         )
     if (args.g1 / "meta" / "info.json").is_file():
         from tasks.dataset.reader import DatasetReader
 
         with_video = [e for e, m in DatasetReader(args.g1).episodes.items() if not m.missing_videos]
         labels = ROOT / "benchmarks" / "data" / "g1_hand_labels.csv"
-        results.append(bench("g1_real", args.g1, labels, work, with_video, True, args.limit))
+        results.append(bench("g1_real", args.g1, labels, work, with_video, True, args.limit, args.repeat))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"command": " ".join(sys.argv), "results": results}, indent=2) + "\n")
     print(f"\nwrote {args.out}")

@@ -8,16 +8,19 @@ frames' ``timestamp`` and whose episode metadata points at the source episode's 
 ``from_timestamp`` returns, for every kept frame, the source frame itself, bit for bit.
 ``tests/tasks/test_compile_video.py`` fails if a lerobot upgrade changes that.
 
-After the state/action part of the dataset is written through lerobot's API (with the rows' source
-timestamps), :func:`attach_reference_videos`:
+:func:`plan_reference_videos` works out, for the compiled episodes and their source episodes, which
+source video files are linked where and the episode columns that point into them; then, around the
+writing of the state/action part of the dataset (with the rows' source timestamps):
 
-1. links every source video file a compiled episode uses into ``videos/<cam>/chunk-XXX/file-YYY.mp4``
-   (hard links where the file system allows, else copies; never symlinks, so the folder stays
-   self-contained for ``push_to_hub`` and DVC, whose cache stores each video once);
-2. adds the camera features (shape, names and the source's video ``info``) and lerobot's v3.0
-   ``video_path`` template to ``meta/info.json``;
-3. adds ``videos/<cam>/{chunk_index,file_index,from_timestamp,to_timestamp}`` and the per-episode
-   ``stats/<cam>/*`` columns (the source episode's) to ``meta/episodes``, and the camera's aggregated
+1. the ``meta/episodes`` columns ``videos/<cam>/{chunk_index,file_index,from_timestamp,to_timestamp}``
+   and the per-episode ``stats/<cam>/*`` (the source episode's, with the replica's frame count) are
+   written with the episode rows by the direct writer (:meth:`ReferencePlan.episode_columns`), or
+   appended to the files afterwards when lerobot's writer wrote them;
+2. :func:`attach_reference_videos` links every source video file a compiled episode uses into
+   ``videos/<cam>/chunk-XXX/file-YYY.mp4`` (hard links where the file system allows, else copies;
+   never symlinks, so the folder stays self-contained for ``push_to_hub`` and DVC, whose cache stores
+   each video once), adds the camera features (shape, names and the source's video ``info``) and
+   lerobot's v3.0 ``video_path`` template to ``meta/info.json``, and the camera's aggregated
    statistics to ``meta/stats.json`` (what policies normalise images with).
 """
 

@@ -1,9 +1,9 @@
-"""Write episodes as a LeRobot v3.0 dataset through lerobot's own API (the compile stage and the
-sample generator share it).
+"""Write episodes as a LeRobot v3.0 dataset (the compile stage and the sample generator share it).
 
-``LeRobotDataset.create(..., root=...)``, one ``save_episode`` per episode, ``finalize`` once. Two
-paths, chosen by ``compile.writer`` in ``params.yaml``, write datasets that load identically
-(``tests/tasks/test_compile.py`` checks it):
+Through lerobot's own API, ``LeRobotDataset.create(..., root=...)``, one ``save_episode`` per episode,
+``finalize`` once; or, for a state-only ``bulk`` dataset whose writer is asked for it, straight to
+lerobot's files (``direct``, below). Two modes, chosen by ``compile.writer`` in ``params.yaml``, write
+datasets that load identically (``tests/tasks/test_compile.py`` checks it):
 
 ``add_frame``
     lerobot's recording loop, unchanged: ``add_frame`` per frame, then ``save_episode()``. Camera
@@ -25,12 +25,13 @@ paths, chosen by ``compile.writer`` in ``params.yaml``, write datasets that load
     already has an index from a memo (indices never change once assigned; unknown tasks still go to
     lerobot).
 
-``direct`` (``EpisodeWriter(direct=True)``, what compile asks for)
-    A ``bulk`` dataset without cameras (compile's ``video: reference`` and ``none``) is written by
-    :class:`tasks.dataset.direct_writer.DirectWriter` instead of lerobot: the same files, byte for
-    byte, written straight with pyarrow (see that module; its test compares the two paths). Datasets
-    with cameras, ``add_frame`` mode, and a lerobot version the direct writer was not checked against
-    keep lerobot's writer.
+``direct`` (``EpisodeWriter(direct=True)``, what compile asks for; ``bulk`` mode, no camera)
+    A dataset without cameras (compile's ``video: reference`` and ``none``) is written by
+    :class:`tasks.dataset.direct_writer.DirectWriter` instead of lerobot's ``save_episode``: the same
+    files, byte for byte, written straight with pyarrow, about 50x faster per episode (see that module;
+    ``tests/tasks/test_direct_writer.py`` compares the two). Datasets with cameras to encode,
+    ``add_frame`` mode, and a lerobot version the direct writer was not checked against keep lerobot's
+    writer. There is no ``LeRobotDataset`` object on this path (``dataset`` is ``None``).
 
 Measured on the 50-episode ALOHA sample (20,000 source frames, 29,326 compiled, state only, 2 busy
 cores): lerobot's loop 65 s of writing, ``bulk`` about 10 s; see the commit message for the command.

@@ -59,7 +59,7 @@ def _episodes(count: int, dim: int, lengths: tuple[int, int], seed: int = 0) -> 
         action = np.round(rng.normal(size=(n, dim)), 1).astype(np.float32)  # many ties
         action[: n // 2, -1] = 0.0
         env = (1000 + rng.normal(size=(n, 3)) * 1e-3).astype(np.float32)  # edges coarser than a bin
-        cols = {
+        cols: dict[str, np.ndarray] = {
             "observation.state": state,
             "action": action,
             "observation.environment_state": env,
@@ -71,9 +71,23 @@ def _episodes(count: int, dim: int, lengths: tuple[int, int], seed: int = 0) -> 
     return out
 
 
-def _write(root: Path, episodes: list[Episode], direct: bool, dim: int, **chunks: int) -> None:
+def _write(
+    root: Path,
+    episodes: list[Episode],
+    direct: bool,
+    dim: int,
+    chunks_size: int | None = None,
+    data_files_size_in_mb: int | None = None,
+) -> None:
     with EpisodeWriter(
-        root, "espada/direct", 50, _features(dim), robot_type="test", direct=direct, **chunks
+        root,
+        "espada/direct",
+        50,
+        _features(dim),
+        robot_type="test",
+        direct=direct,
+        chunks_size=chunks_size,
+        data_files_size_in_mb=data_files_size_in_mb,
     ) as w:
         assert w.direct == direct
         for task, cols, ts in episodes:

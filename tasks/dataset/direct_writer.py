@@ -204,13 +204,14 @@ def _quantiles(
     idx = _bin_index(start, stop, value)
     lo_edge = _edge(start, stop, idx)
     hi_edge = _edge(start, stop, idx + 1)
-    below = (ordered[:, None, :] < lo_edge[:, :, None].astype(np.float64)).sum(axis=2)
-    hi64 = hi_edge[:, :, None].astype(np.float64)
-    upto = np.where(
-        idx + 1 >= BINS, (ordered[:, None, :] <= hi64).sum(axis=2), (ordered[:, None, :] < hi64).sum(axis=2)
-    )
-    before = below.astype(np.float64)
-    in_bin = upto.astype(np.float64) - before
+    lo64, hi64 = lo_edge.astype(np.float64), hi_edge.astype(np.float64)
+    before = np.empty(idx.shape, dtype=np.float64)  # cum[idx - 1] = #(x < edge[idx])
+    upto = np.empty(idx.shape, dtype=np.float64)  # cum[idx]: #(x < edge[idx + 1]), or <= for the last
+    for j in range(idx.shape[1]):
+        before[:, j] = (ordered < lo64[:, j : j + 1]).sum(axis=1)
+        below_next = (ordered < hi64[:, j : j + 1]).sum(axis=1)
+        upto[:, j] = np.where(idx[:, j] + 1 >= BINS, (ordered <= hi64[:, j : j + 1]).sum(axis=1), below_next)
+    in_bin = upto - before
     with np.errstate(divide="ignore", invalid="ignore"):
         fraction = (targets - before) / in_bin
     interpolated = lo_edge + fraction * (hi_edge - lo_edge)
@@ -225,13 +226,13 @@ def episode_stats(episodes: Sequence[Mapping[str, np.ndarray]]) -> list[dict[str
 
     The mean, std, min and max are lerobot's numpy calls on each episode's own arrays (a reduction's
     result depends on the array's layout); the quantiles of all columns of all the episodes are
-    computed together, one pass per edge dtype."""
+    computed together, one pass per edge dtype and power of two of the episode length."""
     from lerobot.datasets.compute_stats import DEFAULT_QUANTILES, get_feature_stats
 
     keys = [f"q{int(q * 100):02d}" for q in DEFAULT_QUANTILES]
     out: list[dict[str, dict[str, np.ndarray]]] = []
     # per edge dtype: (episode, feature, sorted (d, n) float64 columns, stats dict)
-    groups: dict[str, list[tuple[int, str, np.ndarray, dict[str, np.ndarray]]]] = {}
+    groups: dict[tuple[str, int], list[tuple[int, str, np.ndarray, dict[str, np.ndarray]]]] = {}
     for e, buffer in enumerate(episodes):
         stats: dict[str, dict[str, np.ndarray]] = {}
         for key, data in buffer.items():
@@ -242,8 +243,10 @@ def episode_stats(episodes: Sequence[Mapping[str, np.ndarray]]) -> list[dict[str
             stats[key] = basic
             batch = data.reshape(-1, 1) if data.ndim == 1 else data
             columns = np.sort(batch.T, axis=1).astype(np.float64, copy=False)
-            # the edges' dtype: that of min - 1e-10 (float32 data: float32; integer data: float64)
-            groups.setdefault(str((basic["min"] - 1e-10).dtype), []).append((e, key, columns, basic))
+            # one pass per dtype of the edges (that of min - 1e-10: float32 data gives float32, integer
+            # data float64) and per power of two of the length (bounding the padding)
+            group = (str((basic["min"] - 1e-10).dtype), (columns.shape[1] - 1).bit_length())
+            groups.setdefault(group, []).append((e, key, columns, basic))
         out.append(stats)
     for members in groups.values():
         width = max(c.shape[1] for _, _, c, _ in members)

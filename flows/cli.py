@@ -460,5 +460,124 @@ def evaluate_policy_cmd(
     console.print(f"evaluate policy: {len(man.metrics)} policies -> {out}")
 
 
+def _ints(option: str, text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        fail(ValueError(f"{option} {text!r}: expected comma-separated integers, e.g. 0,1,2"))
+
+
+def _matrix_spec(
+    tasks: str,
+    seeds: str,
+    conditions: str,
+    episodes: int,
+    rollouts: int,
+    steps: int | None,
+    precision: str,
+    frontier_task: str,
+    frontier_seeds: str,
+    frontier_precision: str,
+    frontier_casual: str,
+) -> Any:
+    from pydantic import ValidationError
+
+    from tasks.evaluate.matrix import MatrixSpec
+
+    try:
+        return MatrixSpec(
+            tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()),
+            seeds=_ints("--seeds", seeds),
+            conditions=tuple(c.strip() for c in conditions.split(",") if c.strip()),
+            episodes=episodes,
+            rollouts=rollouts,
+            steps=steps,
+            precision=precision,
+            frontier_task=None if frontier_task in ("", "none") else frontier_task,
+            frontier_seeds=_ints("--frontier-seeds", frontier_seeds),
+            frontier_precision=_ints("--frontier-precision", frontier_precision),
+            frontier_casual=_ints("--frontier-casual", frontier_casual),
+        )
+    except ValidationError as exc:
+        fail(
+            ValueError(
+                "; ".join(f"--{'.'.join(map(str, e['loc'])) or 'matrix'}: {e['msg']}" for e in exc.errors())
+            )
+        )
+
+
+MatrixOut = Annotated[Path, typer.Option("--out", help="Matrix folder (cells, status.json, matrix.md).")]
+TasksOpt = Annotated[str, typer.Option("--tasks", help="Comma-separated: transfer_cube,insertion.")]
+SeedsOpt = Annotated[str, typer.Option("--seeds", help="Data seeds (a fresh sample each), e.g. 0,1,2.")]
+CondOpt = Annotated[
+    str, typer.Option("--conditions", help="Subset of original,uniform2x,entropy,espada,espada-truth.")
+]
+FrontierOpt = Annotated[str, typer.Option("--frontier-task", help="Task of the factor sweep, or none.")]
+
+
+@evaluate_app.command("matrix")
+def evaluate_matrix_cmd(
+    out: MatrixOut = Path("data/eval/matrix"),
+    tasks: TasksOpt = "transfer_cube,insertion",
+    seeds: SeedsOpt = "0,1,2",
+    conditions: CondOpt = "original,uniform2x,entropy,espada,espada-truth",
+    episodes: Annotated[int, typer.Option(help="Scripted episodes per data seed.")] = 50,
+    rollouts: Annotated[int, typer.Option(help="Rollouts per cell (paired across conditions).")] = 100,
+    steps: Annotated[
+        int | None, typer.Option(help="Training steps per cell (default evaluate.steps).")
+    ] = None,
+    precision: Annotated[str, typer.Option(help="bf16 (autocast forward) or fp32.")] = "bf16",
+    frontier_task: FrontierOpt = "transfer_cube",
+    frontier_seeds: Annotated[str, typer.Option(help="Data seeds of the factor sweep.")] = "0,1,2",
+    frontier_precision: Annotated[str, typer.Option(help="Precision factors of the sweep.")] = "1,2,3",
+    frontier_casual: Annotated[str, typer.Option(help="Casual factors of the sweep.")] = "3,4,6",
+    workers: Annotated[
+        int, typer.Option(min=1, help="Cells run at once (one process, one thread each).")
+    ] = 2,
+    project: Annotated[Path, typer.Option(help="Project root (.espada-cache/, .prefect/).")] = Path("."),
+    report_only: Annotated[
+        bool, typer.Option("--report-only", help="Only rewrite the report from the finished cells.")
+    ] = False,
+    publish: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also copy the finished cells' tables and the report here (e.g. benchmarks/results/policy_matrix)."
+        ),
+    ] = None,
+    params: ParamsOpt = None,
+) -> None:
+    """Tasks x data seeds x conditions (+ the factor frontier) as cached Prefect cells; resumable."""
+    from flows.commands import prefect_env
+
+    p = load(params)
+    spec = _matrix_spec(
+        tasks, seeds, conditions, episodes, rollouts, steps, precision, frontier_task, frontier_seeds,
+        frontier_precision, frontier_casual,
+    )  # fmt: skip
+    from tasks.evaluate.matrix_report import publish_results, write_report
+
+    failed: dict[str, Any] = {}
+    if not report_only:
+        prefect_env(project)
+        from flows.evaluate_matrix import run_matrix
+        from flows.publish import DataFolderBusy
+
+        try:
+            states = run_guarded(run_matrix, out, spec, p, workers=workers, project=project)
+        except DataFolderBusy as exc:
+            fail(exc)
+        failed = {k: v for k, v in states.items() if v["state"] in ("failed", "skipped")}
+        for k, v in failed.items():
+            console.print(f"[red]{k}: {v['state']}[/] {v['reason'] or ''}")
+    doc = run_guarded(write_report, out, spec, p)
+    if publish is not None:
+        publish_results(out, publish, spec, p)
+    Console().print((out / "matrix.md").read_text())
+    n_done = sum(c["state"] == "done" for c in doc["cells"])
+    console.print(f"evaluate matrix: {n_done} of {len(doc['cells'])} cells finished -> {out}")
+    if failed:
+        raise typer.Exit(1)
+
+
 # Flow-level commands (run, flow, lineage, report, serve, dvc-yaml) register themselves on `app`.
 from flows import commands as _flow_commands  # noqa: E402,F401

@@ -17,6 +17,8 @@ Conditions (all trained for the same number of steps, same seed, same architectu
   horizon (Eq. 4, median over compiled frames).
 * ``espada``: this pipeline: relations (``world``) -> seed labels (rules, seed episode) -> propagate ->
   compile with ``compile.factors``; ``K'`` = the compile's recommended horizon.
+* ``espada-truth``: the same compile from the simulator's ground-truth phases (``sim/phases.parquet``):
+  what ``espada`` would reach with perfect labels, which separates label error from the method.
 
 Every policy executes ``n_action_steps = chunk_size`` actions per inference (ACT's default, no temporal
 ensembling) at the dataset's control rate (50 Hz), so a compiled data set's policy moves faster in
@@ -59,7 +61,7 @@ from tasks.params import CompileParams, EvaluateParams, Params, SampleParams
 log = logging.getLogger(__name__)
 
 STAGE = "evaluate_policy"
-CONDITIONS = ("original", "uniform2x", "entropy", "espada")
+CONDITIONS = ("original", "uniform2x", "entropy", "espada", "espada-truth")
 POLICIES = {"cpu": ("act",), "gpu": ("act", "diffusion")}
 DP_HORIZON, DP_ACTION_STEPS = 16, 8
 
@@ -137,11 +139,107 @@ def policy_specs(ev: EvaluateParams, horizon: int) -> list[Any]:
     return specs
 
 
+@dataclass
+class Prepared:
+    """A condition's training data: where it is, its chunk horizon and what it was made from."""
+
+    condition: str
+    train_root: Path
+    horizon: int
+    compile: dict[str, Any] | None
+    inputs: list[tuple[str, Path]]
+    seconds: float
+    entropy: dict[str, Any] | None = None
+
+
+def truth_labels(dataset: Path) -> Path:
+    """The simulator's ground-truth phases of a sample (``espada sample aloha`` writes them)."""
+    phases = Path(dataset) / "sim" / "phases.parquet"
+    if not phases.is_file():
+        raise FileNotFoundError(
+            f"{phases}: condition 'espada-truth' compiles from the simulator's ground-truth phases; "
+            "this dataset has none (use a sample made by `espada sample aloha`)"
+        )
+    return phases
+
+
+def prepare_condition(
+    cond: str,
+    dataset: Path,
+    work: Path,
+    p: Params,
+    *,
+    labels: Path | None = None,
+    proxy_file: Path | None = None,
+    factors: dict[str, int] | None = None,
+    name: str | None = None,
+) -> Prepared:
+    """Labels and compiled data of one condition under ``work`` (``labels/``, ``compiled/<name>``).
+
+    ``labels``: an existing espada propagate output (else it is computed under ``work/labels/espada``);
+    ``proxy_file``: the trained ``original`` ACT (``entropy`` only); ``factors``: RBD factors for
+    ``espada`` / ``espada-truth`` / ``entropy`` (default ``compile.factors``); ``name``: the compiled
+    folder's name (default the condition).
+    """
+    from tasks.evaluate.entropy_labels import action_entropy, write_entropy_labels
+    from tasks.evaluate.policy_train import load_training_data
+
+    ev = p.evaluate
+    t0 = time.perf_counter()
+    gpu = ev.profile == "gpu"
+    cams = ("observation.images.top",) if gpu else ()
+    size: tuple[int, int] | None = (ev.image_size[0], ev.image_size[1]) if gpu else None
+    factors = {str(k): int(v) for k, v in (factors or p.compile.factors).items()}
+    compiled = work / "compiled" / (name or cond)
+    if cond not in CONDITIONS:
+        raise ValueError(f"condition {cond!r}: expected one of {CONDITIONS}")
+    if cond == "original":
+        return Prepared(
+            cond, dataset, ev.chunk_size, None, [("dataset:original", dataset)], time.perf_counter() - t0
+        )
+    if cond == "uniform2x":
+        labels = labels or espada_labels(dataset, work / "labels" / "espada", p)  # any cover will do
+        summary = compile_condition(
+            dataset, labels, compiled, _compile_params(p, ev, {"precision": 2, "casual": 2})
+        )
+        horizon = max(1, ev.chunk_size // 2)
+        return Prepared(
+            cond, compiled, horizon, summary, [(f"dataset:{cond}", compiled)], time.perf_counter() - t0
+        )
+    entropy_stats = None
+    if cond in ("espada", "espada-truth"):
+        if cond == "espada":
+            labels = labels or espada_labels(dataset, work / "labels" / "espada", p)
+        else:
+            labels = truth_labels(dataset)
+        inputs = [(f"labels:{cond}", labels)]
+    else:  # entropy
+        if proxy_file is None or not Path(proxy_file).is_file():
+            raise FileNotFoundError(
+                f"{proxy_file}: the entropy baseline needs the trained original ACT first"
+            )
+        labels = work / "labels" / cond
+        if not (labels / "frame_labels.parquet").is_file():
+            raw = load_training_data(dataset, cams, size)
+            proxy = load_trained(Path(proxy_file), raw, ev)
+            te = time.perf_counter()
+            ent = action_entropy(proxy, raw, ev.entropy_samples, ev.entropy_pool, ev.entropy_bandwidth)
+            entropy_stats = write_entropy_labels(ent, labels, ev.min_cluster_size)
+            entropy_stats["seconds"] = round(time.perf_counter() - te, 1)
+            (labels / "entropy.json").write_text(json.dumps(entropy_stats, indent=2))
+        else:
+            entropy_stats = json.loads((labels / "entropy.json").read_text())
+        inputs = [(f"labels:{cond}", labels), ("proxy:act_original", Path(proxy_file))]
+    summary = compile_condition(dataset, labels, compiled, _compile_params(p, ev, factors))
+    horizon = summary["chunk_horizon"]["recommended"] or ev.chunk_size
+    inputs.append((f"dataset:{cond}", compiled))
+    return Prepared(cond, compiled, int(horizon), summary, inputs, time.perf_counter() - t0, entropy_stats)
+
+
 def run_condition(job: Job) -> dict[str, Any]:
     """Labels -> compiled data -> train every policy of the profile -> rollouts; returns plain records."""
     import torch
 
-    from tasks.evaluate.entropy_labels import action_entropy, write_entropy_labels
     from tasks.evaluate.policy_rollout import make_env, rollout
     from tasks.evaluate.policy_train import load_training_data, train_policy
 
@@ -150,57 +248,14 @@ def run_condition(job: Job) -> dict[str, Any]:
     out, dataset = Path(job.out_dir), Path(job.dataset)
     cond = job.condition
     t0 = time.perf_counter()
-    info: dict[str, Any] = {"condition": cond, "inputs": []}
     gpu = ev.profile == "gpu"
     cams = ("observation.images.top",) if gpu else ()
     size: tuple[int, int] | None = (ev.image_size[0], ev.image_size[1]) if gpu else None
-    factors: dict[str, int] = {str(k): v for k, v in p.compile.factors.items()}
-    if cond == "original":
-        train_root, horizon = dataset, ev.chunk_size
-        info["inputs"].append(("dataset:original", dataset))
-    elif cond == "uniform2x":
-        labels = espada_labels(dataset, out / "labels" / "espada", p)  # any cover; one factor everywhere
-        summary = compile_condition(
-            dataset, labels, out / "compiled" / cond, _compile_params(p, ev, {"precision": 2, "casual": 2})
-        )
-        train_root, horizon = out / "compiled" / cond, max(1, ev.chunk_size // 2)
-        info.update(compile=summary)
-        info["inputs"].append((f"dataset:{cond}", train_root))
-    elif cond == "espada":
-        labels = espada_labels(dataset, out / "labels" / "espada", p)
-        summary = compile_condition(dataset, labels, out / "compiled" / cond, _compile_params(p, ev, factors))
-        train_root = out / "compiled" / cond
-        horizon = summary["chunk_horizon"]["recommended"] or ev.chunk_size
-        info.update(compile=summary)
-        info["inputs"] += [(f"labels:{cond}", labels), (f"dataset:{cond}", train_root)]
-    elif cond == "entropy":
-        proxy_file = out / "policies" / f"act_{BASELINE}.pt"
-        if not proxy_file.is_file():
-            raise FileNotFoundError(
-                f"{proxy_file}: the entropy baseline needs the trained original ACT first"
-            )
-        lab_dir = out / "labels" / cond
-        if not (lab_dir / "frame_labels.parquet").is_file():
-            raw = load_training_data(dataset, cams, size)
-            proxy = load_trained(proxy_file, raw, ev)
-            te = time.perf_counter()
-            ent = action_entropy(proxy, raw, ev.entropy_samples, ev.entropy_pool, ev.entropy_bandwidth)
-            stats = write_entropy_labels(ent, lab_dir, ev.min_cluster_size)
-            stats["seconds"] = round(time.perf_counter() - te, 1)
-            (lab_dir / "entropy.json").write_text(json.dumps(stats, indent=2))
-        summary = compile_condition(
-            dataset, lab_dir, out / "compiled" / cond, _compile_params(p, ev, factors)
-        )
-        train_root = out / "compiled" / cond
-        horizon = summary["chunk_horizon"]["recommended"] or ev.chunk_size
-        info.update(compile=summary)
-        info["inputs"] += [
-            (f"labels:{cond}", lab_dir),
-            ("proxy:act_original", proxy_file),
-            (f"dataset:{cond}", train_root),
-        ]
-    else:
-        raise ValueError(f"condition {cond!r}: expected one of {CONDITIONS}")
+    prep = prepare_condition(cond, dataset, out, p, proxy_file=out / "policies" / f"act_{BASELINE}.pt")
+    train_root, horizon = prep.train_root, prep.horizon
+    info: dict[str, Any] = {"condition": cond, "inputs": list(prep.inputs)}
+    if prep.compile is not None:
+        info["compile"] = prep.compile
     info["prepare_seconds"] = round(time.perf_counter() - t0, 1)
 
     data = load_training_data(train_root, cams, size)
@@ -321,7 +376,7 @@ def evaluate_policy(
     pjson = params.model_dump(mode="json")
     jobs = {c: Job(c, task, str(dataset), str(out_dir), pjson, ev.rollouts) for c in conditions}
     # original first (entropy waits for it), then the cheapest-to-prepare conditions.
-    order = [c for c in ("original", "espada", "uniform2x", "entropy") if c in conditions]
+    order = [c for c in ("original", "espada", "espada-truth", "uniform2x", "entropy") if c in conditions]
     results: dict[str, dict[str, Any]] = {}
     if workers <= 1:
         _setup_worker()

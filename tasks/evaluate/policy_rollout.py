@@ -40,6 +40,9 @@ class RolloutResult:
     """Steps until success, or the steps run (``max_steps``) when it failed."""
     max_reward: int
     seconds: float
+    policy_seconds: float = 0.0
+    """Of ``seconds``, the time inside ``act`` (policy inference, normalisation); the rest is the
+    environment (MuJoCo physics at 10 substeps per control step, reward, observation)."""
 
 
 def make_env(task: str, max_steps: int, image_size: tuple[int, int] | None = None) -> Any:
@@ -88,12 +91,15 @@ def rollout(
     t0 = time.perf_counter()
     reset()
     obs, _ = env.reset(seed=seed)
-    steps, best = 0, 0
+    steps, best, in_policy = 0, 0, 0.0
     while True:
-        obs, reward, terminated, truncated, _ = env.step(act(obs))
+        ta = time.perf_counter()
+        action = act(obs)
+        in_policy += time.perf_counter() - ta
+        obs, reward, terminated, truncated, _ = env.step(action)
         steps += 1
         best = max(best, int(reward))
         if terminated or truncated:
             break
     success = bool(terminated and best >= MAX_REWARD)
-    return RolloutResult(seed, success, steps, best, time.perf_counter() - t0)
+    return RolloutResult(seed, success, steps, best, time.perf_counter() - t0, in_policy)

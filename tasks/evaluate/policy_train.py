@@ -8,6 +8,14 @@ The policies are lerobot's own (``ACTPolicy``, ``DiffusionPolicy``); the loop is
 data set sits in memory as numpy arrays (a 50-episode state-only sample is about 2 MB) instead of going
 through ``LeRobotDataset``'s per-item decoding, which dominates a small policy's step on two cores.
 
+The loop is as fast as two shared CPU cores allow (``benchmarks/policy_cost.py`` measures each change):
+dropout masks come from 16-bit slices of 64-bit random words (:func:`fast_dropout`; torch's CPU
+``bernoulli_`` draws one 32-bit number per element and was a third of an ACT step), AdamW is the fused
+kernel, and ``precision="bf16"`` runs the forward pass under bf16 autocast (AMX on recent Xeons; the
+weights, gradients and optimizer stay float32). A step costs in proportion to the chunk horizon: ACT's
+CVAE encoder runs 4 layers over ``K + 2`` tokens and its decoder over ``K`` queries, which is why the
+``original`` policy (``K = 50``) trains about 2.3x slower per step than one with ``K' = 21``.
+
 Normalisation is done here, not by lerobot's processor pipeline: ACT inputs and actions are z-scored with
 the training set's mean and standard deviation (lerobot's ``MEAN_STD`` for ACT); Diffusion Policy's state
 and action are scaled to ``[-1, 1]`` by min/max (its ``MIN_MAX``, which its sample clipping assumes), its
@@ -16,8 +24,11 @@ images z-scored per channel. The same statistics un-normalise the predicted acti
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
+from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -36,6 +47,60 @@ TOP = "observation.images.top"
 PolicyKind = Literal["act", "diffusion"]
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 """Where policies train and run: the GPU when there is one (the ``gpu`` profile's setting), else the CPU."""
+Precision = Literal["fp32", "bf16"]
+PHASES = ("sample", "forward", "backward", "optimizer")
+"""Where a training step's time goes (:attr:`TrainedPolicy.timing`)."""
+
+
+# -- fast dropout -----------------------------------------------------------------------------------
+_DROPOUT_RESOLUTION = 1 << 16
+
+
+def dropout_keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: Any = "cpu") -> Tensor:
+    """Boolean keep mask, each element kept with probability ``1 - t / 65536``, ``t = round(p * 65536)``.
+
+    Each 64-bit word from torch's generator (seeded by ``torch.manual_seed``) gives four independent
+    16-bit uniforms: a quarter of the generator calls ``bernoulli_`` makes, which is what made dropout a
+    third of a CPU training step. ``p`` is resolved to 1/65536 (0.1 -> 0.100006).
+    """
+    n = 1
+    for d in shape:
+        n *= int(d)
+    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), 2**63 - 1)
+    u = words.view(torch.int16)[:n].view(tuple(shape))
+    threshold = round(p * _DROPOUT_RESOLUTION)
+    return u >= threshold - _DROPOUT_RESOLUTION // 2
+
+
+def fast_dropout(input: Tensor, p: float = 0.5, training: bool = True, inplace: bool = False) -> Tensor:
+    """``torch.nn.functional.dropout`` with :func:`dropout_keep_mask`: same expectation, same gradient."""
+    if p < 0.0 or p > 1.0:
+        raise ValueError(f"dropout probability has to be between 0 and 1, but got {p}")
+    if not training or p == 0.0:
+        return input
+    threshold = round(p * _DROPOUT_RESOLUTION)
+    if threshold >= _DROPOUT_RESOLUTION:
+        return input.mul_(0.0) if inplace else input * 0.0
+    scale = _DROPOUT_RESOLUTION / (_DROPOUT_RESOLUTION - threshold)
+    mask = dropout_keep_mask(input.shape, p, input.device).to(input.dtype).mul_(scale)
+    return input.mul_(mask) if inplace else input * mask
+
+
+@contextlib.contextmanager
+def fast_dropout_patch(enabled: bool = True) -> Iterator[None]:
+    """Route ``torch.nn.functional.dropout`` (``nn.Dropout`` and ``nn.MultiheadAttention``'s attention
+    dropout both call it) through :func:`fast_dropout` while training on the CPU; restored on exit."""
+    import torch.nn.functional as F
+
+    if not enabled:
+        yield
+        return
+    original = F.dropout
+    F.dropout = fast_dropout
+    try:
+        yield
+    finally:
+        F.dropout = original
 
 
 @dataclass
@@ -248,13 +313,16 @@ class TrainedPolicy:
     losses: list[float]
     seconds: float
     steps: int
+    timing: dict[str, float] = field(default_factory=dict)
+    """Mean seconds per step in each of :data:`PHASES` (empty for a policy loaded from disk)."""
+
+    _queue: deque[np.ndarray] = field(default_factory=deque, init=False, repr=False)
 
     def reset(self) -> None:
         self.policy.reset()
+        self._queue.clear()
 
-    @torch.no_grad()
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """One action for an observation ``{state, env_state[, top]}`` (un-normalised, float64)."""
+    def _batch(self, obs: dict[str, np.ndarray]) -> dict[str, Tensor]:
         batch = {STATE: torch.from_numpy(self.norm(STATE, obs["state"].astype(np.float32)))[None]}
         if self.spec.image:
             batch[TOP] = torch.from_numpy(self.norm(TOP, obs["top"]))[None]
@@ -262,9 +330,131 @@ class TrainedPolicy:
             batch[ENV_STATE] = torch.from_numpy(self.norm(ENV_STATE, obs["env_state"].astype(np.float32)))[
                 None
             ]
-        batch = {k: v.to(DEVICE) for k, v in batch.items()}
-        a = self.policy.select_action(batch)[0].cpu().numpy()
+        return {k: v.to(DEVICE) for k, v in batch.items()}
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """One action for an observation ``{state, env_state[, top]}`` (un-normalised, float64).
+
+        ACT without temporal ensembling predicts a chunk and executes its first ``n_action_steps``, as
+        lerobot's ``select_action`` does; the chunk is un-normalised once and queued here, so the steps
+        in between cost nothing (``select_action`` re-runs ``eval()`` and the observation's
+        normalisation on every step). Other policies go through ``select_action``.
+        """
+        cfg = self.policy.config
+        if self.spec.kind == "act" and cfg.temporal_ensemble_coeff is None:
+            if not self._queue:
+                chunk = self.policy.predict_action_chunk(self._batch(obs))[0, : cfg.n_action_steps]
+                self._queue.extend(self.norm.unnormalize_action(chunk.cpu().numpy()).astype(np.float64))
+            return self._queue.popleft()
+        a = self.policy.select_action(self._batch(obs))[0].cpu().numpy()
         return self.norm.unnormalize_action(a).astype(np.float64)
+
+
+class Trainer:
+    """AdamW training of one policy, run in blocks of steps (:func:`train_policy` runs one block).
+
+    ``precision="bf16"`` autocasts the forward pass to bfloat16; ``fast=False`` restores torch's own
+    dropout and the per-parameter AdamW (the reference ``benchmarks/policy_cost.py`` compares against,
+    alternating short blocks of each variant so they share the machine's load).
+    """
+
+    def __init__(
+        self,
+        data: TrainingData,
+        spec: PolicySpec,
+        params: EvaluateParams,
+        precision: Precision = "fp32",
+        fast: bool = True,
+        seed: int | None = None,
+        name: str = "",
+    ) -> None:
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision {precision!r}: expected fp32 or bf16")
+        seed = params.seed if seed is None else seed
+        self.spec, self.params, self.precision, self.fast, self.name = spec, params, precision, fast, name
+        torch.manual_seed(seed)
+        self.policy = build_policy(data, spec, params).to(DEVICE)
+        self.norm = Normalizer.fit(data, "mean_std" if spec.kind == "act" else "min_max")
+        n_obs = self.policy.config.n_obs_steps if spec.kind == "diffusion" else None
+        self.sampler = BatchSampler(data, self.norm, spec.chunk_size, n_obs, spec.image, seed)
+        fused = True if fast else None  # fused AdamW (one kernel over all parameters) or torch's default
+        cfg = self.policy.config
+        if spec.kind == "act":
+            self.opt = torch.optim.AdamW(
+                self.policy.get_optim_params(),
+                lr=params.lr,
+                weight_decay=cfg.optimizer_weight_decay,
+                fused=fused,
+            )
+        else:
+            self.opt = torch.optim.AdamW(
+                self.policy.parameters(),
+                lr=params.lr,
+                betas=cfg.optimizer_betas,
+                weight_decay=cfg.optimizer_weight_decay,
+                fused=fused,
+            )
+        self.cuda = DEVICE == "cuda"
+        # On the GPU, timing a phase needs a synchronisation: do it on one step in 20 only.
+        self.time_every = 20 if self.cuda else 1
+        self.spent = dict.fromkeys(PHASES, 0.0)
+        self.timed = 0
+        self.losses: list[float] = []
+        self.seconds = 0.0
+
+    def _mark(self) -> float:
+        if self.cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
+    def run(self, steps: int, log_every: int = 0, total: int | None = None) -> Trainer:
+        """``steps`` more training steps."""
+        policy, opt, params = self.policy, self.opt, self.params
+        policy.train()
+        t0 = time.perf_counter()
+        with fast_dropout_patch(self.fast and not self.cuda):
+            for _ in range(steps):
+                step = len(self.losses)
+                timing = step % self.time_every == 0
+                ta = self._mark() if timing else 0.0
+                batch = {
+                    k: v.to(DEVICE, non_blocking=True) for k, v in self.sampler(params.batch_size).items()
+                }
+                tb = self._mark() if timing else 0.0
+                with torch.autocast(DEVICE, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                    loss, _ = policy.forward(batch)
+                tc = self._mark() if timing else 0.0
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                td = self._mark() if timing else 0.0
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0, foreach=True if self.fast else None)
+                opt.step()
+                self.losses.append(float(loss.item()))
+                if timing:
+                    te = time.perf_counter()
+                    for k, v in zip(PHASES, (tb - ta, tc - tb, td - tc, te - td), strict=True):
+                        self.spent[k] += v
+                    self.timed += 1
+                if log_every and (step + 1) % log_every == 0:
+                    el = self.seconds + time.perf_counter() - t0
+                    log.info(
+                        "train %s: step %d/%d loss %.4f (%.3f s/step)",
+                        self.name,
+                        step + 1,
+                        total or steps,
+                        float(np.mean(self.losses[-log_every:])),
+                        el / (step + 1),
+                    )
+        self.seconds += time.perf_counter() - t0
+        policy.eval()
+        return self
+
+    def finish(self) -> TrainedPolicy:
+        timing = {k: v / self.timed for k, v in self.spent.items()} if self.timed else {}
+        return TrainedPolicy(
+            self.policy, self.norm, self.spec, self.losses, self.seconds, len(self.losses), timing
+        )
 
 
 def train_policy(
@@ -274,45 +464,12 @@ def train_policy(
     steps: int | None = None,
     log_every: int = 200,
     name: str = "",
+    precision: Precision = "fp32",
+    fast: bool = True,
+    seed: int | None = None,
 ) -> TrainedPolicy:
-    """Train ``spec`` on ``data`` for ``steps`` (default ``params.steps``) AdamW steps from ``params.seed``."""
+    """Train ``spec`` on ``data`` for ``steps`` (default ``params.steps``) AdamW steps from ``seed``
+    (default ``params.seed``); see :class:`Trainer` for ``precision`` and ``fast``."""
     steps = params.steps if steps is None else steps
-    torch.manual_seed(params.seed)
-    policy = build_policy(data, spec, params).to(DEVICE)
-    norm = Normalizer.fit(data, "mean_std" if spec.kind == "act" else "min_max")
-    n_obs = policy.config.n_obs_steps if spec.kind == "diffusion" else None
-    sampler = BatchSampler(data, norm, spec.chunk_size, n_obs, spec.image, params.seed)
-    if spec.kind == "act":
-        opt = torch.optim.AdamW(
-            policy.get_optim_params(), lr=params.lr, weight_decay=policy.config.optimizer_weight_decay
-        )
-    else:
-        opt = torch.optim.AdamW(
-            policy.parameters(),
-            lr=params.lr,
-            betas=policy.config.optimizer_betas,
-            weight_decay=policy.config.optimizer_weight_decay,
-        )
-    policy.train()
-    losses: list[float] = []
-    t0 = time.perf_counter()
-    for step in range(steps):
-        batch = {k: v.to(DEVICE, non_blocking=True) for k, v in sampler(params.batch_size).items()}
-        loss, _ = policy.forward(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
-        opt.step()
-        losses.append(float(loss.item()))
-        if log_every and (step + 1) % log_every == 0:
-            el = time.perf_counter() - t0
-            log.info(
-                "train %s: step %d/%d loss %.4f (%.3f s/step)",
-                name,
-                step + 1,
-                steps,
-                float(np.mean(losses[-log_every:])),
-                el / (step + 1),
-            )
-    policy.eval()
-    return TrainedPolicy(policy, norm, spec, losses, time.perf_counter() - t0, steps)
+    trainer = Trainer(data, spec, params, precision, fast, seed, name)
+    return trainer.run(steps, log_every, steps).finish()

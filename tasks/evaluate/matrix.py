@@ -1,0 +1,484 @@
+"""The policy evaluation matrix: tasks x data seeds x conditions, one self-contained cell at a time.
+
+    spec = MatrixSpec(tasks=("transfer_cube", "insertion"), seeds=(0, 1, 2))
+    for cell in plan_cells(spec, params):            # original, espada, ... then the frontier
+        ...                                          # flows/evaluate_matrix.py runs them as cached tasks
+    summary = run_cell(cell, dataset, labels, proxy, cell.path(root), cell_params(params, spec, cell), spec)
+
+A **cell** is (task, data seed, condition[, RBD factors]). Data seed ``k`` is a freshly generated
+sample (``sample.seed = k``, ``spec.episodes`` scripted episodes); within it every condition trains
+from ``evaluate.seed + k`` and rolls out from the same environment seeds ``eval_seed + 1000 k + i``,
+``i < spec.rollouts``, so conditions of one seed are paired rollout by rollout. Conditions are those of
+:mod:`tasks.evaluate.policy` (``espada-truth`` compiles from the simulator's ground-truth phases). The
+**frontier** cells are ``espada`` with other factor pairs (``precision`` x ``casual``), each with the
+``K'`` of its own compile; the pair equal to ``compile.factors`` is the ``espada`` cell itself.
+
+:func:`run_cell` builds everything inside a temporary folder and publishes it whole at
+``<root>/<task>/seed<k>/<cell name>/``:
+
+* ``rollouts.csv``: one row per rollout (environment seed, success, length, seconds, of which policy);
+* ``train.csv``: the training loss, averaged over every 10 steps;
+* ``cell.json``: what was run and what it cost (seconds per training step and its split, per rollout,
+  physics vs policy, CPU seconds of the process), the compile summary and ``K'``, the labels' frame
+  accuracy against the simulator's phases, and the cache key it was made under;
+* ``policy.pt`` (the trained ACT; the ``entropy`` cell of the same seed uses ``original``'s as proxy),
+  ``data/`` (the compiled training set) and ``manifest.json``.
+
+The matrix trains the state ACT of the ``cpu`` profile; on a machine with a GPU it trains there.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import resource
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from tasks.evaluate.policy import CONDITIONS, policy_specs, prepare_condition, save_trained
+from tasks.manifest import code_sha256, write_manifest
+from tasks.params import Params
+from tasks.schemas import atomic_dir
+
+CELL_STAGE = "evaluate_cell"
+TASKS = ("transfer_cube", "insertion")
+MATRIX_ORDER = ("original", "espada", "espada-truth", "uniform2x", "entropy")
+"""Order in which a seed's cells run (``entropy`` needs ``original``'s policy)."""
+PAPER_FACTORS = ((1, 3), (2, 4))
+"""The paper's settings (precision, casual): 1/3 and 2/4 (its Table of BiGym results; 2/4 in ALOHA)."""
+CELL_FILES = ("rollouts.csv", "train.csv", "cell.json", "policy.pt")
+CELL_CODE = (
+    "tasks/evaluate/matrix.py",
+    "tasks/evaluate/policy.py",
+    "tasks/evaluate/policy_train.py",
+    "tasks/evaluate/policy_rollout.py",
+    "tasks/evaluate/entropy_labels.py",
+    "tasks/evaluate/policy_metrics.py",
+    "tasks/compile",
+    "tasks/dataset",
+    "tasks/schemas.py",
+)
+"""Code (relative to the source root) whose version is part of a cell's cache key. Reports, statistics
+and plots are not: editing them never retrains a cell."""
+ROLLOUT_COLUMNS = (
+    "task",
+    "seed",
+    "condition",
+    "rollout",
+    "env_seed",
+    "success",
+    "length",
+    "max_reward",
+    "seconds",
+    "policy_seconds",
+)
+
+
+class MatrixSpec(BaseModel):
+    """What ``espada evaluate matrix`` runs (the command's options; ``params.yaml`` gives the rest)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    tasks: tuple[str, ...] = TASKS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    conditions: tuple[str, ...] = MATRIX_ORDER
+    episodes: int = Field(50, ge=2)
+    """Scripted episodes per freshly generated sample."""
+    rollouts: int = Field(100, ge=1)
+    """Rollouts per cell, from environment seeds ``eval_seed + seed_stride * seed + i``."""
+    steps: int | None = Field(None, ge=1)
+    """Training steps per cell (default ``evaluate.steps``)."""
+    precision: Literal["fp32", "bf16"] = "bf16"
+    """Forward pass under bf16 autocast (weights and optimizer float32); see ``benchmarks/policy_cost.py``."""
+    seed_stride: int = Field(1000, ge=1)
+    frontier_task: str | None = "transfer_cube"
+    """The task of the factor sweep (``None``: no frontier)."""
+    frontier_seeds: tuple[int, ...] = (0, 1, 2)
+    frontier_precision: tuple[int, ...] = (1, 2, 3)
+    frontier_casual: tuple[int, ...] = (3, 4, 6)
+
+    @model_validator(mode="after")
+    def _check(self) -> MatrixSpec:
+        for t in (*self.tasks, *([self.frontier_task] if self.frontier_task else [])):
+            if t not in TASKS:
+                raise ValueError(f"task {t!r}: expected one of {', '.join(TASKS)}")
+        bad = [c for c in self.conditions if c not in CONDITIONS]
+        if bad:
+            raise ValueError(f"conditions {bad}: expected a subset of {', '.join(CONDITIONS)}")
+        if "entropy" in self.conditions and "original" not in self.conditions:
+            raise ValueError("conditions: 'entropy' needs 'original' (its proxy policy is the original ACT)")
+        if any(s < 0 for s in (*self.seeds, *self.frontier_seeds)):
+            raise ValueError("seeds must be >= 0")
+        if any(f < 1 for f in (*self.frontier_precision, *self.frontier_casual)):
+            raise ValueError("frontier factors must be >= 1")
+        if not self.seeds and not (self.frontier_task and self.frontier_seeds):
+            raise ValueError("nothing to run: no seeds and no frontier")
+        return self
+
+
+@dataclass(frozen=True, order=True)
+class Cell:
+    """One (task, data seed, condition[, factors]) of the matrix."""
+
+    task: str
+    seed: int
+    condition: str
+    factors: tuple[int, int] | None = None
+    """(precision, casual) of a frontier cell; ``None``: the condition's own (``compile.factors``)."""
+
+    @property
+    def name(self) -> str:
+        if self.factors is None:
+            return self.condition
+        return f"{self.condition}-p{self.factors[0]}c{self.factors[1]}"
+
+    def path(self, root: Path) -> Path:
+        return Path(root) / self.task / f"seed{self.seed}" / self.name
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "seed": self.seed,
+            "condition": self.condition,
+            "factors": list(self.factors) if self.factors else None,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Cell:
+        f = d.get("factors")
+        return cls(str(d["task"]), int(d["seed"]), str(d["condition"]), (int(f[0]), int(f[1])) if f else None)
+
+
+def default_factors(p: Params) -> tuple[int, int]:
+    f = p.compile.factors
+    return (int(f["precision"]), int(f["casual"]))
+
+
+def frontier_cell(task: str, seed: int, factors: tuple[int, int], p: Params) -> Cell:
+    """The cell of factor pair ``factors``: the ``espada`` cell itself when they are ``compile.factors``."""
+    return Cell(task, seed, "espada", None if factors == default_factors(p) else factors)
+
+
+def cell_factors(cell: Cell, p: Params) -> tuple[int, int]:
+    return cell.factors if cell.factors is not None else default_factors(p)
+
+
+def plan_cells(spec: MatrixSpec, p: Params) -> list[Cell]:
+    """Every cell, in the order they should run: the matrix seed by seed (both tasks), then the frontier
+    (paper settings first); ``original`` is added wherever a frontier seed lacks it."""
+    cells: list[Cell] = []
+    for seed in spec.seeds:
+        for task in spec.tasks:
+            cells += [Cell(task, seed, c) for c in MATRIX_ORDER if c in spec.conditions]
+    if spec.frontier_task:
+        grid = [(pr, ca) for pr in spec.frontier_precision for ca in spec.frontier_casual]
+        grid.sort(key=lambda f: (f not in PAPER_FACTORS, f))
+        for seed in spec.frontier_seeds:
+            base = Cell(spec.frontier_task, seed, "original")
+            if base not in cells:
+                cells.append(base)
+            for f in grid:
+                c = frontier_cell(spec.frontier_task, seed, f, p)
+                if c not in cells:
+                    cells.append(c)
+    return cells
+
+
+def frontier_cells(spec: MatrixSpec, p: Params) -> dict[tuple[int, int], list[Cell]]:
+    """Per factor pair of the sweep, its cells (one per frontier seed)."""
+    if not spec.frontier_task:
+        return {}
+    return {
+        (pr, ca): [frontier_cell(spec.frontier_task, s, (pr, ca), p) for s in spec.frontier_seeds]
+        for pr in spec.frontier_precision
+        for ca in spec.frontier_casual
+    }
+
+
+def sample_params(p: Params, spec: MatrixSpec, task: str, seed: int) -> Params:
+    """Params of data seed ``seed`` of ``task``: its own sample, state only, one simulation process."""
+    sp = p.sample.model_copy(
+        update={"task": task, "seed": seed, "episodes": spec.episodes, "render": "none", "workers": 1}
+    )
+    return p.model_copy(update={"sample": sp})
+
+
+def cell_params(p: Params, spec: MatrixSpec, cell: Cell) -> Params:
+    """Params a cell trains and rolls out with (training seed and environment seeds follow the data seed)."""
+    if p.evaluate.profile != "cpu":
+        raise ValueError(
+            "espada evaluate matrix trains the state ACT (evaluate.profile: cpu); it runs on the GPU when "
+            f"there is one. Got evaluate.profile: {p.evaluate.profile}"
+        )
+    ev = p.evaluate.model_copy(
+        update={
+            "seed": p.evaluate.seed + cell.seed,
+            "eval_seed": p.evaluate.eval_seed + spec.seed_stride * cell.seed,
+            "rollouts": spec.rollouts,
+            **({"steps": spec.steps} if spec.steps else {}),
+        }
+    )
+    pr, ca = cell_factors(cell, p)
+    cp = p.compile.model_copy(update={"factors": {"precision": pr, "casual": ca}})
+    prop = p.propagate.model_copy(update={"workers": 1})
+    return sample_params(p, spec, cell.task, cell.seed).model_copy(
+        update={"evaluate": ev, "compile": cp, "propagate": prop}
+    )
+
+
+def key_sections(cell: Cell, p: Params, spec: MatrixSpec) -> dict[str, Any]:
+    """The parameters a cell's result depends on (its cache key; the data enter by content)."""
+    sections: dict[str, Any] = {
+        "cell": cell.as_dict(),
+        "evaluate": p.evaluate,
+        "precision": spec.precision,
+    }
+    if cell.condition != "original":
+        sections["compile"] = p.compile
+    return sections
+
+
+SRC = Path(__file__).resolve().parents[2]
+
+
+def code_paths() -> tuple[Path, ...]:
+    return tuple(SRC / c for c in CELL_CODE)
+
+
+def code_version() -> str:
+    """SHA-256 over :data:`CELL_CODE` (what a cell's cache key records as its code)."""
+    return code_sha256(*code_paths())
+
+
+def make_sample(out_dir: Path, p: Params) -> Path:
+    """Generate the sample of ``p.sample`` into ``out_dir`` (published whole); returns it."""
+    from tasks.sample.aloha import generate_aloha
+
+    generate_aloha(Path(out_dir), p.sample, progress=False, overwrite=True)
+    return Path(out_dir)
+
+
+def make_labels(dataset: Path, out_dir: Path, p: Params) -> Path:
+    """ESPADA's labels of a sample (relations -> rules seed -> propagate) published whole at ``out_dir``;
+    returns its ``propagate`` folder (the compile stage's input)."""
+    from tasks.evaluate.policy import espada_labels
+
+    started = time.time()
+    with atomic_dir(Path(out_dir)) as tmp:
+        espada_labels(
+            Path(dataset),
+            tmp,
+            p.model_copy(update={"propagate": p.propagate.model_copy(update={"workers": 1})}),
+        )
+        for sub in ("relations", "seed_labels", "propagate"):
+            _retarget(tmp / sub, Path(out_dir) / sub)
+        files = [f for f in sorted((tmp / "propagate").glob("*.parquet"))]
+        write_manifest(
+            tmp,
+            "evaluate_labels",
+            files,
+            {k: getattr(p, k).model_dump(mode="json") for k in ("relations", "seed_labels", "propagate")},
+            code_sha256(*(SRC / "tasks" / d for d in ("relations", "seed_labels", "propagate"))),
+            started=started,
+            publish_as=Path(out_dir),
+        )
+    return Path(out_dir) / "propagate"
+
+
+def _retarget(built: Path, published: Path) -> None:
+    """Point a manifest built in a temporary folder at where the folder is published."""
+    f = built / "manifest.json"
+    if f.is_file():
+        doc = json.loads(f.read_text())
+        doc["out_dir"] = str(published)
+        f.write_text(json.dumps(doc, indent=2, sort_keys=True))
+
+
+def _cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def label_accuracy(labels: Path | None, dataset: Path) -> float | None:
+    """Frame accuracy of a labels folder against the sample's ``sim/phases.parquet`` (None without)."""
+    if labels is None or not (Path(dataset) / "sim" / "phases.parquet").is_file():
+        return None
+    from tasks.evaluate.segments import evaluate_segments
+
+    return float(evaluate_segments(labels, dataset)["overall"]["frame_accuracy"])
+
+
+def run_cell(
+    cell: Cell,
+    dataset: Path,
+    labels: Path | None,
+    proxy: Path | None,
+    out_dir: Path,
+    p: Params,
+    spec: MatrixSpec,
+    key: str = "",
+) -> dict[str, Any]:
+    """Prepare, train, roll out one cell and publish its folder whole (see the module doc)."""
+    import torch
+
+    from tasks.evaluate.policy_rollout import make_env, rollout
+    from tasks.evaluate.policy_train import DEVICE, load_training_data, train_policy
+
+    started, t0, cpu0 = time.time(), time.perf_counter(), _cpu_seconds()
+    ev = p.evaluate
+    load0 = os.getloadavg()[0]
+    dataset = Path(dataset)
+    with atomic_dir(Path(out_dir)) as tmp:
+        prep = prepare_condition(
+            cell.condition,
+            dataset,
+            tmp,
+            p,
+            labels=labels,
+            proxy_file=proxy,
+            factors={str(k): int(v) for k, v in p.compile.factors.items()},
+            name="data",
+        )
+        acc_labels = {"entropy": tmp / "labels" / "entropy", "espada": labels}.get(cell.condition)
+        data = load_training_data(prep.train_root)
+        (spec_act,) = policy_specs(ev, prep.horizon)
+        env = make_env(cell.task, ev.max_steps)
+        t_train = time.perf_counter()
+        trained = train_policy(
+            data,
+            spec_act,
+            ev,
+            name=f"{cell.task}/seed{cell.seed}/{cell.name}",
+            log_every=max(1, ev.steps // 10),
+            precision=spec.precision,
+        )
+        train_s = time.perf_counter() - t_train
+        save_trained(tmp / "policy.pt", trained)
+        rows: list[dict[str, Any]] = []
+        t_roll = time.perf_counter()
+        with torch.no_grad():
+            for i in range(spec.rollouts):
+                r = rollout(env, trained.act, trained.reset, ev.eval_seed + i)
+                rows.append(
+                    {
+                        "task": cell.task,
+                        "seed": cell.seed,
+                        "condition": cell.name,
+                        "rollout": i,
+                        "env_seed": r.seed,
+                        "success": r.success,
+                        "length": r.length,
+                        "max_reward": r.max_reward,
+                        "seconds": round(r.seconds, 4),
+                        "policy_seconds": round(r.policy_seconds, 4),
+                    }
+                )
+        roll_s = time.perf_counter() - t_roll
+        env.close()
+        _write_csv(tmp / "rollouts.csv", rows, ROLLOUT_COLUMNS)
+        losses = np.asarray(trained.losses)
+        every = 10
+        _write_csv(
+            tmp / "train.csv",
+            [
+                {"step": min(i + every, losses.size), "loss": float(losses[i : i + every].mean())}
+                for i in range(0, losses.size, every)
+            ],
+            ("step", "loss"),
+        )
+        steps_run = sum(r["length"] for r in rows)
+        policy_s = sum(r["policy_seconds"] for r in rows)
+        pr, ca = cell_factors(cell, p)
+        summary: dict[str, Any] = {
+            **cell.as_dict(),
+            "name": cell.name,
+            "key": key,
+            "factors_used": (
+                {"precision": 1, "casual": 1}
+                if cell.condition == "original"
+                else {"precision": 2, "casual": 2}
+                if cell.condition == "uniform2x"
+                else {"precision": pr, "casual": ca}
+            ),
+            "chunk_size": spec_act.chunk_size,
+            "n_action_steps": spec_act.n_action_steps,
+            "train_frames": data.frames,
+            "train_episodes": len(data.action),
+            "train_steps": trained.steps,
+            "train_seed": ev.seed,
+            "env_seeds": [ev.eval_seed, ev.eval_seed + spec.rollouts - 1],
+            "rollouts": len(rows),
+            "successes": int(sum(r["success"] for r in rows)),
+            "final_loss": float(losses[-max(1, losses.size // 20) :].mean()),
+            "label_frame_accuracy": label_accuracy(acc_labels, dataset),
+            "compile": prep.compile,
+            "entropy": prep.entropy,
+            "cost": {
+                "device": DEVICE,
+                "precision": spec.precision,
+                "torch_threads": torch.get_num_threads(),
+                "prepare_seconds": round(prep.seconds, 2),
+                "entropy_label_seconds": (prep.entropy or {}).get("seconds"),
+                "train_seconds": round(train_s, 2),
+                "seconds_per_step": train_s / max(trained.steps, 1),
+                "step_split": trained.timing,
+                "rollout_seconds": round(roll_s, 2),
+                "seconds_per_rollout": roll_s / max(len(rows), 1),
+                "control_steps": steps_run,
+                "env_ms_per_step": 1000 * (roll_s - policy_s) / max(steps_run, 1),
+                "policy_ms_per_step": 1000 * policy_s / max(steps_run, 1),
+                "seconds": round(time.perf_counter() - t0, 2),
+                "cpu_seconds": round(_cpu_seconds() - cpu0, 2),
+                "load_average": [round(load0, 2), round(os.getloadavg()[0], 2)],
+            },
+        }
+        (tmp / "cell.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+        write_manifest(
+            tmp,
+            CELL_STAGE,
+            [tmp / f for f in CELL_FILES],
+            {"key": key, **_plain(key_sections(cell, p, spec))},
+            code_version(),
+            inputs=[],
+            backend={"device": DEVICE, "precision": spec.precision},
+            metrics={"success_rate": summary["successes"] / max(len(rows), 1)},
+            started=started,
+            publish_as=Path(out_dir),
+        )
+    return summary
+
+
+def _plain(sections: dict[str, Any]) -> dict[str, Any]:
+    return {k: v.model_dump(mode="json") if isinstance(v, BaseModel) else v for k, v in sections.items()}
+
+
+def read_cell(path: Path) -> dict[str, Any] | None:
+    """``cell.json`` of a published cell folder, or None when there is none."""
+    f = Path(path) / "cell.json"
+    return dict(json.loads(f.read_text())) if f.is_file() else None
+
+
+def read_rollouts(path: Path) -> list[dict[str, Any]]:
+    with (Path(path) / "rollouts.csv").open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.integer | np.floating):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"cannot write {type(o).__name__} to cell.json")
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]], cols: tuple[str, ...]) -> None:
+    with Path(path).open("w", newline="") as fh:
+        w = csv.DictWriter(fh, list(cols), extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)

@@ -1,0 +1,615 @@
+"""Tables and figures of the evaluation matrix from whatever cells have finished.
+
+    report = write_report(root, spec, params, out=root)     # matrix.md, matrix.png, frontier.png, cells.csv
+
+Reads the published cell folders under ``root`` (``<task>/seed<k>/<cell>/cell.json`` and
+``rollouts.csv``), never anything a cell did not publish; cells of the plan without a folder are listed
+as *not run* (or as failed, with the flow's reason from ``status.json``), never filled in. Every number
+states its ``n``. Statistics are those of :mod:`tasks.evaluate.policy_stats`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tasks.evaluate.matrix import (
+    PAPER_FACTORS,
+    Cell,
+    MatrixSpec,
+    frontier_cells,
+    plan_cells,
+    read_cell,
+    read_rollouts,
+)
+from tasks.evaluate.policy_metrics import BASELINE
+from tasks.evaluate.policy_stats import RolloutSet, condition_summary, paired_difference
+from tasks.params import Params
+
+TABLE_ORDER = ("original", "uniform2x", "entropy", "espada", "espada-truth")
+STATUS_FILE = "status.json"
+
+
+def load_cells(root: Path, cells: list[Cell]) -> tuple[dict[Cell, dict[str, Any]], list[dict[str, Any]]]:
+    """Published cells among ``cells`` (their ``cell.json``) and all their rollouts."""
+    done: dict[Cell, dict[str, Any]] = {}
+    rows: list[dict[str, Any]] = []
+    for c in cells:
+        info = read_cell(c.path(root))
+        if info is None or not (c.path(root) / "rollouts.csv").is_file():
+            continue
+        done[c] = info
+        rows += read_rollouts(c.path(root))
+    return done, rows
+
+
+def _f(x: Any, spec: str = ".2f") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return format(x, spec)
+
+
+def _ci(s: dict[str, Any], key: str, spec: str = ".2f", pct: bool = False) -> str:
+    v, lo, hi = s.get(key), s.get(f"{key}_lo"), s.get(f"{key}_hi")
+    if pct:
+        return f"{_f(100 * v, '.1f') if v is not None else '-'} [{_f(100 * lo, '.1f') if lo is not None else '-'}, {_f(100 * hi, '.1f') if hi is not None else '-'}]"
+    return f"{_f(v, spec)} [{_f(lo, spec)}, {_f(hi, spec)}]"
+
+
+def _mean(xs: list[float]) -> float:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return float(np.mean(xs)) if xs else math.nan
+
+
+def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
+    """Everything the report shows, as plain data (also written to ``summary.json``)."""
+    plan = plan_cells(spec, p)
+    done, rows = load_cells(root, plan)
+    rolls = RolloutSet.from_rows(rows)
+    status = _read_status(root)
+    out: dict[str, Any] = {"tasks": {}, "frontier": [], "cells": [], "cpu_hours": 0.0}
+    for c in plan:
+        info = done.get(c)
+        st = status.get(_cell_id(c), {}).get("state", "not run")
+        entry = {**c.as_dict(), "name": c.name, "state": "done" if info else st}
+        if not info and st == "failed":
+            entry["reason"] = status.get(_cell_id(c), {}).get("reason")
+        if info:
+            cost = info["cost"]
+            entry |= {
+                "successes": info["successes"],
+                "rollouts": info["rollouts"],
+                "K": info["chunk_size"],
+                "seconds": cost["seconds"],
+                "cpu_seconds": cost["cpu_seconds"],
+                "seconds_per_step": cost["seconds_per_step"],
+                "seconds_per_rollout": cost["seconds_per_rollout"],
+            }
+            out["cpu_hours"] += cost["cpu_seconds"] / 3600
+        out["cells"].append(entry)
+    for task in spec.tasks:
+        conds = [c for c in TABLE_ORDER if c in spec.conditions and rolls.seeds(task, c)]
+        tdoc: dict[str, Any] = {"conditions": [], "per_seed": [], "truth_gap": None}
+        for cond in conds:
+            s = condition_summary(rolls, task, cond)
+            cells = [c for c in done if c.task == task and c.name == cond]
+            s["K"] = sorted({done[c]["chunk_size"] for c in cells})
+            s["seconds_per_step"] = _mean([done[c]["cost"]["seconds_per_step"] for c in cells])
+            s["seconds_per_rollout"] = _mean([done[c]["cost"]["seconds_per_rollout"] for c in cells])
+            s["env_ms_per_step"] = _mean([done[c]["cost"]["env_ms_per_step"] for c in cells])
+            s["policy_ms_per_step"] = _mean([done[c]["cost"]["policy_ms_per_step"] for c in cells])
+            s["train_frames"] = _mean([done[c]["train_frames"] for c in cells])
+            s["label_accuracy"] = _mean([done[c].get("label_frame_accuracy") or math.nan for c in cells])
+            split = [done[c]["cost"].get("step_split") or {} for c in cells]
+            s["step_split"] = {
+                k: _mean([d.get(k, math.nan) for d in split])
+                for k in ("sample", "forward", "backward", "optimizer")
+            }
+            s["cpu_hours"] = sum(done[c]["cost"]["cpu_seconds"] for c in cells) / 3600
+            if cond != BASELINE and s["paired_seeds"]:
+                s["vs_original"] = paired_difference(rolls, task, cond)
+            tdoc["conditions"].append(s)
+            if cond != BASELINE:
+                for seed in rolls.seeds(task, cond):
+                    if (task, seed, BASELINE) in rolls.strata:
+                        d = paired_difference(rolls, task, cond, seed)
+                        one = condition_summary(_only(rolls, task, seed), task, cond)
+                        d["success_rate"] = one["success_rate"]
+                        d["successes"] = one["successes"]
+                        d["rollouts"] = one["rollouts"]
+                        d["speedup"] = one["speedup"]
+                        d["speedup_lo"], d["speedup_hi"] = one["speedup_lo"], one["speedup_hi"]
+                        tdoc["per_seed"].append(d)
+        if rolls.seeds(task, "espada") and rolls.seeds(task, "espada-truth"):
+            tdoc["truth_gap"] = paired_difference(rolls, task, "espada", baseline="espada-truth")
+        tdoc["targets"] = targets(tdoc)
+        out["tasks"][task] = tdoc
+    if spec.frontier_task:
+        task = spec.frontier_task
+        for (pr, ca), cells in frontier_cells(spec, p).items():
+            have = [c for c in cells if c in done]
+            fe: dict[str, Any] = {
+                "precision": pr,
+                "casual": ca,
+                "paper": (pr, ca) in PAPER_FACTORS,
+                "seeds": [c.seed for c in have],
+                "planned_seeds": [c.seed for c in cells],
+            }
+            if have:
+                names = {c.name for c in have}
+                sub = _only(rolls, task, None, names=names | {BASELINE}, seeds={c.seed for c in have})
+                # One name per factor pair: merge frontier cells of different seeds under one label.
+                merged = _rename(sub, names, f"p{pr}c{ca}")
+                s = condition_summary(merged, task, f"p{pr}c{ca}")
+                fe |= {k: v for k, v in s.items() if k not in ("task", "condition", "seeds")}
+                fe["K"] = sorted({done[c]["chunk_size"] for c in have})
+                fe["data_speedup"] = _mean(
+                    [(done[c].get("compile") or {}).get("mean_speedup", math.nan) for c in have]
+                )
+                if s["paired_seeds"]:
+                    fe["vs_original"] = paired_difference(merged, task, f"p{pr}c{ca}")
+            out["frontier"].append(fe)
+        out["frontier_task"] = task
+        out["recommended"] = recommend(out["frontier"])
+    return out
+
+
+def _cell_id(c: Cell) -> str:
+    return f"{c.task}/seed{c.seed}/{c.name}"
+
+
+def _read_status(root: Path) -> dict[str, Any]:
+    f = Path(root) / STATUS_FILE
+    if not f.is_file():
+        return {}
+    try:
+        return dict(json.loads(f.read_text()).get("cells", {}))
+    except (json.JSONDecodeError, AttributeError):
+        return {}
+
+
+def _only(
+    rolls: RolloutSet,
+    task: str,
+    seed: int | None,
+    names: set[str] | None = None,
+    seeds: set[int] | None = None,
+) -> RolloutSet:
+    out = RolloutSet()
+    for (t, s, c), st in rolls.strata.items():
+        if t != task or (seed is not None and s != seed) or (seeds is not None and s not in seeds):
+            continue
+        if names is not None and c not in names:
+            continue
+        out.strata[(t, s, c)] = st
+    return out
+
+
+def _rename(rolls: RolloutSet, names: set[str], new: str) -> RolloutSet:
+    out = RolloutSet()
+    for (t, s, c), st in rolls.strata.items():
+        out.strata[(t, s, new if c in names and c != BASELINE else c)] = st
+    return out
+
+
+def targets(tdoc: dict[str, Any]) -> dict[str, Any]:
+    """The issue's targets for one task, judged from the numbers (None where a number is missing)."""
+    by = {s["condition"]: s for s in tdoc["conditions"]}
+    e = by.get("espada")
+    res: dict[str, Any] = {}
+    if e is None:
+        return res
+    res["speedup_at_least_1.8"] = bool(e["speedup"] >= 1.8) if math.isfinite(e["speedup"]) else None
+    vs = e.get("vs_original")
+    res["success_drop_at_most_5_points"] = bool(vs["diff"] >= -0.05) if vs else None
+    res["success_drop_ci_lower"] = vs["diff_lo"] if vs else None
+    tps = {c: s["throughput"] for c, s in by.items() if math.isfinite(s.get("throughput", math.nan))}
+    res["highest_throughput"] = bool(tps and max(tps, key=lambda c: tps[c]) == "espada") if tps else None
+    gap = tdoc.get("truth_gap")
+    res["within_3_points_of_truth"] = bool(abs(gap["diff"]) <= 0.03) if gap and gap["pairs"] else None
+    return res
+
+
+def recommend(frontier: list[dict[str, Any]], max_drop: float = 0.05) -> dict[str, Any] | None:
+    """The factor pair with the highest throughput among those whose paired success difference against
+    ``original`` is no worse than ``-max_drop`` (point estimate); None until a pair qualifies."""
+    ok = [
+        f
+        for f in frontier
+        if f.get("vs_original")
+        and f["vs_original"]["diff"] >= -max_drop
+        and math.isfinite(f.get("throughput", math.nan))
+    ]
+    if not ok:
+        return None
+    best = max(ok, key=lambda f: f["throughput"])
+    return {
+        "precision": best["precision"],
+        "casual": best["casual"],
+        "throughput": best["throughput"],
+        "speedup": best["speedup"],
+        "success_rate": best["success_rate"],
+        "rule": f"highest throughput with success at most {100 * max_drop:.0f} points under original",
+    }
+
+
+# -- Markdown --------------------------------------------------------------------------------------------
+def markdown(doc: dict[str, Any], spec: MatrixSpec, p: Params) -> str:
+    ev = p.evaluate
+    steps = spec.steps or ev.steps
+    lines = [
+        "# Policy evaluation matrix",
+        "",
+        f"State ACT (dim {ev.dim_model}, {ev.n_encoder_layers} encoder / {ev.n_decoder_layers} decoder layers, CVAE 4 "
+        f"layers), {steps} training steps, batch {ev.batch_size}, {spec.precision}; {spec.episodes} scripted episodes "
+        f"per data seed (a fresh sample per seed); {spec.rollouts} rollouts per cell from environment seeds "
+        f"{ev.eval_seed} + {spec.seed_stride} x seed + i, the same for every condition of a seed. Intervals are 95 %: "
+        "Wilson for success, paired stratified bootstrap (2,000 draws) for the rest; n is given with every number.",
+        "",
+    ]
+    for task, t in doc["tasks"].items():
+        lines += [f"## {task}", ""]
+        if not t["conditions"]:
+            lines += ["No finished cells.", ""]
+            continue
+        lines += [
+            "| condition | seeds | success % [95 % CI] (k/n) | vs original, points [CI] (pairs) | mean length of "
+            "successes [CI] (n) | speed-up [CI] | throughput [CI] | K' | label acc. |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for s in t["conditions"]:
+            vs = s.get("vs_original")
+            vs_txt = (
+                f"{_f(100 * vs['diff'], '+.1f')} [{_f(100 * vs['diff_lo'], '+.1f')}, {_f(100 * vs['diff_hi'], '+.1f')}] ({vs['pairs']})"
+                if vs
+                else "-"
+            )
+            lines.append(
+                f"| {s['condition']} | {len(s['seeds'])} | {_ci(s, 'success_rate', pct=True)} ({s['successes']}/{s['rollouts']}) | "
+                f"{vs_txt} | {_ci(s, 'mean_length', '.1f')} ({s['mean_length_n']}) | {_ci(s, 'speedup')} | "
+                f"{_ci(s, 'throughput')} | {', '.join(map(str, s['K']))} | {_f(s['label_accuracy'], '.3f')} |"
+            )
+        lines += ["", "Per data seed, paired on the same environment seeds:", ""]
+        lines += [
+            "| seed | condition | success (k/n) | vs original, points [CI] | discordant b / c | McNemar p | speed-up [CI] |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for d in sorted(
+            t["per_seed"],
+            key=lambda d: (
+                d["seeds"][0],
+                TABLE_ORDER.index(d["condition"]) if d["condition"] in TABLE_ORDER else 99,
+            ),
+        ):
+            lines.append(
+                f"| {d['seeds'][0]} | {d['condition']} | {_f(d['success_rate'])} ({d['successes']}/{d['rollouts']}) | "
+                f"{_f(100 * d['diff'], '+.1f')} [{_f(100 * d['diff_lo'], '+.1f')}, {_f(100 * d['diff_hi'], '+.1f')}] | "
+                f"{d['b']} / {d['c']} | {_f(d['p_mcnemar'], '.3f')} | {_ci(d, 'speedup')} |"
+            )
+        gap = t.get("truth_gap")
+        if gap and gap["pairs"]:
+            lines += [
+                "",
+                f"espada - espada-truth (label error alone): {_f(100 * gap['diff'], '+.1f')} points "
+                f"[{_f(100 * gap['diff_lo'], '+.1f')}, {_f(100 * gap['diff_hi'], '+.1f')}] over {gap['pairs']} paired "
+                f"rollouts (seeds {', '.join(map(str, gap['seeds']))}), McNemar p = {_f(gap['p_mcnemar'], '.3f')}.",
+            ]
+        tg = t.get("targets") or {}
+        if tg:
+            lines += [
+                "",
+                "Targets: "
+                + "; ".join(
+                    f"{k.replace('_', ' ')}: {_f(v, '.3f') if isinstance(v, float) else v}"
+                    for k, v in tg.items()
+                )
+                + ".",
+            ]
+        lines += [""]
+    if doc.get("frontier"):
+        lines += [
+            f"## Frontier: espada labels, factor pairs ({doc['frontier_task']})",
+            "",
+            "| precision / casual | paper | seeds | success % [CI] (k/n) | vs original, points [CI] | speed-up [CI] | "
+            "throughput [CI] | K' | data speed-up |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for f in doc["frontier"]:
+            if not f["seeds"]:
+                lines.append(
+                    f"| {f['precision']} / {f['casual']} | {'yes' if f['paper'] else ''} | 0 of {len(f['planned_seeds'])} | not run | | | | | |"
+                )
+                continue
+            vs = f.get("vs_original")
+            lines.append(
+                f"| {f['precision']} / {f['casual']} | {'yes' if f['paper'] else ''} | {len(f['seeds'])} of {len(f['planned_seeds'])} | "
+                f"{_ci(f, 'success_rate', pct=True)} ({f['successes']}/{f['rollouts']}) | "
+                f"{(_f(100 * vs['diff'], '+.1f') + ' [' + _f(100 * vs['diff_lo'], '+.1f') + ', ' + _f(100 * vs['diff_hi'], '+.1f') + ']') if vs else '-'} | "
+                f"{_ci(f, 'speedup')} | {_ci(f, 'throughput')} | {', '.join(map(str, f['K']))} | {_f(f['data_speedup'])}x |"
+            )
+        rec = doc.get("recommended")
+        lines += [
+            "",
+            (
+                f"Recommended (rule: {rec['rule']}): precision {rec['precision']}, casual {rec['casual']} "
+                f"(throughput {rec['throughput']:.2f}, speed-up {rec['speedup']:.2f}x, success {100 * rec['success_rate']:.1f} %)."
+                if rec
+                else "No recommendation yet: no factor pair has finished cells with a paired original."
+            ),
+            "",
+        ]
+    lines += cost_lines(doc)
+    lines += [
+        "## Cells",
+        "",
+        "| cell | state | success | K' | seconds | CPU seconds | s/step | s/rollout |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for c in doc["cells"]:
+        if c["state"] == "done":
+            lines.append(
+                f"| {c['task']}/seed{c['seed']}/{c['name']} | done | {c['successes']}/{c['rollouts']} | {c['K']} | "
+                f"{c['seconds']:.0f} | {c['cpu_seconds']:.0f} | {c['seconds_per_step']:.3f} | {c['seconds_per_rollout']:.2f} |"
+            )
+        else:
+            why = f" ({c['reason']})" if c.get("reason") else ""
+            lines.append(f"| {c['task']}/seed{c['seed']}/{c['name']} | {c['state']}{why} | | | | | | |")
+    n_done = sum(c["state"] == "done" for c in doc["cells"])
+    lines += [
+        "",
+        f"{n_done} of {len(doc['cells'])} cells finished; CPU time of the finished cells: {doc['cpu_hours']:.2f} h.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def cost_lines(doc: dict[str, Any]) -> list[str]:
+    lines = [
+        "## Cost per cell (means over finished cells)",
+        "",
+        "| task | condition | K' | train s/step | split sample / fwd / bwd / opt (ms) | s/rollout | env ms/step "
+        "| policy ms/step | CPU h (all seeds) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for task, t in doc["tasks"].items():
+        for s in t["conditions"]:
+            sp = s["step_split"]
+            lines.append(
+                f"| {task} | {s['condition']} | {', '.join(map(str, s['K']))} | {_f(s['seconds_per_step'], '.3f')} | "
+                f"{' / '.join(_f(1000 * sp[k], '.1f') for k in ('sample', 'forward', 'backward', 'optimizer'))} | "
+                f"{_f(s['seconds_per_rollout'])} | {_f(s['env_ms_per_step'])} | {_f(s['policy_ms_per_step'])} | {_f(s['cpu_hours'])} |"
+            )
+    return [*lines, ""]
+
+
+# -- figures ------------------------------------------------------------------------------------------
+def plot_matrix(doc: dict[str, Any], out: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t, d in doc["tasks"].items() if d["conditions"]]
+    if not tasks:
+        return None
+    panels = (
+        ("success_rate", "success rate"),
+        ("speedup", "speed-up vs original"),
+        ("throughput", "throughput"),
+    )
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(13, 3.8 * len(tasks)), squeeze=False)
+    colors = {
+        "original": "#7f7f7f",
+        "uniform2x": "#1f77b4",
+        "entropy": "#ff7f0e",
+        "espada": "#2ca02c",
+        "espada-truth": "#98df8a",
+    }
+    for row, task in zip(axes, tasks, strict=True):
+        conds = doc["tasks"][task]["conditions"]
+        for ax, (key, name) in zip(row, panels, strict=True):
+            for i, s in enumerate(conds):
+                v, lo, hi = s[key], s[f"{key}_lo"], s[f"{key}_hi"]
+                v0 = v if math.isfinite(v) else 0.0
+                ax.bar(i, v0, color=colors.get(s["condition"], "#9467bd"))
+                if math.isfinite(lo) and math.isfinite(hi):
+                    ax.errorbar(
+                        i, v0, yerr=[[max(v0 - lo, 0)], [max(hi - v0, 0)]], color="k", capsize=4, lw=1
+                    )
+                n = s["rollouts"] if key == "success_rate" else s[f"{key}_n"]
+                ax.annotate(
+                    f"{_f(v)}\nn={n}",
+                    (i, max(hi, v0) if math.isfinite(hi) else v0),
+                    ha="center",
+                    va="bottom",
+                    fontsize=7,
+                    xytext=(0, 2),
+                    textcoords="offset points",
+                )
+            ax.set_xticks(range(len(conds)), [s["condition"] for s in conds], fontsize=8, rotation=15)
+            ax.set_title(f"{task}: {name}", fontsize=9)
+            if key == "success_rate":
+                ax.set_ylim(0, 1.2)
+            else:
+                ax.set_ylim(0, ax.get_ylim()[1] * 1.15)
+    fig.suptitle(
+        "95 % intervals: Wilson (success), paired stratified bootstrap (speed-up, throughput); n = rollouts",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def plot_frontier(doc: dict[str, Any], out: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = [f for f in doc.get("frontier", []) if f.get("seeds")]
+    if not pts:
+        return None
+    fig, ax = plt.subplots(figsize=(7.5, 5.5))
+    task = doc["frontier_task"]
+    base = next(
+        (s for s in doc["tasks"].get(task, {}).get("conditions", []) if s["condition"] == BASELINE), None
+    )
+    if base:
+        ax.errorbar(
+            1.0,
+            base["success_rate"],
+            yerr=[
+                [base["success_rate"] - base["success_rate_lo"]],
+                [base["success_rate_hi"] - base["success_rate"]],
+            ],
+            fmt="s",
+            color="#7f7f7f",
+            capsize=3,
+            label=f"original (n={base['rollouts']})",
+        )
+    for f in pts:
+        x, y = f["speedup"], f["success_rate"]
+        if not math.isfinite(x):
+            continue
+        xerr = (
+            [[max(x - f["speedup_lo"], 0)], [max(f["speedup_hi"] - x, 0)]]
+            if math.isfinite(f["speedup_lo"])
+            else None
+        )
+        yerr = [[y - f["success_rate_lo"]], [f["success_rate_hi"] - y]]
+        ax.errorbar(
+            x,
+            y,
+            xerr=xerr,
+            yerr=yerr,
+            fmt="*" if f["paper"] else "o",
+            ms=13 if f["paper"] else 6,
+            color="#d62728" if f["paper"] else "#2ca02c",
+            capsize=3,
+            lw=1,
+        )
+        ax.annotate(
+            f"{f['precision']}/{f['casual']} K'={','.join(map(str, f['K']))}\nn={f['rollouts']}",
+            (x, y),
+            fontsize=7,
+            xytext=(5, -12),
+            textcoords="offset points",
+        )
+    rec = doc.get("recommended")
+    if rec:
+        ax.scatter(
+            [rec["speedup"]],
+            [rec["success_rate"]],
+            s=300,
+            facecolors="none",
+            edgecolors="k",
+            label=f"recommended {rec['precision']}/{rec['casual']}",
+        )
+    ax.scatter([], [], marker="*", s=120, color="#d62728", label="paper's settings (1/3, 2/4)")
+    ax.set_xlabel("speed-up vs original (mean length of successes), 95 % bootstrap CI")
+    ax.set_ylabel("success rate, 95 % Wilson CI")
+    ax.set_title(f"{task}: espada labels, precision / casual factors", fontsize=10)
+    ax.legend(fontsize=8, loc="lower left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def _save(fig: Any, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+def write_report(root: Path, spec: MatrixSpec, p: Params, out: Path | None = None) -> dict[str, Any]:
+    """``matrix.md``, ``summary.json``, ``cells.csv``, ``matrix.png`` and ``frontier.png`` in ``out``."""
+    out = Path(out or root)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = summarise_matrix(Path(root), spec, p)
+    _write_text(out / "matrix.md", markdown(doc, spec, p))
+    _write_text(out / "summary.json", json.dumps(_clean(doc), indent=1, default=_json))
+    cols = [
+        "task",
+        "seed",
+        "name",
+        "state",
+        "successes",
+        "rollouts",
+        "K",
+        "seconds",
+        "cpu_seconds",
+        "seconds_per_step",
+        "seconds_per_rollout",
+        "reason",
+    ]
+    tmp = out / f".cells.csv.tmp-{os.getpid()}"
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, cols, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(doc["cells"])
+    os.replace(tmp, out / "cells.csv")
+    plot_matrix(doc, out / "matrix.png")
+    plot_frontier(doc, out / "frontier.png")
+    return doc
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _clean(o: Any) -> Any:
+    """NaN and infinities as null (strict JSON)."""
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def _json(o: Any) -> Any:
+    if isinstance(o, np.integer | np.floating):
+        return o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return str(o)
+
+
+PUBLISHED_FILES = ("rollouts.csv", "train.csv", "cell.json")
+
+
+def publish_results(root: Path, dest: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
+    """Copy every finished cell's small tables to ``dest/cells/<task>/seed<k>/<cell>/`` and write the
+    report there (what ``benchmarks/results/policy_matrix`` holds); policies and data stay behind."""
+    import shutil
+
+    dest = Path(dest)
+    done, _ = load_cells(Path(root), plan_cells(spec, p))
+    for c in done:
+        target = dest / "cells" / c.task / f"seed{c.seed}" / c.name
+        target.mkdir(parents=True, exist_ok=True)
+        for name in PUBLISHED_FILES:
+            src = c.path(root) / name
+            tmp = target / f".{name}.tmp-{os.getpid()}"
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, target / name)
+    status = Path(root) / STATUS_FILE
+    if status.is_file():
+        (dest / "cells").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(status, dest / "cells" / STATUS_FILE)
+    return write_report(dest / "cells", spec, p, out=dest)

@@ -1,0 +1,190 @@
+"""The evaluation matrix: the plan, cell parameters, the report of unfinished cells, and the Prefect flow
+end to end at toy size (resume, no retraining, refresh of a deleted cell, a new key for new params)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tasks.evaluate.matrix import Cell, MatrixSpec, cell_params, frontier_cells, plan_cells
+from tasks.params import Params
+
+TINY = {
+    "dim_model": 16,
+    "dim_feedforward": 32,
+    "n_heads": 2,
+    "n_encoder_layers": 1,
+    "batch_size": 4,
+    "chunk_size": 8,
+    "steps": 3,
+    "max_steps": 30,
+    "entropy_samples": 3,
+    "entropy_pool": 2,
+}
+
+
+def test_plan_orders_cells_and_folds_the_default_pair_into_espada() -> None:
+    p = Params()
+    spec = MatrixSpec(tasks=("transfer_cube", "insertion"), seeds=(0,), frontier_seeds=(0, 3))
+    cells = plan_cells(spec, p)
+    names = [(c.task, c.seed, c.name) for c in cells]
+    assert names[:5] == [
+        ("transfer_cube", 0, c) for c in ("original", "espada", "espada-truth", "uniform2x", "entropy")
+    ]
+    assert names[5:10] == [
+        ("insertion", 0, c) for c in ("original", "espada", "espada-truth", "uniform2x", "entropy")
+    ]
+    # Frontier: paper settings first; 2/4 is compile.factors, i.e. the espada cell itself (not repeated).
+    assert names[10] == ("transfer_cube", 0, "espada-p1c3")
+    assert ("transfer_cube", 0, "espada-p2c4") not in names
+    assert len(names) == len(set(names))
+    # Seed 3 is only in the frontier: its original is added before its factor cells.
+    i3 = names.index(("transfer_cube", 3, "original"))
+    assert all(n[1] != 3 for n in names[:i3]) and ("transfer_cube", 3, "espada") in names[i3:]
+    grid = frontier_cells(spec, p)
+    assert len(grid) == 9 and grid[(2, 4)][0] == Cell("transfer_cube", 0, "espada")
+    assert len(cells) == 10 + 8 + (1 + 9)
+
+
+def test_cell_params_follow_the_data_seed() -> None:
+    p = Params()
+    spec = MatrixSpec(seeds=(0, 2), rollouts=7, steps=11)
+    cp = cell_params(p, spec, Cell("insertion", 2, "espada", (1, 3)))
+    assert cp.sample.seed == 2 and cp.sample.task == "insertion" and cp.sample.episodes == 50
+    assert cp.evaluate.seed == p.evaluate.seed + 2 and cp.evaluate.eval_seed == p.evaluate.eval_seed + 2000
+    assert cp.evaluate.rollouts == 7 and cp.evaluate.steps == 11
+    assert cp.compile.factors == {"precision": 1, "casual": 3}
+    assert cell_params(p, spec, Cell("insertion", 2, "espada")).compile.factors == dict(p.compile.factors)
+    gpu = p.model_copy(update={"evaluate": p.evaluate.model_copy(update={"profile": "gpu"})})
+    with pytest.raises(ValueError, match=r"evaluate\.profile: cpu"):
+        cell_params(gpu, spec, Cell("insertion", 2, "espada"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"tasks": ("stack",)}, "task 'stack'"),
+        ({"conditions": ("entropy",)}, "needs 'original'"),
+        ({"conditions": ("original", "fast")}, "conditions \\['fast'\\]"),
+        ({"frontier_casual": (0,)}, "factors must be >= 1"),
+    ],
+)
+def test_spec_rejects_bad_input(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        MatrixSpec(**kwargs)
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def espada(args: list[str], tmp: Path) -> None:
+    """``espada ARGS`` in a subprocess (its own temporary Prefect server), this worktree's code first."""
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(ROOT),
+        PREFECT_HOME=str(tmp / ".prefect"),
+        PREFECT_SERVER_ANALYTICS_ENABLED="false",
+        MUJOCO_GL="egl",
+        HF_HUB_OFFLINE="1",
+    )
+    env.pop("PREFECT_API_URL", None)
+    cmd = [str(Path(sys.executable).parent / "espada"), *args]
+    proc = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=900, check=False)
+    assert proc.returncode == 0, (
+        f"{' '.join(args)} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    )
+
+
+def _mtimes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.glob("*/seed*/*/cell.json")}
+
+
+def test_matrix_flow_toy_run_resumes_and_never_retrains(tmp_path: Path) -> None:
+    """4 cells (original, espada, entropy on one seed; one frontier pair), then: a second run trains
+    nothing; without Prefect's records still nothing (the published keys match); a deleted cell is the
+    only one rebuilt; more training steps give new keys and retrain."""
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"evaluate": TINY}))
+    out = tmp_path / "m"
+    args = [
+        "evaluate", "matrix", "--out", str(out), "--tasks", "transfer_cube", "--seeds", "0",
+        "--conditions", "original,espada,entropy", "--episodes", "2", "--rollouts", "2",
+        "--frontier-seeds", "0", "--frontier-precision", "1", "--frontier-casual", "3,4",
+        "--params", str(params), "--project", str(tmp_path), "--publish", str(tmp_path / "pub"),
+    ]  # fmt: skip
+    espada(args, tmp_path)
+    cells = sorted(_mtimes(out))
+    assert cells == sorted(
+        f"transfer_cube/seed0/{c}/cell.json"
+        for c in ("original", "espada", "entropy", "espada-p1c3", "espada-p1c4")
+    )
+    for c in ("original", "espada", "entropy", "espada-p1c3"):
+        d = out / "transfer_cube" / "seed0" / c
+        assert {"rollouts.csv", "train.csv", "cell.json", "policy.pt", "manifest.json"} <= {
+            f.name for f in d.iterdir()
+        }
+        with (d / "rollouts.csv").open() as fh:
+            rows = list(csv.DictReader(fh))
+        assert [int(r["env_seed"]) for r in rows] == [100_000, 100_001]  # the same for every condition
+        info = json.loads((d / "cell.json").read_text())
+        assert info["train_steps"] == 3 and info["cost"]["seconds_per_step"] > 0 and info["key"]
+    e = json.loads((out / "transfer_cube/seed0/espada/cell.json").read_text())
+    assert e["factors_used"] == {"precision": 2, "casual": 4} and 0 < e["label_frame_accuracy"] <= 1
+    p13 = json.loads((out / "transfer_cube/seed0/espada-p1c3/cell.json").read_text())
+    assert p13["compile"]["factors"] == {"casual": 3, "precision": 1}
+    md = (out / "matrix.md").read_text()
+    assert "| espada | 1 |" in md and "(pairs)" in md and (out / "matrix.png").stat().st_size > 5000
+    assert (out / "frontier.png").stat().st_size > 5000
+    pub = tmp_path / "pub"
+    assert (pub / "matrix.md").is_file() and (pub / "cells/transfer_cube/seed0/espada/rollouts.csv").is_file()
+    assert not (pub / "cells/transfer_cube/seed0/espada/policy.pt").exists()
+
+    first = _mtimes(out)
+    espada(args, tmp_path)
+    assert _mtimes(out) == first  # every cell a cache hit
+
+    import shutil
+
+    shutil.rmtree(tmp_path / ".espada-cache" / "results")
+    espada(args, tmp_path)
+    assert _mtimes(out) == first  # no Prefect record, but the published keys match: not retrained
+
+    shutil.rmtree(out / "transfer_cube/seed0/espada-p1c4")
+    espada(args, tmp_path)
+    now = _mtimes(out)
+    changed = {k for k in now if now[k] != first.get(k)}
+    assert changed == {"transfer_cube/seed0/espada-p1c4/cell.json"}
+
+    params.write_text(yaml.safe_dump({"evaluate": {**TINY, "steps": 4}}))
+    espada([*args[:-6], "--conditions", "original", "--frontier-task", "none", *args[-6:]], tmp_path)
+    info = json.loads((out / "transfer_cube/seed0/original/cell.json").read_text())
+    assert info["train_steps"] == 4
+
+
+def test_report_lists_unfinished_cells_and_fills_nothing_in(tmp_path: Path) -> None:
+    from tasks.evaluate.matrix_report import write_report
+
+    p = Params()
+    spec = MatrixSpec(
+        tasks=("transfer_cube",), seeds=(0, 1), conditions=("original", "espada"), frontier_task=None
+    )
+    (tmp_path / "status.json").write_text(
+        json.dumps({"cells": {"transfer_cube/seed1/espada": {"state": "failed", "reason": "boom"}}})
+    )
+    doc = write_report(tmp_path, spec, p)
+    states = {f"{c['task']}/seed{c['seed']}/{c['name']}": c["state"] for c in doc["cells"]}
+    assert states == {
+        "transfer_cube/seed0/original": "not run",
+        "transfer_cube/seed0/espada": "not run",
+        "transfer_cube/seed1/original": "not run",
+        "transfer_cube/seed1/espada": "failed",
+    }
+    md = (tmp_path / "matrix.md").read_text()
+    assert "No finished cells." in md and "failed (boom)" in md and "0 of 4 cells finished" in md

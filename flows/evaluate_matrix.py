@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -259,10 +260,18 @@ class Node:
     result: Any = None
 
 
+def run_order(cells: list[Cell], spec: MatrixSpec) -> list[Cell]:
+    """Data seed by data seed: a seed's matrix cells, then its frontier cells, then the next seed, so
+    that a matrix cut short has complete seeds of both (the plan's order within each part is kept)."""
+    frontier = {c for c in cells if c.factors is not None}
+    return sorted(cells, key=lambda c: (c.seed, c in frontier))
+
+
 def build_nodes(cells: list[Cell], spec: MatrixSpec) -> list[Node]:
-    """Sample and labels nodes inserted before the first cell that needs them; cells in plan order."""
+    """Sample and labels nodes inserted before the first cell that needs them; cells in
+    :func:`run_order`."""
     nodes: dict[str, Node] = {}
-    for c in cells:
+    for c in run_order(cells, spec):
         sid, lid = f"sample:{c.task}/seed{c.seed}", f"labels:{c.task}/seed{c.seed}"
         if sid not in nodes:
             nodes[sid] = Node(sid, "sample", [], task=c.task, seed=c.seed)
@@ -303,6 +312,31 @@ def write_status(root: Path, nodes: list[Node], started: float) -> None:
     os.replace(tmp, Path(root) / "status.json")
 
 
+_TMP = re.compile(r"^\.(?P<name>.+)\.(tmp|old)-(?P<pid>\d+)-[0-9a-f]{8}$")
+
+
+def sweep_leftovers(root: Path) -> list[Path]:
+    """Remove temporary folders of cells, samples and labels whose writer process is gone (a killed
+    run leaves them; a published folder is never touched). Returns what was removed."""
+    import shutil
+
+    removed = []
+    for d in Path(root).glob("*/seed*/.*"):
+        m = _TMP.match(d.name)
+        if not m or not d.is_dir():
+            continue
+        try:
+            os.kill(int(m["pid"]), 0)
+            continue  # its writer is alive
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d)
+    return removed
+
+
 def _report(root: Path, spec: MatrixSpec, p: Params) -> None:
     from tasks.evaluate.matrix_report import write_report
 
@@ -329,6 +363,8 @@ def matrix_flow(
     started = time.time()
     _POOL_WORKERS = max(1, workers)
     root.mkdir(parents=True, exist_ok=True)
+    for d in sweep_leftovers(root):
+        log.info("removed %s (left by a killed run)", d)
     n_cells = len(cells)
     log.info("matrix: %d cells (%d nodes) into %s, %d workers", n_cells, len(nodes), root, workers)
     inflight: dict[PrefectFuture[Any], Node] = {}

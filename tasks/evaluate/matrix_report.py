@@ -77,7 +77,12 @@ def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
     for c in plan:
         info = done.get(c)
         st = status.get(_cell_id(c), {}).get("state", "not run")
-        entry = {**c.as_dict(), "name": c.name, "state": "done" if info else st}
+        entry = {
+            **c.as_dict(),
+            "name": c.name,
+            "state": "done" if info else st,
+            "command": reproduce_command(c, spec),
+        }
         if not info and st == "failed":
             entry["reason"] = status.get(_cell_id(c), {}).get("reason")
         if info:
@@ -158,6 +163,40 @@ def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
         out["frontier_task"] = task
         out["recommended"] = recommend(out["frontier"])
     return out
+
+
+def reproduce_command(c: Cell, spec: MatrixSpec) -> str:
+    """The ``espada evaluate matrix`` command that (re)builds just this cell (and what it needs)."""
+    common = f"--episodes {spec.episodes} --rollouts {spec.rollouts} --precision {spec.precision}"
+    if spec.steps:
+        common += f" --steps {spec.steps}"
+    common += " --out data/eval/matrix --params params.yaml"
+    if c.factors is not None:
+        pr, ca = c.factors
+        return (
+            f"espada evaluate matrix --tasks {c.task} --seeds {c.seed} --conditions original --frontier-task {c.task} "
+            f"--frontier-seeds {c.seed} --frontier-precision {pr} --frontier-casual {ca} {common}"
+        )
+    conds = "original,entropy" if c.condition == "entropy" else c.condition
+    return f"espada evaluate matrix --tasks {c.task} --seeds {c.seed} --conditions {conds} --frontier-task none {common}"
+
+
+def full_command(spec: MatrixSpec) -> str:
+    j = lambda xs: ",".join(map(str, xs))  # noqa: E731
+    cmd = (
+        f"espada evaluate matrix --tasks {j(spec.tasks)} --seeds {j(spec.seeds)} --conditions {j(spec.conditions)} "
+        f"--episodes {spec.episodes} --rollouts {spec.rollouts} --precision {spec.precision}"
+    )
+    if spec.steps:
+        cmd += f" --steps {spec.steps}"
+    if spec.frontier_task:
+        cmd += (
+            f" --frontier-task {spec.frontier_task} --frontier-seeds {j(spec.frontier_seeds)} "
+            f"--frontier-precision {j(spec.frontier_precision)} --frontier-casual {j(spec.frontier_casual)}"
+        )
+    else:
+        cmd += " --frontier-task none"
+    return cmd + " --out data/eval/matrix --params params.yaml"
 
 
 def _cell_id(c: Cell) -> str:

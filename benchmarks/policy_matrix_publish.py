@@ -1,0 +1,87 @@
+"""Copy the evaluation matrix's finished cells into ``benchmarks/results/policy_matrix`` and commit them.
+
+    .venv/bin/python benchmarks/policy_matrix_publish.py [--matrix data/eval/matrix] [--loop 600] [--commit]
+
+Each pass copies every finished cell's ``rollouts.csv``, ``train.csv`` and ``cell.json`` (not the
+policies or the compiled data) to ``benchmarks/results/policy_matrix/cells/<task>/seed<k>/<cell>/`` and
+rewrites ``matrix.md``, ``summary.json``, ``cells.csv``, ``matrix.png`` and ``frontier.png`` there from
+those tables alone (the same as ``espada evaluate matrix --report-only --publish DIR``). With
+``--commit`` the folder is committed when it changed (only that folder; a busy git index is retried
+on the next pass). With ``--loop S`` it repeats every ``S`` seconds until ``status.json`` shows no cell
+pending or running and the matrix process is gone.
+
+The matrix spec is the default of ``espada evaluate matrix`` (both tasks, seeds 0-2, five conditions,
+the 3 x 3 frontier on transfer cube); pass the same options as the run with ``--spec-json`` otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DEST = Path("benchmarks/results/policy_matrix")
+
+
+def running(matrix: Path) -> bool:
+    f = matrix / "status.json"
+    if not f.is_file():
+        return True
+    doc = json.loads(f.read_text())
+    busy = any(c["state"] in ("pending", "running") for c in doc.get("cells", {}).values())
+    try:
+        os.kill(int(doc.get("pid", 0)), 0)
+        alive = True
+    except (OSError, ValueError):
+        alive = False
+    return busy and alive
+
+
+def publish(matrix: Path, dest: Path, spec_json: str | None, params: Path | None) -> int:
+    from tasks.evaluate.matrix import MatrixSpec
+    from tasks.evaluate.matrix_report import publish_results
+    from tasks.params import load_params
+
+    spec = MatrixSpec.model_validate(json.loads(spec_json)) if spec_json else MatrixSpec()
+    doc = publish_results(matrix, dest, spec, load_params(params))
+    return sum(c["state"] == "done" for c in doc["cells"])
+
+
+def commit(dest: Path, done: int, total: int) -> None:
+    subprocess.run(["git", "add", "--", str(dest)], check=False)
+    changed = subprocess.run(["git", "diff", "--cached", "--quiet", "--", str(dest)], check=False).returncode
+    if changed:
+        msg = f"policy matrix results: {done} of {total} cells finished (benchmarks/results/policy_matrix)"
+        res = subprocess.run(["git", "commit", "-q", "-m", msg, "--", str(dest)], check=False)
+        print(f"commit: {'ok' if res.returncode == 0 else 'failed, retried next pass'} ({msg})", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--matrix", type=Path, default=Path("data/eval/matrix"))
+    ap.add_argument("--dest", type=Path, default=DEST)
+    ap.add_argument("--params", type=Path, default=Path("params.yaml"))
+    ap.add_argument("--spec-json", default=None)
+    ap.add_argument("--loop", type=float, default=0.0)
+    ap.add_argument("--commit", action="store_true")
+    args = ap.parse_args()
+    while True:
+        live = running(args.matrix)
+        done = publish(args.matrix, args.dest, args.spec_json, args.params)
+        total = len(json.loads((args.dest / "summary.json").read_text())["cells"])
+        print(f"{time.strftime('%H:%M:%S')} published {done} of {total} cells", flush=True)
+        if args.commit:
+            commit(args.dest, done, total)
+        if not args.loop or not live:
+            break
+        time.sleep(args.loop)
+
+
+if __name__ == "__main__":
+    main()

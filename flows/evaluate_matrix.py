@@ -88,10 +88,15 @@ def _pool() -> ProcessPoolExecutor:
     return _POOL
 
 
-def _shutdown_pool() -> None:
+def _shutdown_pool(kill: bool = False) -> None:
+    """Stop the workers; ``kill``: at once (an interrupted run: the cells in progress are lost, their
+    temporary folders swept by the next run), else after their jobs."""
     global _POOL
     if _POOL is not None:
-        _POOL.shutdown(wait=True, cancel_futures=True)
+        if kill:
+            for proc in list(getattr(_POOL, "_processes", {}).values()):
+                proc.terminate()
+        _POOL.shutdown(wait=not kill, cancel_futures=True)
         _POOL = None
 
 
@@ -99,12 +104,29 @@ def _in_worker(fn: Callable[..., Any], *args: Any) -> Any:
     return _pool().submit(fn, *args).result()
 
 
+def _worker_logging() -> None:
+    """Training progress of ``tasks.*`` on the worker's stderr (the run's log). Importing Prefect in the
+    worker configures the root logger at WARNING, so ``tasks`` gets a handler of its own."""
+    import sys
+
+    logger = logging.getLogger("tasks")
+    if not any(getattr(h, "_espada", False) for h in logger.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S"))
+        h._espada = True  # type: ignore[attr-defined]
+        logger.addHandler(h)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+
+
 # -- jobs, run in a worker process (arguments as plain data) ---------------------------------------
 def _sample_job(out_dir: str, pjson: dict[str, Any]) -> str:
+    _worker_logging()
     return str(make_sample(Path(out_dir), Params.model_validate(pjson)))
 
 
 def _labels_job(dataset: str, out_dir: str, pjson: dict[str, Any]) -> str:
+    _worker_logging()
     return str(make_labels(Path(dataset), Path(out_dir), Params.model_validate(pjson)))
 
 
@@ -118,6 +140,7 @@ def _cell_job(
     sjson: dict[str, Any],
     key: str,
 ) -> dict[str, Any]:
+    _worker_logging()
     return run_cell(
         Cell.from_dict(cell),
         Path(dataset),
@@ -390,6 +413,7 @@ def matrix_flow(
             c.as_dict(), sdir / "sample", labels, proxy, key_sections(c, cp, ms), run, c.path(root)
         )
 
+    interrupted = True
     try:
         write_status(root, nodes, started)
         while True:
@@ -435,8 +459,12 @@ def matrix_flow(
                 )
                 write_status(root, nodes, started)
                 _report(root, ms, p)
+        interrupted = False
     finally:
-        _shutdown_pool()
+        _shutdown_pool(kill=interrupted)
+        for n in nodes:
+            if interrupted and n.state == "running":
+                n.state, n.reason = "pending", "interrupted"
         write_status(root, nodes, started)
     _report(root, ms, p)
     return {

@@ -245,11 +245,19 @@ def targets(tdoc: dict[str, Any]) -> dict[str, Any]:
     if e is None:
         return res
     res["speedup_at_least_1.8"] = bool(e["speedup"] >= 1.8) if math.isfinite(e["speedup"]) else None
+    res["speedup_ci_lower"] = e["speedup_lo"]
     vs = e.get("vs_original")
     res["success_drop_at_most_5_points"] = bool(vs["diff"] >= -0.05) if vs else None
     res["success_drop_ci_lower"] = vs["diff_lo"] if vs else None
-    tps = {c: s["throughput"] for c, s in by.items() if math.isfinite(s.get("throughput", math.nan))}
-    res["highest_throughput"] = bool(tps and max(tps, key=lambda c: tps[c]) == "espada") if tps else None
+    # espada-truth is espada with perfect labels, a reference rather than a competitor.
+    tps = {
+        c: s["throughput"]
+        for c, s in by.items()
+        if c != "espada-truth" and math.isfinite(s.get("throughput", math.nan))
+    }
+    res["highest_throughput_of_original_uniform2x_entropy_espada"] = (
+        bool(max(tps, key=lambda c: tps[c]) == "espada") if len(tps) > 1 else None
+    )
     gap = tdoc.get("truth_gap")
     res["within_3_points_of_truth"] = bool(abs(gap["diff"]) <= 0.03) if gap and gap["pairs"] else None
     return res

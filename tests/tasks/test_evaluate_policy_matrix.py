@@ -188,3 +188,32 @@ def test_report_lists_unfinished_cells_and_fills_nothing_in(tmp_path: Path) -> N
     }
     md = (tmp_path / "matrix.md").read_text()
     assert "No finished cells." in md and "failed (boom)" in md and "0 of 4 cells finished" in md
+
+
+def test_run_order_is_seed_by_seed_with_each_seeds_frontier_after_its_matrix() -> None:
+    from flows.evaluate_matrix import build_nodes, run_order
+
+    p = Params()
+    spec = MatrixSpec(seeds=(0, 1), frontier_seeds=(0, 1), frontier_precision=(1,), frontier_casual=(3,))
+    order = [(c.seed, c.factors is not None) for c in run_order(plan_cells(spec, p), spec)]
+    assert order == sorted(order) and order[0] == (0, False) and (0, True) in order
+    assert order.index((0, True)) < order.index((1, False))
+    ids = [n.id for n in build_nodes(plan_cells(spec, p), spec)]
+    for task in ("transfer_cube", "insertion"):  # inputs come before the cells that need them
+        assert ids.index(f"sample:{task}/seed0") < ids.index(f"{task}/seed0/original")
+        assert ids.index(f"labels:{task}/seed0") < ids.index(f"{task}/seed0/espada")
+    entropy = next(n for n in build_nodes(plan_cells(spec, p), spec) if n.id == "insertion/seed1/entropy")
+    assert "insertion/seed1/original" in entropy.deps
+
+
+def test_sweep_removes_only_leftovers_of_dead_writers(tmp_path: Path) -> None:
+    from flows.evaluate_matrix import sweep_leftovers
+
+    seed = tmp_path / "transfer_cube" / "seed0"
+    gone = seed / ".espada.tmp-999999999-0123abcd"  # beyond pid_max: its writer is gone
+    alive = seed / f".original.tmp-{os.getpid()}-0123abcd"
+    published = seed / "espada"
+    for d in (gone, alive, published):
+        d.mkdir(parents=True)
+    assert sweep_leftovers(tmp_path) == [gone]
+    assert not gone.exists() and alive.is_dir() and published.is_dir()

@@ -474,6 +474,7 @@ def _matrix_spec(
     episodes: int,
     rollouts: int,
     steps: int | None,
+    max_steps: int | None,
     precision: str,
     frontier_task: str,
     frontier_seeds: str,
@@ -492,6 +493,7 @@ def _matrix_spec(
             episodes=episodes,
             rollouts=rollouts,
             steps=steps,
+            max_steps=max_steps,
             precision=precision,
             frontier_task=None if frontier_task in ("", "none") else frontier_task,
             frontier_seeds=_ints("--frontier-seeds", frontier_seeds),
@@ -526,6 +528,9 @@ def evaluate_matrix_cmd(
     steps: Annotated[
         int | None, typer.Option(help="Training steps per cell (default evaluate.steps).")
     ] = None,
+    max_steps: Annotated[
+        int, typer.Option(help="Rollout step limit (0: evaluate.max_steps; 600 = 1.5x the demonstrations).")
+    ] = 600,
     precision: Annotated[str, typer.Option(help="bf16 (autocast forward) or fp32.")] = "bf16",
     frontier_task: FrontierOpt = "transfer_cube",
     frontier_seeds: Annotated[str, typer.Option(help="Data seeds of the factor sweep.")] = "0,1,2",
@@ -551,7 +556,7 @@ def evaluate_matrix_cmd(
 
     p = load(params)
     spec = _matrix_spec(
-        tasks, seeds, conditions, episodes, rollouts, steps, precision, frontier_task, frontier_seeds,
+        tasks, seeds, conditions, episodes, rollouts, steps, max_steps or None, precision, frontier_task, frontier_seeds,
         frontier_precision, frontier_casual,
     )  # fmt: skip
     from tasks.evaluate.matrix_report import publish_results, write_report

@@ -94,6 +94,10 @@ class MatrixSpec(BaseModel):
     """Rollouts per cell, from environment seeds ``eval_seed + seed_stride * seed + i``."""
     steps: int | None = Field(None, ge=1)
     """Training steps per cell (default ``evaluate.steps``)."""
+    max_steps: int | None = Field(600, ge=1)
+    """Rollout step limit (``None``: ``evaluate.max_steps``). 600 = 1.5x the demonstrations' 400 steps: at
+    400 (ACT's protocol) the ``original`` insertion policy, which needs about 350 steps, is cut off
+    before it finishes, and its success rate would measure its slowness as well as its skill."""
     precision: Literal["fp32", "bf16"] = "bf16"
     """Forward pass under bf16 autocast (weights and optimizer float32); see ``benchmarks/policy_cost.py``."""
     seed_stride: int = Field(1000, ge=1)
@@ -222,6 +226,7 @@ def cell_params(p: Params, spec: MatrixSpec, cell: Cell) -> Params:
             "eval_seed": p.evaluate.eval_seed + spec.seed_stride * cell.seed,
             "rollouts": spec.rollouts,
             **({"steps": spec.steps} if spec.steps else {}),
+            **({"max_steps": spec.max_steps} if spec.max_steps else {}),
         }
     )
     pr, ca = cell_factors(cell, p)

@@ -167,7 +167,10 @@ def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
 
 def reproduce_command(c: Cell, spec: MatrixSpec) -> str:
     """The ``espada evaluate matrix`` command that (re)builds just this cell (and what it needs)."""
-    common = f"--episodes {spec.episodes} --rollouts {spec.rollouts} --precision {spec.precision}"
+    common = (
+        f"--episodes {spec.episodes} --rollouts {spec.rollouts} --max-steps {spec.max_steps or 0} "
+        f"--precision {spec.precision}"
+    )
     if spec.steps:
         common += f" --steps {spec.steps}"
     common += " --out data/eval/matrix --params params.yaml"
@@ -185,7 +188,8 @@ def full_command(spec: MatrixSpec) -> str:
     j = lambda xs: ",".join(map(str, xs))  # noqa: E731
     cmd = (
         f"espada evaluate matrix --tasks {j(spec.tasks)} --seeds {j(spec.seeds)} --conditions {j(spec.conditions)} "
-        f"--episodes {spec.episodes} --rollouts {spec.rollouts} --precision {spec.precision}"
+        f"--episodes {spec.episodes} --rollouts {spec.rollouts} --max-steps {spec.max_steps or 0} "
+        f"--precision {spec.precision}"
     )
     if spec.steps:
         cmd += f" --steps {spec.steps}"
@@ -296,7 +300,8 @@ def markdown(doc: dict[str, Any], spec: MatrixSpec, p: Params) -> str:
         f"State ACT (dim {ev.dim_model}, {ev.n_encoder_layers} encoder / {ev.n_decoder_layers} decoder layers, CVAE 4 "
         f"layers), {steps} training steps, batch {ev.batch_size}, {spec.precision}; {spec.episodes} scripted episodes "
         f"per data seed (a fresh sample per seed); {spec.rollouts} rollouts per cell from environment seeds "
-        f"{ev.eval_seed} + {spec.seed_stride} x seed + i, the same for every condition of a seed. Intervals are 95 %: "
+        f"{ev.eval_seed} + {spec.seed_stride} x seed + i, the same for every condition of a seed, at most "
+        f"{spec.max_steps or ev.max_steps} control steps at 50 Hz (success = gym-aloha's maximum reward). Intervals are 95 %: "
         "Wilson for success, paired stratified bootstrap (2,000 draws) for the rest; n is given with every number.",
         "",
     ]

@@ -23,6 +23,7 @@ from tasks.evaluate.matrix import (
     PAPER_FACTORS,
     Cell,
     MatrixSpec,
+    cell_params,
     frontier_cells,
     plan_cells,
     read_cell,
@@ -36,17 +37,55 @@ TABLE_ORDER = ("original", "uniform2x", "entropy", "espada", "espada-truth")
 STATUS_FILE = "status.json"
 
 
-def load_cells(root: Path, cells: list[Cell]) -> tuple[dict[Cell, dict[str, Any]], list[dict[str, Any]]]:
-    """Published cells among ``cells`` (their ``cell.json``) and all their rollouts."""
+def stale_reason(path: Path, cell: Cell, spec: MatrixSpec, p: Params) -> str | None:
+    """Why a published cell does not belong to this matrix (made with other parameters), or None.
+
+    Compares the cell's ``manifest.json`` (its ``evaluate`` and ``compile`` sections and precision, what
+    its cache key covered besides the data and code) with what this spec would run.
+    """
+    f = Path(path) / "manifest.json"
+    if not f.is_file():
+        return "no manifest.json"
+    params = json.loads(f.read_text()).get("params", {})
+    want = cell_params(p, spec, cell)
+    if params.get("precision") != spec.precision:
+        return f"precision {params.get('precision')}, this matrix {spec.precision}"
+    got_ev, want_ev = params.get("evaluate") or {}, want.evaluate.model_dump(mode="json")
+    diff = sorted(k for k in set(got_ev) | set(want_ev) if got_ev.get(k) != want_ev.get(k))
+    if diff:
+        return "evaluate." + ", evaluate.".join(
+            f"{k} {got_ev.get(k)} (this matrix {want_ev.get(k)})" for k in diff[:3]
+        )
+    if cell.condition != "original":
+        got_c, want_c = params.get("compile") or {}, want.compile.model_dump(mode="json")
+        diff = sorted(k for k in set(got_c) | set(want_c) if got_c.get(k) != want_c.get(k))
+        if diff:
+            return "compile." + ", compile.".join(
+                f"{k} {got_c.get(k)} (this matrix {want_c.get(k)})" for k in diff[:3]
+            )
+    return None
+
+
+def load_cells(
+    root: Path, cells: list[Cell], spec: MatrixSpec | None = None, p: Params | None = None
+) -> tuple[dict[Cell, dict[str, Any]], list[dict[str, Any]], dict[Cell, str]]:
+    """Published cells among ``cells`` (their ``cell.json``), all their rollouts, and (with ``spec`` and
+    ``p``) the cells left out because they were made with other parameters, with the reason."""
     done: dict[Cell, dict[str, Any]] = {}
     rows: list[dict[str, Any]] = []
+    stale: dict[Cell, str] = {}
     for c in cells:
         info = read_cell(c.path(root))
         if info is None or not (c.path(root) / "rollouts.csv").is_file():
             continue
+        if spec is not None and p is not None:
+            why = stale_reason(c.path(root), c, spec, p)
+            if why is not None:
+                stale[c] = why
+                continue
         done[c] = info
         rows += read_rollouts(c.path(root))
-    return done, rows
+    return done, rows, stale
 
 
 def _f(x: Any, spec: str = ".2f") -> str:
@@ -70,20 +109,25 @@ def _mean(xs: list[float]) -> float:
 def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
     """Everything the report shows, as plain data (also written to ``summary.json``)."""
     plan = plan_cells(spec, p)
-    done, rows = load_cells(root, plan)
+    done, rows, stale_cells = load_cells(root, plan, spec, p)
     rolls = RolloutSet.from_rows(rows)
     status = _read_status(root)
     out: dict[str, Any] = {"tasks": {}, "frontier": [], "cells": [], "cpu_hours": 0.0}
     for c in plan:
         info = done.get(c)
         st = status.get(_cell_id(c), {}).get("state", "not run")
+        if st in ("done", "cached"):  # the flow said done, but the folder is not (or no longer) there
+            st = "not run"
         entry = {
             **c.as_dict(),
             "name": c.name,
             "state": "done" if info else st,
             "command": reproduce_command(c, spec),
         }
-        if not info and st == "failed":
+        if not info and c in stale_cells:
+            entry["state"] = "not run"
+            entry["reason"] = f"the folder holds a cell made with other parameters: {stale_cells[c]}"
+        elif not info and st == "failed":
             entry["reason"] = status.get(_cell_id(c), {}).get("reason")
         if info:
             cost = info["cost"]
@@ -642,7 +686,7 @@ def _json(o: Any) -> Any:
     return str(o)
 
 
-PUBLISHED_FILES = ("rollouts.csv", "train.csv", "cell.json")
+PUBLISHED_FILES = ("rollouts.csv", "train.csv", "cell.json", "manifest.json")
 
 
 def publish_results(root: Path, dest: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
@@ -651,7 +695,11 @@ def publish_results(root: Path, dest: Path, spec: MatrixSpec, p: Params) -> dict
     import shutil
 
     dest = Path(dest)
-    done, _ = load_cells(Path(root), plan_cells(spec, p))
+    done, _, _ = load_cells(Path(root), plan_cells(spec, p), spec, p)
+    for c in plan_cells(spec, p):
+        target = dest / "cells" / c.task / f"seed{c.seed}" / c.name
+        if c not in done and target.is_dir():  # a copy of a cell this matrix no longer has
+            shutil.rmtree(target)
     for c in done:
         target = dest / "cells" / c.task / f"seed{c.seed}" / c.name
         target.mkdir(parents=True, exist_ok=True)

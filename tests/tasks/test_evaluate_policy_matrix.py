@@ -217,3 +217,39 @@ def test_sweep_removes_only_leftovers_of_dead_writers(tmp_path: Path) -> None:
         d.mkdir(parents=True)
     assert sweep_leftovers(tmp_path) == [gone]
     assert not gone.exists() and alive.is_dir() and published.is_dir()
+
+
+def test_report_leaves_out_cells_made_with_other_parameters(tmp_path: Path) -> None:
+    """A cell folder from a run with another step limit is not this matrix's cell: listed, not counted."""
+    from tasks.evaluate.matrix_report import write_report
+
+    p = Params()
+    spec = MatrixSpec(tasks=("transfer_cube",), seeds=(0,), conditions=("original",), frontier_task=None)
+    cell = Cell("transfer_cube", 0, "original")
+    d = cell.path(tmp_path)
+    d.mkdir(parents=True)
+    ev = cell_params(p, spec, cell).evaluate.model_dump(mode="json")
+    (d / "manifest.json").write_text(
+        json.dumps({"params": {"precision": "bf16", "evaluate": {**ev, "max_steps": 400}}})
+    )
+    cost = {
+        "seconds": 1,
+        "cpu_seconds": 1,
+        "seconds_per_step": 0.1,
+        "seconds_per_rollout": 0.1,
+        "env_ms_per_step": 0.4,
+        "policy_ms_per_step": 0.1,
+        "step_split": {},
+    }
+    info = {"successes": 1, "rollouts": 1, "chunk_size": 50, "train_frames": 10, "cost": cost}
+    (d / "cell.json").write_text(json.dumps(info))
+    (d / "rollouts.csv").write_text(
+        "task,seed,condition,rollout,env_seed,success,length\ntransfer_cube,0,original,0,100000,True,200\n"
+    )
+    doc = write_report(tmp_path, spec, p)
+    (c,) = doc["cells"]
+    assert c["state"] == "not run" and "max_steps 400 (this matrix 600)" in c["reason"]
+    assert not doc["tasks"]["transfer_cube"]["conditions"]
+    # The same folder with this matrix's parameters is counted.
+    (d / "manifest.json").write_text(json.dumps({"params": {"precision": "bf16", "evaluate": ev}}))
+    assert write_report(tmp_path, spec, p)["cells"][0]["state"] == "done"

@@ -112,3 +112,32 @@ def propagate_stage(
         dataset=dataset,
         seed_labels=seed_labels,
     )
+
+
+def frame_labels(lengths: list[int], precision: tuple[int, int] = (20, 40)) -> dict[str, list[Any]]:
+    """``frame_labels`` columns for episodes of ``lengths``: precision on frames ``[precision[0],
+    precision[1])`` of every episode, casual elsewhere, nothing forced."""
+    rows: dict[str, list[Any]] = {"episode_index": [], "frame_index": [], "label": [], "forced": []}
+    for e, n in enumerate(lengths):
+        for t in range(n):
+            rows["episode_index"].append(e)
+            rows["frame_index"].append(t)
+            rows["label"].append("precision" if precision[0] <= t < precision[1] else "casual")
+            rows["forced"].append(False)
+    return rows
+
+
+TINY_EVALUATE: dict[str, Any] = {
+    "dim_model": 16,
+    "dim_feedforward": 32,
+    "n_heads": 2,
+    "n_encoder_layers": 1,
+    "batch_size": 4,
+    "chunk_size": 8,
+    "steps": 3,
+    "rollouts": 2,
+    "max_steps": 40,
+    "entropy_samples": 3,
+    "entropy_pool": 2,
+}
+"""``evaluate`` parameters of a toy ACT (seconds to train and roll out on a CPU)."""

@@ -32,7 +32,7 @@ from tasks.dataset.reader import DatasetError, DatasetReader
 from tasks.manifest import StageManifest
 from tasks.params import CompileParams, parse_params
 from tasks.schemas import LABELS, read_table, write_table
-from tests.factories import make_v3_dataset, params_with, run
+from tests.factories import frame_labels, make_v3_dataset, params_with, run
 
 
 def compile_dataset(
@@ -175,23 +175,12 @@ def test_recommend_horizon_is_the_rounded_median() -> None:
 LENGTHS = [60, 75, 50]
 
 
-def _frame_labels(lengths: list[int], precision: tuple[int, int] = (20, 40)) -> dict[str, list]:
-    rows: dict[str, list] = {"episode_index": [], "frame_index": [], "label": [], "forced": []}
-    for e, n in enumerate(lengths):
-        for t in range(n):
-            rows["episode_index"].append(e)
-            rows["frame_index"].append(t)
-            rows["label"].append("precision" if precision[0] <= t < precision[1] else "casual")
-            rows["forced"].append(False)
-    return rows
-
-
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A 3-episode state-only dataset and a propagate-like labels folder for it."""
     root = tmp_path_factory.mktemp("compile")
     ds = make_v3_dataset(root / "raw", lengths=LENGTHS, dim=4, env_state=True)
-    write_table(_frame_labels(LENGTHS), root / "labels" / "frame_labels.parquet", "frame_labels")
+    write_table(frame_labels(LENGTHS), root / "labels" / "frame_labels.parquet", "frame_labels")
     return ds, root / "labels"
 
 
@@ -450,7 +439,7 @@ def test_unlabelled_episodes_are_named_and_left_out_or_refused(
 
 def test_bad_frame_labels_are_rejected(tiny: tuple[Path, Path], tmp_path: Path) -> None:
     ds, _ = tiny
-    rows = _frame_labels(LENGTHS)
+    rows = frame_labels(LENGTHS)
     drop = [
         i
         for i, (e, t) in enumerate(zip(rows["episode_index"], rows["frame_index"], strict=True))
@@ -464,7 +453,7 @@ def test_bad_frame_labels_are_rejected(tiny: tuple[Path, Path], tmp_path: Path) 
     write_table(dup, tmp_path / "dup.parquet", "frame_labels")
     with pytest.raises(LabelsError, match=r"episode 0: frame\(s\) 3 are labelled more than once"):
         compile_dataset(ds, tmp_path / "dup.parquet", tmp_path / "out", CompileParams())
-    extra = _frame_labels([*LENGTHS, 5])
+    extra = frame_labels([*LENGTHS, 5])
     write_table(extra, tmp_path / "extra.parquet", "frame_labels")
     with pytest.raises(LabelsError, match=r"episode\(s\) \[3\] that the dataset does not have"):
         compile_dataset(ds, tmp_path / "extra.parquet", tmp_path / "out", CompileParams())
@@ -572,7 +561,7 @@ def video_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
             )
         ds.save_episode()
     ds.finalize()
-    write_table(_frame_labels(VIDEO_LENGTHS, precision=(6, 12)), root / "labels.parquet", "frame_labels")
+    write_table(frame_labels(VIDEO_LENGTHS, precision=(6, 12)), root / "labels.parquet", "frame_labels")
     return root / "raw", root / "labels.parquet"
 
 

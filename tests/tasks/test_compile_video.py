@@ -27,7 +27,7 @@ from tasks.dataset.reader import DatasetReader
 from tasks.params import CompileParams
 from tasks.schemas import read_table, write_table
 from tasks.video import sample_frames
-from tests.factories import params_with, run
+from tests.factories import frame_labels, params_with, run
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -42,17 +42,6 @@ def _load(root: Path, **kwargs: Any) -> LeRobotDataset:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     return LeRobotDataset(f"espada/{root.name}", root=root, video_backend="pyav", **kwargs)
-
-
-def _frame_labels(lengths: list[int], precision: tuple[int, int]) -> dict[str, list]:
-    rows: dict[str, list] = {"episode_index": [], "frame_index": [], "label": [], "forced": []}
-    for e, n in enumerate(lengths):
-        for t in range(n):
-            rows["episode_index"].append(e)
-            rows["frame_index"].append(t)
-            rows["label"].append("precision" if precision[0] <= t < precision[1] else "casual")
-            rows["forced"].append(False)
-    return rows
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +69,7 @@ def v3(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
             )
         ds.save_episode()
     ds.finalize()
-    write_table(_frame_labels(LENGTHS, (6, 12)), root / "labels" / "frame_labels.parquet", "frame_labels")
+    write_table(frame_labels(LENGTHS, (6, 12)), root / "labels" / "frame_labels.parquet", "frame_labels")
     return root / "raw", root / "labels"
 
 

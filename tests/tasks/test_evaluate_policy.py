@@ -26,20 +26,7 @@ from tasks.evaluate.policy_metrics import condition_metrics, speedup, summarise,
 from tasks.evaluate.policy_train import PolicySpec, TrainingData, train_policy
 from tasks.params import EvaluateParams
 from tasks.schemas import read_table
-
-TINY = {
-    "dim_model": 16,
-    "dim_feedforward": 32,
-    "n_heads": 2,
-    "n_encoder_layers": 1,
-    "batch_size": 4,
-    "chunk_size": 8,
-    "steps": 3,
-    "rollouts": 2,
-    "max_steps": 40,
-    "entropy_samples": 3,
-    "entropy_pool": 2,
-}
+from tests.factories import TINY_EVALUATE as TINY
 
 
 # -- metrics ----------------------------------------------------------------------------------------

@@ -15,19 +15,7 @@ import yaml
 
 from tasks.evaluate.matrix import Cell, MatrixSpec, cell_params, frontier_cells, plan_cells
 from tasks.params import Params
-
-TINY = {
-    "dim_model": 16,
-    "dim_feedforward": 32,
-    "n_heads": 2,
-    "n_encoder_layers": 1,
-    "batch_size": 4,
-    "chunk_size": 8,
-    "steps": 3,
-    "max_steps": 30,
-    "entropy_samples": 3,
-    "entropy_pool": 2,
-}
+from tests.factories import TINY_EVALUATE as TINY
 
 
 def test_plan_orders_cells_and_folds_the_default_pair_into_espada() -> None:

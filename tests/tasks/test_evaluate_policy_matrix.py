@@ -94,6 +94,7 @@ def _mtimes(root: Path) -> dict[str, int]:
     return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.glob("*/seed*/*/cell.json")}
 
 
+@pytest.mark.slow
 def test_matrix_flow_toy_run_resumes_and_never_retrains(tmp_path: Path) -> None:
     """4 cells (original, espada, entropy on one seed; one frontier pair), then: a second run trains
     nothing; without Prefect's records still nothing (the published keys match); a deleted cell is the

@@ -245,8 +245,18 @@ def key_sections(cell: Cell, p: Params, spec: MatrixSpec) -> dict[str, Any]:
         "precision": spec.precision,
     }
     if cell.condition != "original":
-        sections["compile"] = p.compile
+        sections["compile"] = compile_section(p)
     return sections
+
+
+CAMERA_OPTIONS = ("video", "vcodec", "missing_video", "require_video")
+"""Compile options that cannot change a compile of a sample without cameras (the matrix's samples are
+never rendered): left out of a cell's key, so changing them for a real dataset retrains nothing."""
+
+
+def compile_section(p: Params) -> dict[str, Any]:
+    """The ``compile`` parameters a matrix cell depends on (all but :data:`CAMERA_OPTIONS`)."""
+    return {k: v for k, v in p.compile.model_dump(mode="json").items() if k not in CAMERA_OPTIONS}
 
 
 SRC = ROOT

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from tasks.evaluate.matrix import (
+    CAMERA_OPTIONS,
     PAPER_FACTORS,
     Cell,
     MatrixSpec,
@@ -31,17 +32,42 @@ from tasks.evaluate.matrix import (
 )
 from tasks.evaluate.policy_metrics import BASELINE
 from tasks.evaluate.policy_stats import RolloutSet, condition_summary, paired_difference
-from tasks.params import Params
+from tasks.params import CompileParams, EvaluateParams, Params
 
 TABLE_ORDER = ("original", "uniform2x", "entropy", "espada", "espada-truth")
 STATUS_FILE = "status.json"
+
+
+def _section_diff(
+    name: str,
+    got: dict[str, Any],
+    want: dict[str, Any],
+    default: dict[str, Any],
+    ignore: tuple[str, ...] = (),
+) -> str | None:
+    """How a cell's recorded params section differs from ``section`` (a params model), or None.
+
+    An option the cell's manifest lacks was added since the cell was made: the cell ran with the
+    behaviour that is now that option's default, so it differs only where this run sets another value.
+    An option this version no longer has is left out (this code cannot run it any other way), and so
+    are ``ignore``.
+    """
+    diff = [
+        f"{k} {got[k]} (this matrix {want[k]})"
+        if k in got
+        else f"{k} not recorded, i.e. {default.get(k)} (this matrix {want[k]})"
+        for k in sorted(want)
+        if k not in ignore and (got[k] != want[k] if k in got else want[k] != default.get(k))
+    ]
+    return f"{name}." + f", {name}.".join(diff[:3]) if diff else None
 
 
 def stale_reason(path: Path, cell: Cell, spec: MatrixSpec, p: Params) -> str | None:
     """Why a published cell does not belong to this matrix (made with other parameters), or None.
 
     Compares the cell's ``manifest.json`` (its ``evaluate`` and ``compile`` sections and precision, what
-    its cache key covered besides the data and code) with what this spec would run.
+    its cache key covered besides the data and code) with what this spec would run (see
+    :func:`_section_diff` for options added or removed since the cell was made).
     """
     f = Path(path) / "manifest.json"
     if not f.is_file():
@@ -50,20 +76,21 @@ def stale_reason(path: Path, cell: Cell, spec: MatrixSpec, p: Params) -> str | N
     want = cell_params(p, spec, cell)
     if params.get("precision") != spec.precision:
         return f"precision {params.get('precision')}, this matrix {spec.precision}"
-    got_ev, want_ev = params.get("evaluate") or {}, want.evaluate.model_dump(mode="json")
-    diff = sorted(k for k in set(got_ev) | set(want_ev) if got_ev.get(k) != want_ev.get(k))
-    if diff:
-        return "evaluate." + ", evaluate.".join(
-            f"{k} {got_ev.get(k)} (this matrix {want_ev.get(k)})" for k in diff[:3]
+    reason = _section_diff(
+        "evaluate",
+        params.get("evaluate") or {},
+        want.evaluate.model_dump(mode="json"),
+        EvaluateParams().model_dump(mode="json"),
+    )
+    if reason is None and cell.condition != "original":
+        reason = _section_diff(
+            "compile",
+            params.get("compile") or {},
+            want.compile.model_dump(mode="json"),
+            CompileParams().model_dump(mode="json"),
+            CAMERA_OPTIONS,
         )
-    if cell.condition != "original":
-        got_c, want_c = params.get("compile") or {}, want.compile.model_dump(mode="json")
-        diff = sorted(k for k in set(got_c) | set(want_c) if got_c.get(k) != want_c.get(k))
-        if diff:
-            return "compile." + ", compile.".join(
-                f"{k} {got_c.get(k)} (this matrix {want_c.get(k)})" for k in diff[:3]
-            )
-    return None
+    return reason
 
 
 def load_cells(

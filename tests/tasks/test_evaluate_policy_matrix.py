@@ -242,3 +242,33 @@ def test_report_leaves_out_cells_made_with_other_parameters(tmp_path: Path) -> N
     # The same folder with this matrix's parameters is counted.
     (d / "manifest.json").write_text(json.dumps({"params": {"precision": "bf16", "evaluate": ev}}))
     assert write_report(tmp_path, spec, p)["cells"][0]["state"] == "done"
+
+
+def test_options_added_or_removed_since_a_cell_do_not_make_it_stale(tmp_path: Path) -> None:
+    """A cell recorded before an option existed (and with an option since removed) is this matrix's
+    cell while the new option keeps its default; setting it otherwise makes it stale."""
+    from tasks.evaluate.matrix_report import stale_reason
+
+    p = Params()
+    spec = MatrixSpec(tasks=("transfer_cube",), seeds=(0,), conditions=("espada",), frontier_task=None)
+    cell = Cell("transfer_cube", 0, "espada")
+    d = cell.path(tmp_path)
+    d.mkdir(parents=True)
+    cp = cell_params(p, spec, cell)
+    old_compile = {k: v for k, v in cp.compile.model_dump(mode="json").items() if k != "val_fraction"}
+    old_compile["require_video"] = False  # an option this version no longer has
+    doc = {"precision": "bf16", "evaluate": cp.evaluate.model_dump(mode="json"), "compile": old_compile}
+    (d / "manifest.json").write_text(json.dumps({"params": doc}))
+    assert stale_reason(d, cell, spec, p) is None
+    # Camera options cannot change a state-only compile: not part of what the cell depends on.
+    cams = p.model_copy(
+        update={"compile": p.compile.model_copy(update={"missing_video": "fail", "video": "none"})}
+    )
+    assert stale_reason(d, cell, spec, cams) is None
+    other = p.model_copy(update={"compile": p.compile.model_copy(update={"val_fraction": 0.2})})
+    reason = stale_reason(d, cell, spec, other)
+    assert reason is not None and "compile.val_fraction not recorded, i.e. 0.0 (this matrix 0.2)" in reason
+    old_compile["factors"] = {"precision": 1, "casual": 3}
+    (d / "manifest.json").write_text(json.dumps({"params": {**doc, "compile": old_compile}}))
+    reason = stale_reason(d, cell, spec, p)
+    assert reason is not None and reason.startswith("compile.factors")

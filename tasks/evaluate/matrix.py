@@ -259,20 +259,13 @@ def compile_section(p: Params) -> dict[str, Any]:
     return {k: v for k, v in p.compile.model_dump(mode="json").items() if k not in CAMERA_OPTIONS}
 
 
-SRC = ROOT
-
-
 def source_files(entries: tuple[str, ...]) -> tuple[Path, ...]:
     """The ``.py`` files of ``entries`` (files or folders relative to the source root), sorted, relative."""
     found: set[Path] = set()
     for e in entries:
-        path = SRC / e
+        path = ROOT / e
         found.update(path.rglob("*.py") if path.is_dir() else [path])
-    return tuple(sorted((f.relative_to(SRC) for f in found), key=lambda f: f.as_posix()))
-
-
-def code_paths() -> tuple[Path, ...]:
-    return tuple(SRC / f for f in source_files(CELL_CODE))
+    return tuple(sorted((f.relative_to(ROOT) for f in found), key=lambda f: f.as_posix()))
 
 
 def code_version(entries: tuple[str, ...] = CELL_CODE) -> str:

@@ -10,7 +10,7 @@ input folders and files, the parameters it reads, its code version and its desti
 * ``evaluate-labels``: ESPADA's labels of that sample (``.../labels``: relations -> rules seed -> propagate);
 * ``evaluate-cell``: one cell of :mod:`tasks.evaluate.matrix` (``.../<cell>``): its key covers the sample
   (and labels, and for ``entropy`` the ``original`` cell's policy) by content, ``evaluate`` and ``compile``
-  params, the precision and :data:`tasks.evaluate.matrix.CELL_CODE`'s source.
+  params, the precision, and the code of :data:`tasks.evaluate.matrix.CELL_CODE` and the compile stage.
 
 A finished cell is never trained again: Prefect returns its cached result, and should the Prefect record
 be gone, a cell folder whose ``cell.json`` carries the same key and whose files still match its manifest
@@ -45,6 +45,9 @@ from pydantic import BaseModel
 from tasks.evaluate.matrix import (
     CELL_CODE,
     CELL_FILES,
+    CELL_STAGES,
+    LABEL_STAGES,
+    LABELS_CODE,
     Cell,
     MatrixSpec,
     cell_params,
@@ -64,14 +67,8 @@ from tasks.params import Params
 log = logging.getLogger("espada.evaluate.matrix")
 
 CACHE_DIR = ".espada-cache"
-SAMPLE_CODE = ("tasks/sample", "tasks/dataset", "tasks/schemas.py", "tasks/contract.py")
-LABELS_CODE = (
-    "tasks/relations",
-    "tasks/seed_labels",
-    "tasks/propagate",
-    "tasks/contract.py",
-    "tasks/evaluate/matrix.py",
-)
+SAMPLE_CODE = ("tasks/evaluate/matrix.py",)
+"""Besides the ``sample`` stage's own code: the code that runs it for the matrix (:func:`make_sample`)."""
 NEEDS_LABELS = ("espada", "uniform2x")
 KEY_FILE = ".espada-key"
 
@@ -285,12 +282,14 @@ class MatrixTasks:
     def __post_init__(self) -> None:
         store = self.store
         sample_policy = ContentCachePolicy(
-            store=store, stage="evaluate-sample", code=code_version(SAMPLE_CODE)
+            store=store, stage="evaluate-sample", code=code_version(SAMPLE_CODE, ("sample",))
         )
         labels_policy = ContentCachePolicy(
-            store=store, stage="evaluate-labels", code=code_version(LABELS_CODE)
+            store=store, stage="evaluate-labels", code=code_version(LABELS_CODE, LABEL_STAGES)
         )
-        cell_policy = ContentCachePolicy(store=store, stage="evaluate-cell", code=code_version(CELL_CODE))
+        cell_policy = ContentCachePolicy(
+            store=store, stage="evaluate-cell", code=code_version(CELL_CODE, CELL_STAGES)
+        )
 
         def evaluate_sample(sections: dict[str, BaseModel], out_dir: Path) -> StageManifest:
             key = sample_policy.key_for({"sections": sections, "out_dir": out_dir})

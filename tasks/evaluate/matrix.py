@@ -63,14 +63,11 @@ CELL_CODE = (
     "tasks/evaluate/policy_rollout.py",
     "tasks/evaluate/entropy_labels.py",
     "tasks/evaluate/policy_metrics.py",
-    "tasks/compile",
-    "tasks/dataset",
-    "tasks/schemas.py",
-    "tasks/contract.py",
-    "tasks/stages.py",
 )
-"""Code (files and folders relative to the source root) whose version is part of a cell's cache key.
-Reports, statistics and plots are not: editing them never retrains a cell."""
+CELL_STAGES = ("compile",)
+"""Code whose version is part of a cell's cache key: the files of :data:`CELL_CODE` (relative to the
+source root) and the code of the pipeline stages in :data:`CELL_STAGES`. Reports, statistics and plots
+are not: editing them never retrains a cell."""
 ROLLOUT_COLUMNS = (
     "task",
     "seed",
@@ -268,9 +265,18 @@ def source_files(entries: tuple[str, ...]) -> tuple[Path, ...]:
     return tuple(sorted((f.relative_to(ROOT) for f in found), key=lambda f: f.as_posix()))
 
 
-def code_version(entries: tuple[str, ...] = CELL_CODE) -> str:
-    """SHA-256 over the source of ``entries`` (default :data:`CELL_CODE`: what a cell's key records)."""
-    return files_sha256(source_files(entries))
+def code_version(entries: tuple[str, ...], stages: tuple[str, ...] = ()) -> str:
+    """SHA-256 over the source of ``entries`` (files or folders) and of the pipeline ``stages`` (each its
+    import closure, as its own manifests record it)."""
+    from tasks.stages import STAGES
+
+    files = set(source_files(entries)) | {f for name in stages for f in STAGES[name].code_files}
+    return files_sha256(tuple(sorted(files, key=lambda f: f.as_posix())))
+
+
+LABEL_STAGES = ("relations", "seed_labels", "propagate")
+LABELS_CODE = ("tasks/evaluate/matrix.py", "tasks/evaluate/policy.py")
+"""Besides :data:`LABEL_STAGES`' own code: the code that runs them for the matrix (:func:`make_labels`)."""
 
 
 def write_folder_manifest(
@@ -326,7 +332,7 @@ def make_labels(dataset: Path, out_dir: Path, p: Params, key: str = "") -> Path:
             "evaluate_labels",
             sorted((tmp / "propagate").glob("*.parquet")),
             {k: getattr(p, k).model_dump(mode="json") for k in ("relations", "seed_labels", "propagate")},
-            code_version(("tasks/relations", "tasks/seed_labels", "tasks/propagate")),
+            code_version(LABELS_CODE, LABEL_STAGES),
             key,
         )
     return Path(out_dir) / "propagate"
@@ -476,7 +482,7 @@ def run_cell(
             CELL_STAGE,
             [tmp / f for f in CELL_FILES],
             {"key": key, **_plain(key_sections(cell, p, spec))},
-            code_version(),
+            code_version(CELL_CODE, CELL_STAGES),
             key,
             backend={"device": DEVICE, "precision": spec.precision},
             metrics={"success_rate": summary["successes"] / max(len(rows), 1)},

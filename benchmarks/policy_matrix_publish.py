@@ -1,6 +1,7 @@
 """Copy the evaluation matrix's finished cells into ``benchmarks/results/policy_matrix`` and commit them.
 
     .venv/bin/python benchmarks/policy_matrix_publish.py [--matrix data/eval/matrix] [--loop 600] [--commit]
+        [--spec-json '{"seeds": [2], "frontier_seeds": [2]}' --report-spec-json '{}']
 
 Each pass copies every finished cell's ``rollouts.csv``, ``train.csv`` and ``cell.json`` (not the
 policies or the compiled data) to ``benchmarks/results/policy_matrix/cells/<task>/seed<k>/<cell>/`` and
@@ -12,6 +13,10 @@ pending or running and the matrix process is gone.
 
 The matrix spec is the default of ``espada evaluate matrix`` (both tasks, seeds 0-2, five conditions,
 the 3 x 3 frontier on transfer cube); pass the same options as the run with ``--spec-json`` otherwise.
+When the run is one part of the matrix (say ``espada evaluate matrix --seeds 2 --frontier-seeds 2``, on
+a second machine or after the first part's folder is gone), ``--report-spec-json`` names the whole
+matrix (``'{}'``: the default one): the other parts' published cells are kept and the report counts
+them all.
 """
 
 from __future__ import annotations
@@ -43,13 +48,16 @@ def running(matrix: Path) -> bool:
     return busy and alive
 
 
-def publish(matrix: Path, dest: Path, spec_json: str | None, params: Path | None) -> int:
+def publish(
+    matrix: Path, dest: Path, spec_json: str | None, params: Path | None, report_json: str | None = None
+) -> int:
     from tasks.evaluate.matrix import MatrixSpec
     from tasks.evaluate.matrix_report import publish_results
     from tasks.params import load_params
 
     spec = MatrixSpec.model_validate(json.loads(spec_json)) if spec_json else MatrixSpec()
-    doc = publish_results(matrix, dest, spec, load_params(params))
+    report = MatrixSpec.model_validate(json.loads(report_json)) if report_json is not None else None
+    doc = publish_results(matrix, dest, spec, load_params(params), report)
     return sum(c["state"] == "done" for c in doc["cells"])
 
 
@@ -67,13 +75,14 @@ def main() -> None:
     ap.add_argument("--matrix", type=Path, default=Path("data/eval/matrix"))
     ap.add_argument("--dest", type=Path, default=DEST)
     ap.add_argument("--params", type=Path, default=Path("params.yaml"))
-    ap.add_argument("--spec-json", default=None)
+    ap.add_argument("--spec-json", default=None, help="The run's MatrixSpec as JSON (default: the default).")
+    ap.add_argument("--report-spec-json", default=None, help="The whole matrix's, when the run is a part.")
     ap.add_argument("--loop", type=float, default=0.0)
     ap.add_argument("--commit", action="store_true")
     args = ap.parse_args()
     while True:
         live = running(args.matrix)
-        done = publish(args.matrix, args.dest, args.spec_json, args.params)
+        done = publish(args.matrix, args.dest, args.spec_json, args.params, args.report_spec_json)
         total = len(json.loads((args.dest / "summary.json").read_text())["cells"])
         print(f"{time.strftime('%H:%M:%S')} published {done} of {total} cells", flush=True)
         if args.commit:

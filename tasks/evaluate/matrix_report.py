@@ -716,9 +716,17 @@ def _json(o: Any) -> Any:
 PUBLISHED_FILES = ("rollouts.csv", "train.csv", "cell.json", "manifest.json")
 
 
-def publish_results(root: Path, dest: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
+def publish_results(
+    root: Path, dest: Path, spec: MatrixSpec, p: Params, report_spec: MatrixSpec | None = None
+) -> dict[str, Any]:
     """Copy every finished cell's small tables to ``dest/cells/<task>/seed<k>/<cell>/`` and write the
-    report there (what ``benchmarks/results/policy_matrix`` holds); policies and data stay behind."""
+    report there (what ``benchmarks/results/policy_matrix`` holds); policies and data stay behind.
+
+    ``report_spec`` is the matrix the report covers when this run is one part of it (say ``--seeds 2``
+    on a second machine): cells of the other parts already in ``dest`` are kept with their states in
+    ``status.json``, and the report counts them (default: the run's own ``spec``). Only the run's own
+    cells are ever replaced or removed there.
+    """
     import shutil
 
     dest = Path(dest)
@@ -738,5 +746,9 @@ def publish_results(root: Path, dest: Path, spec: MatrixSpec, p: Params) -> dict
     status = Path(root) / STATUS_FILE
     if status.is_file():
         (dest / "cells").mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(status, dest / "cells" / STATUS_FILE)
-    return write_report(dest / "cells", spec, p, out=dest)
+        doc = json.loads(status.read_text())
+        doc["cells"] = {**_read_status(dest / "cells"), **doc.get("cells", {})}  # other parts' states stay
+        tmp = dest / "cells" / f".{STATUS_FILE}.tmp-{os.getpid()}"
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
+        os.replace(tmp, dest / "cells" / STATUS_FILE)
+    return write_report(dest / "cells", report_spec or spec, p, out=dest)

@@ -272,3 +272,68 @@ def test_options_added_or_removed_since_a_cell_do_not_make_it_stale(tmp_path: Pa
     (d / "manifest.json").write_text(json.dumps({"params": {**doc, "compile": old_compile}}))
     reason = stale_reason(d, cell, spec, p)
     assert reason is not None and reason.startswith("compile.factors")
+
+
+def _fake_cell(root: Path, cell: Cell, spec: MatrixSpec, p: Params, successes: int) -> None:
+    """A finished cell folder as the flow publishes it (its manifest records the cell's parameters)."""
+    d = cell.path(root)
+    d.mkdir(parents=True)
+    cp = cell_params(p, spec, cell)
+    params = {k: getattr(cp, k).model_dump(mode="json") for k in ("evaluate", "compile")}
+    (d / "manifest.json").write_text(json.dumps({"params": {"precision": spec.precision, **params}}))
+    cost = {
+        "seconds": 1,
+        "cpu_seconds": 1,
+        "seconds_per_step": 0.1,
+        "seconds_per_rollout": 0.1,
+        "env_ms_per_step": 0.4,
+        "policy_ms_per_step": 0.1,
+        "step_split": {},
+    }
+    info = {"successes": successes, "rollouts": 2, "chunk_size": 50, "train_frames": 10, "cost": cost}
+    (d / "cell.json").write_text(json.dumps(info))
+    (d / "train.csv").write_text("step,loss\n1,0.5\n")
+    rows = [
+        f"{cell.task},{cell.seed},{cell.condition},{i},{cp.evaluate.eval_seed + i},{i < successes},200"
+        for i in range(2)
+    ]
+    (d / "rollouts.csv").write_text(
+        "task,seed,condition,rollout,env_seed,success,length\n" + "\n".join(rows) + "\n"
+    )
+
+
+def test_publishing_one_part_keeps_the_others_and_reports_the_whole_matrix(tmp_path: Path) -> None:
+    """Seed 0 published from one matrix folder, then seed 1 from another (its first folder gone): the
+    results folder holds both, status.json keeps seed 0's states, the report counts all four cells."""
+    from tasks.evaluate.matrix_report import publish_results
+
+    p = Params()
+    kw = {"tasks": ("transfer_cube",), "conditions": ("original", "espada"), "frontier_task": None}
+    whole, part0, part1 = (
+        MatrixSpec(seeds=(0, 1), **kw),
+        MatrixSpec(seeds=(0,), **kw),
+        MatrixSpec(seeds=(1,), **kw),
+    )
+    dest = tmp_path / "pub"
+    for k, part in enumerate((part0, part1)):
+        run = tmp_path / f"run{k}"
+        for c in plan_cells(part, p):
+            _fake_cell(run, c, part, p, successes=1 + k)
+        (run / "status.json").write_text(
+            json.dumps(
+                {
+                    "pid": k,
+                    "cells": {f"transfer_cube/seed{k}/{c}": {"state": "done"} for c in kw["conditions"]},
+                }
+            )
+        )
+        doc = publish_results(run, dest, part, p, report_spec=whole)
+    states = {f"{c['task']}/seed{c['seed']}/{c['name']}": c["state"] for c in doc["cells"]}
+    assert set(states) == {f"transfer_cube/seed{s}/{c}" for s in (0, 1) for c in kw["conditions"]}
+    assert set(states.values()) == {"done"}
+    assert sorted(p.name for p in (dest / "cells" / "transfer_cube").iterdir()) == ["seed0", "seed1"]
+    status = json.loads((dest / "cells" / "status.json").read_text())
+    assert status["pid"] == 1 and len(status["cells"]) == 4
+    assert "4 of 4 cells finished" in (dest / "matrix.md").read_text()
+    # Without report_spec the report is the run's own part: two cells.
+    assert len(publish_results(tmp_path / "run1", dest, part1, p)["cells"]) == 2

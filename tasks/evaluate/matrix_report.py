@@ -747,7 +747,12 @@ def publish_results(
     if status.is_file():
         (dest / "cells").mkdir(parents=True, exist_ok=True)
         doc = json.loads(status.read_text())
-        doc["cells"] = {**_read_status(dest / "cells"), **doc.get("cells", {})}  # other parts' states stay
+        try:
+            before = json.loads((dest / "cells" / STATUS_FILE).read_text())
+        except (OSError, json.JSONDecodeError):
+            before = {}
+        for k in ("cells", "inputs"):  # the other parts' states stay
+            doc[k] = {**dict(before.get(k) or {}), **dict(doc.get(k) or {})}
         tmp = dest / "cells" / f".{STATUS_FILE}.tmp-{os.getpid()}"
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
         os.replace(tmp, dest / "cells" / STATUS_FILE)

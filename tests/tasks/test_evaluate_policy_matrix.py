@@ -324,6 +324,7 @@ def test_publishing_one_part_keeps_the_others_and_reports_the_whole_matrix(tmp_p
                 {
                     "pid": k,
                     "cells": {f"transfer_cube/seed{k}/{c}": {"state": "done"} for c in kw["conditions"]},
+                    "inputs": {f"sample:transfer_cube/seed{k}": {"state": "done"}},
                 }
             )
         )
@@ -333,7 +334,7 @@ def test_publishing_one_part_keeps_the_others_and_reports_the_whole_matrix(tmp_p
     assert set(states.values()) == {"done"}
     assert sorted(p.name for p in (dest / "cells" / "transfer_cube").iterdir()) == ["seed0", "seed1"]
     status = json.loads((dest / "cells" / "status.json").read_text())
-    assert status["pid"] == 1 and len(status["cells"]) == 4
+    assert status["pid"] == 1 and len(status["cells"]) == 4 and len(status["inputs"]) == 2
     assert "4 of 4 cells finished" in (dest / "matrix.md").read_text()
     # Without report_spec the report is the run's own part: two cells.
     assert len(publish_results(tmp_path / "run1", dest, part1, p)["cells"]) == 2

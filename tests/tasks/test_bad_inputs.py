@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -33,14 +34,38 @@ def digest(folder: Path) -> dict[str, str]:
     }
 
 
-@pytest.fixture
-def case(tmp_path: Path, g1_root: Path) -> dict[str, Path]:
-    ds = tmp_path / "g1"
+def _inputs(tmp: Path, g1_root: Path) -> tuple[Path, Path]:
+    ds = tmp / "g1"
     shutil.copytree(g1_root / "meta", ds / "meta")
     shutil.copytree(g1_root / "data", ds / "data")
-    seed = tmp_path / "seed.csv"
+    seed = tmp / "seed.csv"
     pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 1).write_csv(seed)
+    return ds, seed
+
+
+@pytest.fixture
+def case(tmp_path: Path, g1_root: Path) -> dict[str, Path]:
+    ds, seed = _inputs(tmp_path, g1_root)
     return {"ds": ds, "seed": seed, "out": tmp_path / "labels", "tmp": tmp_path}
+
+
+@pytest.fixture(scope="module")
+def good_labels(tmp_path_factory: pytest.TempPathFactory, g1_root: Path) -> Path:
+    """A good propagate output of the unbroken dataset (made once; each case gets a copy)."""
+    tmp = tmp_path_factory.mktemp("good")
+    ds, seed = _inputs(tmp, g1_root)
+    code, output, _ = run(
+        "stage", "propagate", "--dataset", str(ds), "--seed-labels", str(seed), "--out", str(tmp / "labels")
+    )
+    assert code == 0, output
+    return tmp / "labels"
+
+
+@pytest.fixture
+def earlier(case: dict[str, Path], good_labels: Path) -> dict[str, str]:
+    """An earlier good output in the case's ``--out``; returns its digest to compare afterwards."""
+    shutil.copytree(good_labels, case["out"])
+    return digest(case["out"])
 
 
 def _info(ds: Path, change: Callable[[dict], None]) -> None:
@@ -125,7 +150,9 @@ def run(*args: str) -> tuple[int, str, BaseException | None]:
 
 
 @pytest.mark.parametrize("name", list(BREAKS))
-def test_a_broken_dataset_is_one_clear_line_and_changes_nothing(case: dict[str, Path], name: str) -> None:
+def test_a_broken_dataset_is_one_clear_line_and_changes_nothing(
+    case: dict[str, Path], earlier: dict[str, str], name: str
+) -> None:
     brk, message = BREAKS[name]
     ds, seed, out = case["ds"], case["seed"], case["out"]
     brk(ds)
@@ -139,7 +166,19 @@ def test_a_broken_dataset_is_one_clear_line_and_changes_nothing(case: dict[str, 
     assert re.search(message, output), output
     assert "Traceback" not in output and output.count("error:") == 1
     assert digest(ds) == before, "the input dataset was changed"
-    assert not out.exists() and not list(case["tmp"].glob(".labels.*")), "nothing is published on a failure"
+    assert digest(out) == earlier, "the earlier good output was changed"
+    assert not list(case["tmp"].glob(".labels.*")), "nothing is left behind on a failure"
+
+
+def test_a_broken_dataset_publishes_nothing_where_there_was_no_output(case: dict[str, Path]) -> None:
+    brk, message = BREAKS["truncated data file"]
+    brk(case["ds"])
+    code, output, _ = run(
+        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
+        "--out", str(case["out"]),
+    )  # fmt: skip
+    assert code == 2 and re.search(message, output) and "Traceback" not in output, output
+    assert not case["out"].exists() and not list(case["tmp"].glob(".labels.*"))
 
 
 @pytest.mark.parametrize(
@@ -154,7 +193,7 @@ def test_a_broken_dataset_is_one_clear_line_and_changes_nothing(case: dict[str, 
     ],
 )
 def test_bad_episode_lists_are_errors_not_empty_outputs(
-    case: dict[str, Path], episodes: str, message: str
+    case: dict[str, Path], earlier: dict[str, str], episodes: str, message: str
 ) -> None:
     code, output, _ = run(
         "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
@@ -163,7 +202,7 @@ def test_bad_episode_lists_are_errors_not_empty_outputs(
     import re
 
     assert code == 2 and re.search(message, output), output
-    assert not case["out"].exists()
+    assert "Traceback" not in output and digest(case["out"]) == earlier
 
 
 PARAMS: dict[str, tuple[bytes, str]] = {
@@ -186,7 +225,9 @@ PARAMS: dict[str, tuple[bytes, str]] = {
 
 
 @pytest.mark.parametrize("name", list(PARAMS))
-def test_a_bad_params_file_is_rejected_at_load(case: dict[str, Path], name: str) -> None:
+def test_a_bad_params_file_is_rejected_at_load(
+    case: dict[str, Path], earlier: dict[str, str], name: str
+) -> None:
     text, message = PARAMS[name]
     params = case["tmp"] / "params.yaml"
     params.write_bytes(text)
@@ -197,11 +238,11 @@ def test_a_bad_params_file_is_rejected_at_load(case: dict[str, Path], name: str)
     import re
 
     assert code == 2 and re.search(message, output), output
-    assert "Traceback" not in output and not case["out"].exists()
+    assert "Traceback" not in output and digest(case["out"]) == earlier
     assert params.read_bytes() == text
 
 
-def test_bad_overrides_are_rejected_like_the_file(case: dict[str, Path]) -> None:
+def test_bad_overrides_are_rejected_like_the_file(case: dict[str, Path], earlier: dict[str, str]) -> None:
     for flag, message in (
         ("--propagate.rho=true", "propagate.rho"),
         ("--compile.vcodec=divx", "compile.vcodec"),
@@ -213,9 +254,10 @@ def test_bad_overrides_are_rejected_like_the_file(case: dict[str, Path]) -> None
             "--out", str(case["out"]), flag,
         )  # fmt: skip
         assert code == 2 and message in output, (flag, output)
+        assert "Traceback" not in output and digest(case["out"]) == earlier, flag
 
 
-def test_a_corrupt_input_manifest_is_an_error(case: dict[str, Path]) -> None:
+def test_a_corrupt_input_manifest_is_an_error(case: dict[str, Path], earlier: dict[str, str]) -> None:
     seed_dir = case["tmp"] / "seed_dir"
     seed_dir.mkdir()
     pl.read_csv(case["seed"]).with_columns(pl.lit("manual").alias("source")).write_parquet(
@@ -233,6 +275,7 @@ def test_a_corrupt_input_manifest_is_an_error(case: dict[str, Path]) -> None:
         str(case["out"]),
     )
     assert code == 2 and "seed_dir/manifest.json: corrupt stage manifest" in output, output
+    assert "Traceback" not in output and digest(case["out"]) == earlier
 
 
 def test_an_output_over_an_input_or_a_foreign_folder_is_refused(case: dict[str, Path]) -> None:

@@ -533,10 +533,11 @@ def dvc_yaml_cmd(
     from flows.dvc import render_dvc_yaml
 
     params_path = _params_path(project, params)
-    from flows.plan import PERSON_SEED
+    from flows.plan import PERSON_KEYFRAMES, PERSON_SEED
 
     person = (Path(project) / "data" / PERSON_SEED / "segments.parquet").is_file()
-    text = render_dvc_yaml(load(params_path), person_seed=person)
+    drawn = (Path(project) / "data" / PERSON_KEYFRAMES).is_file()
+    text = render_dvc_yaml(load(params_path), person_seed=person, person_keyframes=drawn)
     target = Path(project) / "dvc.yaml"
     if check:
         if not target.is_file() or target.read_text() != text:

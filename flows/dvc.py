@@ -60,10 +60,16 @@ def _exists_in(part: str, produced: set[str]) -> bool:
 
 
 def dvc_yaml(
-    params: Params, data: str = "data", params_file: str = "params.yaml", person_seed: bool = False
+    params: Params,
+    data: str = "data",
+    params_file: str = "params.yaml",
+    person_seed: bool = False,
+    person_keyframes: bool = False,
 ) -> dict[str, Any]:
     """The ``dvc.yaml`` document for the default (sample) pipeline under ``params``; ``person_seed``: a
-    person's seed labels exist in ``data/labels/seed`` (the seed_labels stage then publishes them)."""
+    person's seed labels exist in ``data/labels/seed`` (the seed_labels stage then publishes them);
+    ``person_keyframes``: ``data/labels/keyframes.yaml`` exists (the studio's keyframes, the tracks
+    stage's input unless ``tracks.keyframes`` names a file), as ``espada run`` decides."""
     plan = plan_stages(params, True, (True, params.sample.render != "none"))
     produced = _produced(params)
     stages: dict[str, Any] = {}
@@ -81,9 +87,12 @@ def dvc_yaml(
                 args.append(f"--dataset {raw}")
                 upstream += [f"{raw}/{p}" for p in inp.parts if _exists_in(p, produced)] or [raw]
             elif inp.name == "keyframes":
-                if params.tracks.keyframes:
-                    args.append(f"{inp.option} {params.tracks.keyframes}")
-                    upstream.append(params.tracks.keyframes)
+                kf = params.tracks.keyframes or (
+                    f"{data}/labels/keyframes.yaml" if person_keyframes else None
+                )
+                if kf:
+                    args.append(f"{inp.option} {kf}")
+                    upstream.append(kf)
             elif inp.name == "manual":
                 if person_seed:
                     args.append(f"{inp.option} {data}/labels/seed")
@@ -104,8 +113,9 @@ def dvc_yaml(
     return {"stages": stages}
 
 
-def render_dvc_yaml(params: Params, person_seed: bool = False) -> str:
-    return HEADER + yaml.safe_dump(dvc_yaml(params, person_seed=person_seed), sort_keys=False, width=1000)
+def render_dvc_yaml(params: Params, person_seed: bool = False, person_keyframes: bool = False) -> str:
+    doc = dvc_yaml(params, person_seed=person_seed, person_keyframes=person_keyframes)
+    return HEADER + yaml.safe_dump(doc, sort_keys=False, width=1000)
 
 
 def dvc_stage_names(path: Path) -> set[str]:

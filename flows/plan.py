@@ -28,6 +28,9 @@ DEFAULT_SHARDS = 2
 PERSON_SEED = "labels/seed"
 """A person's seed labels inside the data folder (``espada studio`` saves them here): when present, the
 seed_labels stage publishes them as they are instead of segmenting."""
+PERSON_KEYFRAMES = "labels/keyframes.yaml"
+"""Tracking keyframes a person drew in ``espada studio`` (its default file, inside the data folder): the
+tracks stage's ``keyframes`` input when ``tracks.keyframes`` names no file."""
 
 
 @dataclass(frozen=True)
@@ -145,14 +148,15 @@ class RunPlan:
 
 def stage_inputs(cfg: RunConfig, params: Params, stage: str, ran: Sequence[str]) -> dict[str, Path | None]:
     """The inputs of ``stage`` in a run: the raw dataset, the folders of upstream stages that apply,
-    and, for tracks, ``tracks.keyframes``."""
+    and, for tracks, ``tracks.keyframes`` (else the studio's :data:`PERSON_KEYFRAMES` when it exists)."""
     inputs: dict[str, Path | None] = {}
     for inp in STAGES[stage].inputs:
         if inp.upstream is None and inp.name == "dataset":
             inputs[inp.name] = cfg.raw
         elif inp.name == "keyframes":
             kf = params.tracks.keyframes
-            inputs[inp.name] = under(cfg.project, kf) if kf else None
+            drawn = cfg.data / PERSON_KEYFRAMES
+            inputs[inp.name] = under(cfg.project, kf) if kf else (drawn if drawn.is_file() else None)
         elif inp.name == "manual":
             person = cfg.data / PERSON_SEED
             inputs[inp.name] = person if (person / "segments.parquet").is_file() else None

@@ -81,3 +81,33 @@ def test_shards_are_contiguous_and_cover_every_episode() -> None:
     assert shard_episodes([4, 0, 1, 2, 3], 2) == [[0, 1, 2], [3, 4]]
     assert shard_episodes([7], 4) == [[7]]
     assert [e for s in shard_episodes(list(range(11)), 3) for e in s] == list(range(11))
+
+
+def test_a_persons_seed_and_drawn_keyframes_are_the_runs_inputs(tmp_path: Path) -> None:
+    """What `espada studio` saves in the data folder reaches `espada run` and `dvc.yaml` alike: the seed
+    as seed_labels' ``manual`` input, the keyframes as tracks' input unless ``tracks.keyframes`` names a
+    file."""
+    from flows.dvc import dvc_yaml
+    from flows.plan import PERSON_KEYFRAMES, PERSON_SEED, stage_inputs
+    from tasks.stages import ORDER
+
+    cfg = RunConfig.make(tmp_path, params=None)
+    p = Params.model_validate({"relations": {"source": "camera"}, "sample": {"render": "top"}})
+    assert stage_inputs(cfg, p, "tracks", list(ORDER))["keyframes"] is None
+    assert stage_inputs(cfg, p, "seed_labels", list(ORDER))["manual"] is None
+    drawn = cfg.data / PERSON_KEYFRAMES
+    drawn.parent.mkdir(parents=True)
+    drawn.write_text("keyframes: []\n")
+    (cfg.data / PERSON_SEED).mkdir(parents=True)
+    (cfg.data / PERSON_SEED / "segments.parquet").write_bytes(b"")
+    assert stage_inputs(cfg, p, "tracks", list(ORDER))["keyframes"] == drawn
+    assert stage_inputs(cfg, p, "seed_labels", list(ORDER))["manual"] == cfg.data / PERSON_SEED
+    named = p.model_copy(update={"tracks": p.tracks.model_copy(update={"keyframes": "boxes.yaml"})})
+    assert stage_inputs(cfg, named, "tracks", list(ORDER))["keyframes"] == tmp_path / "boxes.yaml"
+
+    stages = dvc_yaml(p, person_seed=True, person_keyframes=True)["stages"]
+    assert "--keyframes data/labels/keyframes.yaml" in stages["tracks"]["cmd"]
+    assert "data/labels/keyframes.yaml" in stages["tracks"]["deps"]
+    assert "data/labels/seed" in stages["seed_labels"]["deps"]
+    assert "data/labels/keyframes.yaml" not in str(dvc_yaml(p)["stages"]["tracks"])
+    assert "boxes.yaml" in dvc_yaml(named, person_keyframes=True)["stages"]["tracks"]["cmd"]

@@ -116,8 +116,9 @@ def publish_stage(stage: str, manifest: Mapping[str, Any], state: str, out_dir: 
 
 
 def episode_table(folder: Path, limit: int = 200) -> list[dict[str, Any]]:
-    """Per episode: seed, DTW cost (length-normalised as the studio shows it), precision and forced
-    fractions; worst-aligned first."""
+    """Per episode: seed, DTW cost (``segments.parquet``'s length-normalised ``cost^2 / len(path)``, the
+    cost propagate picked the seed by and the studio's overview shows), precision and forced fractions;
+    worst-aligned first."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 

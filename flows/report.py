@@ -96,18 +96,14 @@ def timeline_rows(
     true = table_segments(read_table(truth, "segments")) if truth is not None and truth.is_file() else {}
     by_cost = sorted(
         (e for e in p.codes if e not in seeds),
-        key=lambda e: -(p.dtw_cost.get(e) or 0.0) / max(len(p.codes[e]), 1),
+        key=lambda e: -(p.dtw_cost.get(e) or 0.0),
     )
     chosen = [e for e in sorted(seeds) if e in p.codes][:max_episodes]
     chosen += by_cost[: max(0, max_episodes - len(chosen))]
     rows: list[dict[str, Any]] = []
     for ep in chosen:
         cost = p.dtw_cost.get(ep)
-        title = (
-            f"ep {ep} · seed"
-            if ep in seeds
-            else f"ep {ep} · cost/frame {((cost or 0.0) / len(p.codes[ep])):.3g}"
-        )
+        title = f"ep {ep} · seed" if ep in seeds else f"ep {ep} · cost {(cost or 0.0):.3g}"
         rows.append(
             {
                 "title": title,
@@ -121,7 +117,7 @@ def timeline_rows(
     n = len(p.codes)
     caption = (
         f"{len(rows)} of {n} episodes: the seed episode(s) (top strip: the seed's labels), then the episodes "
-        "with the highest DTW cost to their seed per frame, the ones most worth a look "
+        "with the highest length-normalised DTW cost to their seed, the ones most worth a look "
         "(`espada studio` shows them all). Strips: seed labels, ground truth where the dataset has it, "
         "propagated labels."
     )

@@ -104,7 +104,12 @@ SEGMENTS = pa.schema(
         _f("label", pa.string(), doc="'casual' or 'precision'"),
         _f("source", pa.string(), doc="truth, rules, llm, manual, propagate, forced"),
         _f("seed_episode", pa.int64(), True, "seed episode the labels came from"),
-        _f("dtw_cost", pa.float64(), True, "DTW cost of the alignment to the seed"),
+        _f(
+            "dtw_cost",
+            pa.float64(),
+            True,
+            "length-normalised DTW cost to the seed, cost^2 / len(path) (propagate picks the seed by it)",
+        ),
         _f("snap_start", pa.int32(), True, "boundary snap offset applied to start, frames"),
         _f("snap_end", pa.int32(), True, "boundary snap offset applied to end, frames"),
         _f("rho", pa.float64(), True, "band half-width fraction the alignment used (propagate)"),

@@ -79,6 +79,7 @@ class EpisodeResult:
     length: int
     seed: int
     cost: float
+    """Length-normalised alignment cost to ``seed`` (:func:`mean_sq_cost`; 0 for a seed itself)."""
     rho: float | None
     segments: list[MappedSegment]
     codes: np.ndarray
@@ -139,7 +140,7 @@ def propagate_episode(
         segs = transfer_segments(
             seed.segments, m, seed.features, features, params.snap_window, params.snap_pool
         )
-        best_seed, cost = seed.episode, float(res.cost)
+        best_seed, cost = seed.episode, mean_sq_cost(res)  # the cost the seed was chosen by
     codes = mapped_codes(segs, tk)
     if own is not None and not params.force_seeds:
         return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, np.zeros(tk, dtype=bool))

@@ -229,6 +229,15 @@ def test_stage_on_real_g1_from_one_hand_labelled_episode(tmp_path: Path, g1_root
     assert man.stage == "propagate" and read_manifest(out).outputs[0].rows == segs.height
     assert 0.2 < man.metrics["precision_fraction"] < 0.8
     assert {o.path for o in man.outputs} == {"segments.parquet", "frame_labels.parquet"}
+    # the recorded cost is the length-normalised one the seed was chosen by, as the studio computes it
+    from flows.studio.coverage import seed_coverage
+    from tasks.params import Params
+
+    recorded = dict(segs.group_by("episode_index").agg(pl.col("dtw_cost").first()).rows())
+    studio = seed_coverage(DatasetReader(g1_root), [1], Params().propagate)
+    assert recorded[1] == 0.0 and studio[1].cost == 0.0
+    for ep, cov in studio.items():
+        assert recorded[ep] == pytest.approx(cov.cost, rel=1e-9), ep
 
 
 def test_stage_fails_cleanly_and_publishes_nothing(tmp_path: Path, g1_root: Path) -> None:

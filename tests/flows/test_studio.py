@@ -185,6 +185,7 @@ def test_coverage_and_suggestion(studio: Studio) -> None:
 
 
 # -- frames --------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_frames_are_frame_accurate(g1: Path) -> None:
     reader = DatasetReader(g1)
     frames = FrameCache(reader)

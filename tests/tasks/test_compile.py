@@ -252,6 +252,7 @@ def test_compiled_dataset_maps_every_frame_to_its_source(tiny: tuple[Path, Path]
     assert {o["path"] for o in man["outputs"]} >= {REPLICAS_FILE, COMPILE_JSON, "meta", "data"}
 
 
+@pytest.mark.slow
 def test_one_act_training_step_on_the_compiled_dataset(compiled: Path) -> None:
     chunk = json.loads((compiled / COMPILE_JSON).read_text())["chunk_horizon"]["recommended"]
     loss, change = _train_one_step(compiled, chunk)
@@ -599,6 +600,7 @@ def test_missing_videos_skip_the_camera_or_fail(video_dataset: tuple[Path, Path]
     assert _load(tmp_path / "out").meta.video_keys == []
 
 
+@pytest.mark.slow
 def test_simulated_sample_with_ground_truth_phases(tmp_path: Path) -> None:
     """The simulator's own output: 2 ALOHA episodes (state only) and its ``sim/phases.parquet``."""
     from tasks.params import SampleParams

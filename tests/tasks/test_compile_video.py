@@ -227,6 +227,7 @@ def g1_two(tmp_path_factory: pytest.TempPathFactory, g1_root: Path) -> tuple[Pat
     return ds, labels
 
 
+@pytest.mark.slow
 def test_v21_source_episodes_with_video_compile_with_their_camera(
     g1_two: tuple[Path, Path], tmp_path: Path
 ) -> None:

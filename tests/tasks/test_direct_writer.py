@@ -170,6 +170,7 @@ def _write_sample(root: Path) -> None:
     _write(root, _episodes(14, 4, (2, 60), seed=3), True, 4)
 
 
+@pytest.mark.slow
 def test_direct_writer_output_is_byte_identical_across_runs_and_hash_seeds(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     for seed in ("1", "2"):

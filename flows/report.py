@@ -278,8 +278,17 @@ def render_report(record_path: Path, out: Path, max_episodes: int = 4) -> Path:
     """Write the HTML page of the run recorded at ``record_path`` to ``out``; return ``out``."""
     from jinja2 import Environment, FileSystemLoader, select_autoescape
 
+    from tasks.contract import check_overlap
+
     record = json.loads(Path(record_path).read_text())
     stages = {s["stage"]: s for s in record["stages"]}
+    # the page is written beside the data, never into the dataset or a stage's output
+    dataset = record.get("dataset")
+    check_overlap(
+        Path(out),
+        {"dataset": Path(dataset) if dataset else None}
+        | {s["stage"]: Path(s["out_dir"]) for s in record["stages"] if s.get("out_dir")},
+    )
 
     def folder(name: str) -> Path | None:
         s = stages.get(name)

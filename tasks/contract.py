@@ -159,17 +159,25 @@ def _inside(a: Path, b: Path) -> bool:
     return a == b or b in a.parents
 
 
-def check_output(stage: str, out_dir: Path, inputs: Mapping[str, Path]) -> None:
-    """Refuse an output folder that overlaps an input or is not an earlier output of ``stage``."""
-    out = Path(out_dir).resolve()
+def check_overlap(out_path: Path, inputs: Mapping[str, Path | None]) -> None:
+    """Refuse an output (folder or file) that is, contains or lies inside one of ``inputs``."""
+    out = Path(out_path).resolve()
     for name, path in inputs.items():
+        if path is None:
+            continue
         inp = Path(path).resolve()
         if _inside(out, inp) or _inside(inp, out):
             how = "is" if out == inp else ("lies inside" if _inside(out, inp) else "contains")
             raise OutputError(
                 f"--out {out} {how} the {name} input {inp}; refusing to write there (it would replace or "
-                "delete the input). Choose an output folder outside every input"
+                "delete the input). Choose an output outside every input"
             )
+
+
+def check_output(stage: str, out_dir: Path, inputs: Mapping[str, Path]) -> None:
+    """Refuse an output folder that overlaps an input or is not an earlier output of ``stage``."""
+    out = Path(out_dir).resolve()
+    check_overlap(out, inputs)
     if not out.exists():
         return
     if not out.is_dir():

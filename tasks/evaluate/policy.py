@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from tasks.code import closure_files, files_sha256
-from tasks.contract import run_stage
+from tasks.contract import OutputError, check_overlap, run_stage
 from tasks.errors import InputError, MissingInputError
 from tasks.evaluate.policy_metrics import BASELINE, summarise
 from tasks.execution import execution
@@ -339,6 +339,28 @@ def load_trained(path: Path, data: Any, ev: EvaluateParams) -> Any:
 
 
 # -- the whole comparison ---------------------------------------------------------------------------
+WRITES = frozenset(
+    {"sample", "labels", "compiled", "policies", "evaluation.json", "train.csv", "rollouts.csv"}
+    | {f"results.{ext}" for ext in ("csv", "md", "png")}
+)
+"""What ``evaluate_policy`` writes at the top of its ``--out`` (and nothing else)."""
+
+
+def check_evaluation_out(out_dir: Path, dataset: Path | None) -> None:
+    """``--out`` must not overlap ``--dataset``, and a non-empty ``--out`` must hold only what an earlier
+    (possibly interrupted) ``espada evaluate policy`` wrote there: nothing else is ever overwritten."""
+    check_overlap(out_dir, {"dataset": dataset})
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: exists and is not a folder; refusing to replace it")
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in WRITES) if out.is_dir() else []
+    if foreign:
+        raise OutputError(
+            f"--out {out}: holds {', '.join(foreign[:5])}{' ...' if len(foreign) > 5 else ''}, which "
+            "espada evaluate policy did not write; refusing to write there. Choose a new or empty folder"
+        )
+
+
 def evaluate_policy(
     task: str,
     conditions: list[str],
@@ -357,6 +379,7 @@ def evaluate_policy(
         raise InputError(f"--conditions {','.join(conditions)}: expected a subset of {','.join(CONDITIONS)}")
     if "entropy" in conditions and BASELINE not in conditions:
         raise InputError("--conditions: 'entropy' needs 'original' (its proxy policy is the original ACT)")
+    check_evaluation_out(out_dir, dataset)
     out_dir.mkdir(parents=True, exist_ok=True)
     if dataset is None:
         dataset = out_dir / "sample"

@@ -46,7 +46,11 @@ def plot_segments(
     relations: Path | None = None,
     episodes: Sequence[int] | None = None,
 ) -> Path:
-    """Write a PNG timeline of ``segments`` (optionally against ``truth`` and with r_t); return its path."""
+    """Write a PNG timeline of ``segments`` (optionally against ``truth`` and with r_t); return its path.
+    ``out`` may not be, or lie inside, any of them (a stage output or the dataset stays as it was)."""
+    from tasks.contract import check_overlap
+
+    check_overlap(Path(out), {"segments": segments, "truth": truth, "relations": relations})
     import matplotlib
 
     matplotlib.use("Agg")

@@ -332,3 +332,61 @@ def test_an_internal_error_shows_its_traceback(
     )
     assert res.exit_code == 1 and isinstance(res.exception, ValueError)
     assert "a bug in the stage" in str(res.exception)
+
+
+def test_evaluate_plot_and_report_never_write_into_an_input(case: dict[str, Path]) -> None:
+    """The commands that are not stages refuse the same overlaps, before any work, and leave the
+    inputs and a person's folder byte for byte as they were."""
+    ds, tmp = case["ds"], case["tmp"]
+    assert (
+        run(
+            "stage",
+            "propagate",
+            "--dataset",
+            str(ds),
+            "--seed-labels",
+            str(case["seed"]),
+            "--out",
+            str(case["out"]),
+        )[0]
+        == 0
+    )
+    before, labels = digest(ds), digest(case["out"])
+    for out in (ds, ds / "results"):
+        code, output, _ = run(
+            "evaluate", "policy", "--dataset", str(ds), "--conditions", "original", "--out", str(out)
+        )
+        assert code == 2 and "the dataset input" in output and "Traceback" not in output, output
+    mine = tmp / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    code, output, _ = run(
+        "evaluate", "policy", "--dataset", str(ds), "--conditions", "original", "--out", str(mine)
+    )
+    assert code == 2 and "notes.txt, which espada evaluate policy did not write" in output, output
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    from tasks.evaluate.policy import check_evaluation_out
+
+    earlier = tmp / "eval"  # an earlier (or interrupted) evaluation's folder is its own to rewrite
+    (earlier / "sample").mkdir(parents=True)
+    (earlier / "results.md").write_text("| act |")
+    check_evaluation_out(earlier, ds)
+    for out in (case["out"] / "timeline.png", case["out"] / "segments.parquet", ds / "timeline.png"):
+        code, output, _ = run(
+            "plot", "segments", "--segments", str(case["out"]), "--truth", str(ds), "--out", str(out)
+        )
+        assert code == 2 and "refusing to write there" in output, output
+    assert digest(ds) == before and digest(case["out"]) == labels
+    assert run("plot", "segments", "--segments", str(case["out"]), "--out", str(tmp / "t.png"))[0] == 0
+
+    from flows.report import render_report
+    from tasks.contract import OutputError
+
+    record = tmp / "run.json"
+    record.write_text(
+        json.dumps({"dataset": str(ds), "stages": [{"stage": "propagate", "out_dir": str(case["out"])}]})
+    )
+    for out in (case["out"] / "report.html", ds / "report.html"):
+        with pytest.raises(OutputError, match="refusing to write there"):
+            render_report(record, out)
+    assert digest(ds) == before and digest(case["out"]) == labels

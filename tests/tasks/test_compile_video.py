@@ -130,6 +130,52 @@ def test_videos_are_linked_once_and_the_folder_is_self_contained(
     assert summary["cameras"] == [CAM] and summary["video"] == "reference"
 
 
+def test_videos_are_copied_where_a_hard_link_cannot_be_made(
+    v3: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Another file system (EXDEV): a copy of the source file, never a symlink, and still every frame."""
+    import errno
+
+    import tasks.compile.reference as reference
+
+    def cross_device(src: object, dst: object) -> None:
+        raise OSError(errno.EXDEV, "Invalid cross-device link")
+
+    monkeypatch.setattr(reference.os, "link", cross_device)
+    ds, labels = v3
+    out = tmp_path / "copied"
+    run("compile", out, params_with(compile=CompileParams(chunk_size=10)), dataset=ds, labels=labels)
+    (src,) = sorted((ds / "videos").rglob("*.mp4"))
+    (dst,) = sorted((out / "videos").rglob("*.mp4"))
+    assert not dst.is_symlink() and os.stat(dst).st_ino != os.stat(src).st_ino
+    assert dst.read_bytes() == src.read_bytes()
+    source, compiled = _load(ds), _load(out)
+    rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
+    starts = np.cumsum([0, *LENGTHS])
+    for i in (0, len(rep) // 2, len(rep) - 1):
+        r = rep.iloc[i]
+        want = source[int(starts[r.source_episode] + r.source_frame)][CAM]
+        assert np.array_equal(compiled[i][CAM].numpy(), want.numpy()), f"row {i}"
+
+
+def test_video_none_drops_the_cameras_and_keeps_the_rest(v3: tuple[Path, Path], tmp_path: Path) -> None:
+    ds, labels = v3
+    out = tmp_path / "none"
+    run(
+        "compile",
+        out,
+        params_with(compile=CompileParams(chunk_size=10, video="none")),
+        dataset=ds,
+        labels=labels,
+    )
+    compiled = _load(out)
+    rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
+    assert compiled.meta.video_keys == [] and not (out / "videos").exists()
+    assert CAM not in compiled.meta.features and compiled.num_frames == len(rep)
+    assert json.loads((out / COMPILE_JSON).read_text())["cameras"] == []
+    assert int(compiled[0]["observation.state"][0]) == rep.iloc[0].source_frame
+
+
 def test_reencode_keeps_the_old_behaviour_and_is_lossy(v3: tuple[Path, Path], tmp_path: Path) -> None:
     ds, labels = v3
     out = tmp_path / "re"

@@ -4,6 +4,9 @@
     .venv/bin/python benchmarks/opencv.py --quick        # a few seconds
     .venv/bin/python benchmarks/opencv.py --threads 1    # OpenCV on one thread (PIL and NumPy use one)
 
+The figures are printed and written to ``benchmarks/results/opencv.json`` (``--out``): per row the
+section, the old and new median seconds per item and their ratio.
+
 Each pair runs on the same inputs in the same process, repeats interleaved round-robin so that load from
 other processes hits both alike; the figure is the median time per item and the ratio old / new (> 1:
 OpenCV is faster). Outputs are checked to agree before anything is timed.
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import base64
 import io
+import json
 import statistics
 import sys
 import time
@@ -137,12 +141,29 @@ def race(fns: dict[str, Callable[[], Any]], repeats: int, items: int) -> dict[st
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+ROWS: list[dict[str, Any]] = []
+SECTION = {"title": "", "old": "", "new": ""}
+
+
 def row(name: str, old: float, new: float, unit: str = "ms", note: str = "") -> None:
     scale = 1e3 if unit == "ms" else 1e6
     print(f"  {name:<46} {old * scale:9.3f} {new * scale:9.3f} {unit:<3} {old / new:6.2f}x  {note}")
+    ROWS.append(
+        {
+            "section": SECTION["title"],
+            "row": name.strip(),
+            "old": SECTION["old"],
+            "new": SECTION["new"],
+            "old_seconds": old,
+            "new_seconds": new,
+            "old_over_new": round(old / new, 3),
+            "note": note,
+        }
+    )
 
 
 def header(title: str, old: str, new: str) -> None:
+    SECTION.update(title=title, old=old, new=new)
     print(f"\n{title}")
     print(f"  {'':<46} {old:>9} {new:>9}     {'old/new':>7}")
 
@@ -152,6 +173,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="fewer masks, frames and repeats")
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's own)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "opencv.json")
     args = ap.parse_args(argv)
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
@@ -283,6 +305,20 @@ def main(argv: Sequence[str] | None = None) -> None:
         tb["opencv"],
         note="(a cost, not a speed-up: < 1 is expected)",
     )
+    doc = {
+        "command": "benchmarks/opencv.py"
+        + (" --quick" if args.quick else "")
+        + (f" --threads {args.threads}" if args.threads is not None else ""),
+        "versions": {"opencv": cv2.__version__, "numpy": np.__version__, "pillow": Image.__version__},
+        "opencv_threads": cv2.getNumThreads(),
+        "repeats": repeats,
+        "masks": n_masks,
+        "frames": len(frames),
+        "rows": ROWS,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"\nwrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -42,8 +42,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from rich.console import Console
-from rich.progress import track
 
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.rbd import (
@@ -59,8 +57,8 @@ from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
 from tasks.dataset.writer import EpisodeWriter
 from tasks.errors import InputError
-from tasks.execution import current
 from tasks.params import CompileParams, Params
+from tasks.progress import Bar, progress_bar
 from tasks.schemas import LABELS, REPLICAS_FILE, TableWriter
 from tasks.video import decode_episode_frames
 
@@ -371,7 +369,6 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
     repo_id = cp.repo_id or f"{dataset.name}_espada"
     tally = _Tally(cp.chunk_size)
     seconds = dict.fromkeys(("read", "plan", "decode", "write", "finalize", "videos"), 0.0)
-    progress = current().progress
     tmp = out_dir
     writer = None
     sources: list[int] = []
@@ -390,16 +387,13 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             direct=True,  # no camera to encode: the direct writer (lerobot's files, without its cost)
         )
     reencoded = cameras if cp.video == "reencode" else ()
-    with writer or nullcontext(), TableWriter(tmp / REPLICAS_FILE, "replicas") as rows:
+    with (
+        writer or nullcontext(),
+        TableWriter(tmp / REPLICAS_FILE, "replicas") as rows,
+        progress_bar("compile", len(episodes)) as bar,
+    ):
         stream = _timed(reader.iter_episodes(episodes), seconds, "read")
-        for ep in track(
-            stream,
-            description="compile",
-            total=len(episodes),
-            disable=not progress,
-            console=Console(stderr=True),
-            transient=True,
-        ):
+        for ep in _advancing(stream, bar):
             t0 = time.perf_counter()
             c = codes[ep.index]
             if c.size != len(ep):
@@ -571,6 +565,13 @@ def _ranges(eps: list[int]) -> str:
     from tasks.dataset.reader import _ranges as ranges
 
     return ranges(eps)
+
+
+def _advancing(items: Iterator[Any], bar: Bar) -> Iterator[Any]:
+    """``items``, advancing ``bar`` once the loop body is done with each (``continue`` included)."""
+    for item in items:
+        yield item
+        bar.advance()
 
 
 def _timed(it: Iterator[Any], seconds: dict[str, float], key: str) -> Iterator[Any]:

@@ -308,12 +308,12 @@ def test_publishing_one_part_keeps_the_others_and_reports_the_whole_matrix(tmp_p
     from tasks.evaluate.matrix_report import publish_results
 
     p = Params()
-    kw = {"tasks": ("transfer_cube",), "conditions": ("original", "espada"), "frontier_task": None}
-    whole, part0, part1 = (
-        MatrixSpec(seeds=(0, 1), **kw),
-        MatrixSpec(seeds=(0,), **kw),
-        MatrixSpec(seeds=(1,), **kw),
-    )
+    conditions = ("original", "espada")
+
+    def spec(*seeds: int) -> MatrixSpec:
+        return MatrixSpec(tasks=("transfer_cube",), seeds=seeds, conditions=conditions, frontier_task=None)
+
+    whole, part0, part1 = spec(0, 1), spec(0), spec(1)
     dest = tmp_path / "pub"
     for k, part in enumerate((part0, part1)):
         run = tmp_path / f"run{k}"
@@ -323,14 +323,14 @@ def test_publishing_one_part_keeps_the_others_and_reports_the_whole_matrix(tmp_p
             json.dumps(
                 {
                     "pid": k,
-                    "cells": {f"transfer_cube/seed{k}/{c}": {"state": "done"} for c in kw["conditions"]},
+                    "cells": {f"transfer_cube/seed{k}/{c}": {"state": "done"} for c in conditions},
                     "inputs": {f"sample:transfer_cube/seed{k}": {"state": "done"}},
                 }
             )
         )
         doc = publish_results(run, dest, part, p, report_spec=whole)
     states = {f"{c['task']}/seed{c['seed']}/{c['name']}": c["state"] for c in doc["cells"]}
-    assert set(states) == {f"transfer_cube/seed{s}/{c}" for s in (0, 1) for c in kw["conditions"]}
+    assert set(states) == {f"transfer_cube/seed{s}/{c}" for s in (0, 1) for c in conditions}
     assert set(states.values()) == {"done"}
     assert sorted(p.name for p in (dest / "cells" / "transfer_cube").iterdir()) == ["seed0", "seed1"]
     status = json.loads((dest / "cells" / "status.json").read_text())

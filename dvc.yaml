@@ -149,6 +149,7 @@ stages:
     - tasks/locks.py
     - tasks/manifest.py
     - tasks/params.py
+    - tasks/progress.py
     - tasks/schemas.py
     - tasks/segments.py
     - tasks/stages.py

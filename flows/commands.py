@@ -533,10 +533,9 @@ def dvc_yaml_cmd(
     from flows.dvc import render_dvc_yaml
 
     params_path = _params_path(project, params)
-    from flows.plan import PERSON_KEYFRAMES, PERSON_SEED
+    from flows.dvc import person_inputs
 
-    person = (Path(project) / "data" / PERSON_SEED / "segments.parquet").is_file()
-    drawn = (Path(project) / "data" / PERSON_KEYFRAMES).is_file()
+    person, drawn = person_inputs(Path(project))
     text = render_dvc_yaml(load(params_path), person_seed=person, person_keyframes=drawn)
     target = Path(project) / "dvc.yaml"
     if check:

@@ -118,6 +118,37 @@ def render_dvc_yaml(params: Params, person_seed: bool = False, person_keyframes:
     return HEADER + yaml.safe_dump(doc, sort_keys=False, width=1000)
 
 
+def person_inputs(project: Path) -> tuple[bool, bool]:
+    """Whether ``project/data`` holds a person's seed labels and drawn tracking keyframes (what
+    ``espada studio`` saves), the two inputs ``dvc.yaml`` names only when they exist."""
+    from flows.plan import PERSON_KEYFRAMES, PERSON_SEED
+
+    data = Path(project) / "data"
+    return (data / PERSON_SEED / "segments.parquet").is_file(), (data / PERSON_KEYFRAMES).is_file()
+
+
+def refresh_dvc_yaml(project: Path, params: Params) -> str:
+    """Bring ``project/dvc.yaml`` up to date with a person's inputs that appeared or went (a seed saved
+    in the studio), so that ``dvc repro`` reads them as ``espada run`` does. Only a generated file is
+    rewritten (it equals ``espada dvc-yaml``'s output for some state of those inputs): returns
+    ``"updated"``, ``"current"``, or ``"left alone"`` (no dvc.yaml, or one edited by hand or stale for
+    other reasons: ``espada dvc-yaml`` regenerates it)."""
+    target = Path(project) / "dvc.yaml"
+    if not target.is_file():
+        return "left alone"
+    text = target.read_text()
+    seed, keyframes = person_inputs(project)
+    want = render_dvc_yaml(params, person_seed=seed, person_keyframes=keyframes)
+    if text == want:
+        return "current"
+    if not any(text == render_dvc_yaml(params, a, b) for a in (False, True) for b in (False, True)):
+        return "left alone"
+    tmp = target.with_name(f".dvc.yaml.tmp-{os.getpid()}")
+    tmp.write_text(want)
+    os.replace(tmp, target)
+    return "updated"
+
+
 def dvc_stage_names(path: Path) -> set[str]:
     if not Path(path).is_file():
         return set()

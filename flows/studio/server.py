@@ -363,7 +363,18 @@ class Studio:
             self.reload()
         if mode != "reviewed" and self.costs_current() is None:
             self.start_coverage()
-        return {"saved": str(written), "mode": mode, "episode": ep, "seeds": sorted(self.seeds)}
+        out = {"saved": str(written), "mode": mode, "episode": ep, "seeds": sorted(self.seeds)}
+        return out | ({"dvc_yaml": self.refresh_dvc_yaml()} if mode != "reviewed" else {})
+
+    def refresh_dvc_yaml(self) -> str:
+        """After a seed or keyframe change in the project's own data folder: ``dvc.yaml`` names it too
+        (:func:`flows.dvc.refresh_dvc_yaml`); elsewhere (a user dataset's ``data/<name>/``, which the
+        sample pipeline's ``dvc.yaml`` does not describe) nothing to do."""
+        from flows.dvc import refresh_dvc_yaml
+
+        if Path(self.paths.data).resolve() != Path(self.paths.project).resolve() / "data":
+            return "left alone"
+        return refresh_dvc_yaml(Path(self.paths.project), self.params)
 
     def start_propagate(self) -> Job:
         running = self.jobs.active("propagate")
@@ -449,6 +460,7 @@ class Studio:
                 if not isinstance(box, list) or len(box) != 4:
                     raise ValueError(f"keyframe box {box!r}: expected [x0, y0, x1, y1] in pixels")
                 kf.save_box(self.paths.keyframes, self.entities, ep, frame, entity, camera, box)
+            self.refresh_dvc_yaml()
         return self.keyframes(ep)
 
 

@@ -54,7 +54,9 @@ def test_a_run_leaves_artifacts_that_match_its_manifests(
     summary = by_key[run_key(record)][0]["data"]
     assert f"K' = {comp.metrics['chunk_horizon']}" in summary and "| propagate | Completed |" in summary
     for stage in ("sample", "propagate", "compile"):  # the stages that loop over episodes
-        assert any(k.startswith(f"espada-{stage}") and k.endswith("-progress") for k in by_key), sorted(by_key)
+        assert any(k.startswith(f"espada-{stage}") and k.endswith("-progress") for k in by_key), sorted(
+            by_key
+        )
 
 
 def test_outside_a_prefect_run_nothing_is_sent(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

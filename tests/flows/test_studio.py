@@ -44,6 +44,7 @@ EP1 = [
     (245, 330, "precision"),
     (330, 393, "casual"),
 ]
+EP2 = [(0, 60, "casual"), (60, 100, "precision"), (100, 343, "casual")]
 
 
 def segs(rows: list[tuple[int, int, str]]) -> list[dict[str, object]]:
@@ -114,8 +115,7 @@ def test_save_seed_add_seed_reviewed_remove(studio: Studio) -> None:
     assert not (p.seed_dir / "manifest.json").exists(), "a person's labels are an input, not a stage output"
     assert read_seed_labels(p.seed_dir, studio.lengths)[1][1] == Segment(145, 192, "precision")
 
-    ep2 = [(0, 60, "casual"), (60, 100, "precision"), (100, 343, "casual")]
-    studio.save_labels(2, {"mode": "add_seed", "segments": segs(ep2)})
+    studio.save_labels(2, {"mode": "add_seed", "segments": segs(EP2)})
     assert sorted(read_seed_labels(p.seed_dir, studio.lengths)) == [1, 2]
     saved = json.loads((p.seed_dir / "labels.json").read_text())["saved"]
     assert saved["1"] == man["saved"]["1"]  # the first seed keeps its time
@@ -131,6 +131,28 @@ def test_save_seed_add_seed_reviewed_remove(studio: Studio) -> None:
     with pytest.raises(SegmentError, match="episode 5: gap"):
         studio.save_labels(5, {"mode": "seed", "segments": segs([(0, 100, "casual")])})
     assert sorted(read_seed_labels(p.seed_dir, studio.lengths)) == [2]  # a refused save changes nothing
+
+
+def test_a_seed_saved_in_the_project_data_folder_reaches_dvc_yaml(g1: Path, tmp_path: Path) -> None:
+    """`dvc repro` reads a page-saved seed as `espada run` does: a generated dvc.yaml is brought up to date
+    when the seed appears or goes; one edited by hand is left alone."""
+    import yaml
+
+    from flows.dvc import render_dvc_yaml
+    from tasks.params import load_params
+
+    project = write_project(tmp_path / "project", G1_ENTITIES)
+    params = load_params(project / "params.yaml")
+    (project / "dvc.yaml").write_text(render_dvc_yaml(params))
+    studio = Studio(StudioPaths.make(g1, None, project / "data", project), score_on_start=False)
+    assert studio.save_labels(1, {"mode": "seed", "segments": segs(EP1)})["dvc_yaml"] == "updated"
+    stage = yaml.safe_load((project / "dvc.yaml").read_text())["stages"]["seed_labels"]
+    assert "--manual data/labels/seed" in stage["cmd"] and "data/labels/seed" in stage["deps"]
+    assert (project / "dvc.yaml").read_text() == render_dvc_yaml(params, person_seed=True)
+    assert studio.save_labels(2, {"mode": "add_seed", "segments": segs(EP2)})["dvc_yaml"] == "current"
+    (project / "dvc.yaml").write_text((project / "dvc.yaml").read_text() + "# mine\n")
+    assert studio.save_labels(2, {"mode": "remove_seed"})["dvc_yaml"] == "left alone"
+    assert (project / "dvc.yaml").read_text().endswith("# mine\n")
 
 
 def test_never_replaces_a_folder_it_did_not_write(studio: Studio) -> None:

@@ -318,7 +318,8 @@
       $("save-msg").textContent = {
         seed: "saved as the seed labels table", add_seed: "added to the seeds", reviewed: "saved as reviewed",
         remove_seed: "removed from the seeds",
-      }[mode] + " → " + r.saved + " (seeds: " + r.seeds.join(", ") + ")";
+      }[mode] + " → " + r.saved + " (seeds: " + r.seeds.join(", ") + ")" +
+        (r.dvc_yaml === "updated" ? "; dvc.yaml updated (commit it)" : "");
       if (mode !== "remove_seed") setDirty(false);
       return loadOverview().then(function () { return openEpisode(ep.ep, true); });
     }).catch(function (e) { $("save-msg").textContent = "not saved: " + e.message; });

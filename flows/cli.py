@@ -418,7 +418,3 @@ def evaluate_matrix_cmd(
     console.print(f"evaluate matrix: {n_done} of {len(doc['cells'])} cells finished -> {out}")
     if failed:
         raise typer.Exit(1)
-
-
-# Flow-level commands (run, flow, lineage, report, serve, dvc-yaml) register themselves on `app`.
-from flows import commands as _flow_commands  # noqa: E402,F401

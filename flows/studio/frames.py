@@ -2,7 +2,7 @@
 
 An episode's video is decoded once, front to back, with PyAV (:func:`tasks.video.iter_decoded`:
 frame ``i`` is the frame at ``from_timestamp + i / fps``, so v2.1 and v3.0 files both work), each frame
-encoded to JPEG with OpenCV as it arrives. A request for a frame waits only until the decoder reaches
+encoded to JPEG (OpenCV, :func:`tasks.dataset.frames.encode_jpeg`) as it arrives. A request for a frame waits only until the decoder reaches
 it; later requests are served from memory. The most recently used ``max_videos`` episode-cameras are
 kept (a 400-frame 480x640 episode is about 10 MB of JPEG).
 """
@@ -13,27 +13,22 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
+from tasks.dataset.frames import encode_jpeg as frame_jpeg
 from tasks.dataset.reader import DatasetReader
 from tasks.video import iter_decoded
 
 JPEG_QUALITY = 85
 
 
-def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY, max_width: int | None = None) -> bytes:
-    img = rgb if rgb.ndim == 3 else np.repeat(rgb[..., None], 3, axis=2)
-    if img.dtype != np.uint8:  # 16-bit depth streams: scale to 8 bits for display
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    """A frame as the page shows it: :func:`tasks.dataset.frames.encode_jpeg`, 16-bit depth streams scaled
+    to 8 bits first."""
+    img = rgb[..., 0] if rgb.ndim == 3 and rgb.shape[2] == 1 else rgb
+    if img.dtype != np.uint8:
         img = (img.astype(np.float32) * (255.0 / max(float(img.max()), 1.0))).astype(np.uint8)
-    bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    if max_width is not None and bgr.shape[1] > max_width:
-        h = round(bgr.shape[0] * max_width / bgr.shape[1])
-        bgr = cv2.resize(bgr, (max_width, h), interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return bytes(buf)
+    return frame_jpeg(img, quality)
 
 
 @dataclass

@@ -9,7 +9,9 @@ kept (a 400-frame 480x640 episode is about 10 MB of JPEG).
 
 from __future__ import annotations
 
+import atexit
 import threading
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -52,12 +54,32 @@ class EpisodeVideo:
             raise ValueError(self.error or f"frame {i} is not in the video")
 
 
+_OPEN: weakref.WeakSet[FrameCache] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    """Stop and join every decoding thread before the interpreter finalises: a daemon thread killed
+    inside FFmpeg's C++ aborts the process ("terminate called without an active exception")."""
+    for cache in list(_OPEN):
+        cache.close()
+
+
 class FrameCache:
     def __init__(self, reader: DatasetReader, max_videos: int = 8) -> None:
         self.reader = reader
         self.max_videos = max_videos
         self._videos: OrderedDict[tuple[int, str], EpisodeVideo] = OrderedDict()
         self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        _OPEN.add(self)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the decoding threads (each finishes the frame it is on) and wait for them."""
+        self._stop.set()
+        for t in list(self._threads):
+            t.join(timeout)
 
     def cameras(self, episode: int) -> list[dict[str, object]]:
         """Every camera of the episode and whether its video is on disk."""
@@ -77,14 +99,20 @@ class FrameCache:
             self._videos[key] = v
             while len(self._videos) > self.max_videos:
                 self._videos.popitem(last=False)
-        threading.Thread(
+        t = threading.Thread(
             target=self._decode, args=(v, ref, length), name=f"decode-{episode}-{camera}", daemon=True
-        ).start()
+        )
+        with self._lock:
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
+        t.start()
         return v
 
     def _decode(self, v: EpisodeVideo, ref: object, length: int) -> None:
         try:
             for i, img in iter_decoded(ref, self.reader.info.fps, length):  # type: ignore[arg-type]
+                if self._stop.is_set():
+                    v.error = "the frame cache was closed"
+                    break
                 jpg = encode_jpeg(img)
                 with v.cond:
                     v.frames[i] = jpg

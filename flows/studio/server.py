@@ -605,6 +605,10 @@ class StudioServer(ThreadingHTTPServer):
     def url(self) -> str:
         return f"http://127.0.0.1:{self.server_address[1]}/"
 
+    def server_close(self) -> None:
+        super().server_close()
+        self.studio.frames.close()
+
 
 def make_server(paths: StudioPaths, port: int = 0, shards: int = 4) -> StudioServer:
     """A studio server bound to 127.0.0.1 (``port`` 0 picks a free one); call ``serve_forever``."""

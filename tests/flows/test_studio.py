@@ -228,6 +228,18 @@ def test_frames_are_frame_accurate(g1: Path) -> None:
         frames.frame(4, cam, 0)  # not copied into this dataset
 
 
+def test_closing_the_frame_cache_stops_its_decoders(g1: Path) -> None:
+    """Decoding threads end when the cache closes (at exit too: a thread killed inside FFmpeg aborts)."""
+    frames = FrameCache(DatasetReader(g1))
+    cam = "observation.images.cam_high"
+    assert frames.frame(1, cam, 0)
+    frames.video(2, cam)
+    frames.close()
+    assert not any(t.is_alive() for t in frames._threads)
+    v = frames.video(1, cam)
+    assert v.done and (v.error is None or "closed" in v.error)
+
+
 # -- keyframes -----------------------------------------------------------------------------------------
 def test_keyframes_file(tmp_path: Path) -> None:
     path = tmp_path / "kf.yaml"

@@ -167,7 +167,15 @@ def publish_run(record: Mapping[str, Any]) -> None:
 
 
 def run_key(record: Mapping[str, Any]) -> str:
-    return f"espada-run-{slug(Path(str(record['data'])).name)}"
+    """``espada-run-<project>-<data folder>``: one history per pipeline (two projects whose data folders
+    are both ``data`` keep theirs apart on one Prefect server)."""
+    data = Path(str(record["data"]))
+    project = Path(str(record.get("project") or data.parent))
+    try:
+        where = data.relative_to(project).as_posix()
+    except ValueError:
+        where = data.name
+    return f"espada-run-{slug(project.name)}-{slug(where)}"[:110]
 
 
 def run_markdown(record: Mapping[str, Any]) -> str:

@@ -66,3 +66,12 @@ def test_outside_a_prefect_run_nothing_is_sent(tmp_path: Path, monkeypatch: pyte
     monkeypatch.setattr(prefect.artifacts, "create_markdown_artifact", lambda **kw: sent.append("md"))
     publish_stage("propagate", {"metrics": {}, "outputs": []}, "Completed", str(tmp_path))
     assert sent == []
+
+
+def test_run_summaries_of_two_projects_keep_apart() -> None:
+    a = {"project": "/home/ana/pick", "data": "/home/ana/pick/data"}
+    b = {"project": "/home/ben/stack", "data": "/home/ben/stack/data"}
+    mine = {"project": "/home/ana/pick", "data": "/home/ana/pick/data/g1_pick_bottle"}
+    assert run_key(a) == "espada-run-pick-data" and run_key(b) == "espada-run-stack-data"
+    assert run_key(mine) == "espada-run-pick-data-g1-pick-bottle"
+    assert run_key({"data": "/elsewhere/out"}) == "espada-run-elsewhere-out"

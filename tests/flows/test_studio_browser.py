@@ -313,3 +313,77 @@ def test_episode_without_video_shows_signals(tmp_path: Path, browser: Any) -> No
         assert names == ["gripper left", "gripper right", "joint speed"]
         assert browser.find_element(By.ID, "timeline").size["height"] > 150
         assert not [e for e in js_errors(browser) if "favicon" not in e]
+
+
+def test_overview_filters_and_sorts_and_the_mouse_splits_and_merges(
+    dataset: Path, tmp_path: Path, browser: Any
+) -> None:
+    """Filter by episode and by video, sort by episode and by length; double-click on the edit strip
+    splits a segment, double-click on a boundary merges it away."""
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
+
+    project = write_project(tmp_path / "project", G1_ENTITIES)
+    with running_studio(dataset, project, truth=HAND_LABELS) as server:
+        d = browser
+        d.get(server.url)
+        wait_for(lambda: d.find_elements(By.CSS_SELECTOR, ".ov-row"), what="overview rows")
+        lengths = server.studio.lengths
+
+        def shown() -> list[int]:
+            return [int(r["ep"]) for r in d.execute_script("return window.__studio.state.order")]
+
+        def count() -> str:
+            return str(d.find_element(By.ID, "f-count").text)
+
+        total = len(lengths)
+        box = d.find_element(By.ID, "f-episodes")
+        box.send_keys("2-4,7")
+        wait_for(lambda: sorted(shown()) == [2, 3, 4, 7], what="episode filter")
+        assert count().startswith(f"showing 4 of {total}")
+        box.clear()
+        box.send_keys(" ")  # an input event with an empty filter: every episode again
+        wait_for(lambda: len(shown()) == total, what="filter cleared")
+        d.find_element(By.ID, "f-video").click()
+        wait_for(lambda: sorted(shown()) == [1, 2], what="episodes with video")  # the copy has videos 1, 2
+        d.find_element(By.ID, "f-video").click()
+        Select(d.find_element(By.ID, "f-sort")).select_by_value("ep")
+        wait_for(lambda: shown() == sorted(lengths), what="sorted by episode")
+        Select(d.find_element(By.ID, "f-sort")).select_by_value("length")
+        wait_for(
+            lambda: [lengths[e] for e in shown()] == sorted(lengths.values(), reverse=True), what="by length"
+        )
+        first = d.find_elements(By.CSS_SELECTOR, ".ov-row")[0]
+        assert int(first.get_attribute("data-ep")) == shown()[0], "the rows drawn follow the order"
+
+        # -- the mouse on the edit strip of episode 1 (it starts from the person's labels) ----------
+        d.get(server.url + "#/episode/1")
+        wait_for(lambda: d.execute_script("return window.__studio.editRow() !== undefined"), what="timeline")
+        wait_for(lambda: segments(d) == HAND, what="the person's labels in the edit strip")
+
+        def dblclick_at(frame: int) -> None:
+            """Where the strip is now (an edit can change the page's layout around it)."""
+            canvas = d.find_element(By.ID, "timeline")
+            row = d.execute_script("return window.__studio.editRow()")
+            x = d.execute_script(f"return window.__studio.xAtFrame({frame})")
+            w, h = canvas.size["width"], canvas.size["height"]
+            y = row["y"] + row["h"] / 2
+            ActionChains(d).move_to_element_with_offset(
+                canvas, int(x - w / 2), int(y - h / 2)
+            ).double_click().perform()
+
+        dblclick_at(70)  # inside the first segment, far from any boundary: a split
+        split = segments(d)
+        assert len(split) == len(HAND) + 1 and split[0][0] == 0 and split[1][1] == 145, split
+        at = split[0][1]
+        assert abs(at - 70) <= 2 and split[0][2] == split[1][2] == "casual", split
+        dblclick_at(at)  # on the new boundary: merged away again
+        assert segments(d) == HAND, (
+            at,
+            split,
+            segments(d),
+            d.execute_script("return window.__studio.state.cursor"),
+        )
+        assert d.find_element(By.ID, "ep-dirty").is_displayed()
+        assert not [e for e in js_errors(d) if "favicon" not in e]

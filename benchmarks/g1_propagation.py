@@ -116,7 +116,7 @@ def main() -> None:
     n = DatasetReader(args.dataset).summary()["episodes"]
     print(
         f"\nseed episode 1 -> all {n} episodes (rho=auto): {dt:.2f} s, precision fraction "
-        f"{man.metrics['precision_fraction']:.3f}, mean DTW cost {man.metrics['dtw_cost_mean']:.1f}"
+        f"{man.metrics['precision_fraction']:.3f}, mean normalised DTW cost {man.metrics['dtw_cost_mean']:.4f}"
     )
     if True:
         from tasks.evaluate.segments_plot import plot_segments

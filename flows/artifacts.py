@@ -62,7 +62,7 @@ def stage_markdown(stage: str, manifest: Mapping[str, Any], state: str, out_dir:
             f"- episodes **{m.get('episodes')}**, frames **{m.get('frames')}**",
             f"- precision fraction **{_num(m.get('precision_fraction'))}**, forced by gripper events "
             f"{_num(m.get('forced_fraction'))}",
-            f"- mean DTW cost to the seed **{_num(m.get('dtw_cost_mean'), 1)}**"
+            f"- mean length-normalised DTW cost to the seed **{_num(m.get('dtw_cost_mean'), 4)}**"
             + (f", auto band mean rho {_num(m['auto_rho']['mean'])}" if m.get("auto_rho") else ""),
             f"- seeds: {manifest.get('backend', {}).get('seed_episodes')}",
         ]

@@ -75,3 +75,20 @@ def test_run_summaries_of_two_projects_keep_apart() -> None:
     assert run_key(a) == "espada-run-pick-data" and run_key(b) == "espada-run-stack-data"
     assert run_key(mine) == "espada-run-pick-data-g1-pick-bottle"
     assert run_key({"data": "/elsewhere/out"}) == "espada-run-elsewhere-out"
+
+
+def test_an_artifact_that_cannot_be_written_never_fails_a_stage(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import prefect.artifacts
+
+    import flows.artifacts as artifacts
+
+    def down(**_: object) -> None:
+        raise ConnectionError("the Prefect API is gone")
+
+    monkeypatch.setattr(artifacts, "_in_a_run", lambda: True)
+    monkeypatch.setattr(prefect.artifacts, "create_markdown_artifact", down)
+    with caplog.at_level("WARNING", logger=artifacts.log.name):
+        assert publish_stage("compile", {"metrics": {}, "outputs": []}, "Completed", str(tmp_path)) is None
+    assert "could not publish the compile summary artifact: the Prefect API is gone" in caplog.text

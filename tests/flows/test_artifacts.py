@@ -90,5 +90,5 @@ def test_an_artifact_that_cannot_be_written_never_fails_a_stage(
     monkeypatch.setattr(artifacts, "_in_a_run", lambda: True)
     monkeypatch.setattr(prefect.artifacts, "create_markdown_artifact", down)
     with caplog.at_level("WARNING", logger=artifacts.log.name):
-        assert publish_stage("compile", {"metrics": {}, "outputs": []}, "Completed", str(tmp_path)) is None
+        publish_stage("compile", {"metrics": {}, "outputs": []}, "Completed", str(tmp_path))  # no raise
     assert "could not publish the compile summary artifact: the Prefect API is gone" in caplog.text

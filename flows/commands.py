@@ -7,6 +7,7 @@ planned: a bad parameter is reported, and an up-to-date pipeline finishes, befor
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 import os
@@ -34,6 +35,8 @@ from flows.cli_common import (
 from tasks.errors import EspadaError, InputError
 from tasks.locks import Busy
 from tasks.stages import ORDER, STAGES
+
+log = logging.getLogger(__name__)
 
 ProjectOpt = Annotated[
     Path, typer.Option("--project", help="Project root (params.yaml, dvc.yaml, .espada-cache/).")
@@ -97,6 +100,24 @@ def start_temporary_server() -> Any:
     server.start()
     os.environ["PREFECT_API_URL"] = server.api_url
     return server
+
+
+def stop_temporary_server(server: Any) -> None:
+    """Send what Prefect still holds for the server (log records, events), then stop it. Stopped first,
+    Prefect's flush at interpreter exit retries against a closed port (tens of seconds under load) and
+    prints ``--- Error logging to API --- All connection attempts failed``."""
+    if server is None:
+        return
+    for module, name in (
+        ("prefect.logging.handlers", "APILogWorker"),
+        ("prefect.events.worker", "EventsWorker"),
+    ):
+        try:
+            worker = getattr(importlib.import_module(module), name)
+            worker.drain_all(timeout=10)
+        except Exception as exc:  # a flush that fails must not fail the run that already finished
+            log.debug("could not flush Prefect's %s: %s", name, exc)
+    server.stop()
 
 
 def print_stages(stages: list[dict[str, Any]]) -> None:
@@ -299,8 +320,7 @@ def _flow_run(cfg: Any, runner: str, workers: int, dask_address: str | None, t0:
             fail(exc, EXIT_BUSY)
         fail(exc)
     finally:
-        if server is not None:
-            server.stop()
+        stop_temporary_server(server)
     prefect = (record["started"] - t_flow) + (t_flow - t_server)
     return _with_timing(record, t0, t_server, prefect, time.time())
 
@@ -366,8 +386,7 @@ def flow_cmd(
             workers=workers,
         )
     finally:
-        if server is not None:
-            server.stop()
+        stop_temporary_server(server)
     print_stages([result])
 
 

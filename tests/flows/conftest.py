@@ -153,6 +153,8 @@ def run_cli(
         raise AssertionError(
             f"espada {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr[-6000:]}"
         )
+    # Prefect's log records reach the server before it stops (never a flush against a closed port)
+    assert "Error logging to API" not in proc.stderr, f"espada {' '.join(args)}: {proc.stderr[-3000:]}"
     return proc
 
 

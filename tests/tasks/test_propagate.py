@@ -229,10 +229,23 @@ def test_stage_on_real_g1_from_one_hand_labelled_episode(tmp_path: Path, g1_root
     assert man.stage == "propagate" and read_manifest(out).outputs[0].rows == segs.height
     assert 0.2 < man.metrics["precision_fraction"] < 0.8
     assert {o.path for o in man.outputs} == {"segments.parquet", "frame_labels.parquet"}
-    # the recorded cost is the length-normalised one the seed was chosen by, as the studio computes it
-    from flows.studio.coverage import seed_coverage
-    from tasks.params import Params
 
+
+@pytest.mark.slow
+def test_the_recorded_cost_is_the_one_the_seed_was_chosen_by_and_the_studio_shows(
+    tmp_path: Path, g1_root: Path
+) -> None:
+    """``dtw_cost`` in segments.parquet is the length-normalised cost (``cost^2 / len(path)``), equal to
+    the studio's coverage cost episode by episode."""
+    from flows.studio.coverage import seed_coverage
+    from tasks.dataset.reader import DatasetReader
+    from tasks.params import Params
+    from tasks.schemas import read_frame
+
+    seed = tmp_path / "seed.csv"
+    pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 1).write_csv(seed)
+    run("propagate", tmp_path / "labels", dataset=g1_root, seed_labels=seed)
+    segs = read_frame(tmp_path / "labels" / "segments.parquet", "segments")
     recorded = dict(segs.group_by("episode_index").agg(pl.col("dtw_cost").first()).rows())
     studio = seed_coverage(DatasetReader(g1_root), [1], Params().propagate)
     assert recorded[1] == 0.0 and studio[1].cost == 0.0

@@ -488,6 +488,12 @@ def markdown(doc: dict[str, Any], spec: MatrixSpec, p: Params) -> str:
         "",
         f"{n_done} of {len(doc['cells'])} cells finished; CPU time of the finished cells: {doc['cpu_hours']:.2f} h.",
         "",
+        "The whole matrix (resumable: finished cells are not trained again):",
+        "",
+        f"    {full_command(spec)}",
+        "",
+        "Each cell on its own (and what it needs): the `command` column of `cells.csv`.",
+        "",
     ]
     return "\n".join(lines)
 
@@ -676,6 +682,7 @@ def write_report(root: Path, spec: MatrixSpec, p: Params, out: Path | None = Non
         "seconds_per_step",
         "seconds_per_rollout",
         "reason",
+        "command",
     ]
     tmp = out / f".cells.csv.tmp-{os.getpid()}"
     with tmp.open("w", newline="") as fh:

@@ -177,6 +177,12 @@ def test_report_lists_unfinished_cells_and_fills_nothing_in(tmp_path: Path) -> N
     }
     md = (tmp_path / "matrix.md").read_text()
     assert "No finished cells." in md and "failed (boom)" in md and "0 of 4 cells finished" in md
+    assert "espada evaluate matrix --tasks transfer_cube --seeds 0,1 --conditions original,espada" in md
+    with (tmp_path / "cells.csv").open() as fh:
+        commands = {r["name"] + str(r["seed"]): r["command"] for r in csv.DictReader(fh)}
+    assert commands["espada1"].startswith(
+        "espada evaluate matrix --tasks transfer_cube --seeds 1 --conditions espada"
+    )
 
 
 def test_run_order_is_seed_by_seed_with_each_seeds_frontier_after_its_matrix() -> None:

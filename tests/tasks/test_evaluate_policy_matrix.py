@@ -70,6 +70,16 @@ def test_spec_rejects_bad_input(kwargs: dict, message: str) -> None:
 
 
 ROOT = Path(__file__).resolve().parents[2]
+CELL_COST = {
+    "seconds": 1,
+    "cpu_seconds": 1,
+    "seconds_per_step": 0.1,
+    "seconds_per_rollout": 0.1,
+    "env_ms_per_step": 0.4,
+    "policy_ms_per_step": 0.1,
+    "step_split": {},
+}
+"""A finished cell's ``cost`` record, as the report reads it (the figures do not matter here)."""
 
 
 def espada(args: list[str], tmp: Path) -> None:
@@ -227,16 +237,7 @@ def test_report_leaves_out_cells_made_with_other_parameters(tmp_path: Path) -> N
     (d / "manifest.json").write_text(
         json.dumps({"params": {"precision": "bf16", "evaluate": {**ev, "max_steps": 400}}})
     )
-    cost = {
-        "seconds": 1,
-        "cpu_seconds": 1,
-        "seconds_per_step": 0.1,
-        "seconds_per_rollout": 0.1,
-        "env_ms_per_step": 0.4,
-        "policy_ms_per_step": 0.1,
-        "step_split": {},
-    }
-    info = {"successes": 1, "rollouts": 1, "chunk_size": 50, "train_frames": 10, "cost": cost}
+    info = {"successes": 1, "rollouts": 1, "chunk_size": 50, "train_frames": 10, "cost": CELL_COST}
     (d / "cell.json").write_text(json.dumps(info))
     (d / "rollouts.csv").write_text(
         "task,seed,condition,rollout,env_seed,success,length\ntransfer_cube,0,original,0,100000,True,200\n"
@@ -287,16 +288,7 @@ def _fake_cell(root: Path, cell: Cell, spec: MatrixSpec, p: Params, successes: i
     cp = cell_params(p, spec, cell)
     params = {k: getattr(cp, k).model_dump(mode="json") for k in ("evaluate", "compile")}
     (d / "manifest.json").write_text(json.dumps({"params": {"precision": spec.precision, **params}}))
-    cost = {
-        "seconds": 1,
-        "cpu_seconds": 1,
-        "seconds_per_step": 0.1,
-        "seconds_per_rollout": 0.1,
-        "env_ms_per_step": 0.4,
-        "policy_ms_per_step": 0.1,
-        "step_split": {},
-    }
-    info = {"successes": successes, "rollouts": 2, "chunk_size": 50, "train_frames": 10, "cost": cost}
+    info = {"successes": successes, "rollouts": 2, "chunk_size": 50, "train_frames": 10, "cost": CELL_COST}
     (d / "cell.json").write_text(json.dumps(info))
     (d / "train.csv").write_text("step,loss\n1,0.5\n")
     rows = [

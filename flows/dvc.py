@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
+from flows.plan import PERSON_KEYFRAMES, PERSON_SEED
 from tasks.errors import EspadaError
 from tasks.hashing import file_sha256
 from tasks.params import Params
@@ -87,16 +88,14 @@ def dvc_yaml(
                 args.append(f"--dataset {raw}")
                 upstream += [f"{raw}/{p}" for p in inp.parts if _exists_in(p, produced)] or [raw]
             elif inp.name == "keyframes":
-                kf = params.tracks.keyframes or (
-                    f"{data}/labels/keyframes.yaml" if person_keyframes else None
-                )
+                kf = params.tracks.keyframes or (f"{data}/{PERSON_KEYFRAMES}" if person_keyframes else None)
                 if kf:
                     args.append(f"{inp.option} {kf}")
                     upstream.append(kf)
             elif inp.name == "manual":
                 if person_seed:
-                    args.append(f"{inp.option} {data}/labels/seed")
-                    upstream.append(f"{data}/labels/seed")
+                    args.append(f"{inp.option} {data}/{PERSON_SEED}")
+                    upstream.append(f"{data}/{PERSON_SEED}")
             elif inp.upstream in ran:
                 args.append(f"{inp.option} {ran[inp.upstream]}")
                 upstream.append(ran[inp.upstream])
@@ -121,8 +120,6 @@ def render_dvc_yaml(params: Params, person_seed: bool = False, person_keyframes:
 def person_inputs(project: Path) -> tuple[bool, bool]:
     """Whether ``project/data`` holds a person's seed labels and drawn tracking keyframes (what
     ``espada studio`` saves), the two inputs ``dvc.yaml`` names only when they exist."""
-    from flows.plan import PERSON_KEYFRAMES, PERSON_SEED
-
     data = Path(project) / "data"
     return (data / PERSON_SEED / "segments.parquet").is_file(), (data / PERSON_KEYFRAMES).is_file()
 

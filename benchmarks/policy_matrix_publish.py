@@ -16,7 +16,13 @@ the 3 x 3 frontier on transfer cube); pass the same options as the run with ``--
 When the run is one part of the matrix (say ``espada evaluate matrix --seeds 2 --frontier-seeds 2``, on
 a second machine or after the first part's folder is gone), ``--report-spec-json`` names the whole
 matrix (``'{}'``: the default one): the other parts' published cells are kept and the report counts
-them all.
+them all. A list of specs names a matrix of several parts, such as the default matrix and a frontier on
+insertion run later::
+
+    --spec-json '{"tasks": ["insertion"], "conditions": ["original"], "frontier_task": "insertion",
+                  "frontier_precision": [1, 2], "frontier_casual": [3]}'
+    --report-spec-json '[{}, {"tasks": ["insertion"], "conditions": ["original"], "frontier_task": "insertion",
+                          "frontier_precision": [1, 2], "frontier_casual": [3]}]'
 """
 
 from __future__ import annotations
@@ -56,7 +62,14 @@ def publish(
     from tasks.params import load_params
 
     spec = MatrixSpec.model_validate(json.loads(spec_json)) if spec_json else MatrixSpec()
-    report = MatrixSpec.model_validate(json.loads(report_json)) if report_json is not None else None
+    report: MatrixSpec | list[MatrixSpec] | None = None
+    if report_json is not None:
+        whole = json.loads(report_json)
+        report = (
+            [MatrixSpec.model_validate(x) for x in whole]
+            if isinstance(whole, list)
+            else MatrixSpec.model_validate(whole)
+        )
     doc = publish_results(matrix, dest, spec, load_params(params), report)
     return sum(c["state"] == "done" for c in doc["cells"])
 
@@ -76,7 +89,11 @@ def main() -> None:
     ap.add_argument("--dest", type=Path, default=DEST)
     ap.add_argument("--params", type=Path, default=Path("params.yaml"))
     ap.add_argument("--spec-json", default=None, help="The run's MatrixSpec as JSON (default: the default).")
-    ap.add_argument("--report-spec-json", default=None, help="The whole matrix's, when the run is a part.")
+    ap.add_argument(
+        "--report-spec-json",
+        default=None,
+        help="The whole matrix's (or a list of its parts'), when the run is a part.",
+    )
     ap.add_argument("--loop", type=float, default=0.0)
     ap.add_argument("--commit", action="store_true")
     args = ap.parse_args()

@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -133,13 +134,75 @@ def _mean(xs: list[float]) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
 
-def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
+Parts = MatrixSpec | Sequence[MatrixSpec]
+"""What one report covers: a matrix spec, or the specs of its parts (say the five-condition matrix with
+its transfer-cube frontier, then a frontier on insertion run later): the report is their union."""
+SHARED = ("episodes", "rollouts", "steps", "max_steps", "precision", "seed_stride")
+"""The settings every part of one report must share: its numbers are compared across parts."""
+
+
+def as_parts(spec: Parts) -> tuple[MatrixSpec, ...]:
+    """``spec`` as a tuple of parts; parts that differ in a :data:`SHARED` setting are an error."""
+    parts = (spec,) if isinstance(spec, MatrixSpec) else tuple(spec)
+    if not parts:
+        raise ValueError("a matrix report needs at least one matrix spec")
+    for i, part in enumerate(parts[1:], 1):
+        diff = [
+            f"{k} {getattr(part, k)} (part 0: {getattr(parts[0], k)})"
+            for k in SHARED
+            if getattr(part, k) != getattr(parts[0], k)
+        ]
+        if diff:
+            raise ValueError(
+                f"matrix part {i} differs from part 0 in {', '.join(diff)}: one report compares cells made alike"
+            )
+    return parts
+
+
+def plan_parts(parts: tuple[MatrixSpec, ...], p: Params) -> dict[Cell, MatrixSpec]:
+    """Every cell of every part, in plan order, each with the first part that plans it."""
+    plan: dict[Cell, MatrixSpec] = {}
+    for part in parts:
+        for c in plan_cells(part, p):
+            plan.setdefault(c, part)
+    return plan
+
+
+def frontier_plan(parts: tuple[MatrixSpec, ...], p: Params) -> dict[str, dict[tuple[int, int], list[Cell]]]:
+    """Per frontier task (in the parts' order), per factor pair (sorted), its cells over the parts."""
+    out: dict[str, dict[tuple[int, int], list[Cell]]] = {}
+    for part in parts:
+        if not part.frontier_task:
+            continue
+        pairs = out.setdefault(part.frontier_task, {})
+        for pair, cells in frontier_cells(part, p).items():
+            have = pairs.setdefault(pair, [])
+            have += [c for c in cells if c not in have]
+    return {t: dict(sorted(pairs.items())) for t, pairs in out.items()}
+
+
+def _ordered(xs: Any) -> list[Any]:
+    return list(dict.fromkeys(xs))
+
+
+def summarise_matrix(root: Path, spec: Parts, p: Params) -> dict[str, Any]:
     """Everything the report shows, as plain data (also written to ``summary.json``)."""
-    plan = plan_cells(spec, p)
-    done, rows, stale_cells = load_cells(root, plan, spec, p)
+    parts = as_parts(spec)
+    owner = plan_parts(parts, p)
+    plan = list(owner)
+    done: dict[Cell, dict[str, Any]] = {}
+    rows: list[dict[str, Any]] = []
+    stale_cells: dict[Cell, str] = {}
+    for part in parts:
+        got, got_rows, got_stale = load_cells(root, [c for c in plan if owner[c] is part], part, p)
+        done |= got
+        rows += got_rows
+        stale_cells |= got_stale
     rolls = RolloutSet.from_rows(rows)
     status = _read_status(root)
-    out: dict[str, Any] = {"tasks": {}, "frontier": [], "cells": [], "cpu_hours": 0.0}
+    out: dict[str, Any] = {"tasks": {}, "frontiers": [], "cells": [], "cpu_hours": 0.0}
+    tasks = _ordered(t for part in parts for t in part.tasks)
+    conditions = set(_ordered(c for part in parts for c in part.conditions))
     for c in plan:
         info = done.get(c)
         st = status.get(_cell_id(c), {}).get("state", "not run")
@@ -149,7 +212,7 @@ def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
             **c.as_dict(),
             "name": c.name,
             "state": "done" if info else st,
-            "command": reproduce_command(c, spec),
+            "command": reproduce_command(c, owner[c]),
         }
         if not info and c in stale_cells:
             entry["state"] = "not run"
@@ -169,8 +232,8 @@ def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
             }
             out["cpu_hours"] += cost["cpu_seconds"] / 3600
         out["cells"].append(entry)
-    for task in spec.tasks:
-        conds = [c for c in TABLE_ORDER if c in spec.conditions and rolls.seeds(task, c)]
+    for task in tasks:
+        conds = [c for c in TABLE_ORDER if c in conditions and rolls.seeds(task, c)]
         tdoc: dict[str, Any] = {"conditions": [], "per_seed": [], "truth_gap": None}
         for cond in conds:
             s = condition_summary(rolls, task, cond)
@@ -206,9 +269,9 @@ def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
             tdoc["truth_gap"] = paired_difference(rolls, task, "espada", baseline="espada-truth")
         tdoc["targets"] = targets(tdoc)
         out["tasks"][task] = tdoc
-    if spec.frontier_task:
-        task = spec.frontier_task
-        for (pr, ca), cells in frontier_cells(spec, p).items():
+    for task, pairs in frontier_plan(parts, p).items():
+        entries: list[dict[str, Any]] = []
+        for (pr, ca), cells in pairs.items():
             have = [c for c in cells if c in done]
             fe: dict[str, Any] = {
                 "precision": pr,
@@ -230,9 +293,8 @@ def summarise_matrix(root: Path, spec: MatrixSpec, p: Params) -> dict[str, Any]:
                 )
                 if s["paired_seeds"]:
                     fe["vs_original"] = paired_difference(merged, task, f"p{pr}c{ca}")
-            out["frontier"].append(fe)
-        out["frontier_task"] = task
-        out["recommended"] = recommend(out["frontier"])
+            entries.append(fe)
+        out["frontiers"].append({"task": task, "pairs": entries, "recommended": recommend(entries)})
     return out
 
 
@@ -256,6 +318,7 @@ def reproduce_command(c: Cell, spec: MatrixSpec) -> str:
 
 
 def full_command(spec: MatrixSpec) -> str:
+    """The ``espada evaluate matrix`` command of one matrix part."""
     j = lambda xs: ",".join(map(str, xs))  # noqa: E731
     cmd = (
         f"espada evaluate matrix --tasks {j(spec.tasks)} --seeds {j(spec.seeds)} --conditions {j(spec.conditions)} "
@@ -362,7 +425,9 @@ def recommend(frontier: list[dict[str, Any]], max_drop: float = 0.05) -> dict[st
 
 
 # -- Markdown --------------------------------------------------------------------------------------------
-def markdown(doc: dict[str, Any], spec: MatrixSpec, p: Params) -> str:
+def markdown(doc: dict[str, Any], spec: Parts, p: Params) -> str:
+    parts = as_parts(spec)
+    spec = parts[0]  # the SHARED settings
     ev = p.evaluate
     steps = spec.steps or ev.steps
     lines = [
@@ -435,15 +500,15 @@ def markdown(doc: dict[str, Any], spec: MatrixSpec, p: Params) -> str:
                 + ".",
             ]
         lines += [""]
-    if doc.get("frontier"):
+    for fr in doc["frontiers"]:
         lines += [
-            f"## Frontier: espada labels, factor pairs ({doc['frontier_task']})",
+            f"## Frontier: espada labels, factor pairs ({fr['task']})",
             "",
             "| precision / casual | paper | seeds | success % [CI] (k/n) | vs original, points [CI] | speed-up [CI] | "
             "throughput [CI] | K' | data speed-up |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
-        for f in doc["frontier"]:
+        for f in fr["pairs"]:
             if not f["seeds"]:
                 lines.append(
                     f"| {f['precision']} / {f['casual']} | {'yes' if f['paper'] else ''} | 0 of {len(f['planned_seeds'])} | not run | | | | | |"
@@ -456,14 +521,19 @@ def markdown(doc: dict[str, Any], spec: MatrixSpec, p: Params) -> str:
                 f"{(_f(100 * vs['diff'], '+.1f') + ' [' + _f(100 * vs['diff_lo'], '+.1f') + ', ' + _f(100 * vs['diff_hi'], '+.1f') + ']') if vs else '-'} | "
                 f"{_ci(f, 'speedup')} | {_ci(f, 'throughput')} | {', '.join(map(str, f['K']))} | {_f(f['data_speedup'])}x |"
             )
-        rec = doc.get("recommended")
+        rec = fr.get("recommended")
         lines += [
             "",
             (
-                f"Recommended (rule: {rec['rule']}): precision {rec['precision']}, casual {rec['casual']} "
+                f"Recommended for {fr['task']} (rule: {rec['rule']}): precision {rec['precision']}, casual {rec['casual']} "
                 f"(throughput {rec['throughput']:.2f}, speed-up {rec['speedup']:.2f}x, success {100 * rec['success_rate']:.1f} %)."
                 if rec
-                else "No recommendation yet: no factor pair has finished cells with a paired original."
+                else f"No recommendation for {fr['task']}: "
+                + (
+                    "every factor pair loses more than 5 points of success against original."
+                    if any(f.get("vs_original") for f in fr["pairs"])
+                    else "no factor pair has finished cells with a paired original yet."
+                )
             ),
             "",
         ]
@@ -488,9 +558,10 @@ def markdown(doc: dict[str, Any], spec: MatrixSpec, p: Params) -> str:
         "",
         f"{n_done} of {len(doc['cells'])} cells finished; CPU time of the finished cells: {doc['cpu_hours']:.2f} h.",
         "",
-        "The whole matrix (resumable: finished cells are not trained again):",
+        "The whole matrix (resumable: finished cells are not trained again)"
+        + (":" if len(parts) == 1 else f", in {len(parts)} parts:"),
         "",
-        f"    {full_command(spec)}",
+        *(f"    {full_command(part)}" for part in parts),
         "",
         "Each cell on its own (and what it needs): the `command` column of `cells.csv`.",
         "",
@@ -576,16 +647,24 @@ def plot_matrix(doc: dict[str, Any], out: Path) -> Path | None:
 
 
 def plot_frontier(doc: dict[str, Any], out: Path) -> Path | None:
+    """Speed-up against success per factor pair, one panel per frontier task."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pts = [f for f in doc.get("frontier", []) if f.get("seeds")]
-    if not pts:
+    fronts = [fr for fr in doc.get("frontiers", []) if any(f.get("seeds") for f in fr["pairs"])]
+    if not fronts:
         return None
-    fig, ax = plt.subplots(figsize=(7.5, 5.5))
-    task = doc["frontier_task"]
+    fig, axes = plt.subplots(1, len(fronts), figsize=(7.5 * len(fronts), 5.5), squeeze=False)
+    for ax, fr in zip(axes[0], fronts, strict=True):
+        _frontier_panel(ax, doc, fr)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def _frontier_panel(ax: Any, doc: dict[str, Any], fr: dict[str, Any]) -> None:
+    task = fr["task"]
     base = next(
         (s for s in doc["tasks"].get(task, {}).get("conditions", []) if s["condition"] == BASELINE), None
     )
@@ -602,7 +681,9 @@ def plot_frontier(doc: dict[str, Any], out: Path) -> Path | None:
             capsize=3,
             label=f"original (n={base['rollouts']})",
         )
-    for f in pts:
+    for f in fr["pairs"]:
+        if not f.get("seeds"):
+            continue
         x, y = f["speedup"], f["success_rate"]
         if not math.isfinite(x):
             continue
@@ -630,7 +711,7 @@ def plot_frontier(doc: dict[str, Any], out: Path) -> Path | None:
             xytext=(5, -12),
             textcoords="offset points",
         )
-    rec = doc.get("recommended")
+    rec = fr.get("recommended")
     if rec:
         ax.scatter(
             [rec["speedup"]],
@@ -646,8 +727,6 @@ def plot_frontier(doc: dict[str, Any], out: Path) -> Path | None:
     ax.set_title(f"{task}: espada labels, precision / casual factors", fontsize=10)
     ax.legend(fontsize=8, loc="lower left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return _save(fig, out)
 
 
 def _save(fig: Any, out: Path) -> Path:
@@ -662,8 +741,9 @@ def _save(fig: Any, out: Path) -> Path:
     return out
 
 
-def write_report(root: Path, spec: MatrixSpec, p: Params, out: Path | None = None) -> dict[str, Any]:
-    """``matrix.md``, ``summary.json``, ``cells.csv``, ``matrix.png`` and ``frontier.png`` in ``out``."""
+def write_report(root: Path, spec: Parts, p: Params, out: Path | None = None) -> dict[str, Any]:
+    """``matrix.md``, ``summary.json``, ``cells.csv``, ``matrix.png`` and ``frontier.png`` in ``out``
+    (``spec``: the matrix, or its parts; see :data:`Parts`)."""
     out = Path(out or root)
     out.mkdir(parents=True, exist_ok=True)
     doc = summarise_matrix(Path(root), spec, p)
@@ -724,13 +804,13 @@ PUBLISHED_FILES = ("rollouts.csv", "train.csv", "cell.json", "manifest.json")
 
 
 def publish_results(
-    root: Path, dest: Path, spec: MatrixSpec, p: Params, report_spec: MatrixSpec | None = None
+    root: Path, dest: Path, spec: MatrixSpec, p: Params, report_spec: Parts | None = None
 ) -> dict[str, Any]:
     """Copy every finished cell's small tables to ``dest/cells/<task>/seed<k>/<cell>/`` and write the
     report there (what ``benchmarks/results/policy_matrix`` holds); policies and data stay behind.
 
     ``report_spec`` is the matrix the report covers when this run is one part of it (say ``--seeds 2``
-    on a second machine): cells of the other parts already in ``dest`` are kept with their states in
+    on a second machine, or a frontier on another task), or the list of its parts: cells of the other parts already in ``dest`` are kept with their states in
     ``status.json``, and the report counts them (default: the run's own ``spec``). Only the run's own
     cells are ever replaced or removed there.
     """
@@ -763,4 +843,4 @@ def publish_results(
         tmp = dest / "cells" / f".{STATUS_FILE}.tmp-{os.getpid()}"
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
         os.replace(tmp, dest / "cells" / STATUS_FILE)
-    return write_report(dest / "cells", report_spec or spec, p, out=dest)
+    return write_report(dest / "cells", report_spec if report_spec is not None else spec, p, out=dest)

@@ -292,7 +292,7 @@ def _fake_cell(root: Path, cell: Cell, spec: MatrixSpec, p: Params, successes: i
     (d / "cell.json").write_text(json.dumps(info))
     (d / "train.csv").write_text("step,loss\n1,0.5\n")
     rows = [
-        f"{cell.task},{cell.seed},{cell.condition},{i},{cp.evaluate.eval_seed + i},{i < successes},200"
+        f"{cell.task},{cell.seed},{cell.name},{i},{cp.evaluate.eval_seed + i},{i < successes},200"
         for i in range(2)
     ]
     (d / "rollouts.csv").write_text(
@@ -336,3 +336,49 @@ def test_publishing_one_part_keeps_the_others_and_reports_the_whole_matrix(tmp_p
     assert "4 of 4 cells finished" in (dest / "matrix.md").read_text()
     # Without report_spec the report is the run's own part: two cells.
     assert len(publish_results(tmp_path / "run1", dest, part1, p)["cells"]) == 2
+
+
+def test_a_report_of_two_parts_has_a_frontier_per_task_and_each_cell_once(tmp_path: Path) -> None:
+    """The five-condition matrix with its transfer-cube frontier, then a frontier on insertion run as a
+    part of its own: one report with both frontiers, each cell once (insertion's original is in both
+    parts), one command per part; parts made with other rollouts cannot share a report."""
+    from tasks.evaluate.matrix_report import write_report
+
+    p = Params()
+    main = MatrixSpec(
+        tasks=("transfer_cube", "insertion"),
+        seeds=(0,),
+        conditions=("original", "espada"),
+        frontier_seeds=(0,),
+        frontier_precision=(2,),
+        frontier_casual=(3, 4),
+    )
+    ins = MatrixSpec(
+        tasks=("insertion",),
+        seeds=(0,),
+        conditions=("original",),
+        frontier_task="insertion",
+        frontier_seeds=(0,),
+        frontier_precision=(1, 2),
+        frontier_casual=(3,),
+    )
+    for c in dict.fromkeys([*plan_cells(main, p), *plan_cells(ins, p)]):
+        _fake_cell(tmp_path, c, main, p, successes=2 if c.condition == "original" else 1)
+    doc = write_report(tmp_path, [main, ins], p, out=tmp_path / "out")
+    names = [f"{c['task']}/{c['name']}" for c in doc["cells"]]
+    assert len(names) == len(set(names)) == 4 + 1 + 2
+    assert {c["state"] for c in doc["cells"]} == {"done"}
+    fronts = {fr["task"]: fr for fr in doc["frontiers"]}
+    assert list(fronts) == ["transfer_cube", "insertion"]
+    assert [(f["precision"], f["casual"]) for f in fronts["insertion"]["pairs"]] == [(1, 3), (2, 3)]
+    # Each pair is paired with insertion's own original: 1 of 2 successes against 2 of 2.
+    assert all(f["vs_original"]["diff"] == -0.5 for f in fronts["insertion"]["pairs"])
+    assert fronts["insertion"]["recommended"] is None
+    md = (tmp_path / "out" / "matrix.md").read_text()
+    assert "## Frontier: espada labels, factor pairs (insertion)" in md
+    assert "No recommendation for insertion: every factor pair loses more than 5 points" in md
+    assert "in 2 parts:" in md and md.count("    espada evaluate matrix ") == 2
+    assert "--frontier-task insertion --frontier-seeds 0 --frontier-precision 1,2 --frontier-casual 3" in md
+    assert (tmp_path / "out" / "frontier.png").stat().st_size > 5000
+    with pytest.raises(ValueError, match=r"part 1 differs from part 0 in rollouts 7 \(part 0: 100\)"):
+        write_report(tmp_path, [main, ins.model_copy(update={"rollouts": 7})], p, out=tmp_path / "bad")

@@ -141,3 +141,24 @@ TINY_EVALUATE: dict[str, Any] = {
     "entropy_pool": 2,
 }
 """``evaluate`` parameters of a toy ACT (seconds to train and roll out on a CPU)."""
+
+
+TINY_ACT_TRAIN: tuple[str, ...] = (
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.dim_model=32",
+    "--policy.dim_feedforward=64",
+    "--policy.n_heads=2",
+    "--policy.n_encoder_layers=1",
+    "--policy.n_decoder_layers=1",
+    "--policy.latent_dim=8",
+    "--steps=2",
+    "--batch_size=2",
+    "--num_workers=0",
+    "--wandb.enable=false",
+    "--save_checkpoint=false",
+    "--eval_freq=0",
+)
+"""``lerobot-train`` flags of a tiny image ACT: two CPU steps, no pretrained backbone, nothing saved or
+pushed (appended to the command compile prints)."""

@@ -113,6 +113,12 @@ class JobQueue:
             self._cond.notify()
             return job
 
+    def start(self, kind: str, fn: Callable[[Job], dict[str, Any] | None]) -> Job:
+        """The job of ``kind`` already queued or running, or a new one (work that reads the current
+        tables, such as scoring coverage, needs no second run while one is under way)."""
+        with self._cond:
+            return self.active(kind) or self.submit(kind, fn)
+
     def active(self, kind: str) -> Job | None:
         return next(
             (j for j in self.jobs.values() if j.kind == kind and j.state in ("queued", "running")), None
@@ -197,10 +203,7 @@ class Studio:
         return self.costs if key is not None and key == self.costs_key else None
 
     def start_coverage(self) -> Job:
-        running = self.jobs.active("coverage")
-        if running is not None:
-            return running
-        return self.jobs.submit("coverage", self._coverage_job)
+        return self.jobs.start("coverage", self._coverage_job)
 
     def _coverage_job(self, job: Job) -> dict[str, Any]:
         key = self._current_key()
@@ -377,10 +380,7 @@ class Studio:
         return refresh_dvc_yaml(Path(self.paths.project), self.params)
 
     def start_propagate(self) -> Job:
-        running = self.jobs.active("propagate")
-        if running is not None:
-            return running
-        return self.jobs.submit("propagate", self._propagate_job)
+        return self.jobs.start("propagate", self._propagate_job)
 
     def _propagate_job(self, job: Job) -> dict[str, Any]:
         seed = self.paths.seed_source()

@@ -26,6 +26,7 @@ from typer.testing import CliRunner
 from flows.cli import app
 from tasks.manifest import read_manifest
 from tasks.schemas import read_table
+from tests.factories import TINY_ACT_TRAIN
 from tests.flows.conftest import ESPADA, TINY_PARAMS, make_project, project_env, run_cli
 from tests.flows.hub_fakes import fake_hub
 
@@ -34,23 +35,6 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 REPO_ID = "my-lab/g1_pick_bottle"
 CAM = "observation.images.cam_high"
-TINY_ACT = [
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.pretrained_backbone_weights=null",
-    "--policy.dim_model=32",
-    "--policy.dim_feedforward=64",
-    "--policy.n_heads=2",
-    "--policy.n_encoder_layers=1",
-    "--policy.n_decoder_layers=1",
-    "--policy.latent_dim=8",
-    "--steps=2",
-    "--batch_size=2",
-    "--num_workers=0",
-    "--wandb.enable=false",
-    "--save_checkpoint=false",
-    "--eval_freq=0",
-]
 
 
 def walkthrough() -> list[list[str]]:
@@ -161,7 +145,7 @@ def test_the_readme_walkthrough_from_a_repo_id_to_a_trained_policy_and_a_push(
             assert printed is not None
             args = shlex.split(printed)
             assert args[0] == "lerobot-train" and any(a.startswith("--dataset.root=") for a in args)
-            train = [str(Path(sys.executable).with_name("lerobot-train")), *args[1:], *TINY_ACT]
+            train = [str(Path(sys.executable).with_name("lerobot-train")), *args[1:], *TINY_ACT_TRAIN]
             train.append(f"--output_dir={tmp_path / 'train'}")
             proc = subprocess.run(
                 train,

@@ -27,7 +27,7 @@ from tasks.dataset.reader import DatasetReader
 from tasks.params import CompileParams
 from tasks.schemas import read_table, write_table
 from tasks.video import sample_frames
-from tests.factories import frame_labels, params_with, run
+from tests.factories import TINY_ACT_TRAIN, frame_labels, params_with, run
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -350,21 +350,7 @@ def test_stock_lerobot_train_runs_an_image_act_on_the_compiled_dataset(
         f"--dataset.root={compiled_v3}",
         *summary["lerobot_train"]["flags"],
         "--dataset.video_backend=pyav",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--policy.pretrained_backbone_weights=null",
-        "--policy.dim_model=32",
-        "--policy.dim_feedforward=64",
-        "--policy.n_heads=2",
-        "--policy.n_encoder_layers=1",
-        "--policy.n_decoder_layers=1",
-        "--policy.latent_dim=8",
-        "--steps=2",
-        "--batch_size=2",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        "--save_checkpoint=false",
-        "--eval_freq=0",
+        *TINY_ACT_TRAIN,
         f"--output_dir={tmp_path / 'train'}",
     ]
     env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(tmp_path / "home"))

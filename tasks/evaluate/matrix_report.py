@@ -294,7 +294,14 @@ def summarise_matrix(root: Path, spec: Parts, p: Params) -> dict[str, Any]:
                 if s["paired_seeds"]:
                     fe["vs_original"] = paired_difference(merged, task, f"p{pr}c{ca}")
             entries.append(fe)
-        out["frontiers"].append({"task": task, "pairs": entries, "recommended": recommend(entries)})
+        rec = recommend(entries)
+        fr: dict[str, Any] = {"task": task, "pairs": entries, "recommended": rec}
+        if rec is not None and task in out["tasks"]:
+            best = next(
+                f for f in entries if (f["precision"], f["casual"]) == (rec["precision"], rec["casual"])
+            )
+            fr["targets_at_recommended"] = targets(out["tasks"][task], best)
+        out["frontiers"].append(fr)
     return out
 
 
@@ -375,10 +382,12 @@ def _rename(rolls: RolloutSet, names: set[str], new: str) -> RolloutSet:
     return out
 
 
-def targets(tdoc: dict[str, Any]) -> dict[str, Any]:
-    """The issue's targets for one task, judged from the numbers (None where a number is missing)."""
+def targets(tdoc: dict[str, Any], pair: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The issue's targets for one task, judged from the numbers (None where a number is missing): for
+    the ``espada`` condition, or (``pair``) for a frontier factor pair against the task's other
+    conditions; a pair has no ``espada-truth`` cell, so its truth gap is None."""
     by = {s["condition"]: s for s in tdoc["conditions"]}
-    e = by.get("espada")
+    e = pair if pair is not None else by.get("espada")
     res: dict[str, Any] = {}
     if e is None:
         return res
@@ -391,12 +400,15 @@ def targets(tdoc: dict[str, Any]) -> dict[str, Any]:
     tps = {
         c: s["throughput"]
         for c, s in by.items()
-        if c != "espada-truth" and math.isfinite(s.get("throughput", math.nan))
+        if c not in ("espada-truth", "espada" if pair is not None else "")
+        and math.isfinite(s.get("throughput", math.nan))
     }
+    if pair is not None and math.isfinite(pair.get("throughput", math.nan)):
+        tps["espada"] = pair["throughput"]
     res["highest_throughput_of_original_uniform2x_entropy_espada"] = (
-        bool(max(tps, key=lambda c: tps[c]) == "espada") if len(tps) > 1 else None
+        bool(max(tps, key=lambda c: tps[c]) == "espada") if len(tps) > 1 and "espada" in tps else None
     )
-    gap = tdoc.get("truth_gap")
+    gap = tdoc.get("truth_gap") if pair is None else None
     res["within_3_points_of_truth"] = bool(abs(gap["diff"]) <= 0.03) if gap and gap["pairs"] else None
     return res
 
@@ -490,15 +502,7 @@ def markdown(doc: dict[str, Any], spec: Parts, p: Params) -> str:
             ]
         tg = t.get("targets") or {}
         if tg:
-            lines += [
-                "",
-                "Targets: "
-                + "; ".join(
-                    f"{k.replace('_', ' ')}: {_f(v, '.3f') if isinstance(v, float) else v}"
-                    for k, v in tg.items()
-                )
-                + ".",
-            ]
+            lines += ["", f"Targets: {_targets_text(tg)}."]
         lines += [""]
     for fr in doc["frontiers"]:
         lines += [
@@ -527,6 +531,11 @@ def markdown(doc: dict[str, Any], spec: Parts, p: Params) -> str:
             (
                 f"Recommended for {fr['task']} (rule: {rec['rule']}): precision {rec['precision']}, casual {rec['casual']} "
                 f"(throughput {rec['throughput']:.2f}, speed-up {rec['speedup']:.2f}x, success {100 * rec['success_rate']:.1f} %)."
+                + (
+                    f" Targets at this pair: {_targets_text(fr['targets_at_recommended'])}."
+                    if fr.get("targets_at_recommended")
+                    else ""
+                )
                 if rec
                 else f"No recommendation for {fr['task']}: "
                 + (
@@ -567,6 +576,12 @@ def markdown(doc: dict[str, Any], spec: Parts, p: Params) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _targets_text(tg: dict[str, Any]) -> str:
+    return "; ".join(
+        f"{k.replace('_', ' ')}: {_f(v, '.3f') if isinstance(v, float) else v}" for k, v in tg.items()
+    )
 
 
 def cost_lines(doc: dict[str, Any]) -> list[str]:

@@ -363,7 +363,7 @@ def test_a_report_of_two_parts_has_a_frontier_per_task_and_each_cell_once(tmp_pa
         frontier_casual=(3,),
     )
     for c in dict.fromkeys([*plan_cells(main, p), *plan_cells(ins, p)]):
-        _fake_cell(tmp_path, c, main, p, successes=2 if c.condition == "original" else 1)
+        _fake_cell(tmp_path, c, main, p, successes=2 if c.name in ("original", "espada-p1c3") else 1)
     doc = write_report(tmp_path, [main, ins], p, out=tmp_path / "out")
     names = [f"{c['task']}/{c['name']}" for c in doc["cells"]]
     assert len(names) == len(set(names)) == 4 + 1 + 2
@@ -371,12 +371,19 @@ def test_a_report_of_two_parts_has_a_frontier_per_task_and_each_cell_once(tmp_pa
     fronts = {fr["task"]: fr for fr in doc["frontiers"]}
     assert list(fronts) == ["transfer_cube", "insertion"]
     assert [(f["precision"], f["casual"]) for f in fronts["insertion"]["pairs"]] == [(1, 3), (2, 3)]
-    # Each pair is paired with insertion's own original: 1 of 2 successes against 2 of 2.
-    assert all(f["vs_original"]["diff"] == -0.5 for f in fronts["insertion"]["pairs"])
-    assert fronts["insertion"]["recommended"] is None
+    # Each pair is paired with insertion's own original (2 of 2): 1/3 loses nothing, 2/3 half.
+    assert [f["vs_original"]["diff"] for f in fronts["insertion"]["pairs"]] == [0.0, -0.5]
+    rec = fronts["insertion"]["recommended"]
+    assert (rec["precision"], rec["casual"]) == (1, 3)
+    # Judged at 1/3: no faster (every rollout is 200 steps), no loss, and no espada-truth to compare.
+    tg = fronts["insertion"]["targets_at_recommended"]
+    assert tg["speedup_at_least_1.8"] is False and tg["success_drop_at_most_5_points"] is True
+    assert tg["within_3_points_of_truth"] is None
+    assert fronts["transfer_cube"]["recommended"] is None  # its only pairs lose half the successes
     md = (tmp_path / "out" / "matrix.md").read_text()
     assert "## Frontier: espada labels, factor pairs (insertion)" in md
-    assert "No recommendation for insertion: every factor pair loses more than 5 points" in md
+    assert "Recommended for insertion (rule: highest throughput" in md and "Targets at this pair: " in md
+    assert "No recommendation for transfer_cube: every factor pair loses more than 5 points" in md
     assert "in 2 parts:" in md and md.count("    espada evaluate matrix ") == 2
     assert "--frontier-task insertion --frontier-seeds 0 --frontier-precision 1,2 --frontier-casual 3" in md
     assert (tmp_path / "out" / "frontier.png").stat().st_size > 5000

@@ -43,8 +43,10 @@ def wait_http(url: str, timeout: float = 180) -> None:
 
 
 def artifact_id(api: str, key: str) -> str:
-    """The newest artifact with this key (its page renders the markdown or table itself)."""
-    body = json.dumps({"artifacts": {"key": {"any_": [key]}}, "sort": "CREATED_DESC", "limit": 1}).encode()
+    """The newest artifact whose key starts with ``key`` (its page renders the markdown or table itself)."""
+    body = json.dumps(
+        {"artifacts": {"key": {"like_": f"{key}%"}}, "sort": "CREATED_DESC", "limit": 1}
+    ).encode()
     req = urllib.request.Request(
         f"{api}/artifacts/filter", data=body, headers={"Content-Type": "application/json"}
     )
@@ -130,8 +132,8 @@ def main() -> int:
             time.sleep(3)  # the run graph with each task's artifacts
             args.out.parent.mkdir(parents=True, exist_ok=True)
             driver.save_screenshot(str(args.out.with_name(args.out.stem + "-graph.png")))
-            # the run summary artifact (keyed: its history lists every run of this pipeline and data folder)
-            driver.get(f"http://127.0.0.1:{port}/artifacts/artifact/{artifact_id(api, 'espada-run-data')}")
+            # the run summary artifact (keyed espada-run-<project>-<data folder>: its history lists every run of it)
+            driver.get(f"http://127.0.0.1:{port}/artifacts/artifact/{artifact_id(api, 'espada-run-')}")
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and "key figures" not in driver.page_source:
                 time.sleep(0.5)

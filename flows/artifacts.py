@@ -6,8 +6,8 @@
 * propagate: a table of per-episode alignment cost and label fractions, worst-aligned first (the
   episodes most worth reviewing);
 * long stages: a progress artifact updated as episodes finish (:func:`progress_sink`);
-* the flow: a run summary keyed ``espada-run-<data folder>``, so successive scheduled runs of one
-  deployment line up in the UI's artifact history.
+* the flow: a run summary keyed ``espada-run-<project>-<data folder>`` (:func:`run_key`), so successive
+  scheduled runs of one deployment line up in the UI's artifact history.
 
 Artifacts cost nothing outside a Prefect run (a plain ``espada stage`` has no run context, so nothing is
 sent) and never make a stage fail: any error is logged and dropped.

@@ -27,13 +27,12 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import yaml
+from clone_env import BIN, env_for, timed
 
 ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 HEAVY = ("torch", "transformers", "lerobot", "prefect", "dvc")
 
 
@@ -44,28 +43,6 @@ def clone(rev: str, dest: Path) -> Path:
     params["sample"]["episodes"] = 2  # the tiny sample; every other section as the version ships it
     (dest / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     return dest
-
-
-def env_for(project: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_API")}
-    return env | {
-        "PYTHONPATH": str(project),  # this version's flows/ and tasks/ ahead of the editable install
-        "PREFECT_HOME": str(project / ".prefect"),
-        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-        "DVC_NO_ANALYTICS": "1",
-        "HF_HUB_OFFLINE": "1",
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-        "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
-    }
-
-
-def timed(cmd: list[str], project: Path) -> float:
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=project, env=env_for(project), capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} in {project} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
-    return wall
 
 
 def heavy_imports(project: Path) -> list[str]:
@@ -106,12 +83,12 @@ def main() -> int:
         build: dict[str, float] = {}
         for name, project in versions.items():
             print(f"{name}: building the tiny sample pipeline in {project} ...", flush=True)
-            build[name] = timed([espada, "run"], project)
+            build[name] = timed([espada, "run"], project)[0]
         times: dict[str, dict[str, list[float]]] = {n: {c: [] for c in cmds} for n, cmds in commands.items()}
         for i in range(args.repeats):
             for name, cmds in commands.items():
                 for label, cmd in cmds.items():
-                    wall = timed(cmd, versions[name])
+                    wall = timed(cmd, versions[name])[0]
                     times[name][label].append(wall)
                     print(f"  repeat {i + 1}/{args.repeats} {name:6s} {label:18s} {wall:6.2f} s", flush=True)
         result = {

@@ -18,38 +18,14 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 import yaml
+from clone_env import BIN, timed
 
 ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 GIT = ["git", "-c", "user.email=bench@espada", "-c", "user.name=bench"]
-
-
-def env_for(project: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_API")}
-    return env | {
-        "PYTHONPATH": str(project),
-        "PREFECT_HOME": str(project / ".prefect"),
-        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-        "DVC_NO_ANALYTICS": "1",
-        "HF_HUB_OFFLINE": "1",
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-        "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
-    }
-
-
-def timed(cmd: list[str], cwd: Path, project: Path | None = None) -> tuple[float, str]:
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=cwd, env=env_for(project or cwd), capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} in {cwd} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
-    return wall, proc.stdout
 
 
 def folder_bytes(path: Path) -> int:

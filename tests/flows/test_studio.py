@@ -184,6 +184,7 @@ def test_pipeline_seed_is_the_base_of_add_seed(studio: Studio) -> None:
 
 
 # -- coverage ------------------------------------------------------------------------------------------
+@pytest.mark.slow  # seconds of DTW over real episodes: end to end, not the inner loop
 def test_coverage_and_suggestion(studio: Studio) -> None:
     from tasks.propagate.features import episode_features
     from tasks.propagate.stage import align, fit_stats, mean_sq_cost

@@ -198,6 +198,7 @@ def test_codes_roundtrip() -> None:
 HAND_LABELS = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_hand_labels.csv"
 
 
+@pytest.mark.slow  # seconds of DTW over real episodes: end to end, not the inner loop
 def test_stage_on_real_g1_from_one_hand_labelled_episode(tmp_path: Path, g1_root: Path) -> None:
     from tasks.manifest import read_manifest
     from tasks.schemas import read_frame

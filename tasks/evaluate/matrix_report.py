@@ -825,18 +825,18 @@ def publish_results(
     report there (what ``benchmarks/results/policy_matrix`` holds); policies and data stay behind.
 
     ``report_spec`` is the matrix the report covers when this run is one part of it (say ``--seeds 2``
-    on a second machine, or a frontier on another task), or the list of its parts: cells of the other parts already in ``dest`` are kept with their states in
-    ``status.json``, and the report counts them (default: the run's own ``spec``). Only the run's own
-    cells are ever replaced or removed there.
+    on a second machine, or a frontier on another task), or the list of its parts: cells of the other
+    parts already in ``dest`` are kept with their states in ``status.json``, and the report counts them
+    (default: the run's own ``spec``). Only cells this run has finished are written there, and nothing
+    is removed.
     """
     import shutil
 
     dest = Path(dest)
     done, _, _ = load_cells(Path(root), plan_cells(spec, p), spec, p)
-    for c in plan_cells(spec, p):
-        target = dest / "cells" / c.task / f"seed{c.seed}" / c.name
-        if c not in done and target.is_dir():  # a copy of a cell this matrix no longer has
-            shutil.rmtree(target)
+    # Only finished cells are copied, and nothing is removed: a cell this run plans but has not (yet)
+    # finished, say an `original` another part published, keeps its published copy until replaced; a
+    # published copy made with other parameters is reported as not run, never counted.
     for c in done:
         target = dest / "cells" / c.task / f"seed{c.seed}" / c.name
         target.mkdir(parents=True, exist_ok=True)

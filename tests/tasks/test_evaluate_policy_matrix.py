@@ -389,3 +389,34 @@ def test_a_report_of_two_parts_has_a_frontier_per_task_and_each_cell_once(tmp_pa
     assert (tmp_path / "out" / "frontier.png").stat().st_size > 5000
     with pytest.raises(ValueError, match=r"part 1 differs from part 0 in rollouts 7 \(part 0: 100\)"):
         write_report(tmp_path, [main, ins.model_copy(update={"rollouts": 7})], p, out=tmp_path / "bad")
+
+
+def test_publishing_a_part_never_removes_a_cell_it_has_not_finished(tmp_path: Path) -> None:
+    """A frontier part plans its task's `original` too; published while that cell is still training,
+    the copy the main part published stays (and is counted), and the part's finished cell is added."""
+    from tasks.evaluate.matrix_report import publish_results
+
+    p = Params()
+    main = MatrixSpec(tasks=("insertion",), seeds=(0,), conditions=("original", "espada"), frontier_task=None)
+    part = MatrixSpec(
+        tasks=("insertion",),
+        seeds=(0,),
+        conditions=("original",),
+        frontier_task="insertion",
+        frontier_seeds=(0,),
+        frontier_precision=(1,),
+        frontier_casual=(3,),
+    )
+    dest = tmp_path / "pub"
+    for c in plan_cells(main, p):
+        _fake_cell(tmp_path / "run0", c, main, p, successes=2)
+    publish_results(tmp_path / "run0", dest, main, p)
+    original = dest / "cells" / "insertion" / "seed0" / "original" / "rollouts.csv"
+    before = original.read_bytes()
+    _fake_cell(tmp_path / "run1", Cell("insertion", 0, "espada", (1, 3)), part, p, successes=1)
+    doc = publish_results(tmp_path / "run1", dest, part, p, report_spec=[main, part])
+    assert original.read_bytes() == before
+    states = {c["name"]: c["state"] for c in doc["cells"]}
+    assert states == {"original": "done", "espada": "done", "espada-p1c3": "done"}
+    front = doc["frontiers"][0]["pairs"][0]
+    assert front["vs_original"]["diff"] == -0.5

@@ -13,10 +13,11 @@ pending or running and the matrix process is gone.
 
 The matrix spec is the default of ``espada evaluate matrix`` (both tasks, seeds 0-2, five conditions,
 the 3 x 3 frontier on transfer cube); pass the same options as the run with ``--spec-json`` otherwise.
-When the run is one part of the matrix (say ``espada evaluate matrix --seeds 2 --frontier-seeds 2``, on
-a second machine or after the first part's folder is gone), ``--report-spec-json`` names the whole
-matrix (``'{}'``: the default one): the other parts' published cells are kept and the report counts
-them all. A list of specs names a matrix of several parts, such as the default matrix and a frontier on
+When the run is one part of the matrix (say ``espada evaluate matrix --seeds 2 --frontier-seeds 2`` on
+a second machine or after the first part's folder is gone, or a frontier on another task), the other
+parts' published cells are kept and the report covers every part published there
+(``cells/parts.json``) and this one. ``--report-spec-json`` names the whole matrix instead: a spec
+(``'{}'``: the default one) or a list of the parts' specs, such as the default matrix and a frontier on
 insertion run later::
 
     --spec-json '{"tasks": ["insertion"], "conditions": ["original"], "frontier_task": "insertion",

@@ -386,7 +386,8 @@ def evaluate_matrix_cmd(
     publish: Annotated[
         Path | None,
         typer.Option(
-            help="Also copy the finished cells' tables and the report here (e.g. benchmarks/results/policy_matrix)."
+            help="Also copy the finished cells' tables here (e.g. benchmarks/results/policy_matrix); its report "
+            "covers every matrix part published there and this one."
         ),
     ] = None,
     params: ParamsOpt = None,

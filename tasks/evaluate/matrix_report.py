@@ -833,6 +833,8 @@ def publish_results(
     import shutil
 
     dest = Path(dest)
+    # Checked before anything is written: a part that cannot share the folder's report changes nothing.
+    parts = as_parts(report_spec) if report_spec is not None else _with_part(published_parts(dest), spec)
     done, _, _ = load_cells(Path(root), plan_cells(spec, p), spec, p)
     # Only finished cells are copied, and nothing is removed: a cell this run plans but has not (yet)
     # finished, say an `original` another part published, keeps its published copy until replaced; a
@@ -858,4 +860,37 @@ def publish_results(
         tmp = dest / "cells" / f".{STATUS_FILE}.tmp-{os.getpid()}"
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
         os.replace(tmp, dest / "cells" / STATUS_FILE)
-    return write_report(dest / "cells", report_spec if report_spec is not None else spec, p, out=dest)
+    (dest / "cells").mkdir(parents=True, exist_ok=True)
+    _write_text(
+        dest / "cells" / PARTS_FILE,
+        json.dumps([part.model_dump(mode="json") for part in parts], indent=1) + "\n",
+    )
+    return write_report(dest / "cells", parts, p, out=dest)
+
+
+PARTS_FILE = "parts.json"
+"""The specs of the matrix parts published to a results folder (``cells/parts.json``): a later part
+published there without ``report_spec`` is reported together with them."""
+
+
+def published_parts(dest: Path) -> list[MatrixSpec]:
+    """The parts recorded in ``dest`` (none before the first publish); a broken record is an error."""
+    f = Path(dest) / "cells" / PARTS_FILE
+    if not f.is_file():
+        return []
+    try:
+        return [MatrixSpec.model_validate(x) for x in json.loads(f.read_text())]
+    except (json.JSONDecodeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{f}: expected a JSON list of matrix specs ({exc})") from exc
+
+
+def _with_part(parts: list[MatrixSpec], spec: MatrixSpec) -> tuple[MatrixSpec, ...]:
+    """``parts`` and ``spec`` (once), checked to share their settings; a mismatch names the fix."""
+    out = parts if spec in parts else [*parts, spec]
+    try:
+        return as_parts(out)
+    except ValueError as exc:
+        raise ValueError(
+            f"{exc}. The results folder holds parts made with other settings: publish elsewhere, or name "
+            "the whole matrix (report_spec / --report-spec-json)"
+        ) from exc

@@ -334,8 +334,17 @@ def test_publishing_one_part_keeps_the_others_and_reports_the_whole_matrix(tmp_p
     status = json.loads((dest / "cells" / "status.json").read_text())
     assert status["pid"] == 1 and len(status["cells"]) == 4 and len(status["inputs"]) == 2
     assert "4 of 4 cells finished" in (dest / "matrix.md").read_text()
-    # Without report_spec the report is the run's own part: two cells.
-    assert len(publish_results(tmp_path / "run1", dest, part1, p)["cells"]) == 2
+    # Without report_spec: the parts recorded in the folder (cells/parts.json) and the run's own.
+    assert len(publish_results(tmp_path / "run1", dest, part1, p)["cells"]) == 4
+    assert len(json.loads((dest / "cells" / "parts.json").read_text())) == 2
+    # Into an empty folder: the run's own part alone.
+    assert len(publish_results(tmp_path / "run1", tmp_path / "pub2", part1, p)["cells"]) == 2
+    # A part made with other settings is refused there, naming what differs and what to do.
+    other = part1.model_copy(update={"rollouts": 7})
+    before = {f: f.read_bytes() for f in dest.rglob("*") if f.is_file()}
+    with pytest.raises(ValueError, match=r"rollouts 7 \(part 0: 100\).*publish elsewhere"):
+        publish_results(tmp_path / "run1", dest, other, p)
+    assert {f: f.read_bytes() for f in dest.rglob("*") if f.is_file()} == before
 
 
 def test_a_report_of_two_parts_has_a_frontier_per_task_and_each_cell_once(tmp_path: Path) -> None:

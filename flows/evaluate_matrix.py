@@ -204,6 +204,8 @@ class ContentCachePolicy(CachePolicy):
     stage: str = ""
     code: str = ""
     out_param: str = "out_dir"
+    ignore: tuple[str, ...] = ()
+    """Arguments that are not part of the key: how to run the task, not what its result depends on."""
 
     def key_for(self, inputs: dict[str, Any]) -> str:
         assert self.store is not None, "ContentCachePolicy needs a CacheStore"
@@ -214,6 +216,7 @@ class ContentCachePolicy(CachePolicy):
             "inputs": {
                 name: (str(Path(v).resolve()) if name == self.out_param else value_hash(v, files))
                 for name, v in sorted(inputs.items())
+                if name not in self.ignore
             },
         }
         return f"{self.stage}-" + hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
@@ -287,8 +290,12 @@ class MatrixTasks:
         labels_policy = ContentCachePolicy(
             store=store, stage="evaluate-labels", code=code_version(LABELS_CODE, LABEL_STAGES)
         )
+        # A cell's key is its data (by content), ``sections`` (:func:`key_sections`: every parameter its
+        # result depends on) and its code; ``run`` (the whole params and matrix spec it runs with) is
+        # left out, so the same cell planned by another matrix (other seeds, another frontier grid, the
+        # one-cell command of cells.csv) is the same cell and is not trained again.
         cell_policy = ContentCachePolicy(
-            store=store, stage="evaluate-cell", code=code_version(CELL_CODE, CELL_STAGES)
+            store=store, stage="evaluate-cell", code=code_version(CELL_CODE, CELL_STAGES), ignore=("run",)
         )
 
         def evaluate_sample(sections: dict[str, BaseModel], out_dir: Path) -> StageManifest:

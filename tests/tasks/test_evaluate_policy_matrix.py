@@ -148,6 +148,13 @@ def test_matrix_flow_toy_run_resumes_and_never_retrains(tmp_path: Path) -> None:
     first = _mtimes(out)
     espada(args, tmp_path)
     assert _mtimes(out) == first  # every cell a cache hit
+    # The same cells planned by other matrices: one cell's own command (cells.csv), a frontier of
+    # one pair with only `original` besides. None is trained again.
+    with (out / "cells.csv").open() as fh:
+        one = next(r["command"] for r in csv.DictReader(fh) if r["name"] == "espada-p1c3")
+    assert "--frontier-casual 3 " in one
+    espada([*args[:-6], "--frontier-casual", "3", "--conditions", "original", *args[-6:]], tmp_path)
+    assert _mtimes(out) == first
 
     import shutil
 

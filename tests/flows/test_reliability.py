@@ -192,3 +192,32 @@ def test_sigkill_mid_publish_leaves_the_new_output_whole(project_k: Path) -> Non
     record = json.loads(run_cli("run", "--json", cwd=project_k).stdout)
     assert set(states(record).values()) <= {"Cached", "Skipped"}
     assert not leftovers(data / "06_compile"), "the set-aside old output was swept"
+
+
+@pytest.mark.slow
+def test_a_killed_evaluation_matrix_leaves_no_server_behind(tmp_path: Path) -> None:
+    """`espada evaluate matrix` SIGKILLed once its temporary Prefect server is up: the server (and any
+    worker) dies with it, as for `espada run`."""
+    from tests.factories import TINY_EVALUATE
+
+    write_params(tmp_path / "params.yaml", {"evaluate": TINY_EVALUATE})
+    args = ["evaluate", "matrix", "--out", str(tmp_path / "m"), "--tasks", "transfer_cube", "--seeds", "0"]
+    args += ["--conditions", "original", "--frontier-task", "none", "--episodes", "2", "--rollouts", "2"]
+    run = subprocess.Popen(
+        [ESPADA, *args, "--params", str(tmp_path / "params.yaml"), "--project", str(tmp_path)],
+        cwd=tmp_path,
+        env=project_env(tmp_path, {"PREFECT_API_URL": "", "PREFECT_HOME": str(tmp_path / ".prefect")}),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+
+        def server_started() -> bool:
+            kids = psutil.Process(run.pid).children(recursive=True)
+            return any("uvicorn" in " ".join(k.cmdline()) for k in kids)
+
+        wait_for(server_started, "the temporary Prefect server to start", proc=run)
+        kill_and_check_nothing_survives(run)
+    finally:
+        stop_group(run)

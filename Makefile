@@ -38,7 +38,7 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
-# The inner loop: everything but the end-to-end tests marked slow (under a minute on 2 cores).
+# The inner loop: everything but the end-to-end tests marked slow (about 1.5 minutes on 2 cores).
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow" -x
 

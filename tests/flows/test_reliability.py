@@ -112,6 +112,21 @@ def kill_and_check_nothing_survives(run: subprocess.Popen[bytes]) -> None:
     )
 
 
+def kill_once_the_server_is_up(run: subprocess.Popen[bytes]) -> None:
+    """SIGKILL ``run`` as soon as its temporary Prefect server (a ``uvicorn`` child) is up, and check that
+    none of its processes survives."""
+    try:
+
+        def server_started() -> bool:
+            kids = psutil.Process(run.pid).children(recursive=True)
+            return any("uvicorn" in " ".join(k.cmdline()) for k in kids)
+
+        wait_for(server_started, "the temporary Prefect server to start", proc=run)
+        kill_and_check_nothing_survives(run)
+    finally:
+        stop_group(run)
+
+
 def states(record: dict) -> dict[str, str]:
     return {s["stage"]: s["state"] for s in record["stages"]}
 
@@ -129,17 +144,7 @@ def whole(data: Path) -> dict[str, str]:
 def test_sigkill_at_startup_leaves_no_server_behind(project_k: Path) -> None:
     before = whole(project_k / "data")
     write_params(project_k / "params.yaml", {**TINY_PARAMS, "propagate": {"snap_window": 10}})
-    run = start_run(project_k)
-    try:
-
-        def server_started() -> bool:
-            kids = psutil.Process(run.pid).children(recursive=True)
-            return any("uvicorn" in " ".join(k.cmdline()) for k in kids)
-
-        wait_for(server_started, "the temporary Prefect server to start", proc=run)
-        kill_and_check_nothing_survives(run)
-    finally:
-        stop_group(run)
+    kill_once_the_server_is_up(start_run(project_k))
     assert whole(project_k / "data") == before, "nothing had run yet: the outputs are the old ones"
     record = json.loads(run_cli("run", "--json", cwd=project_k).stdout)
     assert states(record)["propagate"] == "Completed" and states(record)["sample"] == "Cached"
@@ -211,13 +216,4 @@ def test_a_killed_evaluation_matrix_leaves_no_server_behind(tmp_path: Path) -> N
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
-    try:
-
-        def server_started() -> bool:
-            kids = psutil.Process(run.pid).children(recursive=True)
-            return any("uvicorn" in " ".join(k.cmdline()) for k in kids)
-
-        wait_for(server_started, "the temporary Prefect server to start", proc=run)
-        kill_and_check_nothing_survives(run)
-    finally:
-        stop_group(run)
+    kill_once_the_server_is_up(run)

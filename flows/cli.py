@@ -405,16 +405,9 @@ def evaluate_matrix_cmd(
     failed: dict[str, Any] = {}
     if not report_only:
         prefect_env(project)
-        from flows.commands import start_temporary_server, stop_temporary_server
         from flows.evaluate_matrix import run_matrix
 
-        # Our own temporary server, as for `espada run`: it dies with this process even when that is
-        # SIGKILLed (Prefect's own is stopped at exit only, and stayed listening after a kill).
-        server = start_temporary_server()
-        try:
-            states = guarded(run_matrix, out, spec, p, workers=workers, project=project)
-        finally:
-            stop_temporary_server(server)
+        states = guarded(run_matrix, out, spec, p, workers=workers, project=project)
         failed = {k: v for k, v in states.items() if v["state"] in ("failed", "skipped")}
         for k, v in failed.items():
             console.print(f"[red]{k}: {v['state']}[/] {v['reason'] or ''}")

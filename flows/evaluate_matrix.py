@@ -564,7 +564,10 @@ def matrix_flow(
 def run_matrix(
     out: Path, spec: MatrixSpec, params: Params, workers: int = 2, project: Path = Path(".")
 ) -> dict[str, Any]:
-    """Hold ``out``'s lock and run :func:`matrix_flow` (the CLI's entry point)."""
+    """Hold ``out``'s lock and run :func:`matrix_flow` (the CLI's entry point) under this process's own
+    temporary Prefect server when no ``PREFECT_API_URL`` is set: it dies with the matrix even when that
+    is SIGKILLed (Prefect's own is stopped at a clean exit only, and stayed listening after a kill)."""
+    from flows.commands import start_temporary_server, stop_temporary_server
     from tasks.errors import InputError
     from tasks.locks import data_lock
 
@@ -574,15 +577,19 @@ def run_matrix(
             f"trains there. Got evaluate.profile: {params.evaluate.profile}"
         )
     with data_lock(Path(out), 0.0):
-        return dict(
-            matrix_flow(
-                str(out),
-                spec.model_dump(mode="json"),
-                params.model_dump(mode="json"),
-                str(project),
-                workers,
+        server = start_temporary_server()
+        try:
+            return dict(
+                matrix_flow(
+                    str(out),
+                    spec.model_dump(mode="json"),
+                    params.model_dump(mode="json"),
+                    str(project),
+                    workers,
+                )
             )
-        )
+        finally:
+            stop_temporary_server(server)
 
 
 __all__ = ["CELL_FILES", "MatrixTasks", "build_nodes", "matrix_flow", "run_matrix"]

@@ -202,7 +202,7 @@ def summarise_matrix(root: Path, spec: Parts, p: Params) -> dict[str, Any]:
     status = _read_status(root)
     out: dict[str, Any] = {"tasks": {}, "frontiers": [], "cells": [], "cpu_hours": 0.0}
     tasks = _ordered(t for part in parts for t in part.tasks)
-    conditions = set(_ordered(c for part in parts for c in part.conditions))
+    conditions = {c for part in parts for c in part.conditions}
     for c in plan:
         info = done.get(c)
         st = status.get(_cell_id(c), {}).get("state", "not run")
@@ -397,14 +397,12 @@ def targets(tdoc: dict[str, Any], pair: dict[str, Any] | None = None) -> dict[st
     res["success_drop_at_most_5_points"] = bool(vs["diff"] >= -0.05) if vs else None
     res["success_drop_ci_lower"] = vs["diff_lo"] if vs else None
     # espada-truth is espada with perfect labels, a reference rather than a competitor.
+    rivals = {**by, "espada": e}  # a pair stands in for the espada condition
     tps = {
         c: s["throughput"]
-        for c, s in by.items()
-        if c not in ("espada-truth", "espada" if pair is not None else "")
-        and math.isfinite(s.get("throughput", math.nan))
+        for c, s in rivals.items()
+        if c != "espada-truth" and math.isfinite(s.get("throughput", math.nan))
     }
-    if pair is not None and math.isfinite(pair.get("throughput", math.nan)):
-        tps["espada"] = pair["throughput"]
     res["highest_throughput_of_original_uniform2x_entropy_espada"] = (
         bool(max(tps, key=lambda c: tps[c]) == "espada") if len(tps) > 1 and "espada" in tps else None
     )
@@ -848,8 +846,8 @@ def publish_results(
             shutil.copyfile(src, tmp)
             os.replace(tmp, target / name)
     status = Path(root) / STATUS_FILE
+    (dest / "cells").mkdir(parents=True, exist_ok=True)
     if status.is_file():
-        (dest / "cells").mkdir(parents=True, exist_ok=True)
         doc = json.loads(status.read_text())
         try:
             before = json.loads((dest / "cells" / STATUS_FILE).read_text())
@@ -860,7 +858,6 @@ def publish_results(
         tmp = dest / "cells" / f".{STATUS_FILE}.tmp-{os.getpid()}"
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
         os.replace(tmp, dest / "cells" / STATUS_FILE)
-    (dest / "cells").mkdir(parents=True, exist_ok=True)
     _write_text(
         dest / "cells" / PARTS_FILE,
         json.dumps([part.model_dump(mode="json") for part in parts], indent=1) + "\n",

@@ -79,7 +79,7 @@ def commit(dest: Path, done: int, total: int) -> None:
     subprocess.run(["git", "add", "--", str(dest)], check=False)
     changed = subprocess.run(["git", "diff", "--cached", "--quiet", "--", str(dest)], check=False).returncode
     if changed:
-        msg = f"policy matrix results: {done} of {total} cells finished (benchmarks/results/policy_matrix)"
+        msg = f"policy matrix results: {done} of {total} cells finished ({dest})"
         res = subprocess.run(["git", "commit", "-q", "-m", msg, "--", str(dest)], check=False)
         print(f"commit: {'ok' if res.returncode == 0 else 'failed, retried next pass'} ({msg})", flush=True)
 

@@ -115,12 +115,12 @@ def kill_and_check_nothing_survives(run: subprocess.Popen[bytes]) -> None:
 def kill_once_the_server_is_up(run: subprocess.Popen[bytes]) -> None:
     """SIGKILL ``run`` as soon as its temporary Prefect server (a ``uvicorn`` child) is up, and check that
     none of its processes survives."""
+
+    def server_started() -> bool:
+        kids = psutil.Process(run.pid).children(recursive=True)
+        return any("uvicorn" in " ".join(k.cmdline()) for k in kids)
+
     try:
-
-        def server_started() -> bool:
-            kids = psutil.Process(run.pid).children(recursive=True)
-            return any("uvicorn" in " ".join(k.cmdline()) for k in kids)
-
         wait_for(server_started, "the temporary Prefect server to start", proc=run)
         kill_and_check_nothing_survives(run)
     finally:

@@ -19,7 +19,7 @@ labels, ``compile.video: reference`` and ``reencode`` (libsvtav1), in this proce
   the source frame (v3.0: stock ``LeRobotDataset`` on the source; v2.1, which lerobot 0.4.4 does not load:
   PyAV on the source file): the count of exact matches, and re-encoding's mean absolute error (0-255).
 
-Results are printed and written to ``benchmarks/results/compile_video.json``.
+Results are printed and written to ``benchmarks/results/compile_video/results.json``.
 """
 
 from __future__ import annotations
@@ -196,7 +196,7 @@ def main() -> int:
     )
     ap.add_argument("--repeat", type=int, default=5, help="reference runs per dataset (median reported)")
     ap.add_argument("--work", type=Path, default=None)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "compile_video.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "compile_video" / "results.json")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="espada-compile-video-"))
     from tasks.contract import run_stage

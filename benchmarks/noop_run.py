@@ -13,7 +13,7 @@ and then times, alternating, ``--repeats`` unchanged repeats of
 * ``espada --help``: the CLI's start-up;
 
 and whether ``import flows.cli`` (``-X importtime``) loads torch, transformers, lerobot or prefect.
-Wall time is measured around each process. Results: ``benchmarks/results/noop_run.json``.
+Wall time is measured around each process. Results: ``benchmarks/results/noop_run/results.json``.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--baseline", default="a8ed8ff", help="commit to compare with (default: a8ed8ff)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "noop_run.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "noop_run" / "results.json")
     args = ap.parse_args()
     espada = str(BIN / "espada")
     work = Path(tempfile.mkdtemp(prefix="espada-noop-"))

@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/opencv.py --quick        # a few seconds
     .venv/bin/python benchmarks/opencv.py --threads 1    # OpenCV on one thread (PIL and NumPy use one)
 
-The figures are printed and written to ``benchmarks/results/opencv.json`` (``--out``): per row the
+The figures are printed and written to ``benchmarks/results/opencv/results.json`` (``--out``): per row the
 section, the old and new median seconds per item and their ratio.
 
 Each pair runs on the same inputs in the same process, repeats interleaved round-robin so that load from
@@ -173,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="fewer masks, frames and repeats")
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's own)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "opencv.json")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "opencv" / "results.json")
     args = ap.parse_args(argv)
     if args.threads is not None:
         cv2.setNumThreads(args.threads)

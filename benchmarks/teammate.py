@@ -7,7 +7,7 @@ Alice clones this repository (HEAD) into a temporary folder, runs the sample pip
 (``sample.episodes`` from ``--episodes``; everything else is the project's ``params.yaml``), commits
 ``dvc.lock`` and ``dvc push``es to the default remote, which sits beside the clones. Bob, in a sibling
 folder, runs the README's three commands; the script times each, checks that no stage ran (every stage
-``Cached``) and that both ``dvc.lock`` files are byte-identical. Results: ``benchmarks/results/teammate.json``.
+``Cached``) and that both ``dvc.lock`` files are byte-identical. Results: ``benchmarks/results/teammate/results.json``.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def folder_bytes(path: Path) -> int:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=50, help="sample.episodes (default 50, the project's)")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "teammate.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "teammate" / "results.json")
     args = ap.parse_args()
     espada, dvc = str(BIN / "espada"), str(BIN / "dvc")
     side = Path(tempfile.mkdtemp(prefix="espada-teammate-"))

@@ -46,10 +46,16 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
+	$(MAKE) --no-print-directory docs
 
 format: setup
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
+
+# The documentation site (mkdocs.yml, docs/), built with --strict into a git-ignored folder; part of lint.
+.PHONY: docs
+docs: setup
+	$(PY) -m mkdocs build --strict --quiet --site-dir build/site
 
 bench: setup
 	$(PY) benchmarks/reader.py

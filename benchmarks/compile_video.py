@@ -196,7 +196,9 @@ def main() -> int:
     )
     ap.add_argument("--repeat", type=int, default=5, help="reference runs per dataset (median reported)")
     ap.add_argument("--work", type=Path, default=None)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "compile_video" / "results.json")
+    ap.add_argument(
+        "--out", type=Path, default=ROOT / "benchmarks" / "results" / "compile_video" / "results.json"
+    )
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="espada-compile-video-"))
     from tasks.contract import run_stage

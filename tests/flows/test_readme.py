@@ -29,7 +29,11 @@ ROOT = Path(__file__).resolve().parents[2]
 def documents() -> list[Path]:
     """The README, the pages under docs/ (not through the docs/results link) and the results pages."""
     pages = [p for p in (ROOT / "docs").rglob("*.md") if "results" not in p.relative_to(ROOT / "docs").parts]
-    return [ROOT / "README.md", *sorted(pages), *sorted((ROOT / "benchmarks" / "results").glob("*/README.md"))]
+    return [
+        ROOT / "README.md",
+        *sorted(pages),
+        *sorted((ROOT / "benchmarks" / "results").glob("*/README.md")),
+    ]
 
 
 def bash_blocks(path: Path) -> list[str]:
@@ -118,7 +122,9 @@ def test_every_relative_link_of_the_readme_and_the_results_pages_resolves() -> N
         for target in re.findall(r"\]\(([^)\s#]+)(?:#[^)]*)?\)", page.read_text()):
             if re.match(r"[a-z]+:", target):
                 continue  # http:, https:, mailto:
-            assert (page.parent / target).exists(), f"{page.relative_to(ROOT)} links to {target}, which is not there"
+            assert (page.parent / target).exists(), (
+                f"{page.relative_to(ROOT)} links to {target}, which is not there"
+            )
 
 
 def docs_hooks() -> ModuleType:

@@ -1,4 +1,4 @@
-"""Screenshot of a flow run's artifacts in the Prefect UI (for the README), taken in headless Chromium.
+"""Screenshot of a flow run's artifacts in the Prefect UI (docs/guides/prefect.md), taken in headless Chromium.
 
     .venv/bin/python docs/prefect_artifacts.py [--out docs/prefect/artifacts.png]
 

@@ -38,7 +38,7 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
-# The inner loop: everything but the end-to-end tests marked slow (about 1.5 minutes on 2 cores).
+# The inner loop: everything but the end-to-end tests marked slow (counts and times: docs/project/testing.md).
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow" -x
 

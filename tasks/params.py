@@ -385,6 +385,25 @@ class PropagateParams(_Section):
     force_seeds: bool = False
     """Apply gripper-event forcing to the seed episodes too. Off by default: a seed's labels (often a
     person's) come back exactly as given; target episodes are always forced."""
+    min_segment_s: float = Field(0.0, ge=0.0)
+    """Shortest propagated segment, seconds: a shorter span is absorbed by its neighbours, gripper-forced
+    precision winning over casual (:mod:`tasks.propagate.refine`). Seeds keep their labels as given."""
+    combine: Literal["best", "vote"] = "best"
+    """Several seeds: ``best``, each target takes the labels of the seed it aligns with best; ``vote``,
+    every seed votes at every frame, weighted by its local alignment cost (:mod:`tasks.propagate.vote`)."""
+    vote_window_s: float = Field(0.5, gt=0.0)
+    """Window, seconds, over which the local alignment cost behind votes and confidence is averaged."""
+    boundary_events: tuple[Literal["gripper", "speed"], ...] = ()
+    """Move each mapped boundary to the target's signal event of the kind next to the seed's boundary
+    (gripper command onset/end, joint-speed minimum); empty: off (:mod:`tasks.propagate.refine`)."""
+    event_window_s: float = Field(0.3, gt=0.0)
+    """How far, seconds, an event may be from a boundary (seed) and from its predicted place (target)."""
+    method: Literal["dtw", "learned", "dtw+learned"] = "dtw"
+    """``dtw``: the paper's transfer; ``learned``: a frame classifier on the seeds' frames, HMM-smoothed
+    (:mod:`tasks.propagate.learned`); ``dtw+learned``: their probabilities averaged (``learned_weight``)."""
+    learned_model: Literal["gbt", "logreg"] = "gbt"
+    learned_weight: float = Field(0.5, ge=0.0, le=1.0)
+    """``dtw+learned``: the classifier's share of the per-frame precision probability."""
 
     @field_validator("rho")
     @classmethod

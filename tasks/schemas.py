@@ -124,6 +124,13 @@ FRAME_LABELS = pa.schema(
         _f("frame_index", pa.int64()),
         _f("label", pa.string()),
         _f("forced", pa.bool_(), doc="true where gripper-event forcing set precision"),
+        _f(
+            "confidence",
+            pa.float32(),
+            True,
+            "propagate: per-frame label confidence in [0, 1] (1 on seeds and forced frames; "
+            "tasks.propagate.vote); null from writers that have none",
+        ),
     ]
 )
 

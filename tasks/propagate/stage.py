@@ -21,7 +21,16 @@ Beyond the paper, for real teleoperation whose phases differ in timing:
   last width whose widening paid off. A band that clips the true alignment shows as a cost that keeps
   falling; one that already contains it as a plateau.
 * several seed episodes: each target takes the labels of the seed it aligns with best, by the same
-  length-normalised cost.
+  length-normalised cost (``combine: best``), or every seed votes per frame weighted by its local
+  alignment cost (``combine: vote``, :mod:`tasks.propagate.vote`);
+* ``boundary_events``: mapped boundaries move to the target's signal event of the seed boundary's kind
+  (:mod:`tasks.propagate.refine`); ``method: learned`` / ``dtw+learned``: a frame classifier trained on
+  the seeds (:mod:`tasks.propagate.learned`);
+* ``min_segment_s``: after gripper forcing, no target span is shorter than this; ``frame_labels``
+  carries a per-frame ``confidence`` (1 on seeds and forced frames).
+
+Targets are refined in this order: per-seed transfer (and event refinement), combination of seeds
+(and the classifier), gripper forcing, minimum segment length.
 """
 
 from __future__ import annotations
@@ -30,7 +39,7 @@ import logging
 from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -55,15 +64,20 @@ from tasks.params import GripperParams, Params, PropagateParams
 from tasks.progress import progress_bar
 from tasks.propagate.dtw import DTWResult, dtw_path
 from tasks.propagate.features import FeatureStats, episode_features
+from tasks.propagate.learned import FrameClassifier, switch_rate, viterbi_smooth
+from tasks.propagate.refine import absorb_short_runs, refine_boundary, signal_events
 from tasks.propagate.seeds import read_seed_labels
 from tasks.propagate.transfer import MappedSegment, index_map, mapped_codes, transfer_segments
+from tasks.propagate.vote import local_cost, quality, vote
 from tasks.schemas import FRAME_LABELS_FILE, LABELS, SEGMENTS, SEGMENTS_FILE, TableWriter, conform
-from tasks.segments import Segment, codes_to_segments
+from tasks.segments import PRECISION, Segment, codes_to_segments, segments_to_codes
 
 log = logging.getLogger(__name__)
 
 AUTO_RHO_START = 0.05
 AUTO_RHO_GROWTH = 1.5
+DEFAULT_FPS = 30.0
+"""Frame rate assumed for the settings in seconds when the caller gives none."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +85,12 @@ class Seed:
     episode: int
     features: np.ndarray
     segments: list[Segment]
+    events: dict[str, np.ndarray] = field(default_factory=dict)
+    """Signal events of the seed episode by kind (``boundary_events``; :func:`seed_events`)."""
+
+    @property
+    def codes(self) -> np.ndarray:
+        return segments_to_codes(self.segments, self.features.shape[0])
 
 
 @dataclass(frozen=True)
@@ -84,6 +104,8 @@ class EpisodeResult:
     segments: list[MappedSegment]
     codes: np.ndarray
     forced: np.ndarray
+    confidence: np.ndarray | None = None
+    """Per-frame confidence in ``[0, 1]`` (:mod:`tasks.propagate.vote`); ``None``: 1 everywhere."""
 
 
 def mean_sq_cost(res: DTWResult) -> float:
@@ -108,6 +130,54 @@ def align(seed: np.ndarray, target: np.ndarray, params: PropagateParams) -> tupl
     return best, best_rho
 
 
+def seed_events(
+    gripper: np.ndarray | None,
+    state: np.ndarray | None,
+    params: PropagateParams,
+    forcing: GripperParams,
+    fps: float | None,
+) -> dict[str, np.ndarray]:
+    """Signal events of one episode for ``params.boundary_events`` (:func:`tasks.propagate.refine.signal_events`)."""
+    if not params.boundary_events:
+        return {}
+    return signal_events(
+        params.boundary_events,
+        fps or DEFAULT_FPS,
+        gripper,
+        state,
+        forcing.lookahead,
+        forcing.threshold,
+        forcing.eps,
+    )
+
+
+def _refine_segments(
+    segs: list[MappedSegment],
+    seed: Seed,
+    target_events: dict[str, np.ndarray],
+    window: int,
+    tk: int,
+) -> list[MappedSegment]:
+    """Each internal mapped boundary moved to its matching target event, kept in order and non-empty."""
+    moved: dict[int, int] = {}
+    for s in segs:
+        for sb, tb in ((s.seed_start, s.start), (s.seed_end, s.end)):
+            if 0 < tb < tk and sb not in moved:
+                moved[sb] = refine_boundary(sb, tb, seed.events, target_events, window, tk)
+    out: list[MappedSegment] = []
+    cursor = 0
+    for s in segs:
+        start = max(moved.get(s.seed_start, s.start) if s.start > 0 else 0, cursor)
+        end = moved.get(s.seed_end, s.end) if s.end < tk else tk
+        if end <= start:
+            continue
+        snap_a = s.snap_start + (start - s.start)
+        snap_b = s.snap_end + (end - s.end)
+        out.append(MappedSegment(start, end, s.label, snap_a, snap_b, s.seed_start, s.seed_end))
+        cursor = end
+    return out
+
+
 def propagate_episode(
     seeds: Sequence[Seed],
     features: np.ndarray,
@@ -116,37 +186,72 @@ def propagate_episode(
     params: PropagateParams,
     forcing: GripperParams,
     fps: float | None = None,
+    state: np.ndarray | None = None,
+    classifier: FrameClassifier | None = None,
 ) -> EpisodeResult:
-    """Labels of one target episode from the best-aligned seed, then gripper-event forcing (a seed keeps
-    its own labels untouched unless ``params.force_seeds``)."""
+    """Labels of one target episode from the seeds (module docstring: transfer, combination, forcing,
+    minimum length); a seed keeps its own labels untouched unless ``params.force_seeds``.
+
+    ``state`` (joint positions) is needed for ``boundary_events: [speed]``; ``classifier`` for
+    ``method: learned`` / ``dtw+learned``."""
     tk = features.shape[0]
+    rate = fps or DEFAULT_FPS
     own = next((s for s in seeds if s.episode == episode), None)
+    p_prec: np.ndarray | None = None
+    qual = np.ones(tk)
     if own is not None:  # a seed keeps its own labels
         segs = [MappedSegment(s.start, s.end, s.label, 0, 0, s.start, s.end) for s in own.segments]
         best_seed, cost, rho = own.episode, 0.0, None
     elif tk < 2 * params.snap_pool or tk < 2:
         log.warning("episode %d: %d frames, too short to align; labelled precision throughout", episode, tk)
         segs, best_seed, cost, rho = [], seeds[0].episode, float("nan"), None
+        qual = np.zeros(tk)
     else:
-        best: tuple[float, Seed, DTWResult, float] | None = None
+        target_events = seed_events(gripper, state, params, forcing, fps)
+        window = max(1, round(params.vote_window_s * rate))
+        ev_window = max(1, round(params.event_window_s * rate))
+        per_seed = []
         for seed in seeds:
             res, used_rho = align(seed.features, features, params)
-            score = mean_sq_cost(res)
-            if best is None or score < best[0]:
-                best = (score, seed, res, used_rho)
-        assert best is not None
-        _, seed, res, rho = best
-        m = index_map(res.path, seed.features.shape[0], tk)
-        segs = transfer_segments(
-            seed.segments, m, seed.features, features, params.snap_window, params.snap_pool
-        )
-        best_seed, cost = seed.episode, mean_sq_cost(res)  # the cost the seed was chosen by
-    codes = mapped_codes(segs, tk)
+            m = index_map(res.path, seed.features.shape[0], tk)
+            ss = transfer_segments(
+                seed.segments, m, seed.features, features, params.snap_window, params.snap_pool
+            )
+            if target_events:
+                ss = _refine_segments(ss, seed, target_events, ev_window, tk)
+            c = local_cost(seed.features, features, res.path, window)
+            per_seed.append((mean_sq_cost(res), seed, used_rho, ss, mapped_codes(ss, tk), c))
+        score, seed, rho, segs, best_codes, best_c = min(per_seed, key=lambda r: r[0])
+        best_seed, cost = seed.episode, score  # the cost the best seed was chosen by
+        if params.combine == "vote" and len(per_seed) > 1:
+            _, _, p_prec = vote([r[4] for r in per_seed], [r[5] for r in per_seed], features.shape[1])
+            qual = quality(np.min([r[5] for r in per_seed], axis=0), features.shape[1])
+        else:
+            p_prec = (best_codes == PRECISION).astype(np.float64)
+            qual = quality(best_c, features.shape[1])
+        if params.method != "dtw":
+            if classifier is None:
+                raise ValueError(f"propagate.method={params.method!r} needs a classifier trained on the seeds")
+            p_clf = classifier.predict_proba(features)
+            w = 1.0 if params.method == "learned" else params.learned_weight
+            p_prec = (1.0 - w) * p_prec + w * p_clf
+            switch = switch_rate([s.codes for s in seeds])
+            segs_codes = viterbi_smooth(p_prec, switch)
+        else:
+            segs_codes = np.where(p_prec >= 0.5, PRECISION, 1 - PRECISION).astype(np.int8)
+    codes = mapped_codes(segs, tk) if p_prec is None else segs_codes
     if own is not None and not params.force_seeds:
-        return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, np.zeros(tk, dtype=bool))
+        ones = np.ones(tk)
+        return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, np.zeros(tk, dtype=bool), ones)
     windows = gripper_forcing_windows(gripper, forcing, fps)
     codes, forced = force_precision(codes, windows)
-    return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, forced)
+    if own is None:
+        codes = absorb_short_runs(codes, forced, round(params.min_segment_s * rate))
+    if p_prec is None:
+        p_prec = (codes == PRECISION).astype(np.float64)
+    agreement = np.where(codes == PRECISION, p_prec, 1.0 - p_prec)
+    confidence = np.where(forced, 1.0, agreement * qual)
+    return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, forced, confidence)
 
 
 def _episode_tables(r: EpisodeResult) -> tuple[pa.Table, pa.Table]:
@@ -193,6 +298,9 @@ def _episode_tables(r: EpisodeResult) -> tuple[pa.Table, pa.Table]:
             "frame_index": pa.array(np.arange(r.length, dtype=np.int64)),
             "label": pa.array(labels.tolist(), pa.string()),
             "forced": pa.array(r.forced),
+            "confidence": pa.array(
+                (np.ones(r.length) if r.confidence is None else r.confidence).astype(np.float32)
+            ),
         }
     )
     return conform(seg, SEGMENTS, "propagate segments"), frames
@@ -207,9 +315,58 @@ def fit_stats(reader: DatasetReader, params: PropagateParams) -> FeatureStats:
     return FeatureStats.fit(_features(ep, params) for ep in reader.iter_episodes())
 
 
+@dataclass(frozen=True)
+class Propagator:
+    """Everything a target episode's labels depend on, built once per run: z-scoring statistics, the
+    seeds (features, segments, events), the gripper normalisation and, for ``method: learned`` /
+    ``dtw+learned``, the classifier trained on the seeds. ``episode(ep)`` labels one episode."""
+
+    params: Params
+    stats: FeatureStats
+    seeds: list[Seed]
+    dims: tuple[int, ...]
+    g_range: tuple[np.ndarray, np.ndarray]
+    hands: list[list[int]]
+    fps: float
+    classifier: FrameClassifier | None
+
+    @classmethod
+    def build(
+        cls,
+        reader: DatasetReader,
+        seed_segments: dict[int, list[Segment]],
+        params: Params,
+        stats: FeatureStats | None = None,
+    ) -> Propagator:
+        pp, forcing = params.propagate, params.gripper
+        stats = stats if stats is not None else fit_stats(reader, pp)
+        dims = gripper_dims(reader.info, forcing.dims)
+        g_range = gripper_range(reader, dims)
+        hands = gripper_groups(reader.info, dims)
+        fps = float(reader.info.fps)
+        seeds = []
+        for ep, segs in sorted(seed_segments.items()):
+            e = reader.read_episode(ep)
+            g = hand_signal(normalise_gripper(e.action[:, list(dims)], *g_range), hands)
+            events = seed_events(g, e.state, pp, forcing, fps)
+            seeds.append(Seed(ep, stats.apply(_features(e, pp)), segs, events))
+        classifier = None
+        if pp.method != "dtw":
+            classifier = FrameClassifier.fit([(s.features, s.codes) for s in seeds], pp.learned_model)
+        return cls(params, stats, seeds, tuple(dims), g_range, hands, fps, classifier)
+
+    def episode(self, ep: Episode) -> EpisodeResult:
+        pp = self.params.propagate
+        x = self.stats.apply(_features(ep, pp))
+        g = hand_signal(normalise_gripper(ep.action[:, list(self.dims)], *self.g_range), self.hands)
+        return propagate_episode(
+            self.seeds, x, ep.index, g, pp, self.params.gripper, self.fps, ep.state, self.classifier
+        )
+
+
 def propagate_labels(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
     """Propagate the seed labels to ``--episodes`` (default: all) of the dataset into ``out_dir``."""
-    pp, forcing = params.propagate, params.gripper
+    pp = params.propagate
     dataset, seed_labels = inputs["dataset"], inputs["seed_labels"]
     reader = DatasetReader(dataset)
     lengths = {i: m.length for i, m in reader.episodes.items()}
@@ -226,19 +383,9 @@ def propagate_labels(inputs: StageInputs, params: Params, out_dir: Path) -> Stag
     for ep in targets:
         reader.episode(ep)  # existence check with a clear message
 
-    stats = fit_stats(reader, pp)
-    seeds = [
-        Seed(ep, stats.apply(_features(reader.read_episode(ep), pp)), segs)
-        for ep, segs in sorted(seed_segments.items())
-    ]
-    dims = gripper_dims(reader.info, forcing.dims)
-    g_range = gripper_range(reader, dims)
-    hands = gripper_groups(reader.info, dims)
-
-    def work(ep: Episode) -> EpisodeResult:
-        x = stats.apply(_features(ep, pp))
-        g = hand_signal(normalise_gripper(ep.action[:, list(dims)], *g_range), hands)
-        return propagate_episode(seeds, x, ep.index, g, pp, forcing, reader.info.fps)
+    prop = Propagator.build(reader, seed_segments, params)
+    dims = prop.dims
+    work = prop.episode
 
     seg_w = TableWriter(out_dir / SEGMENTS_FILE, "segments")
     lab_w = TableWriter(out_dir / FRAME_LABELS_FILE, "frame_labels")

@@ -1,16 +1,23 @@
-"""Label propagation on real teleoperation: the G1 dataset against hand labels.
+"""Label propagation on real teleoperation: the G1 dataset against hand labels (issue 30's protocol).
 
-    .venv/bin/python benchmarks/g1_propagation.py [--dataset ../shared/datasets/g1_pick_bottle] [--out data/bench/g1]
+    nice -n 10 .venv/bin/python benchmarks/g1_propagation.py [--dataset ../shared/datasets/g1_pick_bottle]
+        [--out data/bench/g1] [--results benchmarks/results/labels] [--settings NAME,NAME]
 
 Ground truth: benchmarks/data/g1_hand_labels.csv (episodes 1, 2, 4, 5; see benchmarks/data/README.md).
-For every way of choosing seeds among the labelled episodes it propagates from the seeds to the other
-labelled episodes and scores the result with the segmentation metrics:
+Every setting (today's default, each option of items 1-4 alone, the new default) is run through the
+propagate stage's own code (:class:`tasks.propagate.stage.Propagator`) under one protocol:
 
-- one seed, fixed band (rho = 0.08, the paper's default) vs ``rho: auto``;
-- two seeds (each target takes the labels of the seed it aligns with best) vs one seed, on the same
-  targets;
+- ``one seed``: each labelled episode seeds the other three (12 seed/target pairs);
+- ``two seeds``: each pair of labelled episodes seeds the other two (12 pairs);
+- ``one + suggested``: each seed plus the second seed the studio would suggest from the one-seed run
+  (the other labelled episode with the lowest mean confidence), scored on the remaining two (8 pairs);
+  ``one + costliest`` the same with today's suggestion (the highest alignment cost).
 
-then propagates one seed to all 100 episodes end to end (timed) and writes the timelines PNG.
+Reported per protocol: frame accuracy, macro segment IoU, boundary MAE (frames), slivers (predicted
+segments shorter than 0.2 s) and the shortest predicted segment. Then the new default propagates
+seed episode 1 to all 100 episodes through the stage itself (timed), checks that the seed's labels come
+back byte for byte and that no target segment is shorter than ``min_segment_s``, and draws the
+timelines.
 """
 
 from __future__ import annotations
@@ -20,16 +27,26 @@ import itertools
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
 
 from tasks.contract import run_stage
 from tasks.dataset.reader import DatasetReader
-from tasks.evaluate.segments import episode_metrics
+from tasks.evaluate.propagation import (
+    NEW_DEFAULT,
+    SETTINGS,
+    params_of,
+    propagate_targets,
+    score_targets,
+    summarise,
+    write_results,
+)
 from tasks.params import Params, PropagateParams
+from tasks.propagate.stage import fit_stats
 from tasks.schemas import read_table
-from tasks.segments import Segment, table_segments
+from tasks.segments import Segment, merge_adjacent, table_segments
 
 ROOT = Path(__file__).resolve().parents[1]
 LABELS = ROOT / "benchmarks" / "data" / "g1_hand_labels.csv"
@@ -42,28 +59,77 @@ def hand_labels() -> dict[int, list[Segment]]:
     return out
 
 
-def run(
-    dataset: Path, work: Path, seeds: tuple[int, ...], targets: list[int], params: PropagateParams
-) -> dict[int, dict]:
-    truth = hand_labels()
-    work.mkdir(parents=True, exist_ok=True)
-    seed_file = work / f"seed_{'_'.join(map(str, seeds))}.csv"
-    pl.read_csv(LABELS).filter(pl.col("episode_index").is_in(list(seeds))).write_csv(seed_file)
-    out = work / f"out_{'_'.join(map(str, seeds))}_{params.rho}"
-    run_stage(
-        "propagate", {"dataset": dataset, "seed_labels": seed_file}, Params(propagate=params), out, targets
-    )
-    pred = table_segments(read_table(out / "segments.parquet", "segments"))
-    return {ep: episode_metrics(pred[ep], truth[ep], max(s.end for s in truth[ep])) for ep in targets}
-
-
-def summarise(results: list[dict[int, dict]]) -> dict[str, float]:
-    rows = [m for r in results for m in r.values()]
+def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]], params: Params) -> dict:
+    labelled = sorted(truth)
+    fps = float(reader.info.fps)
+    one, by_conf, by_cost = [], {}, {}
+    for s in labelled:
+        others = [t for t in labelled if t != s]
+        labels = propagate_targets(reader, {s: truth[s]}, params, others, stats)
+        one += score_targets(labels, truth, fps)
+        by_conf[s] = min(others, key=lambda t: (float(np.mean(labels[t].confidence)), t))  # type: ignore[arg-type]
+        by_cost[s] = max(others, key=lambda t: (labels[t].cost, -t))
+    two = []
+    for pair in itertools.combinations(labelled, 2):
+        targets = [t for t in labelled if t not in pair]
+        labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats)
+        two += score_targets(labels, truth, fps)
+    suggested: dict[str, list] = {"one + suggested": [], "one + costliest": []}
+    for name, pick in (("one + suggested", by_conf), ("one + costliest", by_cost)):
+        for s in labelled:
+            pair = (s, pick[s])
+            targets = [t for t in labelled if t not in pair]
+            labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats)
+            suggested[name] += score_targets(labels, truth, fps)
     return {
-        "frame_accuracy": float(np.mean([m["frame_accuracy"] for m in rows])),
-        "segment_iou": float(np.mean([m["segment_iou"] for m in rows])),
-        "boundary_mae": float(np.mean([m["boundary_mae"] for m in rows])),
-        "pairs": len(rows),
+        "one seed": summarise(one),
+        "two seeds": summarise(two),
+        **{k: summarise(v) for k, v in suggested.items()},
+        "suggestions": {"confidence": by_conf, "cost": by_cost},
+    }
+
+
+PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + costliest")
+
+
+def print_table(table: dict[str, dict]) -> None:
+    print(
+        f"{'setting':<30} {'protocol':<16} {'frame acc':>9} {'seg IoU':>8} {'bnd MAE':>8} {'sliv':>5} {'short':>5}"
+    )
+    for name, res in table.items():
+        for proto in PROTOCOLS:
+            if proto in res:
+                r = res[proto]
+                print(
+                    f"{name:<30} {proto:<16} {r['frame_accuracy']:9.3f} {r['segment_iou']:8.3f} "
+                    f"{r['boundary_mae']:8.1f} {r['slivers']:5d} {r['shortest']:5d}"
+                )
+
+
+def end_to_end(dataset: Path, out: Path, truth: dict[int, list[Segment]]) -> dict[str, Any]:
+    """Seed episode 1 -> all episodes through the stage with the current defaults; the checks."""
+    out.mkdir(parents=True, exist_ok=True)
+    seed_file = out / "seed_1.csv"
+    pl.read_csv(LABELS).filter(pl.col("episode_index") == 1).write_csv(seed_file)
+    params = Params()
+    t = time.perf_counter()
+    man = run_stage(
+        "propagate", {"dataset": dataset, "seed_labels": seed_file}, params, out / "all_from_1", force=True
+    ).manifest
+    dt = time.perf_counter() - t
+    pred = table_segments(read_table(out / "all_from_1" / "segments.parquet", "segments"))
+    fps = float(DatasetReader(dataset).info.fps)
+    min_len = round(params.propagate.min_segment_s * fps)
+    seed_back = [(s.start, s.end, s.label) for s in pred[1]] == [(s.start, s.end, s.label) for s in truth[1]]
+    shortest = min(s.length for ep, segs in pred.items() if ep != 1 for s in merge_adjacent(segs))
+    return {
+        "episodes": len(pred),
+        "seconds": dt,
+        "precision_fraction": man.metrics["precision_fraction"],
+        "seed_labels_back_exactly": seed_back,
+        "min_segment_frames": min_len,
+        "shortest_target_segment": shortest,
+        "no_segment_below_minimum": shortest >= min_len,
     }
 
 
@@ -71,54 +137,36 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", type=Path, default=ROOT.parent / "shared/datasets/g1_pick_bottle")
     ap.add_argument("--out", type=Path, default=ROOT / "data/bench/g1")
+    ap.add_argument("--results", type=Path, default=ROOT / "benchmarks/results/labels")
+    ap.add_argument("--settings", default=None, help="comma-separated setting names (default: all)")
     args = ap.parse_args()
-    labelled = sorted(hand_labels())
-    table: dict[str, dict[str, float]] = {}
-
-    for name, params in (
-        ("one seed, rho=0.08", PropagateParams(rho=0.08)),
-        ("one seed, rho=auto", PropagateParams(rho="auto")),
-    ):
-        res = [run(args.dataset, args.out, (s,), [t for t in labelled if t != s], params) for s in labelled]
-        table[name] = summarise(res)
-
-    # Same targets for one and two seeds: for each pair of seeds, the other two episodes.
-    for rho in (0.08, "auto"):
-        params = PropagateParams(rho=rho)
-        single, double = [], []
-        for pair in itertools.combinations(labelled, 2):
-            targets = [t for t in labelled if t not in pair]
-            double.append(run(args.dataset, args.out, pair, targets, params))
-            single.extend(run(args.dataset, args.out, (s,), targets, params) for s in pair)
-        table[f"two seeds, rho={rho}"] = summarise(double)
-        table[f"one seed (same targets), rho={rho}"] = summarise(single)
-
-    print(
-        f"\nG1 propagation against hand labels ({LABELS.name}); targets are labelled episodes other than the seeds"
-    )
-    print(f"{'setting':<36} {'frame acc':>9} {'seg IoU':>8} {'bnd MAE':>8} {'pairs':>6}")
-    for name, s in table.items():
-        print(
-            f"{name:<36} {s['frame_accuracy']:9.3f} {s['segment_iou']:8.3f} {s['boundary_mae']:8.1f} {s['pairs']:6d}"
+    truth = hand_labels()
+    reader = DatasetReader(args.dataset)
+    stats = fit_stats(reader, PropagateParams())
+    chosen = list(SETTINGS) if args.settings is None else args.settings.split(",")
+    table: dict[str, dict] = {}
+    for name in [*chosen, NEW_DEFAULT]:
+        t = time.perf_counter()
+        table[name] = evaluate(
+            reader, stats, truth, params_of(None if name == NEW_DEFAULT else SETTINGS[name])
         )
-
-    # End to end: one hand-labelled seed to all 100 episodes.
-    seed_file = args.out / "seed_1.csv"
-    t = time.perf_counter()
-    man = run_stage(
-        "propagate",
-        {"dataset": args.dataset, "seed_labels": seed_file},
-        Params(propagate=PropagateParams(rho="auto")),
-        args.out / "all_from_1",
-        force=True,
-    ).manifest
-    dt = time.perf_counter() - t
-    n = DatasetReader(args.dataset).summary()["episodes"]
+        print(f"{name}: {time.perf_counter() - t:.1f} s", flush=True)
+    table[NEW_DEFAULT]["params"] = Params().propagate.model_dump(mode="json")
+    print(f"\nG1 propagation against hand labels ({LABELS.name})")
+    print_table(table)
+    e2e = end_to_end(args.dataset, args.out, truth)
     print(
-        f"\nseed episode 1 -> all {n} episodes (rho=auto): {dt:.2f} s, precision fraction "
-        f"{man.metrics['precision_fraction']:.3f}, mean normalised DTW cost {man.metrics['dtw_cost_mean']:.4f}"
+        f"\nseed episode 1 -> all {e2e['episodes']} episodes (new default, through the stage): {json.dumps(e2e)}"
     )
-    if True:
+    table[NEW_DEFAULT]["end_to_end"] = e2e
+    if args.settings is None:
+        write_results(
+            table,
+            args.results,
+            "g1",
+            "G1 propagation against hand labels (benchmarks/g1_propagation.py)",
+            PROTOCOLS,
+        )
         from tasks.evaluate.segments_plot import plot_segments
         from tasks.schemas import write_table
         from tasks.segments import segments_table
@@ -127,16 +175,15 @@ def main() -> None:
         import pyarrow as pa
 
         write_table(
-            pa.concat_tables([segments_table(ep, segs, "manual") for ep, segs in hand_labels().items()]),
+            pa.concat_tables([segments_table(ep, segs, "manual") for ep, segs in truth.items()]),
             truth_pq,
             "segments",
         )
-        png = args.out / "g1_timelines.png"
+        png = args.results / "g1_timelines.png"
         plot_segments(
             args.out / "all_from_1" / "segments.parquet", png, truth=truth_pq, episodes=[1, 2, 4, 5]
         )
-        print(f"timelines: {png}")
-    (args.out / "g1_propagation.json").write_text(json.dumps(table, indent=2))
+        print(f"results: {args.results}")
 
 
 if __name__ == "__main__":

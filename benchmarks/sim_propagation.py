@@ -1,92 +1,140 @@
-"""Propagation accuracy on the simulated sample, against the simulator's ground truth.
+"""Propagation accuracy on the simulator against its ground truth (issue 30's protocol).
 
-    .venv/bin/python benchmarks/sim_propagation.py [--episodes 50] [--tasks transfer_cube,insertion]
+    nice -n 10 .venv/bin/python benchmarks/sim_propagation.py [--episodes 50] [--results benchmarks/results/labels]
+        [--settings NAME,NAME] [--datasets NAME,NAME]
 
-For each task it generates (or reuses) `espada sample aloha --episodes N --seed 0 --jitter 0.3` under
-data/bench/sim_<task>, then propagates from episode 0 to the other N-1 episodes, seeding episode 0
-(a) with its ground truth (sim/phases.parquet) and (b) with the `rules` segmenter on world-frame
-oracle relations, for the paper's fixed band (rho = 0.08) and for `rho: auto`, and reports the mean
-frame accuracy and boundary MAE over the N-1 targets. Gripper-event forcing is on, as in the stage.
+Datasets (generated once under data/bench/, then reused): ``espada sample aloha --episodes N --seed 0``
+for transfer_cube and insertion at jitter 0.3 and 0.5, and a variant no setting was tuned on
+(transfer_cube, sample seed 11, jitter 0.4, pose noise 0.05). Seeds: the ``rules`` segmenter on
+world-frame oracle relations for episode 0 (one seed, the other N-1 episodes are targets) and for
+episodes 0 and 1 (two seeds, N-2 targets); episode 0's ground truth as a seed for reference. Every
+setting of :data:`tasks.evaluate.propagation.SETTINGS` and the new default run through the propagate
+stage's own code (:class:`tasks.propagate.stage.Propagator`); reported: frame accuracy, macro segment
+IoU, boundary MAE (frames), slivers (segments shorter than 0.2 s) and the shortest segment (frames).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
+from typing import Any
 
-import numpy as np
 import pyarrow.compute as pc
 
 from tasks.contract import run_stage
-from tasks.evaluate.segments import episode_metrics
+from tasks.dataset.reader import DatasetReader
+from tasks.evaluate.propagation import (
+    NEW_DEFAULT,
+    SETTINGS,
+    params_of,
+    propagate_targets,
+    score_targets,
+    summarise,
+    write_results,
+)
 from tasks.params import Params, PropagateParams, SampleParams
+from tasks.propagate.stage import fit_stats
 from tasks.schemas import read_table, write_table
 from tasks.segments import table_segments
 
 ROOT = Path(__file__).resolve().parents[1]
 
+DATASETS: dict[str, dict[str, Any]] = {
+    "transfer_cube j0.3": {"task": "transfer_cube", "jitter": 0.3},
+    "insertion j0.3": {"task": "insertion", "jitter": 0.3},
+    "transfer_cube j0.5": {"task": "transfer_cube", "jitter": 0.5},
+    "insertion j0.5": {"task": "insertion", "jitter": 0.5},
+    "variant transfer_cube s11 j0.4 pn0.05": {
+        "task": "transfer_cube",
+        "jitter": 0.4,
+        "seed": 11,
+        "pose_noise": 0.05,
+    },
+}
+TWO_SEED_SETTINGS = ("today (best seed)", "2 vote")
 
-def sample(task: str, episodes: int) -> Path:
-    out = ROOT / "data" / "bench" / f"sim_{task}_{episodes}"
+
+def dataset_dir(spec: dict[str, Any], episodes: int) -> Path:
+    task, jitter = spec["task"], spec["jitter"]
+    if "seed" in spec:
+        name = f"sim_variant_{task}_s{spec['seed']}_j{jitter}_pn{spec['pose_noise']}"
+    else:
+        name = f"sim_{task}_{episodes}" + ("" if jitter == 0.3 else f"_j{jitter}")
+    return ROOT / "data" / "bench" / name
+
+
+def sample(spec: dict[str, Any], episodes: int) -> Path:
+    out = dataset_dir(spec, episodes)
     if not (out / "sim" / "phases.parquet").is_file():
-        sp = SampleParams(task=task, episodes=episodes, seed=0, jitter=0.3)  # type: ignore[arg-type]
-        run_stage("sample", {}, Params(sample=sp), out)
+        sp = SampleParams(episodes=episodes, **{"seed": 0, **spec})
+        run_stage("sample", {}, Params(sample=sp), out, force=True)
     return out
 
 
-def rules_seed(dataset: Path, work: Path) -> Path:
+def rules_seed(dataset: Path, work: Path, episode: int) -> Path:
     run_stage("relations", {"dataset": dataset}, Params(), work / "relations")
-    run_stage(
-        "seed_labels", {"dataset": dataset, "relations": work / "relations"}, Params(), work / "seed_labels"
-    )
-    return work / "seed_labels" / "segments.parquet"
-
-
-def score(pred: Path, truth: Path, skip: int) -> tuple[float, float]:
-    p = table_segments(read_table(pred, "segments"))
-    t = table_segments(read_table(truth, "segments"))
-    ms = [episode_metrics(p[e], t[e], max(s.end for s in t[e])) for e in sorted(p) if e != skip]
-    return float(np.mean([m["frame_accuracy"] for m in ms])), float(np.mean([m["boundary_mae"] for m in ms]))
+    out = work / f"seed_labels_{episode}"
+    params = Params.model_validate({"seed_labels": {"seed_episode": episode}})
+    run_stage("seed_labels", {"dataset": dataset, "relations": work / "relations"}, params, out)
+    return out / "segments.parquet"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--tasks", default="transfer_cube,insertion")
+    ap.add_argument("--results", type=Path, default=ROOT / "benchmarks/results/labels")
+    ap.add_argument("--settings", default=None, help="comma-separated setting names (default: all)")
+    ap.add_argument("--datasets", default=None, help="comma-separated dataset names (default: all)")
     args = ap.parse_args()
-    rows = []
-    for task in args.tasks.split(","):
-        ds = sample(task, args.episodes)
-        work = ROOT / "data" / "bench" / f"prop_{task}_{args.episodes}"
-        truth = ds / "sim" / "phases.parquet"
+    chosen = list(SETTINGS) if args.settings is None else args.settings.split(",")
+    names = list(DATASETS) if args.datasets is None else args.datasets.split(",")
+    table: dict[str, dict] = {}
+    for dname in names:
+        ds = sample(DATASETS[dname], args.episodes)
+        work = ROOT / "data" / "bench" / f"prop_{ds.name}"
+        truth_tab = read_table(ds / "sim" / "phases.parquet", "segments")
+        truth = table_segments(truth_tab)
         gt_seed = work / "gt_seed.parquet"
-        phases = read_table(truth, "segments")
-        write_table(phases.filter(pc.equal(phases["episode_index"], 0)), gt_seed, "segments")
-        seeds = {"ground truth": gt_seed, "rules": rules_seed(ds, work)}
-        for seed_name, seed in seeds.items():
-            acc0, _ = score(seed, truth, skip=-1)
-            for rho in (0.08, "auto"):
-                out = work / f"{seed_name.replace(' ', '_')}_{rho}"
-                t = time.perf_counter()
-                run_stage(
-                    "propagate",
-                    {"dataset": ds, "seed_labels": seed},
-                    Params(propagate=PropagateParams(rho=rho)),
-                    out,
-                    force=True,
+        write_table(truth_tab.filter(pc.equal(truth_tab["episode_index"], 0)), gt_seed, "segments")
+        rules = {ep: table_segments(read_table(rules_seed(ds, work, ep), "segments"))[ep] for ep in (0, 1)}
+        reader = DatasetReader(ds)
+        fps = float(reader.info.fps)
+        stats = fit_stats(reader, PropagateParams())
+        eps = reader.episode_indices
+        for sname in [*chosen, NEW_DEFAULT]:
+            params = params_of(None if sname == NEW_DEFAULT else SETTINGS[sname])
+            t = time.perf_counter()
+            res: dict[str, Any] = {}
+            runs = {"rules seed": ({0: rules[0]}, eps[1:])}
+            if sname in (*TWO_SEED_SETTINGS, NEW_DEFAULT):
+                runs["two rules seeds"] = ({0: rules[0], 1: rules[1]}, eps[2:])
+            if sname in ("today (best seed)", NEW_DEFAULT):
+                runs["truth seed"] = ({0: truth[0]}, eps[1:])
+            for proto, (seeds, targets) in runs.items():
+                labels = propagate_targets(reader, seeds, params, targets, stats)
+                res[proto] = summarise(score_targets(labels, truth, fps))
+            table[f"{dname} | {sname}"] = res
+            print(f"{dname} | {sname}: {time.perf_counter() - t:.1f} s", flush=True)
+            for proto, r in res.items():
+                print(
+                    f"    {proto:<16} acc {r['frame_accuracy']:.3f} IoU {r['segment_iou']:.3f} "
+                    f"MAE {r['boundary_mae']:.1f} slivers {r['slivers']} shortest {r['shortest']}",
+                    flush=True,
                 )
-                dt = time.perf_counter() - t
-                acc, mae = score(out / "segments.parquet", truth, skip=0)
-                rows.append((task, seed_name, acc0, rho, acc, mae, dt))
-    print(
-        f"\npropagation from episode 0 to the other {args.episodes - 1} (jitter 0.3), against sim/phases.parquet"
-    )
-    print(
-        f"{'task':<14} {'seed':<13} {'seed acc':>8} {'rho':>5} {'frame acc':>9} {'bnd MAE':>8} {'seconds':>8}"
-    )
-    for task, seed_name, acc0, rho, acc, mae, dt in rows:
-        print(f"{task:<14} {seed_name:<13} {acc0:8.3f} {rho!s:>5} {acc:9.3f} {mae:8.2f} {dt:8.2f}")
+    if args.settings is None and args.datasets is None:
+        write_results(
+            table,
+            args.results,
+            "sim",
+            "Simulator propagation against sim/phases.parquet (benchmarks/sim_propagation.py)",
+            protocols=("rules seed", "two rules seeds", "truth seed"),
+        )
+        (args.results / "sim_default_params.json").write_text(
+            json.dumps(Params().propagate.model_dump(mode="json"), indent=2)
+        )
+        print(f"results: {args.results}")
 
 
 if __name__ == "__main__":

@@ -114,9 +114,12 @@ stages:
     - tasks/propagate/__init__.py
     - tasks/propagate/dtw.py
     - tasks/propagate/features.py
+    - tasks/propagate/learned.py
+    - tasks/propagate/refine.py
     - tasks/propagate/seeds.py
     - tasks/propagate/stage.py
     - tasks/propagate/transfer.py
+    - tasks/propagate/vote.py
     - tasks/schemas.py
     - tasks/segments.py
     - tasks/stages.py

@@ -25,6 +25,7 @@ gripper:             # gripper-event precision forcing (paper §C); seed_labels 
 propagate:
   rho: auto          # band half-width b = floor(rho * max(T0, Tk)); a number (paper: 0.08) or "auto"
   snap_window: 12    # W: boundary snapping window, frames
+  min_segment_s: 0.2 # shortest propagated segment, seconds (shorter spans are absorbed)
 
 compile:
   factors:

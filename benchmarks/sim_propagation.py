@@ -8,7 +8,7 @@ for transfer_cube and insertion at jitter 0.3 and 0.5, and a variant no setting 
 (transfer_cube, sample seed 11, jitter 0.4, pose noise 0.05). Seeds: the ``rules`` segmenter on
 world-frame oracle relations for episode 0 (one seed, the other N-1 episodes are targets) and for
 episodes 0 and 1 (two seeds, N-2 targets); episode 0's ground truth as a seed for reference. Every
-setting of :data:`tasks.evaluate.propagation.SETTINGS` and the new default run through the propagate
+setting of :data:`tasks.evaluate.propagation.SIM_SETTINGS` and the new default run through the propagate
 stage's own code (:class:`tasks.propagate.stage.Propagator`); reported: frame accuracy, macro segment
 IoU, boundary MAE (frames), slivers (segments shorter than 0.2 s) and the shortest segment (frames).
 """
@@ -28,6 +28,7 @@ from tasks.dataset.reader import DatasetReader
 from tasks.evaluate.propagation import (
     NEW_DEFAULT,
     SETTINGS,
+    SIM_SETTINGS,
     params_of,
     propagate_targets,
     score_targets,
@@ -88,7 +89,7 @@ def main() -> None:
     ap.add_argument("--settings", default=None, help="comma-separated setting names (default: all)")
     ap.add_argument("--datasets", default=None, help="comma-separated dataset names (default: all)")
     args = ap.parse_args()
-    chosen = list(SETTINGS) if args.settings is None else args.settings.split(",")
+    chosen = list(SIM_SETTINGS) if args.settings is None else args.settings.split(",")
     names = list(DATASETS) if args.datasets is None else args.datasets.split(",")
     table: dict[str, dict] = {}
     for dname in names:
@@ -123,18 +124,18 @@ def main() -> None:
                     f"MAE {r['boundary_mae']:.1f} slivers {r['slivers']} shortest {r['shortest']}",
                     flush=True,
                 )
-    if args.settings is None and args.datasets is None:
-        write_results(
-            table,
-            args.results,
-            "sim",
-            "Simulator propagation against sim/phases.parquet (benchmarks/sim_propagation.py)",
-            protocols=("rules seed", "two rules seeds", "truth seed"),
-        )
-        (args.results / "sim_default_params.json").write_text(
-            json.dumps(Params().propagate.model_dump(mode="json"), indent=2)
-        )
-        print(f"results: {args.results}")
+        if args.settings is None and args.datasets is None:
+            write_results(
+                table,
+                args.results,
+                "sim",
+                "Simulator propagation against sim/phases.parquet (benchmarks/sim_propagation.py)",
+                protocols=("rules seed", "two rules seeds", "truth seed"),
+            )
+            (args.results / "sim_default_params.json").write_text(
+                json.dumps(Params().propagate.model_dump(mode="json"), indent=2)
+            )
+            print(f"results so far: {args.results}")
 
 
 if __name__ == "__main__":

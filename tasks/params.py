@@ -385,9 +385,11 @@ class PropagateParams(_Section):
     force_seeds: bool = False
     """Apply gripper-event forcing to the seed episodes too. Off by default: a seed's labels (often a
     person's) come back exactly as given; target episodes are always forced."""
-    min_segment_s: float = Field(0.0, ge=0.0)
+    min_segment_s: float = Field(0.2, ge=0.0)
     """Shortest propagated segment, seconds: a shorter span is absorbed by its neighbours, gripper-forced
-    precision winning over casual (:mod:`tasks.propagate.refine`). Seeds keep their labels as given."""
+    precision winning over casual (:mod:`tasks.propagate.refine`). Seeds keep their labels as given.
+    0.2 s removes the 1-5 frame slivers and changes no labelled figure: the shortest true segment is
+    10 frames at 50 fps on the simulator, 40 at 30 fps on the G1 (benchmarks/results/labels); 0 is off."""
     combine: Literal["best", "vote"] = "best"
     """Several seeds: ``best``, each target takes the labels of the seed it aligns with best; ``vote``,
     every seed votes at every frame, weighted by its local alignment cost (:mod:`tasks.propagate.vote`)."""

@@ -54,7 +54,19 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "4 learned logreg": {"method": "learned", "learned_model": "logreg"},
     "4 dtw+learned gbt": {"method": "dtw+learned", "learned_model": "gbt"},
     "4 dtw+learned logreg": {"method": "dtw+learned", "learned_model": "logreg"},
+    "2+1 vote, min_segment 0.5s": {"combine": "vote", "min_segment_s": 0.5},
 }
+SIM_SETTINGS = (
+    "today (best seed)",
+    "1 min_segment 0.2s",
+    "2 vote",
+    "3 events gripper 0.3s",
+    "3 events gripper+speed 0.3s",
+    "4 learned gbt",
+    "4 dtw+learned gbt",
+)
+"""The settings the simulator benchmark runs (50-episode datasets at 50 fps: the whole list would take
+most of an hour on two cores); the G1 benchmark runs all of :data:`SETTINGS`."""
 NEW_DEFAULT = "new default"
 
 

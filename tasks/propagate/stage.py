@@ -231,7 +231,9 @@ def propagate_episode(
             qual = quality(best_c, features.shape[1])
         if params.method != "dtw":
             if classifier is None:
-                raise ValueError(f"propagate.method={params.method!r} needs a classifier trained on the seeds")
+                raise ValueError(
+                    f"propagate.method={params.method!r} needs a classifier trained on the seeds"
+                )
             p_clf = classifier.predict_proba(features)
             w = 1.0 if params.method == "learned" else params.learned_weight
             p_prec = (1.0 - w) * p_prec + w * p_clf

@@ -55,6 +55,7 @@ DATASETS: dict[str, dict[str, Any]] = {
     },
 }
 TWO_SEED_SETTINGS = ("today (best seed)", "2 vote")
+SIM_PROTOCOLS = ("rules seed", "two rules seeds", "truth seed")
 
 
 def dataset_dir(spec: dict[str, Any], episodes: int) -> Path:
@@ -130,7 +131,8 @@ def main() -> None:
                 args.results,
                 "sim",
                 "Simulator propagation against sim/phases.parquet (benchmarks/sim_propagation.py)",
-                protocols=("rules seed", "two rules seeds", "truth seed"),
+                protocols=SIM_PROTOCOLS,
+                name_cols=("dataset", "setting"),
             )
             (args.results / "sim_default_params.json").write_text(
                 json.dumps(Params().propagate.model_dump(mode="json"), indent=2)

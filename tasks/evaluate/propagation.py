@@ -136,24 +136,32 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def write_results(
-    table: Mapping[str, Mapping[str, Any]], results: Path, stem: str, title: str, protocols: Sequence[str]
+    table: Mapping[str, Mapping[str, Any]],
+    results: Path,
+    stem: str,
+    title: str,
+    protocols: Sequence[str],
+    name_cols: Sequence[str] = ("setting",),
 ) -> None:
-    """``STEM.csv``, ``STEM.md`` and ``STEM.json`` under ``results``."""
+    """``STEM.csv``, ``STEM.md`` and ``STEM.json`` under ``results``; a table key holding ``" | "`` fills
+    the ``name_cols`` columns (``dataset | setting``)."""
     results.mkdir(parents=True, exist_ok=True)
     cols = ["frame_accuracy", "segment_iou", "boundary_mae", "slivers", "shortest", "pairs"]
     with (results / f"{stem}.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["setting", "protocol", *cols])
+        w.writerow([*name_cols, "protocol", *cols])
         for name, res in table.items():
             for proto in protocols:
                 if proto in res:
-                    w.writerow([name, proto, *(res[proto][c] for c in cols)])
+                    w.writerow([*name.split(" | "), proto, *(res[proto][c] for c in cols)])
     lines = [
         f"# {title}",
         "",
-        "| setting | protocol | frame acc | seg IoU | bnd MAE | slivers | shortest | pairs |",
+        "| "
+        + " | ".join(name_cols)
+        + " | protocol | frame acc | seg IoU | bnd MAE | slivers | shortest | pairs |",
+        "|---" * (len(name_cols) + 7) + "|",
     ]
-    lines.append("|---|---|---|---|---|---|---|---|")
     for name, res in table.items():
         for proto in protocols:
             if proto in res:

@@ -17,9 +17,9 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
-from tasks.evaluate.propagation import write_results  # noqa: E402
+from tasks.evaluate.propagation import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 G1_PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + costliest")

@@ -179,7 +179,8 @@ def test_every_option_labels_a_warped_target_and_keeps_the_seed(options: dict) -
     assert r.confidence is not None and ((r.confidence >= 0) & (r.confidence <= 1)).all()
     assert [s.label for s in codes_to_segments(r.codes)] == ["casual", "precision", "casual"]
     mine = propagate_episode([seed, other], seed.features, 0, np.zeros((300, 1)), pp, GripperParams(), 30.0)
-    assert codes_to_segments(mine.codes) == segs and (mine.confidence == 1).all()
+    assert codes_to_segments(mine.codes) == segs
+    assert mine.confidence is not None and bool(np.all(mine.confidence == 1))
 
 
 def test_learned_method_without_a_classifier_is_a_clear_error() -> None:
@@ -210,12 +211,13 @@ def test_stage_writes_confidence_keeps_the_seed_and_the_minimum(tmp_path: Path, 
         assert mine == hand.filter(pl.col("episode_index") == ep).select("start", "end", "label").rows()
         assert (labels.filter(pl.col("episode_index") == ep)["confidence"] == 1).all()
     targets = labels.filter(~pl.col("episode_index").is_in([1, 2]))
-    assert targets["confidence"].mean() < 1
-    for ep, frame in targets.group_by("episode_index"):
+    assert float(targets["confidence"].mean()) < 1  # type: ignore[arg-type]
+    for key, frame in targets.group_by("episode_index"):
+        ep = int(key[0])
         codes = segments_to_codes(
             [
                 Segment(a, b, lab)
-                for a, b, lab in segs.filter(pl.col("episode_index") == ep[0])
+                for a, b, lab in segs.filter(pl.col("episode_index") == ep)
                 .select("start", "end", "label")
                 .rows()
             ],

@@ -22,6 +22,7 @@ from rich.table import Table
 
 from flows import commands
 from flows.cli_common import (
+    DATASET_ALIASES,
     EXTRA_ARGS,
     OutOpt,
     ParamsOpt,
@@ -59,14 +60,29 @@ app.command("push")(commands.push_cmd)
 app.command("studio")(studio_cmd)
 
 DatasetOpt = Annotated[
-    str, typer.Option("--dataset", help="LeRobot dataset root, or a hub repo id (user/name).")
+    str,
+    typer.Option("--dataset", *DATASET_ALIASES, help="LeRobot dataset root, or a hub repo id (user/name)."),
 ]
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        import lerobot
+
+        typer.echo(f"espada {version('espada')} (lerobot {lerobot.__version__})")
+        raise typer.Exit()
 
 
 @app.callback()
 def _main(
     verbose: Annotated[
         bool, typer.Option("--verbose", "-v", help="Debug logs; tracebacks for errors.")
+    ] = False,
+    version: Annotated[
+        bool,
+        typer.Option("--version", is_eager=True, callback=_version, help="Print espada's version and exit."),
     ] = False,
 ) -> None:
     logging.basicConfig(

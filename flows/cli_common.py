@@ -28,8 +28,15 @@ EXIT_BUSY = 3
 
 OutOpt = Annotated[Path, typer.Option("--out", help="Output folder of the stage.")]
 ParamsOpt = Annotated[Path | None, typer.Option("--params", help="params.yaml (defaults when omitted).")]
+DATASET_ALIASES = ("--dataset.repo_id", "--dataset.root")
+"""lerobot's spellings of ``--dataset`` (``lerobot-train --dataset.repo_id=... --dataset.root=...``)."""
 EpisodesOpt = Annotated[
-    str | None, typer.Option("--episodes", help="Episode subset, e.g. 0,2,5-7 (default: all).")
+    str | None,
+    typer.Option(
+        "--episodes",
+        "--dataset.episodes",
+        help="Episode subset, e.g. 0,2,5-7 or lerobot's [0,2,5] (default: all).",
+    ),
 ]
 WorkersOpt = Annotated[
     int,
@@ -37,7 +44,11 @@ WorkersOpt = Annotated[
 ]
 RevisionOpt = Annotated[
     str | None,
-    typer.Option("--revision", help="Hub revision (branch, tag or commit) of a --dataset repo id."),
+    typer.Option(
+        "--revision",
+        "--dataset.revision",
+        help="Hub revision (branch, tag or commit) of a --dataset repo id.",
+    ),
 ]
 
 OVERRIDES_HELP = (
@@ -93,7 +104,10 @@ def parse_episodes(spec: str | None) -> list[int] | None:
     if spec is None:
         return None
     out: list[int] = []
-    parts = spec.split(",")
+    text = spec.strip()
+    if text.startswith("[") and text.endswith("]"):  # lerobot's --dataset.episodes=[0,2,5]
+        text = text[1:-1]
+    parts = text.split(",")
     for part in parts:
         m = _RANGE.match(part)
         if m is None:

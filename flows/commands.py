@@ -21,6 +21,7 @@ from rich.console import Console
 from rich.table import Table
 
 from flows.cli_common import (
+    DATASET_ALIASES,
     EXIT_BUSY,
     EpisodesOpt,
     RevisionOpt,
@@ -54,7 +55,9 @@ WaitOpt = Annotated[
 DatasetRunOpt = Annotated[
     str | None,
     typer.Option(
-        "--dataset", help="A user LeRobot dataset, folder or hub repo id (default: the simulated sample)."
+        "--dataset",
+        *DATASET_ALIASES,
+        help="A user LeRobot dataset, folder or hub repo id (default: the simulated sample).",
     ),
 ]
 
@@ -235,16 +238,10 @@ def run(
 
 
 def _print_train_command(compiled: str | None) -> None:
-    """The ``lerobot-train`` command for the compiled dataset, as it runs on this machine."""
-    from flows.stage_cli import train_command, video_backend_here
+    """The ``lerobot-train`` (and ``lerobot-eval``) commands for the compiled dataset, as they run here."""
+    from flows.lerobot_commands import print_commands
 
-    summary = Path(compiled) / "compile.json" if compiled else None
-    if summary is None or not summary.is_file():
-        return
-    doc = json.loads(summary.read_text())
-    if doc.get("dataset_written"):
-        cmd = train_command(Path(compiled or "."), doc["lerobot_train"]["flags"], video_backend_here())
-        console.print(f"train with: {cmd}", soft_wrap=True, highlight=False, markup=False)
+    print_commands(Path(compiled) if compiled else None, console)
 
 
 def _no_op_run(cfg: Any, plan: Any, t0: float) -> dict[str, Any]:
@@ -329,7 +326,9 @@ def flow_cmd(
     ctx: typer.Context,
     stage: Annotated[str, typer.Argument(help=f"One of: {', '.join(ORDER)}.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder of the stage.")],
-    dataset: Annotated[str | None, typer.Option("--dataset", help="Dataset folder or hub repo id.")] = None,
+    dataset: Annotated[
+        str | None, typer.Option("--dataset", *DATASET_ALIASES, help="Dataset folder or hub repo id.")
+    ] = None,
     revision: RevisionOpt = None,
     tracks: Annotated[Path | None, typer.Option("--tracks")] = None,
     keyframes: Annotated[Path | None, typer.Option("--keyframes")] = None,
@@ -472,10 +471,10 @@ def report_cmd(
     ] = 12,
 ) -> None:
     """A self-contained HTML page of one run: what ran and cost, label timelines, speed-up and K', lineage."""
-    from flows.report import latest_run, render_report
+    from flows.report import latest_run, read_record, render_report
 
     record = run_record or guarded(latest_run, data)
-    run_id = json.loads(Path(record).read_text())["run_id"]
+    run_id = str(guarded(read_record, record)["run_id"])
     target = out or Path("reports") / f"run-{run_id[:8]}.html"
     path = guarded(render_report, record, target, max_episodes=episodes)
     console.print(f"report: {path}")
@@ -571,12 +570,35 @@ def dvc_yaml_cmd(
 
 def push_cmd(
     folder: Annotated[Path, typer.Argument(help="A compile stage output folder.")],
-    repo_id: Annotated[str, typer.Option("--repo-id", help="Hub dataset repo, e.g. me/my_task_espada.")],
+    repo_id: Annotated[
+        str | None,
+        typer.Option(
+            "--repo-id", help="Hub dataset repo (default: the compiled repo id, source namespace kept)."
+        ),
+    ] = None,
     private: Annotated[bool, typer.Option("--private", help="Create the hub repo private.")] = False,
     branch: Annotated[str | None, typer.Option("--branch", help="Push to this branch.")] = None,
+    license: Annotated[
+        str | None, typer.Option("--license", help="Card licence (default: the source dataset's).")
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="List every file and print the card; upload nothing.")
+    ] = False,
 ) -> None:
     """Publish a compiled dataset to the Hugging Face hub through lerobot's own push_to_hub, with a card."""
-    from flows.push import push_compiled
+    from flows.push import plan_push, push_compiled
 
-    url = guarded(push_compiled, folder, repo_id, private=private, branch=branch)
+    if dry_run:
+        plan = guarded(plan_push, folder, repo_id, license)
+        out = sys.stdout
+        out.write(
+            f"would push {Path(folder).resolve()} -> https://huggingface.co/datasets/{plan['repo_id']}\n"
+        )
+        out.write(f"licence: {plan['license']} (from {plan['license_from']})\n")
+        out.write(f"{len(plan['files'])} files:\n")
+        for f in plan["files"]:
+            out.write(f"  {f}\n")
+        out.write("dataset card (README.md):\n" + plan["card"] + "\n")
+        return
+    url = guarded(push_compiled, folder, repo_id, private=private, branch=branch, license=license)
     console.print(f"pushed {folder} -> {url}")

@@ -33,10 +33,35 @@ TIMELINE_JS = STUDIO / "static" / "timeline.js"
 
 
 def latest_run(data: Path) -> Path:
+    from tasks.errors import MissingInputError
+
     runs = sorted((Path(data) / ".runs").glob("*.json"))
     if not runs:
-        raise FileNotFoundError(f"{Path(data) / '.runs'}: no run records; run `espada run` first")
+        raise MissingInputError(
+            f"{Path(data) / '.runs'}: no run records; run `espada run` first (or give --data / --run)"
+        )
     return runs[-1]
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """A run record, or an error naming the file and what it lacks."""
+    from tasks.errors import InputError, MissingInputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise MissingInputError(f"{path}: no such run record")
+    try:
+        record = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not a run record (not JSON: {exc})") from None
+    missing = [
+        k
+        for k in ("run_id", "stages", "started", "finished")
+        if not isinstance(record, dict) or k not in record
+    ]
+    if missing:
+        raise InputError(f"{path}: not a run record (no {', '.join(missing)})")
+    return dict(record)
 
 
 def _png(fig: Any) -> str:
@@ -148,11 +173,21 @@ def compile_section(folder: Path) -> dict[str, Any] | None:
     return {
         "text": text,
         "figure": figure,
-        "command": doc.get("lerobot_train", {}).get("command", ""),
+        "command": _train_command(folder, doc),
         "mean_speedup": doc.get("mean_speedup"),
         "recommended": k.get("recommended"),
         "doc": doc,
     }
+
+
+def _train_command(folder: Path, doc: Mapping[str, Any]) -> str:
+    """The ``lerobot-train`` command ``espada run`` printed for this compile output ("" without a dataset)."""
+    from flows.lerobot_commands import train_commands
+    from flows.stage_cli import video_backend_here
+
+    if not doc.get("dataset_written") or not (folder / "meta" / "info.json").is_file():
+        return ""
+    return train_commands(folder, video_backend_here())["act"]
 
 
 def per_episode_speedup(replicas: Path) -> dict[int, float]:
@@ -280,7 +315,7 @@ def render_report(record_path: Path, out: Path, max_episodes: int = 4) -> Path:
 
     from tasks.contract import check_overlap
 
-    record = json.loads(Path(record_path).read_text())
+    record = read_record(record_path)
     stages = {s["stage"]: s for s in record["stages"]}
     # the page is written beside the data, never into the dataset or a stage's output
     dataset = record.get("dataset")

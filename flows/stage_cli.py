@@ -17,6 +17,7 @@ from typing import Annotated, Any
 import typer
 
 from flows.cli_common import (
+    DATASET_ALIASES,
     EXTRA_ARGS,
     OVERRIDES_HELP,
     EpisodesOpt,
@@ -103,12 +104,9 @@ def report(stage: str, run: Any) -> None:
             markup=False,
         )
     if stage == "compile":
-        import json
+        from flows.lerobot_commands import print_commands
 
-        summary = json.loads((run.out_dir / "compile.json").read_text())
-        if summary.get("dataset_written"):
-            cmd = train_command(run.out_dir, summary["lerobot_train"]["flags"], video_backend_here())
-            console.print(f"train with: {cmd}", soft_wrap=True, highlight=False, markup=False)
+        print_commands(run.out_dir, console)
 
 
 def run_from_cli(
@@ -166,7 +164,8 @@ def _command(spec: Stage) -> Any:
     for inp in spec.inputs:
         kind = str if inp.name == "dataset" else Path
         default = ... if inp.required else None
-        annotation = Annotated[kind if inp.required else kind | None, typer.Option(inp.option, help=inp.help)]  # type: ignore[valid-type]
+        names = (inp.option, *DATASET_ALIASES) if inp.name == "dataset" else (inp.option,)
+        annotation = Annotated[kind if inp.required else kind | None, typer.Option(*names, help=inp.help)]  # type: ignore[valid-type]
         params.append(
             inspect.Parameter(
                 inp.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation

@@ -34,7 +34,7 @@ import json
 import logging
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -339,6 +339,15 @@ class _Tally:
         }
 
 
+def default_repo_id(dataset: Path, origin: Mapping[str, str]) -> str:
+    """``NAMESPACE/NAME_espada`` for a hub source (its namespace kept), else ``FOLDER_espada``."""
+    source = origin.get("repo_id")
+    if source and "/" in source:
+        namespace, name = source.split("/", 1)
+        return f"{namespace}/{name}_espada"
+    return f"{Path(dataset).name}_espada"
+
+
 def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
     """Compile an accelerated LeRobot dataset from the ``dataset`` input and its casual/precision ``labels``.
 
@@ -366,7 +375,7 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
         )
     factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
     features = compiled_features(info, cameras, reencode=cp.video == "reencode")
-    repo_id = cp.repo_id or f"{dataset.name}_espada"
+    repo_id = cp.repo_id or default_repo_id(dataset, inputs.origins.get("dataset", {}))
     tally = _Tally(cp.chunk_size)
     seconds = dict.fromkeys(("read", "plan", "decode", "write", "finalize", "videos"), 0.0)
     tmp = out_dir

@@ -2,8 +2,9 @@
 
 :func:`resolve_dataset` follows ``LeRobotDataset(repo_id)``: a path that exists is used as it is;
 otherwise a repo id is looked up at ``$HF_LEROBOT_HOME/<repo_id>`` (lerobot's default
-``~/.cache/huggingface/lerobot``), then in the Hugging Face hub cache through ``huggingface_hub``
-(``local_files_only`` when ``HF_HUB_OFFLINE=1``; downloading otherwise). The repo id and the revision
+``~/.cache/huggingface/lerobot``); online, a repo id not there (or at another ``--revision``) is
+downloaded there, as ``LeRobotDataset(repo_id)`` does; offline (``HF_HUB_OFFLINE=1``) the Hugging Face
+hub cache is searched as well. The repo id and the revision
 it resolved to are returned as the dataset's *origin*, which manifests record for the lineage.
 
     root, origin = resolve_dataset("lerobot/aloha_sim_insertion_human", revision=None)
@@ -45,28 +46,55 @@ def resolve_dataset(spec: str | Path, revision: str | None = None) -> tuple[Path
             f"{spec}: no such dataset folder (and not a hub repo id of the form user/name)"
         )
     local = lerobot_home() / text
-    if (local / "meta" / "info.json").is_file() and revision is None:
-        return local.resolve(), {"repo_id": text}
+    have = (local / "meta" / "info.json").is_file()
+    recorded = downloaded_revision(local) if have else None
+    if have and (revision is None or (recorded is not None and recorded.startswith(revision))):
+        return local.resolve(), {"repo_id": text, **({"revision": recorded} if recorded else {})}
     from huggingface_hub import snapshot_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
+    if not offline():
+        # LeRobotDataset(repo_id) downloads into $HF_LEROBOT_HOME/<repo_id> (snapshot_download with
+        # local_dir); the commit it resolved to stays in huggingface_hub's metadata beside the files.
+        try:
+            snapshot_download(text, repo_type="dataset", revision=revision, local_dir=local)
+        except HfHubHTTPError as exc:
+            raise MissingInputError(
+                f"dataset {text}{'@' + revision if revision else ''}: the hub answered {' '.join(str(exc).split())}"
+            ) from None
+        except (OSError, LocalEntryNotFoundError) as exc:
+            raise MissingInputError(
+                f"dataset {text}: download into {local} failed ({type(exc).__name__}: {' '.join(str(exc).split())})"
+            ) from None
+        if not (local / "meta" / "info.json").is_file():
+            raise MissingInputError(
+                f"{local}: the hub repo {text} has no meta/info.json; not a LeRobot dataset"
+            )
+        commit = downloaded_revision(local)
+        return local.resolve(), {"repo_id": text, **({"revision": commit} if commit else {})}
     try:
-        root = Path(
-            snapshot_download(text, repo_type="dataset", revision=revision, local_files_only=offline())
-        )
-    except (LocalEntryNotFoundError, FileNotFoundError) as exc:
+        root = Path(snapshot_download(text, repo_type="dataset", revision=revision, local_files_only=True))
+    except (LocalEntryNotFoundError, FileNotFoundError):
         where = f"{local} (HF_LEROBOT_HOME) and the hub cache ({_hub_cache()})"
-        how = "HF_HUB_OFFLINE=1, so nothing was downloaded" if offline() else f"download failed: {exc}"
+        at = "@" + revision if revision else ""
+        hint = f" (HF_LEROBOT_HOME holds revision {recorded})" if have and recorded else ""
         raise MissingInputError(
-            f"dataset {text}{'@' + revision if revision else ''}: not found in {where}; {how}"
+            f"dataset {text}{at}: not found in {where}{hint}; HF_HUB_OFFLINE=1, so nothing was downloaded"
         ) from None
-    except HfHubHTTPError as exc:
-        raise MissingInputError(f"dataset {text}: the hub answered {exc}") from None
     if not (root / "meta" / "info.json").is_file():
         raise MissingInputError(
             f"{root}: the hub snapshot of {text} has no meta/info.json; not a LeRobot dataset"
         )
     return root.resolve(), {"repo_id": text, "revision": root.name}
+
+
+def downloaded_revision(local: Path) -> str | None:
+    """The commit ``meta/info.json`` was downloaded at into ``local`` (huggingface_hub's local-dir
+    metadata), or ``None`` for a folder that was not downloaded that way."""
+    from huggingface_hub._local_folder import read_download_metadata
+
+    meta = read_download_metadata(Path(local), "meta/info.json")
+    return meta.commit_hash if meta is not None else None
 
 
 def _hub_cache() -> Path:

@@ -36,6 +36,10 @@ RESNET18_FILE = "resnet18-f37072fd.pth"
 """torchvision's file name of ``ResNet18_Weights.IMAGENET1K_V1`` in the torch hub cache."""
 ALOHA_TASKS = {"transfer_cube": "AlohaTransferCube-v0", "insertion": "AlohaInsertion-v0"}
 """gym-aloha task ids of the simulated sample's tasks."""
+NO_POLICY = (
+    "no stock lerobot policy: the dataset has no camera and no observation.environment_state, and ACT and "
+    "Diffusion Policy need one of them besides observation.state"
+)
 DP_HORIZON, DP_ACTION_STEPS, DP_OBS_STEPS, DP_DOWNSAMPLING = 16, 8, 2, 8
 
 
@@ -98,6 +102,8 @@ def train_flags(folder: Path, repo_id: str | None = None, here: bool = True) -> 
     if repo_id is not None:
         base = [f"--dataset.repo_id={repo_id}" if f.startswith("--dataset.repo_id=") else f for f in base]
     images = any(ft["dtype"] in ("image", "video") for ft in features.values())
+    if not images and ENV_STATE not in features:
+        return {}  # ACT and Diffusion Policy refuse observation.state alone (validate_features)
     extra = ["--policy.push_to_hub=false"]
     if images and ENV_STATE in features:
         inputs = policy_input_features(features, keep_env_state=False)
@@ -151,7 +157,8 @@ def train_commands(folder: Path, video_backend: str | None) -> dict[str, str]:
 
 def card_train_command(folder: Path, repo_id: str) -> str:
     """The ``lerobot-train`` command of the dataset card: the pushed repo id, no machine-specific path."""
-    return shlex.join(["lerobot-train", *train_flags(folder, repo_id=repo_id, here=False)["act"]])
+    flags = train_flags(folder, repo_id=repo_id, here=False)
+    return shlex.join(["lerobot-train", *flags["act"]]) if flags else NO_POLICY
 
 
 def sample_task(folder: Path) -> str | None:
@@ -201,6 +208,9 @@ def print_commands(folder: Path | None, console: Any) -> None:
         return
     cmds = train_commands(Path(folder), video_backend_here())
     say: dict[str, Any] = {"soft_wrap": True, "highlight": False, "markup": False}
+    if not cmds:
+        console.print(f"train with: {NO_POLICY}", **say)
+        return
     console.print(f"train with: {cmds['act']}", **say)
     if "diffusion" in cmds:
         console.print(f"or Diffusion Policy: {cmds['diffusion']}", **say)

@@ -154,12 +154,10 @@ def plan_push(folder: Path, repo_id: str | None, license: str | None) -> dict[st
     _check_compiled(folder)
     repo = repo_id or default_repo_id(folder)
     _check_repo_id(repo)
-    if license:
-        lic, why = license, "--license"
-    else:
-        lic, why = source_license(source_folder(folder))
-        if lic is None:
-            lic, why = "other", f"no licence found ({why}); give --license"
+    found, why = (license, "--license") if license else source_license(source_folder(folder))
+    lic = found or "other"
+    if found is None:
+        why = f"no licence found ({why}); give --license"
     from lerobot.datasets.utils import create_lerobot_dataset_card
 
     info = json.loads((folder / "meta" / "info.json").read_text())

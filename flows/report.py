@@ -187,7 +187,9 @@ def _train_command(folder: Path, doc: Mapping[str, Any]) -> str:
 
     if not doc.get("dataset_written") or not (folder / "meta" / "info.json").is_file():
         return ""
-    return train_commands(folder, video_backend_here())["act"]
+    from flows.lerobot_commands import NO_POLICY
+
+    return train_commands(folder, video_backend_here()).get("act", NO_POLICY)
 
 
 def per_episode_speedup(replicas: Path) -> dict[int, float]:

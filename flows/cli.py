@@ -194,6 +194,45 @@ def llm_prompt_cmd(
 
 
 @app.command()
+def viz(
+    dataset: Annotated[
+        str, typer.Argument(help="LeRobot dataset (a compile output, or any) or hub repo id.")
+    ],
+    episode: Annotated[int, typer.Option("--episode", min=0, help="Episode index.")] = 0,
+    save: Annotated[
+        Path | None, typer.Option("--save", help="Write a rerun recording (FILE.rrd) instead of serving.")
+    ] = None,
+    relations: Annotated[
+        Path | None,
+        typer.Option("--relations", help="relations stage folder (default: the compile's lineage)."),
+    ] = None,
+    web_port: Annotated[int | None, typer.Option("--web-port", help="Web viewer port when serving.")] = None,
+) -> None:
+    """One episode in rerun: cameras, state, action, espada_label and source frame as timelines, r_t."""
+    import time
+
+    from flows.viz import log_episode, serve
+
+    root = dataset_path(dataset)
+    rec, logged = guarded(log_episode, root, episode, relations, save)
+    what = (
+        f"episode {episode}: {logged['frames']} frames, cameras {logged['cameras'] or 'none'}"
+        + "".join(f" ({cam}: {why})" for cam, why in logged["skipped"].items())
+        + f", series {', '.join(logged['series'])}"
+    )
+    if save is not None:
+        console.print(f"{what} -> {save} (open with: rerun {save})", soft_wrap=True, highlight=False)
+        return
+    url = serve(rec, web_port)
+    console.print(f"{what}; serving at {url} (Ctrl-C stops)", soft_wrap=True, highlight=False)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        return
+
+
+@app.command()
 def doctor(
     params: ParamsOpt = None,
     dataset: Annotated[

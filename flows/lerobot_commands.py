@@ -198,6 +198,13 @@ def eval_command(folder: Path, policy: str = "act") -> str | None:
     return shlex.join(args)
 
 
+def viz_command(folder: Path, episode: int = 0) -> str:
+    """``espada viz`` of one compiled episode, saved beside the compile output (``rerun FILE`` opens it)."""
+    folder = Path(folder).resolve()
+    rrd = folder.parent / "viz" / f"{folder.name}-episode_{episode}.rrd"
+    return shlex.join(["espada", "viz", str(folder), "--episode", str(episode), "--save", str(rrd)])
+
+
 def print_commands(folder: Path | None, console: Any) -> None:
     """Print the training (and evaluation) commands of a compile output that wrote a dataset."""
     from flows.stage_cli import video_backend_here
@@ -210,6 +217,7 @@ def print_commands(folder: Path | None, console: Any) -> None:
     say: dict[str, Any] = {"soft_wrap": True, "highlight": False, "markup": False}
     if not cmds:
         console.print(f"train with: {NO_POLICY}", **say)
+        console.print(f"see the labels in rerun: {viz_command(Path(folder))}", **say)
         return
     console.print(f"train with: {cmds['act']}", **say)
     if "diffusion" in cmds:
@@ -223,3 +231,4 @@ def print_commands(folder: Path | None, console: Any) -> None:
     ev = eval_command(Path(folder))
     if ev:
         console.print(f"evaluate with: {ev}", **say)
+    console.print(f"see the labels in rerun: {viz_command(Path(folder))}", **say)

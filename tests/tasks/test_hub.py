@@ -67,3 +67,46 @@ def test_cli_takes_repo_ids_and_records_them_in_the_manifest(homes: dict[str, Pa
     assert ref.origin == {"repo_id": "user/cached", "revision": SHA}
     chain = json.loads(CliRunner().invoke(app, ["lineage", str(out), "--json"]).stdout)["chain"]
     assert chain[-1]["inputs"][0]["origin"]["repo_id"] == "user/cached"
+
+
+def test_online_a_repo_id_downloads_into_lerobot_home_with_its_revision(
+    homes: dict[str, Path], g1_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The download path with only the hub's network calls replaced (repo listing and file transfer):
+    huggingface_hub's own snapshot_download places the files in $HF_LEROBOT_HOME/<repo id>, as
+    LeRobotDataset(repo_id) does, and the commit is recorded, then found again offline."""
+    import huggingface_hub
+    import huggingface_hub._snapshot_download as snap
+    from huggingface_hub._local_folder import write_download_metadata
+    from huggingface_hub.hf_api import DatasetInfo
+
+    remote = g1_root
+    files = sorted(p.relative_to(remote).as_posix() for p in remote.rglob("*") if p.is_file())
+    files = [f for f in files if f.startswith(("meta/", "data/"))]
+    asked: list[tuple[str, str | None]] = []
+
+    def repo_info(self: object, repo_id: str, *, revision: str | None = None, **kw: object) -> DatasetInfo:
+        asked.append((repo_id, revision))
+        return DatasetInfo(id=repo_id, sha=SHA, siblings=[{"rfilename": f} for f in files])
+
+    def download(repo_id: str, filename: str, *, local_dir: Path, revision: str, **kw: object) -> str:
+        target = Path(local_dir) / filename
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(remote / filename, target)
+        write_download_metadata(Path(local_dir), filename, revision, "etag")
+        return str(target)
+
+    monkeypatch.setattr(huggingface_hub.HfApi, "repo_info", repo_info)
+    monkeypatch.setattr(snap, "hf_hub_download", download)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "0")
+    root, origin = resolve_dataset("my-lab/g1_pick_bottle", revision="v2.1")
+    assert root == (homes["home"] / "my-lab" / "g1_pick_bottle").resolve()
+    assert origin == {"repo_id": "my-lab/g1_pick_bottle", "revision": SHA} and asked[0][1] == "v2.1"
+    assert (root / "meta" / "info.json").read_bytes() == (remote / "meta" / "info.json").read_bytes()
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    assert resolve_dataset("my-lab/g1_pick_bottle") == (root, origin)
+    assert resolve_dataset("my-lab/g1_pick_bottle", revision=SHA[:8]) == (root, origin)
+    with pytest.raises(FileNotFoundError, match=f"HF_LEROBOT_HOME holds revision {SHA}"):
+        resolve_dataset("my-lab/g1_pick_bottle", revision="other")

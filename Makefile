@@ -13,7 +13,7 @@ export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
 
-.PHONY: setup demo test test-fast lint format bench clean
+.PHONY: setup ffmpeg-libs demo test test-fast lint format bench clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,7 +21,23 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	@touch $@
 
-setup: $(VENV)/.installed
+setup: $(VENV)/.installed ffmpeg-libs
+
+# torchcodec, lerobot's default video decoder (lerobot-train, lerobot-dataset-viz), needs Debian's FFmpeg
+# libraries; installed where this machine allows it (root and apt-get), otherwise said, not failed:
+# espada's printed training command then reads videos with pyav.
+FFMPEG_LIBS := libavdevice59 libavfilter8
+ffmpeg-libs:
+	@if dpkg-query -W -f='$${Status}\n' $(FFMPEG_LIBS) 2>/dev/null | grep -vq "install ok installed" \
+	    || ! dpkg-query -W $(FFMPEG_LIBS) >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing $(FFMPEG_LIBS) (FFmpeg for torchcodec)"; \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(FFMPEG_LIBS) \
+	      || echo "make setup: could not install $(FFMPEG_LIBS); torchcodec will not load (videos read with pyav; lerobot-dataset-viz cannot decode videos)"; \
+	  else \
+	    echo "make setup: $(FFMPEG_LIBS) are not installed and this is not a root shell with apt-get; ask an administrator for 'apt-get install $(FFMPEG_LIBS)'. Until then torchcodec does not load: espada prints --dataset.video_backend=pyav for training and lerobot-dataset-viz cannot decode videos"; \
+	  fi; \
+	fi
 
 demo: setup
 	$(ESPADA) run

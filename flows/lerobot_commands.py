@@ -205,21 +205,29 @@ def viz_command(folder: Path, episode: int = 0) -> str:
     return shlex.join(["espada", "viz", str(folder), "--episode", str(episode), "--save", str(rrd)])
 
 
+def lerobot_viz_command(folder: Path, episode: int = 0) -> str:
+    """``lerobot-dataset-viz`` of one compiled episode, saved as ``.rrd`` beside the compile output (it
+    shows cameras, state and action, not espada's label columns: ``espada viz`` does)."""
+    folder = Path(folder).resolve()
+    repo_id = _summary(folder).get("repo_id") or f"{folder.name}_espada"
+    return shlex.join(
+        ["lerobot-dataset-viz", f"--repo-id={repo_id}", f"--root={folder}", f"--episode-index={episode}",
+         "--save=1", f"--output-dir={folder.parent / 'viz'}"]
+    )  # fmt: skip
+
+
 def print_commands(folder: Path | None, console: Any) -> None:
-    """Print the training (and evaluation) commands of a compile output that wrote a dataset."""
+    """Print the training, evaluation and viewing commands of a compile output that wrote a dataset."""
     from flows.stage_cli import video_backend_here
 
     if folder is None or not (Path(folder) / "compile.json").is_file():
         return
     if not _summary(Path(folder)).get("dataset_written"):
         return
-    cmds = train_commands(Path(folder), video_backend_here())
+    backend = video_backend_here()
+    cmds = train_commands(Path(folder), backend)
     say: dict[str, Any] = {"soft_wrap": True, "highlight": False, "markup": False}
-    if not cmds:
-        console.print(f"train with: {NO_POLICY}", **say)
-        console.print(f"see the labels in rerun: {viz_command(Path(folder))}", **say)
-        return
-    console.print(f"train with: {cmds['act']}", **say)
+    console.print(f"train with: {cmds.get('act', NO_POLICY)}", **say)
     if "diffusion" in cmds:
         console.print(f"or Diffusion Policy: {cmds['diffusion']}", **say)
     if any("pretrained_backbone_weights=null" in c for c in cmds.values()):
@@ -232,3 +240,5 @@ def print_commands(folder: Path | None, console: Any) -> None:
     if ev:
         console.print(f"evaluate with: {ev}", **say)
     console.print(f"see the labels in rerun: {viz_command(Path(folder))}", **say)
+    if backend is None:  # lerobot-dataset-viz decodes with torchcodec only
+        console.print(f"or lerobot's own viewer: {lerobot_viz_command(Path(folder))}", **say)

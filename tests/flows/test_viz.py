@@ -96,3 +96,28 @@ def test_viz_mistakes_are_one_line(compiled: tuple[Path, list[str]], tmp_path: P
     assert res.exit_code == 2 and "no episode 999" in res.output and "Traceback" not in res.output
     res = CliRunner().invoke(app, ["viz", str(out), "--save", str(tmp_path / "x.txt")])
     assert res.exit_code == 2 and "ends in .rrd" in res.output
+
+
+def test_the_printed_lerobot_dataset_viz_command_opens_the_compiled_video_dataset(
+    compiled: tuple[Path, list[str]], tmp_path: Path
+) -> None:
+    """Stock lerobot-dataset-viz decodes the compiled videos where torchcodec loads (FFmpeg installed by
+    `make setup`); espada prints the command only there."""
+    from flows.stage_cli import video_backend_here
+
+    _, lines = compiled
+    if video_backend_here() is not None:
+        assert not any(ln.startswith("or lerobot's own viewer: ") for ln in lines)
+        pytest.skip(
+            "torchcodec cannot load here (no FFmpeg libraries): lerobot-dataset-viz cannot decode video"
+        )
+    cmd = shlex.split(_printed(lines, "or lerobot's own viewer: "))
+    out_dir = Path(next(a for a in cmd if a.startswith("--output-dir=")).split("=", 1)[1])
+    proc = subprocess.run(
+        [str(Path(sys.executable).with_name(cmd[0])), *cmd[1:]],
+        capture_output=True, text=True, timeout=300, env=_env(tmp_path), check=False, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (rrd,) = out_dir.glob("*_episode_0.rrd")
+    schema = rr_dataframe.load_recording(rrd).schema()
+    assert any(CAM in c.entity_path for c in schema.component_columns())

@@ -145,8 +145,6 @@ TINY_EVALUATE: dict[str, Any] = {
 
 TINY_ACT_TRAIN: tuple[str, ...] = (
     "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.pretrained_backbone_weights=null",
     "--policy.dim_model=32",
     "--policy.dim_feedforward=64",
     "--policy.n_heads=2",
@@ -160,5 +158,5 @@ TINY_ACT_TRAIN: tuple[str, ...] = (
     "--save_checkpoint=false",
     "--eval_freq=0",
 )
-"""``lerobot-train`` flags of a tiny image ACT: two CPU steps, no pretrained backbone, nothing saved or
-pushed (appended to the command compile prints)."""
+"""``lerobot-train`` flags of a tiny image ACT for two CPU steps, nothing saved (appended to the command
+espada prints, which itself turns pushing off and, offline, the pretrained backbone)."""

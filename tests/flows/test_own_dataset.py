@@ -165,5 +165,7 @@ def test_the_readme_walkthrough_from_a_repo_id_to_a_trained_policy_and_a_push(
             res = CliRunner().invoke(app, cmd[1:])
             assert res.exit_code == 0, res.output
             assert [c[0] for c in hub.calls][:2] == ["create_repo", "upload_folder"]
+            assert hub.calls[0][1]["repo_id"] == f"{REPO_ID}_espada"  # the source's namespace kept
             (card,) = hub.cards
             assert REPO_ID in card and read_manifest(data / "06_compile").sha256 in card
+            assert "license: mit" in card  # the source's LICENSE, not a default

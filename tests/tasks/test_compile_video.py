@@ -343,16 +343,13 @@ def test_stock_lerobot_train_runs_an_image_act_on_the_compiled_dataset(
     compiled_v3: Path, tmp_path: Path
 ) -> None:
     """The training command compile recommends, as printed, with a tiny image ACT for two CPU steps."""
-    summary = json.loads((compiled_v3 / COMPILE_JSON).read_text())
+    import shlex
+
+    from flows.lerobot_commands import train_commands
+
     train = Path(sys.executable).with_name("lerobot-train")
-    cmd = [
-        str(train),
-        f"--dataset.root={compiled_v3}",
-        *summary["lerobot_train"]["flags"],
-        "--dataset.video_backend=pyav",
-        *TINY_ACT_TRAIN,
-        f"--output_dir={tmp_path / 'train'}",
-    ]
+    printed = shlex.split(train_commands(compiled_v3, "pyav")["act"])
+    cmd = [str(train), *printed[1:], *TINY_ACT_TRAIN, f"--output_dir={tmp_path / 'train'}"]
     env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(tmp_path / "home"))
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, check=False)
     assert proc.returncode == 0, proc.stderr[-4000:]

@@ -225,3 +225,28 @@ def test_the_cards_command_trains_from_lerobot_home_with_the_pretrained_backbone
         (tmp_path / "card" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text()
     )
     assert config["pretrained_backbone_weights"] == "ResNet18_Weights.IMAGENET1K_V1"
+
+
+def test_the_reports_train_line_is_filled_for_a_user_dataset(tmp_path: Path) -> None:
+    """A run that compiled a user dataset (no sample, no propagate folder): "Train with:" is the printed command."""
+    import html
+    import time
+
+    from flows.report import render_report
+
+    raw = make_v3_dataset(tmp_path / "raw", lengths=LENGTHS)
+    lines = _compile(raw, LENGTHS, tmp_path / "data" / "06_compile")
+    now = time.time()
+    record = {
+        "run_id": "0123456789abcdef",
+        "started": now - 5,
+        "finished": now,
+        "dataset": str(raw),
+        "final": str(tmp_path / "data" / "06_compile"),
+        "stages": [{"stage": "compile", "state": "Completed", "out_dir": str(tmp_path / "data" / "06_compile"),
+                    "seconds": 1.0}],
+    }  # fmt: skip
+    (tmp_path / "record.json").write_text(json.dumps(record))
+    page = render_report(tmp_path / "record.json", tmp_path / "reports" / "run.html").read_text()
+    cmd = _printed(lines, "train with: ")
+    assert f"Train with: <code>{html.escape(cmd)}</code>" in page

@@ -316,6 +316,40 @@ def plot_segments_cmd(
     console.print(f"plot: {path}")
 
 
+@evaluate_app.command("checkpoint")
+def evaluate_checkpoint_cmd(
+    path: Annotated[
+        Path, typer.Argument(help="A lerobot-train checkpoint (…/checkpoints/last/pretrained_model).")
+    ],
+    task: Annotated[str, typer.Option(help="transfer_cube or insertion.")] = "transfer_cube",
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Rollouts (seeds seed, seed+1, …).")
+    ] = 50,
+    seed: Annotated[int, typer.Option(help="First seed (lerobot-eval's default is 1000).")] = 1000,
+    max_steps: Annotated[
+        int, typer.Option("--max-steps", min=1, help="Step limit (lerobot-eval's 400).")
+    ] = 400,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Roll a lerobot-train checkpoint out in gym-aloha on lerobot-eval's seeds: success per seed."""
+    from tasks.evaluate.checkpoint import evaluate_checkpoint
+
+    seeds = list(range(seed, seed + episodes))
+    results = guarded(evaluate_checkpoint, path, task, seeds, max_steps)
+    rows = [
+        {"seed": r.seed, "success": r.success, "max_reward": r.max_reward, "steps": r.length} for r in results
+    ]
+    rate = 100.0 * sum(r.success for r in results) / len(results)
+    if as_json:
+        sys.stdout.write(json.dumps({"pc_success": rate, "episodes": rows}, indent=2) + "\n")
+        return
+    for r in rows:
+        console.print(
+            f"seed {r['seed']}: {'success' if r['success'] else 'failure'} (max reward {r['max_reward']})"
+        )
+    console.print(f"success {rate:.1f} % over {len(rows)} episode(s)")
+
+
 @evaluate_app.command("policy")
 def evaluate_policy_cmd(
     out: OutOpt,

@@ -1,7 +1,7 @@
 """Stock ``lerobot-eval --env.type=aloha`` evaluates a policy trained on the compiled rendered sample with
 the command ``espada stage compile`` printed: the sample's features are what lerobot's aloha env gives
 (``observation.state`` 14, ``observation.images.top``), and the simulator-only environment state is not
-a policy input. The training command runs as printed plus ``--steps`` and ``--batch_size``; the
+a policy input; ``espada evaluate checkpoint`` agrees with it on the same seeds. The training command runs as printed plus ``--steps`` and ``--batch_size``; the
 evaluation command as printed plus ``--eval.n_episodes=1 --env.episode_length=10`` (CPU time)."""
 
 from __future__ import annotations
@@ -60,5 +60,18 @@ def test_a_policy_trained_as_printed_evaluates_in_stock_lerobot_eval(tmp_path: P
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
     out_dir = Path(next(a for a in args if a.startswith("--output_dir=")).split("=", 1)[1])
     result = json.loads((out_dir / "eval_info.json").read_text())
-    overall = result["overall"] if "overall" in result else result["aggregated"]
+    overall = result["overall"]
     assert overall["n_episodes"] == 1 and 0.0 <= overall["pc_success"] <= 100.0
+    # espada evaluate on the same checkpoint, on lerobot-eval's seeds (its default --seed 1000, +i per episode)
+    policy_path = next(a for a in args if a.startswith("--policy.path=")).split("=", 1)[1]
+    res = CliRunner().invoke(
+        app,
+        ["evaluate", "checkpoint", policy_path, "--task", "transfer_cube", "--seed", "1000", "--episodes", "1",
+         "--max-steps", "10", "--json"],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    ours = json.loads(res.stdout)
+    metrics = result["per_task"][0]["metrics"]
+    assert [e["success"] for e in ours["episodes"]] == metrics["successes"]
+    assert [float(e["max_reward"]) for e in ours["episodes"]] == [float(v) for v in metrics["max_rewards"]]
+    assert ours["pc_success"] == overall["pc_success"]

@@ -198,6 +198,14 @@ def eval_command(folder: Path, policy: str = "act") -> str | None:
     return shlex.join(args)
 
 
+def espada_eval_command(folder: Path, policy: str = "act") -> str:
+    """``espada evaluate checkpoint`` of the same checkpoint, on ``lerobot-eval``'s seeds."""
+    task = sample_task(folder)
+    name = next((k for k, v in ALOHA_TASKS.items() if v == task), "transfer_cube")
+    model = train_output_dir(folder, policy) / "checkpoints" / "last" / "pretrained_model"
+    return shlex.join(["espada", "evaluate", "checkpoint", str(model), "--task", name, "--episodes", "50"])
+
+
 def viz_command(folder: Path, episode: int = 0) -> str:
     """``espada viz`` of one compiled episode, saved beside the compile output (``rerun FILE`` opens it)."""
     folder = Path(folder).resolve()
@@ -239,6 +247,7 @@ def print_commands(folder: Path | None, console: Any) -> None:
     ev = eval_command(Path(folder))
     if ev:
         console.print(f"evaluate with: {ev}", **say)
+        console.print(f"or with espada, on the same seeds: {espada_eval_command(Path(folder))}", **say)
     console.print(f"see the labels in rerun: {viz_command(Path(folder))}", **say)
     if backend is None:  # lerobot-dataset-viz decodes with torchcodec only
         console.print(f"or lerobot's own viewer: {lerobot_viz_command(Path(folder))}", **say)

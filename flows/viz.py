@@ -95,7 +95,12 @@ def log_episode(
 ) -> tuple[Any, dict[str, Any]]:
     """Log ``episode`` of the dataset at ``root`` to a new rerun recording (saved to ``save`` when
     given); return the recording and a summary of what was logged."""
-    import rerun as rr
+    try:
+        import rerun as rr
+    except ImportError:
+        raise MissingInputError(
+            "espada viz needs rerun-sdk (a lerobot dependency): pip install rerun-sdk"
+        ) from None
 
     from tasks.dataset.hub import resolve_dataset
 

@@ -63,12 +63,10 @@ def test_a_policy_trained_as_printed_evaluates_in_stock_lerobot_eval(tmp_path: P
     overall = result["overall"]
     assert overall["n_episodes"] == 1 and 0.0 <= overall["pc_success"] <= 100.0
     # espada evaluate on the same checkpoint, on lerobot-eval's seeds (its default --seed 1000, +i per episode)
+    ours_cmd = shlex.split(_printed(lines, "or with espada, on the same seeds: "))
     policy_path = next(a for a in args if a.startswith("--policy.path=")).split("=", 1)[1]
-    res = CliRunner().invoke(
-        app,
-        ["evaluate", "checkpoint", policy_path, "--task", "transfer_cube", "--seed", "1000", "--episodes", "1",
-         "--max-steps", "10", "--json"],
-    )  # fmt: skip
+    assert ours_cmd[:4] == ["espada", "evaluate", "checkpoint", policy_path]
+    res = CliRunner().invoke(app, [*ours_cmd[1:], "--episodes", "1", "--max-steps", "10", "--json"])
     assert res.exit_code == 0, res.output
     ours = json.loads(res.stdout)
     metrics = result["per_task"][0]["metrics"]

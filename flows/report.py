@@ -43,7 +43,10 @@ def latest_run(data: Path) -> Path:
     return runs[-1]
 
 
-def read_record(path: Path) -> dict[str, Any]:
+RECORD_KEYS = ("run_id", "stages", "started", "finished")
+
+
+def read_record(path: Path, keys: Sequence[str] = RECORD_KEYS) -> dict[str, Any]:
     """A run record, or an error naming the file and what it lacks."""
     from tasks.errors import InputError, MissingInputError
 
@@ -54,11 +57,7 @@ def read_record(path: Path) -> dict[str, Any]:
         record = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"{path}: not a run record (not JSON: {exc})") from None
-    missing = [
-        k
-        for k in ("run_id", "stages", "started", "finished")
-        if not isinstance(record, dict) or k not in record
-    ]
+    missing = [k for k in keys if not isinstance(record, dict) or k not in record]
     if missing:
         raise InputError(f"{path}: not a run record (no {', '.join(missing)})")
     return dict(record)
@@ -317,7 +316,7 @@ def render_report(record_path: Path, out: Path, max_episodes: int = 4) -> Path:
 
     from tasks.contract import check_overlap
 
-    record = read_record(record_path)
+    record = read_record(record_path, ("stages",))
     stages = {s["stage"]: s for s in record["stages"]}
     # the page is written beside the data, never into the dataset or a stage's output
     dataset = record.get("dataset")
@@ -326,6 +325,8 @@ def render_report(record_path: Path, out: Path, max_episodes: int = 4) -> Path:
         {"dataset": Path(dataset) if dataset else None}
         | {s["stage"]: Path(s["out_dir"]) for s in record["stages"] if s.get("out_dir")},
     )
+
+    read_record(record_path)  # the rest of the page needs a whole run record
 
     def folder(name: str) -> Path | None:
         s = stages.get(name)

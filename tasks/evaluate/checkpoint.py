@@ -14,6 +14,8 @@ seeds, and a test checks that they do.
 
 from __future__ import annotations
 
+import contextlib
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +42,9 @@ def load_checkpoint(path: Path) -> tuple[Any, Any, Any]:
     cfg = PreTrainedConfig.from_pretrained(str(path))
     cfg.device = "cpu"
     cfg.pretrained_path = str(path)
-    policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg)
+    # lerobot prints "Loading weights from local directory" on stdout: keep stdout for --json output
+    with contextlib.redirect_stdout(sys.stderr):
+        policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg)
     policy.eval()
     pre, post = make_pre_post_processors(
         cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": "cpu"}}

@@ -22,6 +22,7 @@ from rich.table import Table
 
 from flows import commands
 from flows.cli_common import (
+    DATASET_ALIASES,
     EXTRA_ARGS,
     OutOpt,
     ParamsOpt,
@@ -59,14 +60,29 @@ app.command("push")(commands.push_cmd)
 app.command("studio")(studio_cmd)
 
 DatasetOpt = Annotated[
-    str, typer.Option("--dataset", help="LeRobot dataset root, or a hub repo id (user/name).")
+    str,
+    typer.Option("--dataset", *DATASET_ALIASES, help="LeRobot dataset root, or a hub repo id (user/name)."),
 ]
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        import lerobot
+
+        typer.echo(f"espada {version('espada')} (lerobot {lerobot.__version__})")
+        raise typer.Exit()
 
 
 @app.callback()
 def _main(
     verbose: Annotated[
         bool, typer.Option("--verbose", "-v", help="Debug logs; tracebacks for errors.")
+    ] = False,
+    version: Annotated[
+        bool,
+        typer.Option("--version", is_eager=True, callback=_version, help="Print espada's version and exit."),
     ] = False,
 ) -> None:
     logging.basicConfig(
@@ -178,6 +194,45 @@ def llm_prompt_cmd(
 
 
 @app.command()
+def viz(
+    dataset: Annotated[
+        str, typer.Argument(help="LeRobot dataset (a compile output, or any) or hub repo id.")
+    ],
+    episode: Annotated[int, typer.Option("--episode", min=0, help="Episode index.")] = 0,
+    save: Annotated[
+        Path | None, typer.Option("--save", help="Write a rerun recording (FILE.rrd) instead of serving.")
+    ] = None,
+    relations: Annotated[
+        Path | None,
+        typer.Option("--relations", help="relations stage folder (default: the compile's lineage)."),
+    ] = None,
+    web_port: Annotated[int | None, typer.Option("--web-port", help="Web viewer port when serving.")] = None,
+) -> None:
+    """One episode in rerun: cameras, state, action, espada_label and source frame as timelines, r_t."""
+    import time
+
+    from flows.viz import log_episode, serve
+
+    root = dataset_path(dataset)
+    rec, logged = guarded(log_episode, root, episode, relations, save)
+    what = (
+        f"episode {episode}: {logged['frames']} frames, cameras {logged['cameras'] or 'none'}"
+        + "".join(f" ({cam}: {why})" for cam, why in logged["skipped"].items())
+        + f", series {', '.join(logged['series'])}"
+    )
+    if save is not None:
+        console.print(f"{what} -> {save} (open with: rerun {save})", soft_wrap=True, highlight=False)
+        return
+    url = serve(rec, web_port)
+    console.print(f"{what}; serving at {url} (Ctrl-C stops)", soft_wrap=True, highlight=False)
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        return
+
+
+@app.command()
 def doctor(
     params: ParamsOpt = None,
     dataset: Annotated[
@@ -259,6 +314,40 @@ def plot_segments_cmd(
 
     path = guarded(plot_segments, segments, out, truth, relations, parse_episodes(episodes))
     console.print(f"plot: {path}")
+
+
+@evaluate_app.command("checkpoint")
+def evaluate_checkpoint_cmd(
+    path: Annotated[
+        Path, typer.Argument(help="A lerobot-train checkpoint (…/checkpoints/last/pretrained_model).")
+    ],
+    task: Annotated[str, typer.Option(help="transfer_cube or insertion.")] = "transfer_cube",
+    episodes: Annotated[
+        int, typer.Option("--episodes", min=1, help="Rollouts (seeds seed, seed+1, …).")
+    ] = 50,
+    seed: Annotated[int, typer.Option(help="First seed (lerobot-eval's default is 1000).")] = 1000,
+    max_steps: Annotated[
+        int, typer.Option("--max-steps", min=1, help="Step limit (lerobot-eval's 400).")
+    ] = 400,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Roll a lerobot-train checkpoint out in gym-aloha on lerobot-eval's seeds: success per seed."""
+    from tasks.evaluate.checkpoint import evaluate_checkpoint
+
+    seeds = list(range(seed, seed + episodes))
+    results = guarded(evaluate_checkpoint, path, task, seeds, max_steps)
+    rows = [
+        {"seed": r.seed, "success": r.success, "max_reward": r.max_reward, "steps": r.length} for r in results
+    ]
+    rate = 100.0 * sum(r.success for r in results) / len(results)
+    if as_json:
+        sys.stdout.write(json.dumps({"pc_success": rate, "episodes": rows}, indent=2) + "\n")
+        return
+    for r in rows:
+        console.print(
+            f"seed {r['seed']}: {'success' if r['success'] else 'failure'} (max reward {r['max_reward']})"
+        )
+    console.print(f"success {rate:.1f} % over {len(rows)} episode(s)")
 
 
 @evaluate_app.command("policy")

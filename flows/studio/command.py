@@ -44,6 +44,21 @@ def studio_cmd(
     open_browser: Annotated[
         bool, typer.Option("--open/--no-open", help="Open the page in a browser.")
     ] = False,
+    token: Annotated[
+        str | None,
+        typer.Option(
+            "--token",
+            envvar="ESPADA_STUDIO_TOKEN",
+            help="Access token instead of a random one (the environment keeps it out of `ps`).",
+        ),
+    ] = None,
+    no_token: Annotated[
+        bool,
+        typer.Option(
+            "--no-token",
+            help="No access token: any account on this machine can read and change the labels.",
+        ),
+    ] = False,
 ) -> None:
     """A local web app to see, correct and seed the labels, and propagate them from the page."""
     from flows.cli_common import console, fail
@@ -52,12 +67,18 @@ def studio_cmd(
     from flows.studio.sources import StudioPaths
     from tasks.errors import EspadaError
 
+    if no_token and token is not None:
+        fail("--token and --no-token contradict each other: pass one")
+    if token is not None and len(token) < 8:
+        fail("--token: give at least 8 characters (or leave it out for a random one)")
     prefect_environment(project)
     try:
         paths = StudioPaths.make(dataset, labels, data, project, params, truth)
-        server = make_server(paths, port, shards)
+        server = make_server(paths, port, shards, None if no_token else (token or ""))
     except (EspadaError, OSError) as exc:
         fail(exc)
+    for p in server.studio.swept:
+        console.print(f"studio: removed {p} (left by a studio stopped mid-save)")
     import threading
 
     done = threading.Event()
@@ -75,16 +96,20 @@ def studio_cmd(
 
     warmer = threading.Thread(target=warm, name="prefect-server", daemon=True)
     warmer.start()
+    if no_token:
+        console.print("[bold yellow]warning:[/] --no-token: any account on this machine can use this studio")
     console.print(
         f"studio: {paths.dataset} ({len(server.studio.lengths)} episodes), labels in {paths.labels}\n"
-        f"open {server.url}  (Ctrl+C stops)"
+        f"open {server.page_url()}  (Ctrl+C stops)",
+        soft_wrap=True,
+        highlight=False,
     )
     if open_browser:
         import webbrowser
 
-        webbrowser.open(server.url)
+        webbrowser.open(server.page_url())
     try:
-        server.serve_forever(poll_interval=0.25)
+        server.serve_forever()
     except KeyboardInterrupt:
         pass
     finally:

@@ -18,10 +18,23 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tasks.dataset.frames import encode_jpeg as frame_jpeg
-from tasks.dataset.reader import DatasetReader
+from tasks.dataset.reader import DatasetError, DatasetReader
+from tasks.errors import EspadaError
 from tasks.video import iter_decoded
 
 JPEG_QUALITY = 85
+
+
+class FrameError(DatasetError):
+    """A frame the episode's video cannot give (out of range, or the file is shorter or unreadable)."""
+
+    status = 404
+
+
+class FramesUnavailable(EspadaError):
+    """The frame cache is closing, or the decoder has not reached the frame in time: ask again later."""
+
+    status = 503
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -41,6 +54,7 @@ class EpisodeVideo:
     frames: list[bytes | None] = field(default_factory=list)
     error: str | None = None
     done: bool = False
+    closed: bool = False
     cond: threading.Condition = field(default_factory=threading.Condition)
 
     def get(self, i: int, timeout: float = 30.0) -> bytes:
@@ -50,8 +64,10 @@ class EpisodeVideo:
             if img is not None:
                 return img
             if not ok:
-                raise TimeoutError(f"frame {i} not decoded after {timeout:.0f} s")
-            raise ValueError(self.error or f"frame {i} is not in the video")
+                raise FramesUnavailable(f"frame {i} not decoded after {timeout:.0f} s")
+            if self.closed:
+                raise FramesUnavailable("the studio is stopping: its frame cache was closed")
+            raise FrameError(self.error or f"frame {i} is not in the video")
 
 
 _OPEN: weakref.WeakSet[FrameCache] = weakref.WeakSet()
@@ -111,7 +127,7 @@ class FrameCache:
         try:
             for i, img in iter_decoded(ref, self.reader.info.fps, length):  # type: ignore[arg-type]
                 if self._stop.is_set():
-                    v.error = "the frame cache was closed"
+                    v.error, v.closed = "the frame cache was closed", True
                     break
                 jpg = encode_jpeg(img)
                 with v.cond:
@@ -127,5 +143,5 @@ class FrameCache:
     def frame(self, episode: int, camera: str, index: int) -> bytes:
         v = self.video(episode, camera)
         if not 0 <= index < v.length:
-            raise ValueError(f"episode {episode}: frame {index} out of range [0, {v.length})")
+            raise FrameError(f"episode {episode}: frame {index} out of range [0, {v.length})")
         return v.get(index)

@@ -14,6 +14,7 @@ from typing import Any
 
 import yaml
 
+from tasks.errors import InputError
 from tasks.schemas import atomic_path
 from tasks.tracks.keyframes import Keyframe, load_keyframes
 
@@ -21,18 +22,26 @@ from tasks.tracks.keyframes import Keyframe, load_keyframes
 def read_records(path: Path) -> list[dict[str, Any]]:
     if not Path(path).is_file():
         return []
-    raw = yaml.safe_load(Path(path).read_text())
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     if isinstance(raw, dict) and "keyframes" in raw:
         raw = raw["keyframes"]
     if raw is None:
         return []
     if not isinstance(raw, list):
-        raise ValueError(f"{path}: expected a list of keyframes, got {type(raw).__name__}")
+        raise InputError(f"{path}: expected a list of keyframes, got {type(raw).__name__}")
     return [dict(r) for r in raw]
 
 
 def _key(r: dict[str, Any]) -> tuple[Any, ...]:
-    return (int(r.get("episode", -1)), r.get("camera"), int(r.get("frame", -1)), r.get("entity"))
+    return (_int(r.get("episode", -1)), r.get("camera"), _int(r.get("frame", -1)), r.get("entity"))
+
+
+def _int(v: Any) -> int:
+    """A record's episode or frame (one a person typed wrong sorts first; the file check names it)."""
+    return v if isinstance(v, int) and not isinstance(v, bool) else -1
 
 
 def write_records(path: Path, records: list[dict[str, Any]], entities: list[str]) -> list[dict[str, Any]]:
@@ -62,7 +71,7 @@ def save_box(
         episode=episode, frame=frame, entity=entity, camera=camera, box=tuple(round(float(v), 1) for v in box)
     ).model_dump(exclude_none=True, mode="json")
     if entity not in entities:
-        raise ValueError(f"entity {entity!r} is not one of tracks.entities {entities}")
+        raise InputError(f"entity {entity!r} is not one of tracks.entities {entities}")
     records = [r for r in read_records(path) if _key(r) != _key(rec)]
     return write_records(path, [*records, rec], entities)
 
@@ -74,5 +83,5 @@ def delete_box(
     records = read_records(path)
     kept = [r for r in records if _key(r) != key]
     if len(kept) == len(records):
-        raise ValueError(f"{path}: no keyframe for {entity!r} at episode {episode}, frame {frame}")
+        raise InputError(f"{path}: no keyframe for {entity!r} at episode {episode}, frame {frame}")
     return write_records(path, kept, entities)

@@ -16,6 +16,8 @@ person's or the pipeline's file is the truth.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -43,12 +45,14 @@ def parse_segments(raw: Any, episode: int, length: int) -> list[Segment]:
         raise SegmentError(f"episode {episode}: expected a non-empty list of segments {{start, end, label}}")
     segs = []
     for i, item in enumerate(raw):
-        try:
-            start, end, label = int(item["start"]), int(item["end"]), str(item["label"])
-        except (KeyError, TypeError, ValueError):
+        start, end, label = (
+            (item.get(k) for k in ("start", "end", "label")) if isinstance(item, dict) else [None] * 3
+        )
+        if not (_strict_int(start) and _strict_int(end) and isinstance(label, str)):
             raise SegmentError(
                 f"episode {episode}: segment {i} is {item!r}; expected {{start: int, end: int, label}}"
-            ) from None
+            )
+        assert isinstance(start, int) and isinstance(end, int)
         if label not in LABELS:
             raise SegmentError(
                 f"episode {episode}: segment {i} has label {label!r}; expected one of {LABELS}"
@@ -57,6 +61,60 @@ def parse_segments(raw: Any, episode: int, length: int) -> list[Segment]:
     segs = merge_adjacent(segs)
     check_cover(segs, length, episode, "labels from the page")
     return segs
+
+
+def _strict_int(v: Any) -> bool:
+    """An integer as the CLI's readers take one: ``0.7``, ``false`` and ``"0"`` are not."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def sweep_leftovers(folders: Sequence[Path]) -> list[Path]:
+    """Remove what a studio killed mid-save left beside ``folders`` (``.NAME.tmp-PID-*`` staging folders and
+    ``.NAME.old-PID-*`` set-aside ones, the names :func:`tasks.contract.staging` gives them); return them.
+
+    A leftover of a process still running (another studio on the same labels) is left alone. When the
+    folder itself is gone (killed between the two renames of a non-atomic publish), the newest set-aside
+    copy the studio wrote is put back first: it is complete.
+    """
+    removed: list[Path] = []
+    for folder in folders:
+        folder = Path(folder)
+        if not folder.parent.is_dir():
+            continue
+        found = []
+        for kind in ("tmp", "old"):
+            for p in folder.parent.glob(f".{folder.name}.{kind}-*"):
+                pid = p.name.rsplit(f".{kind}-", 1)[1].split("-", 1)[0]
+                if p.is_dir() and not (pid.isdigit() and _pid_alive(int(pid)) and int(pid) != os.getpid()):
+                    found.append(p)
+        if not folder.exists():
+            aside = [p for p in found if ".old-" in p.name and _written_by_studio(p)]
+            if aside:
+                back = max(aside, key=lambda p: p.stat().st_mtime_ns)
+                os.replace(back, folder)
+                found.remove(back)
+        for p in found:
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
+def _written_by_studio(folder: Path) -> bool:
+    try:
+        doc = json.loads((folder / PERSON_LABELS).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("tool") == TOOL
 
 
 def _check_ours(folder: Path) -> dict[str, Any]:

@@ -27,9 +27,11 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tasks.dataset.reader import DatasetError, DatasetReader
+from tasks.errors import EspadaError, MissingInputError
 from tasks.params import Params, load_params
 from tasks.schemas import LABELS, read_table
 from tasks.segments import Segment, codes_to_segments, merge_adjacent, table_segments
+from tasks.stages import STAGES
 
 SEED_DIR = "seed"
 REVIEWED_DIR = "reviewed"
@@ -37,13 +39,14 @@ PROPAGATED_DIR = "propagated"
 KEYFRAMES_FILE = "keyframes.yaml"
 SEGMENTS_FILE = "segments.parquet"
 FRAME_LABELS_FILE = "frame_labels.parquet"
-PIPELINE_FOLDERS = {
-    "relations": "03_relations",
-    "seed_labels": "04_seed_labels",
-    "propagate": "05_propagate",
-    "compile": "06_compile",
-}
-SAMPLE_FOLDER = "01_sample"
+READ_STAGES = ("tracks", "relations", "seed_labels", "propagate", "compile")
+"""The pipeline stages whose folders the studio reads (or must never write into)."""
+PIPELINE_FOLDERS = {name: STAGES[name].folder for name in READ_STAGES}
+SAMPLE_FOLDER = STAGES["sample"].folder
+
+
+class StudioPathsError(EspadaError, ValueError):
+    """``--labels``, ``--truth`` or the dataset cannot serve as the studio's folders."""
 
 
 def resolve_dataset(spec: str | Path) -> Path:
@@ -96,11 +99,12 @@ class StudioPaths:
         data_dir = Path(data).resolve() if data is not None else default_data_dir(root, ds)
         labels_dir = Path(labels).resolve() if labels is not None else data_dir / "labels"
         if labels_dir == ds or ds in labels_dir.parents:
-            raise ValueError(f"{labels_dir}: the labels folder must not be inside the dataset {ds}")
+            raise StudioPathsError(f"{labels_dir}: the labels folder must not be inside the dataset {ds}")
         for stage, folder in PIPELINE_FOLDERS.items():
-            if labels_dir == data_dir / folder:
-                raise ValueError(
-                    f"{labels_dir}: that is the pipeline's {stage} folder; pick another --labels"
+            inside = data_dir / folder
+            if labels_dir == inside or inside in labels_dir.parents:
+                raise StudioPathsError(
+                    f"{labels_dir}: that is inside the pipeline's {stage} folder {inside}; pick another --labels"
                 )
         params = load_params(params_path)
         kf = params.tracks.keyframes
@@ -108,7 +112,7 @@ class StudioPaths:
         phases = ds / "sim" / "phases.parquet"
         truth_path = Path(truth).resolve() if truth is not None else (phases if phases.is_file() else None)
         if truth_path is not None and not truth_path.exists():
-            raise FileNotFoundError(f"{truth_path}: --truth labels not found")
+            raise MissingInputError(f"{truth_path}: --truth labels not found")
         params_file = Path(params_path).resolve() if params_path else None
         return cls(ds, labels_dir, data_dir, root, params_file, keyframes, truth_path)
 

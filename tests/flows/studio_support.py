@@ -10,7 +10,6 @@ import contextlib
 import json
 import shutil
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -77,20 +76,25 @@ def write_project(root: Path, entities: list[dict[str, str]] | None = None) -> P
 def running_studio(
     dataset: Path, project: Path, labels: Path | None = None, truth: Path | None = None, shards: int = 2
 ) -> Iterator[Any]:
-    """A studio server on a free 127.0.0.1 port, served from a thread; yields the server."""
+    """A studio server on a free 127.0.0.1 port with a fresh token, served from a thread; yields the
+    server (open ``server.page_url()`` in a browser; scripts send ``server.auth_headers()``)."""
     from flows.studio.server import make_server
     from flows.studio.sources import StudioPaths
 
     paths = StudioPaths.make(dataset, labels, None, project, None, truth)
     server = make_server(paths, 0, shards)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True)
-    thread.start()
+    server.start()
     try:
         yield server
     finally:
         server.shutdown()
         server.server_close()
-        thread.join(timeout=10)
+
+
+def leave_page(driver: Any) -> None:
+    """Navigate away (``about:blank``) so the page stops asking its studio for anything: call it before
+    that studio stops, or the requests it still makes would fail and be logged against the next test."""
+    driver.get("about:blank")
 
 
 @contextlib.contextmanager

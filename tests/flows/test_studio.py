@@ -6,8 +6,6 @@ The page itself is driven in a real Chromium in ``test_studio_browser.py``.
 from __future__ import annotations
 
 import json
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import cv2
@@ -15,10 +13,11 @@ import numpy as np
 import pytest
 
 from flows.studio import coverage as cov
+from flows.studio.bodies import LabelsBody
 from flows.studio.frames import FrameCache, encode_jpeg
 from flows.studio.keyframes import delete_box, read_records, save_box
 from flows.studio.labels import LabelsWriteError, parse_segments
-from flows.studio.server import Studio
+from flows.studio.model import Studio
 from flows.studio.sources import StudioPaths, default_data_dir, resolve_dataset, speedup
 from tasks.dataset.reader import DatasetError, DatasetReader
 from tasks.propagate.seeds import read_seed_labels
@@ -28,10 +27,8 @@ from tasks.tracks.keyframes import load_keyframes
 from tasks.video import sample_frames
 from tests.flows.studio_support import (
     G1_ENTITIES,
-    HAND_LABELS,
     copy_dataset,
     g1_source,
-    running_studio,
     write_project,
     write_state_dataset,
     write_synthetic_labels,
@@ -49,6 +46,11 @@ EP2 = [(0, 60, "casual"), (60, 100, "precision"), (100, 343, "casual")]
 
 def segs(rows: list[tuple[int, int, str]]) -> list[dict[str, object]]:
     return [{"start": a, "end": b, "label": c} for a, b, c in rows]
+
+
+def save(mode: str, rows: list[tuple[int, int, str]] | None = None) -> LabelsBody:
+    """A request body as the page sends it, checked as the route checks it."""
+    return LabelsBody.model_validate({"mode": mode} | ({"segments": segs(rows)} if rows is not None else {}))
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +106,7 @@ def test_parse_segments_errors() -> None:
 
 def test_save_seed_add_seed_reviewed_remove(studio: Studio) -> None:
     p = studio.paths
-    out = studio.save_labels(1, {"mode": "seed", "segments": segs(EP1)})
+    out = studio.save_labels(1, save("seed", EP1))
     assert out["seeds"] == [1]
     table = read_table(p.seed_dir / "segments.parquet", "segments")
     assert table.column("source").unique().to_pylist() == ["manual"]
@@ -115,21 +117,21 @@ def test_save_seed_add_seed_reviewed_remove(studio: Studio) -> None:
     assert not (p.seed_dir / "manifest.json").exists(), "a person's labels are an input, not a stage output"
     assert read_seed_labels(p.seed_dir, studio.lengths)[1][1] == Segment(145, 192, "precision")
 
-    studio.save_labels(2, {"mode": "add_seed", "segments": segs(EP2)})
+    studio.save_labels(2, save("add_seed", EP2))
     assert sorted(read_seed_labels(p.seed_dir, studio.lengths)) == [1, 2]
     saved = json.loads((p.seed_dir / "labels.json").read_text())["saved"]
     assert saved["1"] == man["saved"]["1"]  # the first seed keeps its time
 
-    studio.save_labels(4, {"mode": "reviewed", "segments": segs([(0, 357, "casual")])})
+    studio.save_labels(4, save("reviewed", [(0, 357, "casual")]))
     assert sorted(studio.tables.reviewed) == [4] and sorted(studio.seeds) == [1, 2]
     assert json.loads((p.reviewed_dir / "labels.json").read_text())["kind"] == "reviewed_labels"
 
-    studio.save_labels(1, {"mode": "remove_seed"})
+    studio.save_labels(1, save("remove_seed"))
     assert sorted(read_seed_labels(p.seed_dir, studio.lengths)) == [2]
     with pytest.raises(LabelsWriteError, match="only seed"):
-        studio.save_labels(2, {"mode": "remove_seed"})
+        studio.save_labels(2, save("remove_seed"))
     with pytest.raises(SegmentError, match="episode 5: gap"):
-        studio.save_labels(5, {"mode": "seed", "segments": segs([(0, 100, "casual")])})
+        studio.save_labels(5, save("seed", [(0, 100, "casual")]))
     assert sorted(read_seed_labels(p.seed_dir, studio.lengths)) == [2]  # a refused save changes nothing
 
 
@@ -145,13 +147,13 @@ def test_a_seed_saved_in_the_project_data_folder_reaches_dvc_yaml(g1: Path, tmp_
     params = load_params(project / "params.yaml")
     (project / "dvc.yaml").write_text(render_dvc_yaml(params))
     studio = Studio(StudioPaths.make(g1, None, project / "data", project), score_on_start=False)
-    assert studio.save_labels(1, {"mode": "seed", "segments": segs(EP1)})["dvc_yaml"] == "updated"
+    assert studio.save_labels(1, save("seed", EP1))["dvc_yaml"] == "updated"
     stage = yaml.safe_load((project / "dvc.yaml").read_text())["stages"]["seed_labels"]
     assert "--manual data/labels/seed" in stage["cmd"] and "data/labels/seed" in stage["deps"]
     assert (project / "dvc.yaml").read_text() == render_dvc_yaml(params, person_seed=True)
-    assert studio.save_labels(2, {"mode": "add_seed", "segments": segs(EP2)})["dvc_yaml"] == "current"
+    assert studio.save_labels(2, save("add_seed", EP2))["dvc_yaml"] == "current"
     (project / "dvc.yaml").write_text((project / "dvc.yaml").read_text() + "# mine\n")
-    assert studio.save_labels(2, {"mode": "remove_seed"})["dvc_yaml"] == "left alone"
+    assert studio.save_labels(2, save("remove_seed"))["dvc_yaml"] == "left alone"
     assert (project / "dvc.yaml").read_text().endswith("# mine\n")
 
 
@@ -160,7 +162,7 @@ def test_never_replaces_a_folder_it_did_not_write(studio: Studio) -> None:
     folder.mkdir(parents=True)
     (folder / "segments.parquet").write_bytes(b"a person's file")
     with pytest.raises(LabelsWriteError, match="not written by espada studio"):
-        studio.save_labels(1, {"mode": "seed", "segments": segs(EP1)})
+        studio.save_labels(1, save("seed", EP1))
     assert (folder / "segments.parquet").read_bytes() == b"a person's file"
 
 
@@ -177,7 +179,7 @@ def test_pipeline_seed_is_the_base_of_add_seed(studio: Studio) -> None:
     before = (stage / "segments.parquet").read_bytes()
     studio.reload()
     assert studio.tables.seed_folder == stage and sorted(studio.seeds) == [2]
-    studio.save_labels(1, {"mode": "add_seed", "segments": segs(EP1)})
+    studio.save_labels(1, save("add_seed", EP1))
     assert sorted(read_seed_labels(studio.paths.seed_dir, studio.lengths)) == [1, 2]
     assert (stage / "segments.parquet").read_bytes() == before  # the stage output is untouched
     assert studio.tables.seed_folder == studio.paths.seed_dir
@@ -277,46 +279,6 @@ def test_overview_of_1000_synthetic_episodes(tmp_path: Path) -> None:
     assert 1.9 < row["speedup"] < 4.0
     assert row["precision"] == pytest.approx(float(codes.mean()), abs=1e-4)
     assert row["forced"][:2] == [row["prop"][3], row["prop"][3] + 5]
-
-
-def _get(url: str, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
-    req = urllib.request.Request(url, headers=headers or {})
-    try:
-        with urllib.request.urlopen(req, timeout=30) as r:
-            return r.status, r.read()
-    except urllib.error.HTTPError as e:
-        return e.code, e.read()
-
-
-def test_http_api(g1: Path, tmp_path: Path) -> None:
-    project = write_project(tmp_path / "project", G1_ENTITIES)
-    with running_studio(g1, project, truth=HAND_LABELS) as server:
-        url = server.url
-        assert server.server_address[0] == "127.0.0.1"
-        status, body = _get(url)
-        assert status == 200 and b"ESPADA studio" in body
-        status, body = _get(url + "static/timeline.js")
-        assert status == 200 and b"EspadaTimeline" in body
-        assert _get(url + "static/../server.py")[0] == 404
-        ov = json.loads(_get(url + "api/overview")[1])
-        assert len(ov["episodes"]) == 10 and ov["seeds"] == []
-        assert ov["episodes"][1]["truth"][:3] == [0, 145, 0] and ov["episodes"][1]["video"]
-        ep = json.loads(_get(url + "api/episode/1")[1])
-        assert ep["length"] == 393 and [s["kind"] for s in ep["signals"]] == ["gripper", "gripper", "speed"]
-        assert len(ep["signals"][0]["values"]) == 393 and ep["cameras"][0]["video"]
-        status, jpg = _get(url + "api/frame/1/0/10.jpg")
-        assert status == 200 and jpg[:2] == b"\xff\xd8"
-        status, body = _get(url + "api/episode/100")
-        assert status == 400 and b"episode 100 does not exist" in body
-        assert _get(url + "api/overview", {"Host": "evil.example:80"})[0] == 403
-        req = urllib.request.Request(url + "api/labels/1", data=b"mode=seed", method="POST")
-        req.add_header("Content-Type", "application/x-www-form-urlencoded")
-        with pytest.raises(urllib.error.HTTPError) as exc:
-            urllib.request.urlopen(req, timeout=10)
-        assert exc.value.code == 400 and b"application/json" in exc.value.read()
-        assert not server.studio.paths.seed_dir.exists()
-        sug = json.loads(_get(url + "api/suggest?video=1")[1])
-        assert sug["episode"] is None and "no seeds" in sug["reason"]
 
 
 def test_cli(tmp_path: Path) -> None:

@@ -19,12 +19,22 @@
       method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
     };
     return fetch(path, opts).then(function (r) {
+      if (r.status === 401) signedOut();
       return r.json().then(function (doc) {
         if (!r.ok) throw new Error(doc.error || r.statusText);
         return doc;
       });
     });
   }
+  // The API answers 401 without the cookie the printed address (with ?token=) sets: say so, once.
+  var signedOutShown = false;
+  function signedOut() {
+    if (signedOutShown) return;
+    signedOutShown = true;
+    closeFrameStores();
+    notice("Not signed in to this studio: open the address it printed in its terminal (it ends in ?token=…).");
+  }
+  function costText(pct) { return pct === null || pct === undefined ? "–" : Math.round(pct) + "%"; }
   function fmt(v, d) { return v === null || v === undefined ? "–" : Number(v).toFixed(d); }
   function notice(msg, actions) {
     var n = $("notice");
@@ -83,8 +93,9 @@
       if (s.job) { watchJob(s.job, function (j) { if (j.state === "done") { loadOverview(); suggest(); } }); return; }
       if (s.episode === null) { notice(s.reason); return; }
       state.suggested = s.episode;
-      notice("Next seed to label: episode " + s.episode + " (cost " + fmt(s.cost, 4) + " to seed " + s.best_seed +
-        "; median over non-seed episodes " + fmt(s.median_cost, 4) + (s.with_video ? "; among episodes with video" : "") + ")",
+      notice("Next seed to label: episode " + s.episode + " (aligns to seed " + s.best_seed + " worse than " +
+        costText(s.cost_pct) + " of the other episodes; cost " + fmt(s.cost, 4) + ", median " + fmt(s.median_cost, 4) +
+        (s.with_video ? "; among episodes with video" : "") + ")",
         [["open episode " + s.episode, function () { notice(""); go("#/episode/" + s.episode); }]]);
       if (state.view === "overview") { scrollToEpisode(s.episode); renderRows(true); }
     }).catch(function (e) { notice("suggest: " + e.message); });
@@ -133,13 +144,13 @@
       if (video && !r.video) return false;
       if (!isNaN(pmin) && !(r.precision !== null && r.precision >= pmin)) return false;
       if (!isNaN(pmax) && !(r.precision !== null && r.precision <= pmax)) return false;
-      if (!isNaN(cmin) && !(r.cost !== null && r.cost >= cmin)) return false;
+      if (!isNaN(cmin) && !(r.cost_pct !== null && r.cost_pct >= cmin)) return false;
       return true;
     });
     var key = $("f-sort").value;
     var num = function (v, dflt) { return v === null || v === undefined ? dflt : v; };
     var cmp = {
-      cost: function (a, b) { return num(b.cost, -1) - num(a.cost, -1) || a.ep - b.ep; },
+      cost: function (a, b) { return num(b.cost_pct, -1) - num(a.cost_pct, -1) || num(b.cost, -1) - num(a.cost, -1) || a.ep - b.ep; },
       ep: function (a, b) { return a.ep - b.ep; },
       speedup: function (a, b) { return num(a.speedup, 1e9) - num(b.speedup, 1e9) || a.ep - b.ep; },
       precision: function (a, b) { return num(b.precision, -1) - num(a.precision, -1) || a.ep - b.ep; },
@@ -173,8 +184,9 @@
     c[1].textContent = row.length;
     c[2].textContent = row.video ? "●" : "";
     c[2].title = row.video ? "video on disk" : "no video";
-    c[3].textContent = fmt(row.cost, 4);
-    c[3].title = row.best_seed === null ? "" : "best seed: " + row.best_seed;
+    c[3].textContent = row.seed ? "seed" : costText(row.cost_pct);
+    c[3].title = row.best_seed === null ? "" : "alignment cost " + fmt(row.cost, 4) + " to seed " + row.best_seed +
+      (row.cost_pct === null ? "" : "; worse than " + Math.round(row.cost_pct) + "% of the other episodes");
     c[4].textContent = row.speedup === null ? "–" : fmt(row.speedup, 2) + "×";
     c[5].textContent = row.precision === null ? "–" : Math.round(row.precision * 100) + "%";
     T.drawEpisodeStrips(c[6].firstChild, row, { width: width, height: 34, frames: state.maxLen });
@@ -326,18 +338,38 @@
   }
 
   // -- episode: frames -------------------------------------------------------------------------------
-  function FrameStore(ep, cam) {
-    this.ep = ep; this.cam = cam; this.blobs = {}; this.bitmaps = {}; this.order = [];
+  // Frames of one episode camera. A store asks only for frames of its own episode, while that episode is
+  // open: closing it (another episode, the overview, leaving the page) aborts what is in flight, and a
+  // frame the server refuses stops the store instead of being asked for again and again.
+  function FrameStore(ep, cam, length) {
+    this.ep = ep; this.cam = cam; this.length = length; this.blobs = {}; this.bitmaps = {}; this.order = [];
     this.inflight = 0; this.pending = {}; this.waiters = {};
+    this.closed = false; this.failed = null; this.abort = new AbortController();
   }
+  FrameStore.prototype.close = function () {
+    if (this.closed) return;
+    this.closed = true;
+    this.abort.abort();
+    var self = this;
+    Object.keys(self.bitmaps).forEach(function (k) { self.bitmaps[k].close(); });
+    self.bitmaps = {};
+  };
+  FrameStore.prototype.live = function () {
+    return !this.closed && this.failed === null && state.ep !== null && state.ep.ep === this.ep;
+  };
+  function closeFrameStores() { cams.forEach(function (c) { c.store.close(); }); }
   FrameStore.prototype.url = function (i) { return "/api/frame/" + this.ep + "/" + this.cam + "/" + i + ".jpg"; };
   FrameStore.prototype.fetch = function (i) {
     var self = this;
-    if (self.blobs[i] || self.pending[i]) return;
+    if (self.blobs[i] || self.pending[i] || !self.live() || !(i >= 0 && i < self.length)) return;
     self.pending[i] = true;
     self.inflight += 1;
-    fetch(self.url(i)).then(function (r) {
-      if (!r.ok) throw new Error("frame " + i + ": HTTP " + r.status);
+    fetch(self.url(i), { signal: self.abort.signal }).then(function (r) {
+      if (!r.ok) {
+        self.failed = "frame " + i + ": HTTP " + r.status;
+        if (r.status === 401) signedOut();
+        throw new Error(self.failed);
+      }
       return r.blob();
     }).then(function (b) {
       self.blobs[i] = b;
@@ -351,8 +383,8 @@
     });
   };
   FrameStore.prototype.pump = function () {
-    if (state.ep === null || this.ep !== state.ep.ep) return;
-    var n = state.ep.length, c = state.cursor;
+    if (!this.live()) return;
+    var n = this.length, c = state.cursor;
     var candidates = [];
     for (var d = 0; d < 90 && candidates.length < 8; d++) {
       var a = c + d, b = c - d;
@@ -616,7 +648,8 @@
       sel.innerHTML = "";
       k.entities.forEach(function (e) { var o = el("option", "", e); o.value = e; sel.appendChild(o); });
       if (cur && k.entities.indexOf(cur) >= 0) sel.value = cur;
-      $("kf-file").textContent = "file: " + k.file;
+      $("kf-file").textContent = "file: " + k.file + " · entities: " + k.entities_from;
+      $("btn-box").disabled = !k.entities.length;
       var ul = $("kf-list");
       ul.innerHTML = "";
       k.keyframes.forEach(function (r) {
@@ -636,6 +669,10 @@
     });
   }
   function toggleBox() {
+    if (state.tool !== "box" && !state.entities.length) {
+      notice("No entities to draw boxes for: set tracks.entities in params.yaml.");
+      return;
+    }
     state.tool = state.tool === "box" ? null : "box";
     $("btn-box").classList.toggle("active", state.tool === "box");
     cams.forEach(function (c) { c.canvas.classList.toggle("boxing", state.tool === "box"); });
@@ -676,6 +713,8 @@
   // -- episode: open ---------------------------------------------------------------------------------
   function openEpisode(epIndex, keepEdits) {
     return api("/api/episode/" + epIndex).then(function (ep) {
+      var wanted = location.hash.match(/^#\/episode\/(\d+)/);
+      if (!wanted || +wanted[1] !== ep.ep) return;  // the person has moved on while it loaded
       var same = state.ep && state.ep.ep === ep.ep;
       var oldEdit = state.edit;
       state.ep = ep;
@@ -690,7 +729,10 @@
       $("ep-title").textContent = "episode " + ep.ep;
       var info = ep.length + " frames at " + ep.fps + " fps";
       if (ep.is_seed) info += " · a seed";
-      else if (ep.cost !== null) info += " · cost " + ep.cost.toFixed(4) + " to seed " + ep.best_seed;
+      else if (ep.cost !== null) {
+        info += " · aligns to seed " + ep.best_seed + (ep.cost_pct === null ? "" : " worse than " + Math.round(ep.cost_pct) +
+          "% of the episodes") + " (cost " + ep.cost.toFixed(4) + ")";
+      }
       if (ep.tasks.length) info += " · " + ep.tasks[0];
       $("ep-info").textContent = info;
       $("btn-remove-seed").disabled = !ep.is_seed;
@@ -704,6 +746,7 @@
       if (!same) {
         var box = $("cameras");
         box.innerHTML = "";
+        closeFrameStores();
         cams = [];
         ep.cameras.forEach(function (c) {
           var d = el("div", c.video ? "cam" : "cam novideo");
@@ -713,7 +756,7 @@
           cv.width = 640; cv.height = 480;
           d.appendChild(cv);
           box.appendChild(d);
-          var cam = { key: c.key, index: c.index, canvas: cv, store: new FrameStore(ep.ep, c.index) };
+          var cam = { key: c.key, index: c.index, canvas: cv, store: new FrameStore(ep.ep, c.index, ep.length) };
           bindCamera(cam);
           cams.push(cam);
         });
@@ -750,6 +793,7 @@
       $("episode").hidden = true;
       $("overview").hidden = false;
       state.ep = null;
+      closeFrameStores();
       cams = [];
       renderRows(true);
     }
@@ -812,6 +856,7 @@
     $("btn-box").onclick = toggleBox;
     document.addEventListener("keydown", onKey);
     window.addEventListener("hashchange", route);
+    window.addEventListener("pagehide", closeFrameStores);
     window.addEventListener("beforeunload", function (ev) { if (state.dirty) { ev.preventDefault(); ev.returnValue = ""; } });
     bindTimeline();
     loadOverview().then(function () {

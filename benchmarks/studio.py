@@ -73,7 +73,7 @@ def overview_case(n: int, work: Path, driver: Any) -> dict[str, Any]:
         renders, scrolls = [], []
         for _ in range(5):
             driver.get("about:blank")
-            driver.get(server.url)
+            driver.get(server.page_url())
             wait_for(
                 lambda: driver.execute_script(
                     "return window.__studioStats && window.__studioStats.firstRender"
@@ -164,7 +164,7 @@ def g1_case(work: Path, driver: Any, screenshots: Path | None) -> dict[str, Any]
             wait_for(lambda: job.state in ("done", "failed"), timeout=600, every=0.5, what="propagate")
             assert job.state == "done", job.error
         # cold: open an episode and step at once, while its frames are still being decoded and fetched
-        driver.get(server.url + "#/episode/4")
+        driver.get(server.page_url("#/episode/4"))
         wait_for(
             lambda: driver.execute_script("return !!(window.__studio.state.ep && window.__studio.editRow())")
         )
@@ -186,11 +186,11 @@ def g1_case(work: Path, driver: Any, screenshots: Path | None) -> dict[str, Any]
         ref = pyav_seek_ms(ds, 4, list(range(150, 300, 15)))
         if screenshots is not None:
             screenshots.mkdir(parents=True, exist_ok=True)
-            driver.get(server.url)
+            driver.get(server.page_url())
             wait_for(lambda: driver.execute_script("return window.__studioStats.firstRender"))
             time.sleep(0.5)
             driver.save_screenshot(str(screenshots / "overview.png"))
-            driver.get(server.url + "#/episode/5")
+            driver.get(server.page_url("#/episode/5"))
             wait_for(
                 lambda: driver.execute_script(
                     "return !!(window.__studio.state.ep && window.__studio.editRow())"

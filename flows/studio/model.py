@@ -381,10 +381,9 @@ class Studio:
             for s in [frame_size(self.reader.info.features[cam].shape, self.reader.info.features[cam].names)]
             if s is not None
         ]
-        w, h = (max(s[0] for s in sizes), max(s[1] for s in sizes)) if sizes else (None, None)
-        inside = 0 <= x0 < x1 and 0 <= y0 < y1 and (w is None or (x1 <= w and y1 <= h))
-        if not inside:
-            frame = f"the {w}x{h} frame" if w is not None else "the frame"
+        w, h = (max(s[0] for s in sizes), max(s[1] for s in sizes)) if sizes else (float("inf"),) * 2
+        if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+            frame = f"the {w}x{h} frame" if sizes else "the frame"
             raise StudioRequestError(
                 f"keyframe box {[round(v, 1) for v in body.box]}: expected [x0, y0, x1, y1] pixels with "
                 f"0 <= x0 < x1 and 0 <= y0 < y1, inside {frame} of {body.camera or 'the cameras'}"

@@ -114,14 +114,19 @@ def test_the_readme_walkthrough_from_a_repo_id_to_a_trained_policy_and_a_push(
                 start_new_session=True,
             )
             try:
-                url = None
+                url = token = None
                 assert studio.stdout is not None
                 for line in studio.stdout:
-                    if m := re.search(r"open (http://127\.0\.0\.1:\d+/)", line):
-                        url = m.group(1)
+                    if m := re.search(r"open (http://127\.0\.0\.1:\d+/)\?token=(\w+)", line):
+                        url, token = m.group(1), m.group(2)
                         break
-                assert url, "the studio did not print its address"
-                episode = json.loads(urllib.request.urlopen(f"{url}api/episode/1", timeout=60).read())
+                assert url and token, "the studio did not print its address with its token"
+                auth = {"Authorization": f"token {token}"}  # what the printed address's cookie carries
+                episode = json.loads(
+                    urllib.request.urlopen(
+                        urllib.request.Request(f"{url}api/episode/1", headers=auth), timeout=60
+                    ).read()
+                )
                 n = episode["length"]
                 body = {
                     "mode": "seed",
@@ -134,7 +139,7 @@ def test_the_readme_walkthrough_from_a_repo_id_to_a_trained_policy_and_a_push(
                 req = urllib.request.Request(
                     f"{url}api/labels/1",
                     data=json.dumps(body).encode(),
-                    headers={"Content-Type": "application/json"},
+                    headers={"Content-Type": "application/json", **auth},
                 )
                 saved = json.loads(urllib.request.urlopen(req, timeout=60).read())
                 assert saved["seeds"] == [1]

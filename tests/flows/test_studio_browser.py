@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,7 @@ from tests.flows.studio_support import (
     copy_dataset,
     g1_source,
     js_errors,
+    leave_page,
     running_studio,
     wait_for,
     write_project,
@@ -114,7 +116,7 @@ def test_label_save_propagate_review(
     with running_studio(dataset, project, truth=HAND_LABELS, shards=2) as server:
         paths = server.studio.paths
         d = browser
-        d.get(server.url)
+        d.get(server.page_url())
         wait_for(lambda: d.find_elements(By.CSS_SELECTOR, ".ov-row"), what="overview rows")
         rows = d.find_elements(By.CSS_SELECTOR, ".ov-row")
         assert 5 < len(rows) < 100, "the overview draws only the rows on screen"
@@ -248,7 +250,7 @@ def test_label_save_propagate_review(
         wait_for(lambda: len(d.find_elements(By.CSS_SELECTOR, ".ov-row")) == 1)
         only = d.find_element(By.CSS_SELECTOR, ".ov-row")
         assert "seed" in only.find_element(By.CSS_SELECTOR, ".c-ep").text
-        assert only.find_element(By.CSS_SELECTOR, ".c-cost").text == "0.0000"
+        assert only.find_element(By.CSS_SELECTOR, ".c-cost").text == "seed"
         box.send_keys(Keys.BACKSPACE)
         wait_for(lambda: len(d.find_elements(By.CSS_SELECTOR, ".ov-row")) > 1)
 
@@ -292,6 +294,7 @@ def test_label_save_propagate_review(
         shot(d, shots, "episode-keyframe")
         errors = [e for e in js_errors(d) if "favicon" not in e]
         assert not errors, errors
+        leave_page(d)
     if "ESPADA_SHOTS" not in os.environ:
         shutil.rmtree(shots, ignore_errors=True)
 
@@ -302,7 +305,7 @@ def test_episode_without_video_shows_signals(tmp_path: Path, browser: Any) -> No
     project = write_project(tmp_path / "project")
     ds = copy_dataset(g1_source(), tmp_path / "g1_novideo", set())
     with running_studio(ds, project) as server:
-        browser.get(server.url + "#/episode/3")
+        browser.get(server.page_url("#/episode/3"))
         wait_for(
             lambda: browser.execute_script("return window.__studio.editRow() !== undefined"), what="timeline"
         )
@@ -313,6 +316,7 @@ def test_episode_without_video_shows_signals(tmp_path: Path, browser: Any) -> No
         assert names == ["gripper left", "gripper right", "joint speed"]
         assert browser.find_element(By.ID, "timeline").size["height"] > 150
         assert not [e for e in js_errors(browser) if "favicon" not in e]
+        leave_page(browser)
 
 
 def test_overview_filters_and_sorts_and_the_mouse_splits_and_merges(
@@ -327,7 +331,7 @@ def test_overview_filters_and_sorts_and_the_mouse_splits_and_merges(
     project = write_project(tmp_path / "project", G1_ENTITIES)
     with running_studio(dataset, project, truth=HAND_LABELS) as server:
         d = browser
-        d.get(server.url)
+        d.get(server.page_url())
         wait_for(lambda: d.find_elements(By.CSS_SELECTOR, ".ov-row"), what="overview rows")
         lengths = server.studio.lengths
 
@@ -358,7 +362,7 @@ def test_overview_filters_and_sorts_and_the_mouse_splits_and_merges(
         assert int(first.get_attribute("data-ep")) == shown()[0], "the rows drawn follow the order"
 
         # -- the mouse on the edit strip of episode 1 (it starts from the person's labels) ----------
-        d.get(server.url + "#/episode/1")
+        d.get(server.page_url("#/episode/1"))
         wait_for(lambda: d.execute_script("return window.__studio.editRow() !== undefined"), what="timeline")
         wait_for(lambda: segments(d) == HAND, what="the person's labels in the edit strip")
 
@@ -387,3 +391,50 @@ def test_overview_filters_and_sorts_and_the_mouse_splits_and_merges(
         )
         assert d.find_element(By.ID, "ep-dirty").is_displayed()
         assert not [e for e in js_errors(d) if "favicon" not in e]
+        d.execute_script("window.__studio.state.dirty = false")  # leave without the unsaved-changes prompt
+        leave_page(d)
+
+
+def test_the_page_asks_only_for_frames_of_the_open_episode(
+    dataset: Path, tmp_path: Path, browser: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Frames are asked for only while their episode is open, and a frame the server refuses stops the
+    episode's prefetch instead of being followed by a request for every other frame."""
+    from flows.studio.frames import FrameError
+
+    project = write_project(tmp_path / "project")
+    with running_studio(dataset, project) as server:
+        d = browser
+        asked: list[tuple[int, int]] = []
+        real = server.studio.frame
+
+        def frame(ep: int, cam: int, i: int) -> bytes:
+            asked.append((ep, i))
+            if ep == 2 and i >= 40:
+                raise FrameError(f"episode 2: frame {i} is not in the video")
+            return real(ep, cam, i)
+
+        monkeypatch.setattr(server.studio, "frame", frame)
+        d.get(server.page_url("#/episode/2"))
+        wait_for(lambda: any(e == 2 and i >= 40 for e, i in asked), what="the prefetch reaching frame 40")
+        wait_for(
+            lambda: d.execute_script(
+                "return window.__studio.frameStores().every(function (s) { return s.inflight === 0; })"
+            ),
+            what="requests in flight to end",
+        )
+        refused = [i for e, i in asked if e == 2 and i >= 40]
+        assert len(refused) <= 6, f"frames asked for after the first refusal: {refused}"
+        assert d.execute_script("return window.__studio.frameStores()[0].failed").startswith("frame ")
+
+        # open episode 1, then leave it for the overview while its frames are still being fetched
+        d.get(server.page_url("#/episode/1"))
+        wait_for(lambda: any(e == 1 for e, _ in asked), what="episode 1's first frames")
+        d.execute_script("location.hash = '#/'")
+        wait_for(lambda: d.find_element("id", "overview").is_displayed(), what="the overview")
+        left = len([1 for e, _ in asked if e == 1])
+        time.sleep(1.5)
+        later = len([1 for e, _ in asked if e == 1])
+        assert later - left <= 6, "frames of a closed episode were still asked for"
+        assert not [e for e in js_errors(d) if "favicon" not in e and "/api/frame/2/" not in e]
+        leave_page(d)

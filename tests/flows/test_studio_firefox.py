@@ -40,12 +40,12 @@ def test_studio_in_firefox(tmp_path: Path) -> None:
     ds = copy_dataset(g1_source(), tmp_path / "g1_pick_bottle", {1})
     project = write_project(tmp_path / "project")
     with running_studio(ds, project) as server, firefox() as m:
-        m.navigate(server.url)
+        m.navigate(server.page_url())
         wait_for(
             lambda: js(m, "return document.querySelectorAll('.ov-row').length") > 5, what="overview rows"
         )
         assert js(m, "return window.__studioStats.firstRender") > 0
-        m.navigate(server.url + "#/episode/1")
+        m.navigate(server.page_url("#/episode/1"))
         wait_for(
             lambda: js(m, "return !!(window.__studio.state.ep && window.__studio.editRow())"), what="episode"
         )

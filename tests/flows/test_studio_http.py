@@ -297,8 +297,14 @@ def test_keyframe_cameras_and_boxes_are_checked(g1: Path, project: Path) -> None
     with running_studio(g1, project) as server:
         url, h = server.url + "api/keyframes", {**JSON, **server.auth_headers()}
         cam = "observation.images.cam_high"
-        kf = {"episode": 1, "frame": 3, "entity": "bottle", "camera": cam, "box": [10, 20, 110, 220]}
-        bad = [
+        kf: dict[str, Any] = {
+            "episode": 1,
+            "frame": 3,
+            "entity": "bottle",
+            "camera": cam,
+            "box": [10, 20, 110, 220],
+        }
+        bad: list[tuple[dict[str, Any], str]] = [
             (
                 {"camera": "../../../etc/passwd"},
                 "keyframe camera '../../../etc/passwd': episode 1 has cameras",

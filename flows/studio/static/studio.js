@@ -93,8 +93,8 @@
       if (s.job) { watchJob(s.job, function (j) { if (j.state === "done") { loadOverview(); suggest(); } }); return; }
       if (s.episode === null) { notice(s.reason); return; }
       state.suggested = s.episode;
-      notice("Next seed to label: episode " + s.episode + " (aligns to seed " + s.best_seed + " worse than " +
-        costText(s.cost_pct) + " of the other episodes; cost " + fmt(s.cost, 4) + ", median " + fmt(s.median_cost, 4) +
+      notice("Next seed to label: episode " + s.episode + " (alignment to seed " + s.best_seed + ": percentile " +
+        fmt(s.cost_pct, 0) + " of the episodes, 100 = worst covered; cost " + fmt(s.cost, 4) + ", median " + fmt(s.median_cost, 4) +
         (s.with_video ? "; among episodes with video" : "") + ")",
         [["open episode " + s.episode, function () { notice(""); go("#/episode/" + s.episode); }]]);
       if (state.view === "overview") { scrollToEpisode(s.episode); renderRows(true); }
@@ -730,8 +730,8 @@
       var info = ep.length + " frames at " + ep.fps + " fps";
       if (ep.is_seed) info += " · a seed";
       else if (ep.cost !== null) {
-        info += " · aligns to seed " + ep.best_seed + (ep.cost_pct === null ? "" : " worse than " + Math.round(ep.cost_pct) +
-          "% of the episodes") + " (cost " + ep.cost.toFixed(4) + ")";
+        info += " · alignment to seed " + ep.best_seed + ": " + (ep.cost_pct === null ? "" : "percentile " +
+          Math.round(ep.cost_pct) + " of the episodes (100 = worst covered), ") + "cost " + ep.cost.toFixed(4);
       }
       if (ep.tasks.length) info += " · " + ep.tasks[0];
       $("ep-info").textContent = info;

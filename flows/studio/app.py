@@ -153,7 +153,9 @@ class Guard:
 
 def user_error(request: Request, exc: Exception) -> Response:
     """Bad input (an ``EspadaError``): its ``status`` (400 unless the error says otherwise), one line."""
-    return _error(int(getattr(exc, "status", 400)), str(exc))
+    status = int(getattr(exc, "status", 400))
+    log.info("%s %s: %d %s", request.method, request.url.path, status, exc)
+    return _error(status, str(exc))
 
 
 def server_error(request: Request, exc: Exception) -> Response:

@@ -269,6 +269,8 @@ class Studio:
         cams = self.frames.cameras(ep)
         if not 0 <= cam < len(cams):
             raise StudioRequestError(f"episode {ep}: camera {cam} out of range (cameras: {len(cams)})", 404)
+        if not cams[cam]["video"]:
+            raise StudioRequestError(f"episode {ep}: no video on disk for camera {cams[cam]['key']}", 404)
         return self.frames.frame(ep, str(cams[cam]["key"]), index)
 
     # -- changes -----------------------------------------------------------------------------------

@@ -91,10 +91,25 @@ def running_studio(
         server.server_close()
 
 
-def leave_page(driver: Any) -> None:
-    """Navigate away (``about:blank``) so the page stops asking its studio for anything: call it before
-    that studio stops, or the requests it still makes would fail and be logged against the next test."""
+def leave_page(driver: Any, quiet_s: float = 0.5, timeout: float = 10.0) -> list[str]:
+    """Navigate away (``about:blank``) so the page stops asking its studio for anything, and return the
+    severe console messages the page logged since the last look (favicon aside).
+
+    Call it (and assert on its result) before the test's studio stops: a page left open keeps fetching,
+    and on a busy machine Chromium hands console messages over late, so what this page logged would
+    otherwise be read, and blamed, by the next test sharing the browser.
+    """
     driver.get("about:blank")
+    late: list[str] = []
+    deadline = time.monotonic() + timeout
+    calm_since = time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - calm_since < quiet_s:
+        got = [e for e in js_errors(driver) if "favicon" not in e]
+        if got:
+            late += got
+            calm_since = time.monotonic()
+        time.sleep(0.1)
+    return late
 
 
 @contextlib.contextmanager

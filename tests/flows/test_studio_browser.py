@@ -10,6 +10,7 @@ keeps them elsewhere).
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import time
@@ -56,6 +57,12 @@ HAND = [
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return copy_dataset(g1_source(), tmp_path_factory.mktemp("g1") / "g1_pick_bottle", {1, 2, 4, 5})
+
+
+@pytest.fixture(autouse=True)
+def refusals_in_the_log(caplog: pytest.LogCaptureFixture) -> None:
+    """Every request the studio refuses is logged (INFO), so a failing test shows why it was refused."""
+    caplog.set_level(logging.INFO, logger="flows.studio.app")
 
 
 @pytest.fixture(scope="module")
@@ -294,7 +301,7 @@ def test_label_save_propagate_review(
         shot(d, shots, "episode-keyframe")
         errors = [e for e in js_errors(d) if "favicon" not in e]
         assert not errors, errors
-        leave_page(d)
+        assert not leave_page(d)
     if "ESPADA_SHOTS" not in os.environ:
         shutil.rmtree(shots, ignore_errors=True)
 
@@ -316,7 +323,7 @@ def test_episode_without_video_shows_signals(tmp_path: Path, browser: Any) -> No
         assert names == ["gripper left", "gripper right", "joint speed"]
         assert browser.find_element(By.ID, "timeline").size["height"] > 150
         assert not [e for e in js_errors(browser) if "favicon" not in e]
-        leave_page(browser)
+        assert not leave_page(browser)
 
 
 def test_overview_filters_and_sorts_and_the_mouse_splits_and_merges(
@@ -392,7 +399,7 @@ def test_overview_filters_and_sorts_and_the_mouse_splits_and_merges(
         assert d.find_element(By.ID, "ep-dirty").is_displayed()
         assert not [e for e in js_errors(d) if "favicon" not in e]
         d.execute_script("window.__studio.state.dirty = false")  # leave without the unsaved-changes prompt
-        leave_page(d)
+        assert not leave_page(d)
 
 
 def test_the_page_asks_only_for_frames_of_the_open_episode(
@@ -437,4 +444,4 @@ def test_the_page_asks_only_for_frames_of_the_open_episode(
         later = len([1 for e, _ in asked if e == 1])
         assert later - left <= 6, "frames of a closed episode were still asked for"
         assert not [e for e in js_errors(d) if "favicon" not in e and "/api/frame/2/" not in e]
-        leave_page(d)
+        assert not [e for e in leave_page(d) if "/api/frame/2/" not in e]

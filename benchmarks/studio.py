@@ -129,6 +129,7 @@ def step(driver: Any, n: int) -> list[float]:
 
 
 def pyav_seek_ms(dataset: Path, episode: int, frames: list[int]) -> list[float]:
+    from flows.studio.bodies import LabelsBody
     from tasks.dataset.reader import DatasetReader
     from tasks.video import sample_frames
 
@@ -157,9 +158,8 @@ def g1_case(work: Path, driver: Any, screenshots: Path | None) -> dict[str, Any]
                 (245, 330, "precision"),
                 (330, 393, "casual"),
             ]
-            studio.save_labels(
-                1, {"mode": "seed", "segments": [{"start": a, "end": b, "label": c} for a, b, c in hand]}
-            )
+            segments = [{"start": a, "end": b, "label": c} for a, b, c in hand]
+            studio.save_labels(1, LabelsBody.model_validate({"mode": "seed", "segments": segments}))
             job = studio.start_propagate()
             wait_for(lambda: job.state in ("done", "failed"), timeout=600, every=0.5, what="propagate")
             assert job.state == "done", job.error

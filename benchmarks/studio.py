@@ -129,7 +129,6 @@ def step(driver: Any, n: int) -> list[float]:
 
 
 def pyav_seek_ms(dataset: Path, episode: int, frames: list[int]) -> list[float]:
-    from flows.studio.bodies import LabelsBody
     from tasks.dataset.reader import DatasetReader
     from tasks.video import sample_frames
 
@@ -145,6 +144,8 @@ def pyav_seek_ms(dataset: Path, episode: int, frames: list[int]) -> list[float]:
 
 def g1_case(work: Path, driver: Any, screenshots: Path | None) -> dict[str, Any]:
     from selenium.webdriver.common.by import By
+
+    from flows.studio.bodies import LabelsBody
 
     ds = copy_dataset(g1_source(), work / "g1_pick_bottle", {1, 2, 4, 5})
     project = write_project(work / "project_g1", G1_ENTITIES)

@@ -10,7 +10,6 @@ import contextlib
 import json
 import shutil
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -77,20 +76,40 @@ def write_project(root: Path, entities: list[dict[str, str]] | None = None) -> P
 def running_studio(
     dataset: Path, project: Path, labels: Path | None = None, truth: Path | None = None, shards: int = 2
 ) -> Iterator[Any]:
-    """A studio server on a free 127.0.0.1 port, served from a thread; yields the server."""
+    """A studio server on a free 127.0.0.1 port with a fresh token, served from a thread; yields the
+    server (open ``server.page_url()`` in a browser; scripts send ``server.auth_headers()``)."""
     from flows.studio.server import make_server
     from flows.studio.sources import StudioPaths
 
     paths = StudioPaths.make(dataset, labels, None, project, None, truth)
     server = make_server(paths, 0, shards)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True)
-    thread.start()
+    server.start()
     try:
         yield server
     finally:
         server.shutdown()
         server.server_close()
-        thread.join(timeout=10)
+
+
+def leave_page(driver: Any, quiet_s: float = 0.5, timeout: float = 10.0) -> list[str]:
+    """Navigate away (``about:blank``) so the page stops asking its studio for anything, and return the
+    severe console messages the page logged since the last look (favicon aside).
+
+    Call it (and assert on its result) before the test's studio stops: a page left open keeps fetching,
+    and on a busy machine Chromium hands console messages over late, so what this page logged would
+    otherwise be read, and blamed, by the next test sharing the browser.
+    """
+    driver.get("about:blank")
+    late: list[str] = []
+    deadline = time.monotonic() + timeout
+    calm_since = time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - calm_since < quiet_s:
+        got = [e for e in js_errors(driver) if "favicon" not in e]
+        if got:
+            late += got
+            calm_since = time.monotonic()
+        time.sleep(0.1)
+    return late
 
 
 @contextlib.contextmanager

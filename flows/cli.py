@@ -419,3 +419,46 @@ def evaluate_matrix_cmd(
     console.print(f"evaluate matrix: {n_done} of {len(doc['cells'])} cells finished -> {out}")
     if failed:
         raise typer.Exit(1)
+
+
+@evaluate_app.command("replay")
+def evaluate_replay_cmd(
+    dataset: Annotated[
+        list[Path], typer.Option("--dataset", help="Simulated sample (espada sample aloha); repeat for more tasks.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Results folder (replay.csv/.md/.png).")] = Path(
+        "benchmarks/results/replay"
+    ),
+    labels: Annotated[
+        list[Path] | None,
+        typer.Option("--labels", help="espada labels (propagate folder) per --dataset; default: computed in --work."),
+    ] = None,
+    work: Annotated[Path, typer.Option(help="Where espada labels are computed when --labels is omitted.")] = Path(
+        "data/replay_work"
+    ),
+    espada: Annotated[bool, typer.Option(help="Include the espada-label conditions.")] = True,
+    episodes: Annotated[int | None, typer.Option(help="Replay only the first N episodes.")] = None,
+    lag: Annotated[
+        int | None, typer.Option(help="k of the reached / lead targets (default: the measured controller lag).")
+    ] = None,
+    workers: WorkersOpt = 2,
+    params: ParamsOpt = None,
+) -> None:
+    """Replay every compiled replica open loop in the simulator: success and tracking error per factor,
+    label, action target and contact refinement (is the speed loss the controller?)."""
+    from tasks.evaluate.replay_report import run_replay
+
+    p = load(params)
+    labs: list[Path | None] = list(labels or [])
+    if not labs and espada:
+        from tasks.evaluate.policy import espada_labels
+
+        labs = [guarded(espada_labels, ds, work / ds.name, p) for ds in dataset]
+    command = "espada evaluate replay " + " ".join(
+        [*(f"--dataset {d}" for d in dataset), *(f"--labels {lab}" for lab in labs if lab), f"--out {out}"]
+        + ([f"--episodes {episodes}"] if episodes else [])
+        + ([f"--lag {lag}"] if lag is not None else [])
+    )
+    res = guarded(run_replay, dataset, out, p, command, labels=labs, episodes=episodes, workers=workers, lag=lag)
+    Console().print((out / "replay.md").read_text())
+    console.print(f"evaluate replay: {len(res['summary'])} configurations -> {out}")

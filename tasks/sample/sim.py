@@ -245,6 +245,17 @@ class EpisodeRecord:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
+def joint_environment(task: Task) -> control.Environment:
+    """The joint-space environment the sample replays its demonstrations in (one per task and process);
+    set ``env.task.object_pose`` before ``env.reset()`` (``espada evaluate replay`` uses it)."""
+    return _environment(task, "joint")
+
+
+def entity_positions(physics: Any, task: Task) -> np.ndarray:
+    """(entities, 3) world positions: the grippers' tool points, then the objects (``sim/oracle.parquet``)."""
+    return _entity_positions(physics, task)
+
+
 def _entity_positions(physics: Any, task: Task) -> np.ndarray:
     out = []
     for g in GRIPPERS:

@@ -1,0 +1,68 @@
+"""Graded speed inside precision: the ``contact`` frames of a precision span keep their own factor.
+
+A precision span covers an approach and its end (the descent onto an object and the grasp, the carry
+to the socket and the push). ESPADA's two labels give the whole span one factor. ``contact_codes``
+marks, inside precision runs only, the frames that are the *last centimetres*: where the grippers'
+remaining tool-point path to the end of the run is below ``distance`` metres, plus the frames within
+``window`` frames of a gripper event (a gripper command crossing half open). Those frames get code
+:data:`CONTACT` (2), the rest of the run stays precision, casual frames are untouched, so a person's
+labels still decide casual against precision and RBD's cover invariant holds (a third code is only a
+third factor, every frame is still in some replica).
+
+    codes2 = contact_codes(codes, tools, gripper_cmd, distance=0.02, window=5)
+    plan_replicas(codes2, {0: 4, 1: 2, 2: 1})
+
+``tools`` is ``(T, G, 3)`` world positions of the grippers' tool points (a simulated sample's
+``sim/oracle.parquet``, or the relations stage's 3D centers of the gripper entities).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tasks.compile.rbd import label_runs
+
+CONTACT = 2
+"""Code of a contact frame (after casual 0 and precision 1 of :data:`tasks.schemas.LABELS`)."""
+PRECISION = 1
+
+
+def gripper_events(gripper: np.ndarray, level: float = 0.5) -> np.ndarray:
+    """Frames where any gripper command crosses ``level`` (the step into the new side), shape ``(k,)``."""
+    g = np.asarray(gripper, dtype=np.float64)
+    if g.ndim == 1:
+        g = g[:, None]
+    side = g > level
+    change = np.any(side[1:] != side[:-1], axis=1)
+    return np.flatnonzero(change) + 1
+
+
+def contact_codes(
+    codes: np.ndarray,
+    tools: np.ndarray,
+    gripper: np.ndarray,
+    distance: float = 0.02,
+    window: int = 5,
+) -> np.ndarray:
+    """``codes`` with the contact frames of every precision run set to :data:`CONTACT` (see module doc)."""
+    codes = np.asarray(codes)
+    tools = np.asarray(tools, dtype=np.float64)
+    n = codes.size
+    if tools.shape[0] != n:
+        raise ValueError(f"tools has {tools.shape[0]} frames, labels {n}")
+    if distance < 0 or window < 0:
+        raise ValueError(f"contact distance {distance} and window {window} must be >= 0")
+    out = codes.astype(np.int8, copy=True)
+    step = np.linalg.norm(np.diff(tools, axis=0), axis=2).max(axis=1) if n > 1 else np.zeros(0)
+    near = np.zeros(n, dtype=bool)
+    for e in gripper_events(gripper):
+        near[max(0, e - window) : min(n, e + window + 1)] = True
+    for run in label_runs(codes):
+        if run.code != PRECISION:
+            continue
+        # remaining path of the faster-moving gripper from frame t to the run's last frame
+        seg = step[run.start : run.end - 1]
+        remaining = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+        mark = (remaining < distance) | near[run.start : run.end]
+        out[run.start : run.end][mark] = CONTACT
+    return out

@@ -426,6 +426,21 @@ class CompileParams(_Section):
     """How episodes go through lerobot's API: whole columns at once, or lerobot's per-frame loop."""
     vcodec: VideoCodec = "libsvtav1"
     """Video codec for re-encoded cameras: lerobot 0.4.4's ``VALID_VIDEO_CODECS`` (a test checks the list)."""
+    action_target: Literal["command", "reached", "lead"] = "command"
+    """What a compiled step commands (:mod:`tasks.compile.targets`): the demonstration's command at the
+    stride's end (``command``), the joint pose it reached ``reached_lag`` frames after that command
+    (``reached``), or its command ``reached_lag`` frames later (``lead``, ahead of the stride); grippers keep
+    their command. Measured by ``espada evaluate replay`` (``docs/replay.md``)."""
+    reached_lag: int = Field(2, ge=0)
+    """``k`` of ``reached`` / ``lead``: 2 frames, the controller lag measured on both simulated ALOHA tasks
+    (``|state[t + k] - action[t]|`` is smallest at ``k = 2``, ``benchmarks/results/replay``)."""
+    contact_factor: int | None = Field(None, ge=1)
+    """Graded speed inside precision (:mod:`tasks.compile.contact`): precision frames in the last
+    ``contact_distance`` metres of a precision span's tool-point path, or within ``contact_window`` frames
+    of a gripper event, get this factor; ``None``: off. Needs tool positions (a simulated sample's
+    ``sim/oracle.parquet``)."""
+    contact_distance: float = Field(0.02, ge=0.0)
+    contact_window: int = Field(5, ge=0)
 
     @field_validator("factors")
     @classmethod

@@ -4,7 +4,7 @@ A precision span covers an approach and its end (the descent onto an object and 
 to the socket and the push). ESPADA's two labels give the whole span one factor. ``contact_codes``
 marks, inside precision runs only, the frames that are the *last centimetres*: where the grippers'
 remaining tool-point path to the end of the run is below ``distance`` metres, plus the frames within
-``window`` frames of a gripper event (a gripper command crossing half open). Those frames get code
+``window`` frames of a gripper event (a gripper command crossing halfway between its extremes). Those frames get code
 :data:`CONTACT` (2), the rest of the run stays precision, casual frames are untouched, so a person's
 labels still decide casual against precision and RBD's cover invariant holds (a third code is only a
 third factor, every frame is still in some replica).
@@ -18,22 +18,39 @@ third factor, every frame is still in some replica).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
+
 import numpy as np
 
 from tasks.compile.rbd import label_runs
+from tasks.errors import EspadaError, MissingInputError
 
 CONTACT = 2
 """Code of a contact frame (after casual 0 and precision 1 of :data:`tasks.schemas.LABELS`)."""
 PRECISION = 1
+GRIPPER_ENTITIES = ("left_gripper", "right_gripper")
 
 
-def gripper_events(gripper: np.ndarray, level: float = 0.5) -> np.ndarray:
-    """Frames where any gripper command crosses ``level`` (the step into the new side), shape ``(k,)``."""
+class ContactError(EspadaError, ValueError):
+    """The tool positions the contact refinement needs do not fit the dataset."""
+
+
+def gripper_events(gripper: np.ndarray, level: float | None = None) -> np.ndarray:
+    """Frames where any gripper command crosses ``level`` (the first frame on the new side), shape ``(k,)``.
+
+    ``level`` ``None``: per gripper, halfway between its smallest and largest command in the episode (a
+    gripper whose command never moves has no event)."""
     g = np.asarray(gripper, dtype=np.float64)
     if g.ndim == 1:
         g = g[:, None]
-    side = g > level
-    change = np.any(side[1:] != side[:-1], axis=1)
+    if g.shape[0] < 2 or g.shape[1] == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = g.min(axis=0), g.max(axis=0)
+    mid = (lo + hi) / 2 if level is None else np.full(g.shape[1], level)
+    side = g > mid
+    moving = (hi - lo) > 1e-6
+    change = np.any((side[1:] != side[:-1]) & moving, axis=1)
     return np.flatnonzero(change) + 1
 
 
@@ -65,4 +82,41 @@ def contact_codes(
         remaining = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
         mark = (remaining < distance) | near[run.start : run.end]
         out[run.start : run.end][mark] = CONTACT
+    return out
+
+
+def oracle_tool_points(dataset: Path, lengths: Mapping[int, int]) -> dict[int, np.ndarray]:
+    """Per episode, ``(T, 2, 3)`` world tool points of ``left_gripper`` / ``right_gripper`` from a simulated
+    sample's ``sim/oracle.parquet``; raises naming the file and episode when they are missing."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from tasks.schemas import ORACLE_FILE, WORLD_CAMERA
+
+    path = Path(dataset) / ORACLE_FILE
+    if not path.is_file():
+        raise MissingInputError(
+            f"{path}: compile.contact_factor needs the grippers' 3D tool points; this dataset has no simulator "
+            "oracle (only samples from `espada sample aloha` have one). Set compile.contact_factor: null"
+        )
+    t = pq.read_table(path, columns=["episode_index", "frame_index", "camera", "entity", "x", "y", "z"])
+    t = t.filter(pc.equal(t["camera"], WORLD_CAMERA))
+    ep = t["episode_index"].to_numpy()
+    fr = t["frame_index"].to_numpy()
+    ent = np.asarray(t["entity"].to_pylist(), dtype=object)
+    xyz = np.stack([t[c].to_numpy(zero_copy_only=False) for c in ("x", "y", "z")], axis=1)
+    out: dict[int, np.ndarray] = {}
+    for e, n in lengths.items():
+        tools = np.full((n, len(GRIPPER_ENTITIES), 3), np.nan)
+        for g, name in enumerate(GRIPPER_ENTITIES):
+            m = (ep == e) & (ent == name)
+            f = fr[m]
+            if f.size != n or f.min(initial=0) < 0 or f.max(initial=0) >= n:
+                raise ContactError(
+                    f"{path}: episode {e}: {int(f.size)} world rows for {name!r}, expected one per frame ({n})"
+                )
+            tools[f, g] = xyz[m]
+        if np.isnan(tools).any():
+            raise ContactError(f"{path}: episode {e}: null world positions for the grippers")
+        out[e] = tools
     return out

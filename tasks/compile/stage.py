@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from tasks.compile.contact import CONTACT, contact_codes, oracle_tool_points
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.rbd import (
     Replica,
@@ -53,8 +54,17 @@ from tasks.compile.rbd import (
     replica_count,
 )
 from tasks.compile.reference import ReferencePlan, attach_reference_videos, plan_reference_videos
+from tasks.compile.targets import compiled_actions
 from tasks.contract import StageInputs, StageResult
-from tasks.dataset.reader import ACTION, ENV_STATE, STATE, DatasetError, DatasetInfo, DatasetReader
+from tasks.dataset.reader import (
+    ACTION,
+    ENV_STATE,
+    STATE,
+    DatasetError,
+    DatasetInfo,
+    DatasetReader,
+    gripper_dims,
+)
 from tasks.dataset.writer import EpisodeWriter
 from tasks.errors import InputError
 from tasks.params import CompileParams, Params
@@ -175,6 +185,14 @@ def select_cameras(
 _LABEL_NAMES = pa.array(LABELS, pa.string())
 
 
+def person_codes(codes: np.ndarray) -> np.ndarray:
+    """Label codes as the person's labels: a contact frame (:data:`~tasks.compile.contact.CONTACT`) is a
+    precision frame whose factor was refined; ``replicas.parquet``'s ``factor`` column shows it."""
+    out = np.asarray(codes).astype(np.int64)
+    out[out == CONTACT] = LABELS.index("precision")
+    return out
+
+
 def replica_rows(replica_episode: int, source_episode: int, cr: CompiledReplica) -> pa.Table:
     """Rows of ``replicas.parquet`` for one compiled episode (undefined ``K'`` is null)."""
     rep, kh = cr.replica, cr.chunk_horizon
@@ -187,7 +205,7 @@ def replica_rows(replica_episode: int, source_episode: int, cr: CompiledReplica)
             "source_frame": pa.array(rep.frames),
             "action_frame": pa.array(cr.action_frames),
             "replica": pa.array(np.full(n, rep.m, dtype=np.int32)),
-            "label": _LABEL_NAMES.take(pa.array(cr.codes.astype(np.int64))),
+            "label": _LABEL_NAMES.take(pa.array(person_codes(cr.codes))),
             "factor": pa.array(rep.factors),
             "chunk_horizon": pa.array(kh, mask=kh < 0),
         }
@@ -286,6 +304,8 @@ class _Tally:
     label_in: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LABELS, 0))
     label_out: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LABELS, 0))
     undefined: int = 0
+    contact_in: int = 0
+    contact_out: int = 0
     speedup_sum: float = 0.0
     hist: np.ndarray = field(init=False)
     hist_by_label: dict[str, np.ndarray] = field(init=False)
@@ -306,13 +326,16 @@ class _Tally:
         self.counts["replicas_empty_or_duplicate"] += skipped
         self.counts["replicas_too_short"] += short
         self.counts["frames_uncovered"] += int(n - covered.sum())
+        self.contact_in += int((codes == CONTACT).sum())
         for code, lab in enumerate(LABELS):
-            self.label_in[lab] += int((codes == code).sum())
+            self.label_in[lab] += int((person_codes(codes) == code).sum())
         for cr in compiled:
             kh, ok = cr.chunk_horizon, cr.chunk_horizon > 0
             self.hist += np.bincount(kh[ok], minlength=self.chunk_size + 1)
+            self.contact_out += int((cr.codes == CONTACT).sum())
+            pc = person_codes(cr.codes)
             for code, lab in enumerate(LABELS):
-                mine = cr.codes == code
+                mine = pc == code
                 self.hist_by_label[lab] += np.bincount(kh[ok & mine], minlength=self.chunk_size + 1)
                 self.label_out[lab] += int(mine.sum())
             self.undefined += int((~ok).sum())
@@ -326,6 +349,8 @@ class _Tally:
             **self.counts,
             "label_frames_in": self.label_in,
             "label_frames_out": self.label_out,
+            "contact_frames_in": self.contact_in,
+            "contact_frames_out": self.contact_out,
             "mean_speedup": round(self.speedup_sum / reps, 4) if reps else None,
             "chunk_horizon": {
                 "recommended": recommend_horizon(self.hist, self.chunk_size),
@@ -365,6 +390,11 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             "set compile.writer: bulk (or compile.video: reencode)"
         )
     factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
+    tools: dict[int, np.ndarray] = {}
+    if cp.contact_factor is not None:
+        factor_of[CONTACT] = int(cp.contact_factor)
+        tools = oracle_tool_points(dataset, {e: lengths[e] for e in episodes})
+    grippers = gripper_dims(info) if (cp.action_target != "command" or cp.contact_factor is not None) else ()
     features = compiled_features(info, cameras, reencode=cp.video == "reencode")
     repo_id = cp.repo_id or f"{dataset.name}_espada"
     tally = _Tally(cp.chunk_size)
@@ -400,6 +430,10 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
                 raise LabelsError(
                     f"{dataset}: episode {ep.index} has {len(ep)} rows but its labels cover {c.size} frames"
                 )
+            if cp.contact_factor is not None:
+                c = contact_codes(
+                    c, tools[ep.index], ep.action[:, list(grippers)], cp.contact_distance, cp.contact_window
+                )
             compiled, skipped, short = plan_episode(c, ep.state, factor_of, cp)
             first = tally.counts["replicas"]
             tally.add_episode(c, compiled, skipped, short)
@@ -428,10 +462,12 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
                 n = kept.size
                 columns = {
                     STATE: ep.state[kept],
-                    ACTION: ep.action[cr.action_frames],
+                    ACTION: compiled_actions(
+                        ep.action, ep.state, cr.action_frames, cp.action_target, cp.reached_lag, grippers
+                    ),
                     "source_episode_index": np.full((n, 1), ep.index, dtype=np.int64),
                     "source_frame_index": kept.astype(np.int64).reshape(n, 1),
-                    "espada_label": cr.codes.astype(np.int64).reshape(n, 1),
+                    "espada_label": person_codes(cr.codes).reshape(n, 1),
                 }
                 if ENV_STATE in features:
                     assert ep.env_state is not None
@@ -619,6 +655,19 @@ def _summary(
         "labels_schema": labels_schema,
         "fps": fps,
         "factors": dict(params.factors),
+        "action_target": {
+            "mode": params.action_target,
+            "reached_lag": params.reached_lag if params.action_target != "command" else None,
+        },
+        "contact": None
+        if params.contact_factor is None
+        else {
+            "factor": params.contact_factor,
+            "distance_m": params.contact_distance,
+            "window_frames": params.contact_window,
+            "frames_in": tally.contact_in,
+            "frames_out": tally.contact_out,
+        },
         "chunk_size": params.chunk_size,
         "episodes": episodes,
         **body,

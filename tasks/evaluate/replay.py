@@ -6,7 +6,8 @@
 For a simulated sample (``espada sample aloha``) every episode's initial state is known: the joint-space
 model resets the arms to gym-aloha's start pose and the objects to the episode's ``object_pose``
 (``sim/episodes.json``), and MuJoCo is deterministic, so replaying the source actions reproduces the
-recorded states exactly (:func:`check_reproduces` verifies it before anything is measured). Each
+recorded states up to the float32 rounding of the stored actions (:func:`check_reproduces` verifies it
+before anything is measured). Each
 configuration (:class:`ReplayConfig`: labels, RBD factors, action target) is compiled in memory with the
 compile stage's own planner (:func:`tasks.compile.stage.plan_episode`, :func:`tasks.compile.targets.
 compiled_actions`) and every replica's actions are executed from that initial state, one per control
@@ -121,8 +122,12 @@ def replay_actions(task: str, pose: np.ndarray, actions: np.ndarray) -> Trace:
     return Trace(states, tools, rewards)
 
 
-def check_reproduces(task: str, ep: Episode, atol: float = 1e-4) -> float:
-    """Replay the episode's own actions and return the largest state difference; raise if above ``atol``."""
+def check_reproduces(task: str, ep: Episode, atol: float = 0.05) -> float:
+    """Replay the episode's own actions and return the largest state difference; raise if above ``atol``.
+
+    The data set stores float32 actions and the sample replayed float64 ones, so the replay is exact only up
+    to that rounding, which contacts can amplify to a few mrad; ``atol`` (rad) catches a wrong initial state
+    (objects elsewhere, another start pose), not rounding."""
     tr = replay_actions(task, ep.pose, ep.action)
     err = float(np.abs(tr.states[: ep.state.shape[0]] - ep.state).max())
     if err > atol:

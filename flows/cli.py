@@ -441,6 +441,9 @@ def evaluate_replay_cmd(
     lag: Annotated[
         int | None, typer.Option(help="k of the reached / lead targets (default: the measured controller lag).")
     ] = None,
+    configs: Annotated[
+        str | None, typer.Option(help="Comma-separated subset of the grid's configuration names (default: all).")
+    ] = None,
     workers: WorkersOpt = 2,
     params: ParamsOpt = None,
 ) -> None:
@@ -458,7 +461,11 @@ def evaluate_replay_cmd(
         [*(f"--dataset {d}" for d in dataset), *(f"--labels {lab}" for lab in labs if lab), f"--out {out}"]
         + ([f"--episodes {episodes}"] if episodes else [])
         + ([f"--lag {lag}"] if lag is not None else [])
+        + ([f"--configs '{configs}'"] if configs else [])
     )
-    res = guarded(run_replay, dataset, out, p, command, labels=labs, episodes=episodes, workers=workers, lag=lag)
+    names = [c.strip() for c in configs.split(",") if c.strip()] if configs else None
+    res = guarded(
+        run_replay, dataset, out, p, command, labels=labs, episodes=episodes, workers=workers, lag=lag, names=names
+    )
     Console().print((out / "replay.md").read_text())
     console.print(f"evaluate replay: {len(res['summary'])} configurations -> {out}")

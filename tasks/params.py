@@ -485,6 +485,12 @@ class EvaluateParams(_Section):
     """``gpu`` profile: top-camera frames are resized to (height, width) before the backbone."""
     pretrained_backbone: bool = True
     """``gpu`` profile: ImageNet ResNet-18 weights (the paper's setting; needs them cached or a network)."""
+    temporal_ensemble_coeff: float | None = None
+    """ACT's temporal ensembling at rollout (a chunk every step, ACT's coefficient 0.01); ``None``: off
+    (:mod:`tasks.evaluate.execution_options`)."""
+    precision_action_steps: int | None = Field(None, ge=1)
+    """At most this many actions of a chunk run open loop while the observation is in a precision span
+    (read from the training data's ``espada_label``); ``None``: the whole ``n_action_steps``."""
 
 
 class Params(_Section):

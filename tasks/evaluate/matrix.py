@@ -43,6 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from tasks.code import ROOT, files_sha256
 from tasks.contract import run_stage, staging
+from tasks.evaluate.execution_options import executor
 from tasks.evaluate.policy import CONDITIONS, policy_specs, prepare_condition, save_trained
 from tasks.execution import execution
 from tasks.hashing import MANIFEST, tree_sha256
@@ -63,6 +64,7 @@ CELL_CODE = (
     "tasks/evaluate/policy_rollout.py",
     "tasks/evaluate/entropy_labels.py",
     "tasks/evaluate/policy_metrics.py",
+    "tasks/evaluate/execution_options.py",
 )
 CELL_STAGES = ("compile",)
 """Code whose version is part of a cell's cache key: the files of :data:`CELL_CODE` (relative to the
@@ -400,9 +402,10 @@ def run_cell(
         save_trained(tmp / "policy.pt", trained)
         rows: list[dict[str, Any]] = []
         t_roll = time.perf_counter()
+        act, reset = executor(trained, data, ev)
         with torch.no_grad():
             for i in range(spec.rollouts):
-                r = rollout(env, trained.act, trained.reset, ev.eval_seed + i)
+                r = rollout(env, act, reset, ev.eval_seed + i)
                 rows.append(
                     {
                         "task": cell.task,

@@ -241,6 +241,7 @@ def run_condition(job: Job) -> dict[str, Any]:
     """Labels -> compiled data -> train every policy of the profile -> rollouts; returns plain records."""
     import torch
 
+    from tasks.evaluate.execution_options import executor
     from tasks.evaluate.policy_rollout import make_env, rollout
     from tasks.evaluate.policy_train import load_training_data, train_policy
 
@@ -279,9 +280,10 @@ def run_condition(job: Job) -> dict[str, Any]:
                 "losses": trained.losses,
             }
         )
+        act, reset = executor(trained, data, ev)
         with torch.no_grad():
             for i in range(job.rollouts):
-                r = rollout(env, trained.act, trained.reset, ev.eval_seed + i)
+                r = rollout(env, act, reset, ev.eval_seed + i)
                 records.append(
                     {
                         "policy": spec.kind,

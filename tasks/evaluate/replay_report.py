@@ -202,6 +202,7 @@ def run_replay(
     workers: int = 1,
     lag: int | None = None,
     configs: Sequence[ReplayConfig] | None = None,
+    names: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Replay the grid on every dataset (with its espada ``labels``, if given) and publish at ``out``."""
     from tasks.compile.targets import lag_errors
@@ -224,6 +225,13 @@ def run_replay(
         if k is None:
             k = int(np.nanargmin(np.nanmean([lag_errors(e.action, e.state, GRIPPERS) for e in eps], axis=0)))
         grid = list(configs) if configs is not None else default_configs(k, espada=lab is not None)
+        if names is not None:
+            unknown = sorted(set(names) - {c.name for c in grid})
+            if unknown:
+                raise InputError(
+                    f"--configs {unknown}: not in the grid for {ds}; expected names among {[c.name for c in grid]}"
+                )
+            grid = [c for c in grid if c.name in set(names)]
         with progress_bar(f"replay {task}", n_eps) as bar:
             task, rows, fact = replay_sample(
                 ds, grid, espada_labels=lab, workers=workers, episodes=episodes, on_episode=bar.advance

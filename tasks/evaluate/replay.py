@@ -86,6 +86,8 @@ class Episode:
     state: np.ndarray
     tools: np.ndarray
     """(T, 2, 3) the grippers' tool points in the world (sim/oracle.parquet)."""
+    env_state: np.ndarray
+    """(T, 7 per object) the recorded object poses (``observation.environment_state``)."""
     labels: dict[str, np.ndarray] = field(default_factory=dict)
 
 
@@ -97,6 +99,8 @@ class Trace:
     """(n + 1, 2, 3) tool points, same steps."""
     rewards: np.ndarray
     """(n,) reward after each step."""
+    env_state: np.ndarray
+    """(n + 1, 7 per object) object poses, same steps as ``states``."""
 
 
 # -- simulation -------------------------------------------------------------------------------------
@@ -112,28 +116,36 @@ def replay_actions(task: str, pose: np.ndarray, actions: np.ndarray) -> Trace:
     states = np.empty((n + 1, 14))
     tools = np.empty((n + 1, 2, 3))
     rewards = np.zeros(n, dtype=np.int64)
+    env_state = np.empty((n + 1, np.asarray(ts.observation["env_state"]).size))
     states[0] = ts.observation["qpos"]
+    env_state[0] = ts.observation["env_state"]
     tools[0] = entity_positions(physics, task)[:2]  # type: ignore[arg-type]
     for j in range(n):
         ts = env.step(actions[j])
         states[j + 1] = ts.observation["qpos"]
+        env_state[j + 1] = ts.observation["env_state"]
         tools[j + 1] = entity_positions(physics, task)[:2]  # type: ignore[arg-type]
         rewards[j] = ts.reward or 0
-    return Trace(states, tools, rewards)
+    return Trace(states, tools, rewards, env_state)
 
 
 def check_reproduces(task: str, ep: Episode, atol: float = 0.05) -> float:
-    """Replay the episode's own actions and return the largest state difference; raise if above ``atol``.
+    """Replay the episode's own actions and return the largest difference of the joint state and the
+    object poses from the recorded ones; raise if above ``atol``.
 
     The data set stores float32 actions and the sample replayed float64 ones, so the replay is exact only up
     to that rounding, which contacts can amplify to a few mrad; ``atol`` (rad) catches a wrong initial state
     (objects elsewhere, another start pose), not rounding."""
     tr = replay_actions(task, ep.pose, ep.action)
-    err = float(np.abs(tr.states[: ep.state.shape[0]] - ep.state).max())
+    n = ep.state.shape[0]
+    err = max(
+        float(np.abs(tr.states[:n] - ep.state).max()), float(np.abs(tr.env_state[:n] - ep.env_state).max())
+    )
     if err > atol:
         raise ReplayError(
             f"episode {ep.index}: replaying its actions from its initial state does not reproduce its "
-            f"observation.state (max difference {err:.2e} > {atol}); the sample cannot be replayed"
+            f"observation.state / environment_state (max difference {err:.2e} > {atol}); the sample cannot be "
+            "replayed"
         )
     return err
 
@@ -242,7 +254,15 @@ def load_sample(dataset: Path, espada_labels: Path | None = None) -> tuple[str, 
         if ep.index in esp:
             labels["espada"] = esp[ep.index]
         out.append(
-            Episode(ep.index, poses[ep.index], ep.action.astype(np.float64), ep.state.astype(np.float64), tools, labels)
+            Episode(
+                ep.index,
+                poses[ep.index],
+                ep.action.astype(np.float64),
+                ep.state.astype(np.float64),
+                tools,
+                np.asarray(ep.env_state, dtype=np.float64),
+                labels,
+            )
         )
     return task, out
 

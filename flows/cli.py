@@ -424,25 +424,30 @@ def evaluate_matrix_cmd(
 @evaluate_app.command("replay")
 def evaluate_replay_cmd(
     dataset: Annotated[
-        list[Path], typer.Option("--dataset", help="Simulated sample (espada sample aloha); repeat for more tasks.")
+        list[Path],
+        typer.Option("--dataset", help="Simulated sample (espada sample aloha); repeat for more tasks."),
     ],
     out: Annotated[Path, typer.Option("--out", help="Results folder (replay.csv/.md/.png).")] = Path(
         "benchmarks/results/replay"
     ),
     labels: Annotated[
         list[Path] | None,
-        typer.Option("--labels", help="espada labels (propagate folder) per --dataset; default: computed in --work."),
+        typer.Option(
+            "--labels", help="espada labels (propagate folder) per --dataset; default: computed in --work."
+        ),
     ] = None,
-    work: Annotated[Path, typer.Option(help="Where espada labels are computed when --labels is omitted.")] = Path(
-        "data/replay_work"
-    ),
+    work: Annotated[
+        Path, typer.Option(help="Where espada labels are computed when --labels is omitted.")
+    ] = Path("data/replay_work"),
     espada: Annotated[bool, typer.Option(help="Include the espada-label conditions.")] = True,
     episodes: Annotated[int | None, typer.Option(help="Replay only the first N episodes.")] = None,
     lag: Annotated[
-        int | None, typer.Option(help="k of the reached / lead targets (default: the measured controller lag).")
+        int | None,
+        typer.Option(help="k of the reached / lead targets (default: the measured controller lag)."),
     ] = None,
     configs: Annotated[
-        str | None, typer.Option(help="Comma-separated subset of the grid's configuration names (default: all).")
+        str | None,
+        typer.Option(help="Comma-separated subset of the grid's configuration names (default: all)."),
     ] = None,
     workers: WorkersOpt = 2,
     params: ParamsOpt = None,
@@ -465,7 +470,16 @@ def evaluate_replay_cmd(
     )
     names = [c.strip() for c in configs.split(",") if c.strip()] if configs else None
     res = guarded(
-        run_replay, dataset, out, p, command, labels=labs, episodes=episodes, workers=workers, lag=lag, names=names
+        run_replay,
+        dataset,
+        out,
+        p,
+        command,
+        labels=labs,
+        episodes=episodes,
+        workers=workers,
+        lag=lag,
+        names=names,
     )
     Console().print((out / "replay.md").read_text())
     console.print(f"evaluate replay: {len(res['summary'])} configurations -> {out}")

@@ -43,7 +43,9 @@ def frame_labels(root: Path, lengths: list[int]) -> list[np.ndarray] | None:
     files = sorted((Path(root) / "data").rglob("*.parquet"))
     if not files or LABEL_COLUMN not in pq.read_schema(files[0]).names:
         return None
-    t = pa.concat_tables(pq.read_table(f, columns=["episode_index", "frame_index", LABEL_COLUMN]) for f in files)
+    t = pa.concat_tables(
+        pq.read_table(f, columns=["episode_index", "frame_index", LABEL_COLUMN]) for f in files
+    )
     ep = t["episode_index"].to_numpy()
     fr = t["frame_index"].to_numpy()
     lab = np.asarray(t[LABEL_COLUMN].combine_chunks().flatten().to_numpy()).reshape(-1)
@@ -67,7 +69,9 @@ class PrecisionGate:
         self.mean, self.std = mean, std
 
     @classmethod
-    def fit(cls, state: list[np.ndarray], env_state: list[np.ndarray], labels: list[np.ndarray]) -> PrecisionGate:
+    def fit(
+        cls, state: list[np.ndarray], env_state: list[np.ndarray], labels: list[np.ndarray]
+    ) -> PrecisionGate:
         x = np.concatenate([np.concatenate([s, e], axis=1) for s, e in zip(state, env_state, strict=True)])
         y = np.concatenate(labels)
         mean, std = x.mean(axis=0), x.std(axis=0) + 1e-6
@@ -142,7 +146,9 @@ def executor(
     if steps is not None and ensemble is None:
         labels = frame_labels(data.root, [len(a) for a in data.action])
         if labels is None:
-            log.info("%s: no %s column; precision_action_steps has no effect on this data", data.root, LABEL_COLUMN)
+            log.info(
+                "%s: no %s column; precision_action_steps has no effect on this data", data.root, LABEL_COLUMN
+            )
         else:
             gate = PrecisionGate.fit(data.state, data.env_state, labels)
     ex = Executor(trained, ensemble, steps, gate)

@@ -157,7 +157,9 @@ def _codes(ep: Episode, cfg: ReplayConfig) -> np.ndarray:
     else:
         codes = ep.labels[cfg.labels].astype(np.int8)
     if cfg.contact is not None:
-        codes = contact_codes(codes, ep.tools, ep.action[:, list(GRIPPERS)], cfg.contact_distance, cfg.contact_window)
+        codes = contact_codes(
+            codes, ep.tools, ep.action[:, list(GRIPPERS)], cfg.contact_distance, cfg.contact_window
+        )
     return codes
 
 
@@ -233,7 +235,9 @@ def load_sample(dataset: Path, espada_labels: Path | None = None) -> tuple[str, 
         raise ReplayError(f"{meta}: episode(s) {missing[:10]} of the dataset have no object_pose")
     truth, _, _ = load_frame_codes(dataset / "sim" / "phases.parquet", lengths)
     esp = load_frame_codes(espada_labels, lengths)[0] if espada_labels is not None else {}
-    oracle = pq.read_table(dataset / ORACLE_FILE, columns=["episode_index", "frame_index", "camera", "entity", "x", "y", "z"])
+    oracle = pq.read_table(
+        dataset / ORACLE_FILE, columns=["episode_index", "frame_index", "camera", "entity", "x", "y", "z"]
+    )
     oracle = oracle.filter(pc.equal(oracle["camera"], WORLD_CAMERA))
     out: list[Episode] = []
     for ep in reader.iter_episodes():
@@ -324,7 +328,9 @@ def _mean(xs: Sequence[Any]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
-def summarise(task: str, rows: Sequence[dict[str, Any]], configs: Sequence[ReplayConfig], length: int = 400) -> list[dict[str, Any]]:
+def summarise(
+    task: str, rows: Sequence[dict[str, Any]], configs: Sequence[ReplayConfig], length: int = 400
+) -> list[dict[str, Any]]:
     """One row per configuration: success over replicas (Wilson 95 % CI), speed-up, tracking and path error."""
     from tasks.evaluate.policy_stats import wilson
 

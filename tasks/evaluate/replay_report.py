@@ -63,7 +63,11 @@ def default_configs(lag: int, espada: bool) -> list[ReplayConfig]:
         pairs = [("espada 2/4", "espada", 2, 4), ("espada 1/3", "espada", 1, 3), *pairs]
     for name, lab, p, q in pairs:
         c.append(ReplayConfig(name, lab, p, q))
-    compressed = [("uniform2x", "truth", 2, 2), ("uniform4x", "truth", 4, 4), ("espada-truth 2/4", "truth", 2, 4)]
+    compressed = [
+        ("uniform2x", "truth", 2, 2),
+        ("uniform4x", "truth", 4, 4),
+        ("espada-truth 2/4", "truth", 2, 4),
+    ]
     if espada:
         compressed.append(("espada 2/4", "espada", 2, 4))
     for target in ("reached", "lead"):
@@ -79,7 +83,9 @@ def default_configs(lag: int, espada: bool) -> list[ReplayConfig]:
 
 def _check_out(out: Path) -> None:
     if out.exists() and any(out.iterdir()) and not (out / REPLAY_JSON).is_file():
-        raise InputError(f"{out}: exists and holds no {REPLAY_JSON}; refusing to replace what replay did not write")
+        raise InputError(
+            f"{out}: exists and holds no {REPLAY_JSON}; refusing to replace what replay did not write"
+        )
 
 
 def _fmt(v: Any, spec: str = ".3f") -> str:
@@ -122,7 +128,10 @@ def markdown(summary: Sequence[dict[str, Any]], facts: Sequence[dict[str, Any]])
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in (r for r in summary if r["task"] == task):
-            tr = " / ".join(_fmt(None if r[f"track_{lab}"] is None else 1000 * r[f"track_{lab}"], ".1f") for lab in LABEL_NAMES)
+            tr = " / ".join(
+                _fmt(None if r[f"track_{lab}"] is None else 1000 * r[f"track_{lab}"], ".1f")
+                for lab in LABEL_NAMES
+            )
             pa = " / ".join(_fmt(r[f"path_{lab}"], ".1f") for lab in LABEL_NAMES)
             tgt = r["target"] + (f" (k={r['lag']})" if r["lag"] is not None else "")
             lines.append(
@@ -151,12 +160,21 @@ def plot(summary: Sequence[dict[str, Any]], path: Path) -> None:
             ax.errorbar(
                 r["speedup"],
                 100 * r["success"],
-                yerr=[[100 * (r["success"] - r["success_lo"])], [100 * (r["success_hi"] - r["success"])]],
+                yerr=[
+                    [max(0.0, 100 * (r["success"] - r["success_lo"]))],
+                    [max(0.0, 100 * (r["success_hi"] - r["success"]))],
+                ],
                 fmt=markers[r["target"]],
                 color=color,
                 capsize=2,
             )
-            ax.annotate(r["config"], (r["speedup"], 100 * r["success"]), fontsize=6, xytext=(3, 2), textcoords="offset points")
+            ax.annotate(
+                r["config"],
+                (r["speedup"], 100 * r["success"]),
+                fontsize=6,
+                xytext=(3, 2),
+                textcoords="offset points",
+            )
         ax.set_xlabel("speed-up (source frames / replica steps)")
         ax.set_ylabel("replay success % (95 % CI)")
         ax.set_title(f"{task}: open-loop replay (o command, s reached, ^ lead; green contact)")
@@ -211,7 +229,9 @@ def run_replay(
     out = Path(out)
     _check_out(out)
     if labels and len(labels) != len(datasets):
-        raise InputError(f"--labels: {len(labels)} given for {len(datasets)} --dataset; give one per dataset or none")
+        raise InputError(
+            f"--labels: {len(labels)} given for {len(datasets)} --dataset; give one per dataset or none"
+        )
     summary: list[dict[str, Any]] = []
     replicas: list[dict[str, Any]] = []
     facts: list[dict[str, Any]] = []

@@ -103,7 +103,9 @@ def test_three_codes_keep_rbds_cover() -> None:
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("targets")
     ds = make_v3_dataset(root / "raw", lengths=LENGTHS, dim=4, env_state=True)
-    write_table(frame_labels(LENGTHS, precision=(20, 40)), root / "labels" / "frame_labels.parquet", "frame_labels")
+    write_table(
+        frame_labels(LENGTHS, precision=(20, 40)), root / "labels" / "frame_labels.parquet", "frame_labels"
+    )
     return ds, root / "labels"
 
 
@@ -133,7 +135,9 @@ def test_reached_targets_through_the_stage(tiny: tuple[Path, Path], tmp_path: Pa
 
 
 def _write_oracle(ds: Path) -> None:
-    rows: dict[str, list] = {k: [] for k in ("episode_index", "frame_index", "camera", "entity", "x", "y", "z")}
+    rows: dict[str, list] = {
+        k: [] for k in ("episode_index", "frame_index", "camera", "entity", "x", "y", "z")
+    }
     for e, n in enumerate(LENGTHS):
         for t in range(n):
             for g, name in enumerate(("left_gripper", "right_gripper")):
@@ -165,9 +169,13 @@ def test_contact_factor_through_the_stage(tiny: tuple[Path, Path], tmp_path: Pat
     assert (contact.factor == 1).all() and set(contact.label) == {"precision"}
     # the synthetic gripper command wanders: its crossings of mid-range are gripper events (window 0)
     reader = DatasetReader(ds)
-    events = {e: set(gripper_events(reader.read_episode(e).action[:, 3:]).tolist()) for e in range(len(LENGTHS))}
+    events = {
+        e: set(gripper_events(reader.read_episode(e).action[:, 3:]).tolist()) for e in range(len(LENGTHS))
+    }
     other = rep[(rep.source_frame >= 20) & (rep.source_frame < 33)]
-    is_event = np.array([f in events[e] for e, f in zip(other.source_episode, other.source_frame, strict=True)])
+    is_event = np.array(
+        [f in events[e] for e, f in zip(other.source_episode, other.source_frame, strict=True)]
+    )
     assert (other.factor[~is_event] == 2).all() and (other.factor[is_event] == 1).all()
     n_events = sum(len([f for f in ev if 20 <= f < 33]) for ev in events.values())
     assert summary["contact"]["factor"] == 1

@@ -43,7 +43,9 @@ def test_a_wrong_initial_state_is_detected(sample: Path) -> None:
 
 def test_compressed_replicas_are_all_replayed(sample: Path) -> None:
     task, eps = load_sample(sample)
-    rows = replay_episode(task, eps[1], [ReplayConfig("u3", "truth", 3, 3), ReplayConfig("l3", "truth", 3, 3, "lead", 2)])
+    rows = replay_episode(
+        task, eps[1], [ReplayConfig("u3", "truth", 3, 3), ReplayConfig("l3", "truth", 3, 3, "lead", 2)]
+    )
     assert [r["config"] for r in rows] == ["u3"] * 3 + ["l3"] * 3
     assert sorted(r["replica"] for r in rows[:3]) == [0, 1, 2]
     assert all(abs(r["steps"] - 400 / 3) <= len(set(eps[1].labels["truth"].tolist())) * 4 for r in rows)
@@ -55,7 +57,13 @@ def test_run_replay_publishes_the_table_and_refuses_a_foreign_folder(sample: Pat
     out = tmp_path / "replay"
     grid = [ReplayConfig("original", "truth", 1, 1), ReplayConfig("uniform2x", "truth", 2, 2)]
     res = run_replay([sample], out, Params(), "espada evaluate replay ...", episodes=1, configs=grid)
-    assert {p.name for p in out.iterdir()} >= {"replay.csv", "replay.md", "replay.png", "replay.json", "README.md"}
+    assert {p.name for p in out.iterdir()} >= {
+        "replay.csv",
+        "replay.md",
+        "replay.png",
+        "replay.json",
+        "README.md",
+    }
     with (out / "replay.csv").open() as fh:
         table = list(csv.DictReader(fh))
     assert [r["config"] for r in table] == ["original", "uniform2x"]
@@ -72,5 +80,5 @@ def test_run_replay_publishes_the_table_and_refuses_a_foreign_folder(sample: Pat
 
 def test_a_dataset_that_is_not_a_sample_is_refused(tmp_path: Path) -> None:
     ds = make_v3_dataset(tmp_path / "raw", lengths=[10], dim=4)
-    with pytest.raises(MissingInputError, match="sim/episodes.json"):
+    with pytest.raises(MissingInputError, match=r"sim/episodes\.json"):
         load_sample(ds)

@@ -134,10 +134,12 @@ stages:
     - tasks/__init__.py
     - tasks/code.py
     - tasks/compile/__init__.py
+    - tasks/compile/contact.py
     - tasks/compile/labels.py
     - tasks/compile/rbd.py
     - tasks/compile/reference.py
     - tasks/compile/stage.py
+    - tasks/compile/targets.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
     - tasks/dataset/direct_writer.py

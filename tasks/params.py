@@ -439,8 +439,12 @@ class CompileParams(_Section):
     ``contact_distance`` metres of a precision span's tool-point path, or within ``contact_window`` frames
     of a gripper event, get this factor; ``None``: off. Needs tool positions (a simulated sample's
     ``sim/oracle.parquet``)."""
-    contact_distance: float = Field(0.02, ge=0.0)
+    contact_distance: float = Field(0.04, ge=0.0)
+    """Metres of tool-point path left in a precision span below which frames are contact frames. 0.04:
+    insertion replays 32/32 at 1.82x with contact frames at 1x (0.02: 22/32 at 1.97x; see
+    ``benchmarks/results/replay``)."""
     contact_window: int = Field(5, ge=0)
+    """Frames either side of a gripper event that are contact frames."""
 
     @field_validator("factors")
     @classmethod

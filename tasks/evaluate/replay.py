@@ -71,7 +71,7 @@ class ReplayConfig:
     """``compile.reached_lag`` (used with ``target == "reached"``)."""
     contact: int | None = None
     """Factor of ``contact`` frames (:mod:`tasks.compile.contact`); ``None``: no contact refinement."""
-    contact_distance: float = 0.02
+    contact_distance: float = 0.04
     contact_window: int = 5
 
     def factors(self) -> dict[int, int]:

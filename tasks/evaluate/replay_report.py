@@ -185,10 +185,10 @@ def plot(summary: Sequence[dict[str, Any]], path: Path) -> None:
                 xs, ys = [], []
                 for f in (1, 2, 3, 4):
                     name = "original" if f == 1 else (f"uniform{f}x" if kind == "uniform" else f"{kind}{f}x")
-                    r = next((r for r in rows if r["config"] == name and r["target"] == "command"), None)
-                    if r is not None and r[f"path_{lab}"] is not None:
+                    hit = [r for r in rows if r["config"] == name and r["target"] == "command"]
+                    if hit and hit[0][f"path_{lab}"] is not None:
                         xs.append(f)
-                        ys.append(r[f"path_{lab}"])
+                        ys.append(hit[0][f"path_{lab}"])
                 if xs:
                     ax.plot(xs, ys, style, marker="o", color=color, label=f"{lab} steps, {kind} factor")
         ax.set_xlabel("factor")

@@ -447,6 +447,25 @@ class CompileParams(_Section):
     """How episodes go through lerobot's API: whole columns at once, or lerobot's per-frame loop."""
     vcodec: VideoCodec = "libsvtav1"
     """Video codec for re-encoded cameras: lerobot 0.4.4's ``VALID_VIDEO_CODECS`` (a test checks the list)."""
+    action_target: Literal["command", "reached", "lead"] = "command"
+    """What a compiled step commands (:mod:`tasks.compile.targets`): the demonstration's command at the
+    stride's end (``command``), the joint pose it reached ``reached_lag`` frames after that command
+    (``reached``), or its command ``reached_lag`` frames later (``lead``, ahead of the stride); grippers keep
+    their command. Measured by ``espada evaluate replay`` (``docs/replay.md``)."""
+    reached_lag: int = Field(2, ge=0)
+    """``k`` of ``reached`` / ``lead``: 2 frames, the controller lag measured on both simulated ALOHA tasks
+    (``|state[t + k] - action[t]|`` is smallest at ``k = 2``, ``benchmarks/results/replay``)."""
+    contact_factor: int | None = Field(None, ge=1)
+    """Graded speed inside precision (:mod:`tasks.compile.contact`): precision frames in the last
+    ``contact_distance`` metres of a precision span's tool-point path, or within ``contact_window`` frames
+    of a gripper event, get this factor; ``None``: off. Needs tool positions (a simulated sample's
+    ``sim/oracle.parquet``)."""
+    contact_distance: float = Field(0.04, ge=0.0)
+    """Metres of tool-point path left in a precision span below which frames are contact frames. 0.04:
+    insertion replays 32/32 at 1.82x with contact frames at 1x (0.02: 22/32 at 1.97x; see
+    ``benchmarks/results/replay``)."""
+    contact_window: int = Field(5, ge=0)
+    """Frames either side of a gripper event that are contact frames."""
 
     @field_validator("factors")
     @classmethod
@@ -491,6 +510,12 @@ class EvaluateParams(_Section):
     """``gpu`` profile: top-camera frames are resized to (height, width) before the backbone."""
     pretrained_backbone: bool = True
     """``gpu`` profile: ImageNet ResNet-18 weights (the paper's setting; needs them cached or a network)."""
+    temporal_ensemble_coeff: float | None = None
+    """ACT's temporal ensembling at rollout (a chunk every step, ACT's coefficient 0.01); ``None``: off
+    (:mod:`tasks.evaluate.execution_options`)."""
+    precision_action_steps: int | None = Field(None, ge=1)
+    """At most this many actions of a chunk run open loop while the observation is in a precision span
+    (read from the training data's ``espada_label``); ``None``: the whole ``n_action_steps``."""
 
 
 class Params(_Section):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import av
@@ -219,3 +220,42 @@ __all__ = [
     "quiet_libav_logging",
     "sample_frames",
 ]
+
+
+def check_video(path: Path, camera: str, fps: float, end: float) -> None:
+    """Raise :class:`VideoDecodeError` unless ``path`` is a video that decodes up to ``end`` seconds.
+
+    What compile checks before it links or re-encodes a source video (a truncated or random-byte file
+    would otherwise be linked into the compiled dataset with its camera kept): the container header
+    opens and has a video stream, its duration reaches ``end`` (the latest episode end that uses the
+    file: ``from_timestamp + length / fps``), and the frame at ``end - 1 / fps`` decodes. Only the last
+    group of pictures is decoded, so this costs milliseconds, not a decode of the episode.
+    """
+    half = 0.5 / fps
+    target = max(0.0, end - 1.0 / fps)
+    where = f"{path}: camera {camera!r}"
+    quiet_libav_logging()
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise VideoDecodeError(f"{where}: the file has no video stream")
+            stream = container.streams.video[0]
+            duration = None
+            if container.duration:
+                duration = container.duration / 1_000_000
+            elif stream.duration and stream.time_base is not None:
+                duration = float(stream.duration * stream.time_base)
+            if duration is None or duration < end - 1.5 / fps:
+                lasts = "has no duration" if duration is None else f"lasts {duration:.3f} s"
+                raise VideoDecodeError(
+                    f"{where}: the video {lasts} but its episodes need {end:.3f} s at {fps:g} fps "
+                    "(truncated, or the metadata's lengths are wrong)"
+                )
+            if stream.time_base is not None:
+                container.seek(int(max(0.0, target - half) / stream.time_base), stream=stream, backward=True)
+            for frame in container.decode(stream):
+                if frame.time is not None and float(frame.time) >= target - half:
+                    return
+    except (av.FFmpegError, OSError, UnicodeDecodeError) as e:
+        raise VideoDecodeError(f"{where}: not a readable video ({type(e).__name__}: {e})") from e
+    raise VideoDecodeError(f"{where}: the frame at {target:.3f} s does not decode (the file is truncated)")

@@ -16,10 +16,11 @@ writing of the state/action part of the dataset (with the rows' source timestamp
    and the per-episode ``stats/<cam>/*`` (the source episode's, with the replica's frame count) are
    written with the episode rows by the direct writer (:meth:`ReferencePlan.episode_columns`), or
    appended to the files afterwards when lerobot's writer wrote them;
-2. :func:`attach_reference_videos` links every source video file a compiled episode uses into
-   ``videos/<cam>/chunk-XXX/file-YYY.mp4`` (hard links where the file system allows, else copies;
-   never symlinks, so the folder stays self-contained for ``push_to_hub`` and DVC, whose cache stores
-   each video once), adds the camera features (shape, names and the source's video ``info``) and
+2. :func:`attach_reference_videos` puts every source video file a compiled episode uses at
+   ``videos/<cam>/chunk-XXX/file-YYY.mp4`` as an independent file (a copy-on-write reflink where the
+   file system has one, else a copy; never a hard link or a symlink, so no write to the compiled
+   dataset can reach the source, and the folder stays self-contained for ``push_to_hub`` and DVC,
+   whose cache stores each video once; :func:`clone_or_copy` says why), adds the camera features (shape, names and the source's video ``info``) and
    lerobot's v3.0 ``video_path`` template to ``meta/info.json``, and the camera's aggregated
    statistics to ``meta/stats.json`` (what policies normalise images with).
 """
@@ -45,15 +46,42 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 STAT_KEYS = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
 
 
-def link_or_copy(src: Path, dst: Path) -> str:
-    """Hard-link ``src`` at ``dst`` (same file system), else copy it; returns ``"link"`` or ``"copy"``."""
+FICLONE = 0x40049409
+"""Linux ``ioctl`` that makes ``dst`` share ``src``'s extents copy-on-write (``linux/fs.h``)."""
+
+
+def clone_or_copy(src: Path, dst: Path) -> str:
+    """Put an independent copy of ``src`` at ``dst``: a reflink where the file system has one, else a copy.
+
+    Returns ``"reflink"`` or ``"copy"``. Either way no write to ``dst`` can reach ``src``'s bytes,
+    which is the guarantee a compiled dataset gives its source (``docs/compile-safety.md``). The
+    choice is DVC's own default (``cache.type: reflink,copy``), and for the same reasons:
+
+    - a hard link is the same inode, so any in-place writer (``ffmpeg -y``, a re-encode script,
+      ``dvc unprotect``) corrupts the only copy of the source dataset;
+    - making that hard link read-only (how DVC protects its cache) needs a ``chmod`` of the
+      *user's* source file, which this project did not write, changes the source's mode for every
+      other tool, and does not stop root (lab GPU containers often run as root) or an owner's
+      ``chmod u+w``;
+    - a symlink breaks the folder's self-containment (``push_to_hub``, DVC's cache, a ``cp -r``),
+      and a write through it reaches the source all the same.
+
+    A reflink (btrfs, XFS, bcachefs, APFS-like Linux file systems with ``FICLONE``) costs no space
+    and no time; elsewhere the copy costs the video bytes once more on disk (DVC's cache still
+    stores identical files once).
+    """
+    import fcntl
+
     dst.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.link(src, dst)
-        return "link"
-    except OSError:
-        shutil.copy2(src, dst)
-        return "copy"
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        try:
+            fcntl.ioctl(fout.fileno(), FICLONE, fin.fileno())
+            how = "reflink"
+        except OSError:
+            shutil.copyfileobj(fin, fout, 16 << 20)
+            how = "copy"
+    shutil.copystat(src, dst)
+    return how
 
 
 def source_camera_stats(reader: DatasetReader, camera: str) -> dict[int, dict[str, np.ndarray]]:
@@ -183,14 +211,15 @@ def attach_reference_videos(
     info = json.loads(info_path.read_text())
     if plan is None:
         plan = plan_reference_videos(reader, cameras, sources, lengths, int(info.get("chunks_size", 1000)))
-    linked: dict[str, Any] = {"files": 0, "bytes": 0, "copies": 0}
+    linked: dict[str, Any] = {"files": 0, "bytes": 0, "copies": 0, "reflinks": 0}
     for cam in cameras:
         for path, (chunk, file) in plan.links[cam].items():
             dst = root / VIDEO_PATH.format(video_key=cam, chunk_index=chunk, file_index=file)
-            how = link_or_copy(path, dst)
+            how = clone_or_copy(path, dst)
             linked["files"] += 1
             linked["bytes"] += dst.stat().st_size
             linked["copies"] += how == "copy"
+            linked["reflinks"] += how == "reflink"
         info["features"][cam] = plan.features[cam]
     info["video_path"] = VIDEO_PATH
     info_path.write_text(json.dumps(info, indent=4) + "\n")

@@ -60,7 +60,7 @@ from tasks.errors import InputError
 from tasks.params import CompileParams, Params
 from tasks.progress import Bar, progress_bar
 from tasks.schemas import LABELS, REPLICAS_FILE, TableWriter
-from tasks.video import decode_episode_frames
+from tasks.video import VideoDecodeError, check_video, decode_episode_frames
 
 log = logging.getLogger(__name__)
 
@@ -136,15 +136,25 @@ def select_cameras(
             for e in chosen
             if cam not in reader.episodes[e].videos or not reader.episodes[e].videos[cam].exists
         ]
-        if not missing:
+        broken = unreadable_videos(reader, cam, [e for e in chosen if e not in set(missing)])
+        if not missing and not broken:
             keep.append(cam)
             continue
-        ex = reader.episodes[missing[0]].videos.get(cam)
-        where = ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
-        reason = (
-            f"source video missing for {len(missing)} of {len(chosen)} compiled episodes "
-            f"(episodes {_ranges(missing)}; first: {where})"
-        )
+        parts = []
+        if missing:
+            ex = reader.episodes[missing[0]].videos.get(cam)
+            where = ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
+            parts.append(
+                f"source video missing for {len(missing)} of {len(chosen)} compiled episodes "
+                f"(episodes {_ranges(missing)}; first: {where})"
+            )
+        if broken:
+            parts.append(
+                f"source video unreadable for {len(broken)} of {len(chosen)} compiled episodes "
+                f"(episodes {_ranges(sorted(broken))}; first: {broken[min(broken)]})"
+            )
+        reason = "; ".join(parts)
+        missing = sorted({*missing, *broken})
         if params.missing_video == "fail" or (
             params.missing_video == "drop_episodes" and len(missing) == len(chosen)
         ):
@@ -170,6 +180,30 @@ def select_cameras(
             stacklevel=3,
         )
     return tuple(keep), chosen, skipped
+
+
+def unreadable_videos(reader: DatasetReader, camera: str, episodes: list[int]) -> dict[int, str]:
+    """The episodes among ``episodes`` whose ``camera`` video does not decode, each with why.
+
+    Each source file is checked once (:func:`tasks.video.check_video`: header, duration against the
+    latest episode end in it, the last frame decodes); a v3.0 file shared by many episodes is checked
+    up to the end of the last of them.
+    """
+    fps = float(reader.info.fps)
+    by_file: dict[Path, list[int]] = {}
+    for e in episodes:
+        by_file.setdefault(reader.episodes[e].videos[camera].path, []).append(e)
+    broken: dict[int, str] = {}
+    for path, eps in by_file.items():
+        end = max(
+            float(reader.episodes[e].videos[camera].from_timestamp or 0.0) + reader.episodes[e].length / fps
+            for e in eps
+        )
+        try:
+            check_video(path, camera, fps, end)
+        except VideoDecodeError as e:
+            broken.update({ep: str(e) for ep in eps})
+    return broken
 
 
 _LABEL_NAMES = pa.array(LABELS, pa.string())

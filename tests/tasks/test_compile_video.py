@@ -115,14 +115,15 @@ def test_a_delta_timestamp_query_returns_the_previous_kept_source_frame(
         assert bool(item[f"{CAM}_is_pad"][0]) == (r.replica_frame == 0)
 
 
-def test_videos_are_linked_once_and_the_folder_is_self_contained(
+def test_videos_are_independent_files_and_the_folder_is_self_contained(
     v3: tuple[Path, Path], compiled_v3: Path
 ) -> None:
     ds, _ = v3
     src = sorted((ds / "videos").rglob("*.mp4"))
     dst = sorted((compiled_v3 / "videos").rglob("*.mp4"))
     assert len(dst) == len(src) == 1
-    assert not dst[0].is_symlink() and os.stat(dst[0]).st_ino == os.stat(src[0]).st_ino, "a hard link"
+    assert not dst[0].is_symlink() and os.stat(dst[0]).st_ino != os.stat(src[0]).st_ino, "never a hard link"
+    assert dst[0].read_bytes() == src[0].read_bytes()
     assert sum(f.stat().st_size for f in dst) <= 1.01 * sum(f.stat().st_size for f in src)
     stats = json.loads((compiled_v3 / "meta" / "stats.json").read_text())
     assert CAM in stats and np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1)
@@ -130,18 +131,39 @@ def test_videos_are_linked_once_and_the_folder_is_self_contained(
     assert summary["cameras"] == [CAM] and summary["video"] == "reference"
 
 
-def test_videos_are_copied_where_a_hard_link_cannot_be_made(
+def test_writing_into_a_compiled_video_never_changes_the_source(
+    v3: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The probe's data-loss case: a byte flipped in place, and a truncating rewrite (``ffmpeg -y``)."""
+    ds, labels = v3
+    out = tmp_path / "c"
+    run("compile", out, params_with(compile=CompileParams(chunk_size=10)), dataset=ds, labels=labels)
+    (src,) = sorted((ds / "videos").rglob("*.mp4"))
+    (dst,) = sorted((out / "videos").rglob("*.mp4"))
+    before, mode = src.read_bytes(), src.stat().st_mode
+    with open(dst, "r+b") as f:  # root may open any file for writing: the test must not rely on modes
+        f.seek(100)
+        f.write(bytes([before[100] ^ 0xFF]))
+    assert dst.read_bytes() != before
+    with open(dst, "wb") as f:
+        f.write(b"re-encoded")
+    assert src.read_bytes() == before and src.stat().st_mode == mode, "the source's bytes and mode unchanged"
+
+
+def test_videos_are_copied_where_the_file_system_has_no_reflink(
     v3: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Another file system (EXDEV): a copy of the source file, never a symlink, and still every frame."""
+    """No ``FICLONE`` (ext4, tmpfs, another file system): a plain copy, and still every frame."""
     import errno
+    import fcntl
 
-    import tasks.compile.reference as reference
+    tried: list[object] = []
 
-    def cross_device(src: object, dst: object) -> None:
-        raise OSError(errno.EXDEV, "Invalid cross-device link")
+    def no_reflink(*args: object) -> None:
+        tried.append(args[1])
+        raise OSError(errno.EOPNOTSUPP, "Operation not supported")
 
-    monkeypatch.setattr(reference.os, "link", cross_device)
+    monkeypatch.setattr(fcntl, "ioctl", no_reflink)
     ds, labels = v3
     out = tmp_path / "copied"
     run("compile", out, params_with(compile=CompileParams(chunk_size=10)), dataset=ds, labels=labels)
@@ -149,6 +171,7 @@ def test_videos_are_copied_where_a_hard_link_cannot_be_made(
     (dst,) = sorted((out / "videos").rglob("*.mp4"))
     assert not dst.is_symlink() and os.stat(dst).st_ino != os.stat(src).st_ino
     assert dst.read_bytes() == src.read_bytes()
+    assert tried == [fcntl.FICLONE if hasattr(fcntl, "FICLONE") else 0x40049409], "a reflink was tried first"
     source, compiled = _load(ds), _load(out)
     rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
     starts = np.cumsum([0, *LENGTHS])
@@ -156,6 +179,21 @@ def test_videos_are_copied_where_a_hard_link_cannot_be_made(
         r = rep.iloc[i]
         want = source[int(starts[r.source_episode] + r.source_frame)][CAM]
         assert np.array_equal(compiled[i][CAM].numpy(), want.numpy()), f"row {i}"
+
+
+def test_a_reflink_is_used_where_the_file_system_has_one(tmp_path: Path) -> None:
+    """On btrfs/XFS the copy shares extents (``FICLONE``); elsewhere this test says why it cannot run."""
+    from tasks.compile.reference import clone_or_copy
+
+    src = tmp_path / "a.bin"
+    orig = os.urandom(1 << 16)
+    src.write_bytes(orig)
+    how = clone_or_copy(src, tmp_path / "b.bin")
+    if how != "reflink":
+        pytest.skip(f"{tmp_path} has no reflink (FICLONE); the copy fallback is tested above")
+    with open(tmp_path / "b.bin", "r+b") as f:
+        f.write(b"x")
+    assert src.read_bytes() == orig
 
 
 def test_video_none_drops_the_cameras_and_keeps_the_rest(v3: tuple[Path, Path], tmp_path: Path) -> None:
@@ -336,6 +374,61 @@ def test_missing_videos_drop_the_camera_or_the_episodes(g1_two: tuple[Path, Path
     assert len(lines) == 1 and "those episodes are left out" in lines[0]
     summary = json.loads((tmp_path / "some" / COMPILE_JSON).read_text())
     assert summary["episodes"] == [1, 2] and summary["cameras"] == [G1_CAM]
+
+
+@pytest.mark.parametrize("damage", ["truncated", "random bytes"])
+def test_a_broken_source_video_follows_missing_video(
+    g1_two: tuple[Path, Path], tmp_path: Path, damage: str
+) -> None:
+    """A truncated or random-byte MP4 is never linked with its camera kept; the message names the file."""
+    from tasks.dataset.reader import DatasetError
+
+    src, _ = g1_two
+    ds = tmp_path / "g1"
+    shutil.copytree(src, ds)
+    bad = DatasetReader(ds).video(1, G1_CAM).path
+    data = bad.read_bytes()
+    bad.write_bytes(
+        data[: len(data) // 2] if damage == "truncated" else np.random.default_rng(0).bytes(len(data))
+    )
+    labels = tmp_path / "l.csv"
+    pl.read_csv(HAND_LABELS).filter(pl.col("episode_index").is_in([1, 2])).write_csv(labels)
+    name = bad.relative_to(ds).as_posix()
+    with pytest.raises(DatasetError, match=f"unreadable.*{name}"):
+        run(
+            "compile",
+            tmp_path / "f",
+            params_with(compile=CompileParams(missing_video="fail")),
+            episodes=[1, 2],
+            dataset=ds,
+            labels=labels,
+        )
+    assert not (tmp_path / "f").exists()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run(
+            "compile",
+            tmp_path / "cam",
+            params_with(compile=CompileParams()),
+            episodes=[1, 2],
+            dataset=ds,
+            labels=labels,
+        )
+    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    assert len(lines) == 1 and "left out of the compiled dataset" in lines[0] and name in lines[0], lines
+    assert _load(tmp_path / "cam").meta.video_keys == []
+    assert not list((tmp_path / "cam").rglob("*.mp4"))
+    keep = CompileParams(missing_video="drop_episodes")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run(
+            "compile", tmp_path / "eps", params_with(compile=keep), episodes=[1, 2], dataset=ds, labels=labels
+        )
+    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    assert len(lines) == 1 and "those episodes are left out" in lines[0] and name in lines[0], lines
+    summary = json.loads((tmp_path / "eps" / COMPILE_JSON).read_text())
+    assert summary["episodes"] == [2] and summary["cameras"] == [G1_CAM]
+    assert len(list((tmp_path / "eps").rglob("*.mp4"))) == 1
 
 
 @pytest.mark.slow

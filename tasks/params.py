@@ -572,8 +572,42 @@ def parse_params(data: dict[str, Any] | None, where: str = "params.yaml") -> Par
         raise ParamsError(f"{where}: invalid parameters\n" + "\n".join(lines)) from None
 
 
+MAX_YAML_NODES = 100_000
+"""The most nodes a YAML document may expand to through its aliases (``*a``): a 300-byte alias bomb
+expands to billions, which took 9 s and printed a 28 MB error before this limit."""
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """YAML's safe loader, refusing a mapping that repeats a key (YAML itself keeps the last one)."""
+    """YAML's safe loader, refusing a mapping that repeats a key (YAML itself keeps the last one) and a
+    document whose aliases expand it beyond :data:`MAX_YAML_NODES` nodes (an alias bomb)."""
+
+    def compose_document(self) -> Any:
+        node = super().compose_document()
+        sizes: dict[int, int] = {}
+
+        def expanded(n: yaml.Node, depth: int) -> int:
+            if id(n) in sizes:
+                return sizes[id(n)]
+            if depth > 200:
+                raise yaml.composer.ComposerError(None, None, "nested deeper than 200 levels", n.start_mark)
+            sizes[id(n)] = MAX_YAML_NODES + 1  # a recursive alias counts as too big
+            total = 1
+            if isinstance(n, yaml.MappingNode):
+                for k, v in n.value:
+                    total += expanded(k, depth + 1) + expanded(v, depth + 1)
+            elif isinstance(n, yaml.SequenceNode):
+                for c in n.value:
+                    total += expanded(c, depth + 1)
+            sizes[id(n)] = total
+            if total > MAX_YAML_NODES:
+                raise yaml.composer.ComposerError(
+                    None, None, f"its aliases expand it beyond {MAX_YAML_NODES:,} nodes (an alias bomb?)", n.start_mark
+                )
+            return total
+
+        if node is not None:
+            expanded(node, 0)
+        return node
 
 
 def _mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
@@ -614,6 +648,15 @@ def read_yaml(path: Path) -> Any:
         raise ParamsError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
 
 
+def _default_mapping(path: Sequence[str]) -> dict[str, Any]:
+    """The default value at ``path`` (``["compile", "factors"]``) when it is a mapping, else ``{}``: an
+    override ``--compile.factors.casual=3`` changes one factor and keeps the others."""
+    node: Any = Params().model_dump(mode="json")
+    for part in path:
+        node = node.get(part) if isinstance(node, dict) else None
+    return dict(node) if isinstance(node, dict) else {}
+
+
 def apply_overrides(data: dict[str, Any], overrides: Sequence[str], where: str = "--") -> dict[str, Any]:
     """``["propagate.rho=0.1", "compile.factors.casual=3"]`` merged into a params document.
 
@@ -633,9 +676,11 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str], where: str =
         try:
             parsed = yaml.load(value, Loader=_UniqueKeyLoader) if value.strip() else None
         except yaml.YAMLError as exc:
-            raise ParamsError(f"{where}{text}: the value is not valid YAML ({exc})") from None
+            raise ParamsError(f"{where}{text}: the value is not valid YAML ({' '.join(str(exc).split())})") from None
         node = out
-        for part in parts[:-1]:
+        for depth, part in enumerate(parts[:-1]):
+            if depth and part not in node:  # a mapping key (compile.factors): merge into its default
+                node[part] = _default_mapping(parts[: depth + 1])
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
                 raise ParamsError(f"{where}{text}: {part} is a value, not a section")

@@ -17,7 +17,7 @@ import itertools
 import json
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -213,6 +213,20 @@ def segments_path(path: Path) -> Path:
     )
 
 
+def _frame_to_arrow(df: Any, file: Path) -> pa.Table:
+    """A polars frame read from a person's CSV/JSON as Arrow; an integer beyond 64 bits (which polars
+    reads as ``Int128`` and Arrow cannot hold) is named instead of failing on ``'_pli128'``."""
+    import polars as pl
+
+    for name, dtype in df.schema.items():
+        if dtype in (pl.Int128, getattr(pl, "UInt128", pl.Int128)):
+            big = df.get_column(name).abs().max()
+            raise SegmentError(
+                f"{file}: column {name!r} holds {big}, beyond a 64-bit integer; expected episode and frame numbers"
+            )
+    return df.to_arrow()
+
+
 def read_segments(path: Path) -> pa.Table:
     """A ``segments`` table from Parquet, CSV or JSON (a list of records or ``{"segments": [...]}``), or a
     folder holding one (:func:`segments_path`), checked against the declared schema: the one reader for
@@ -228,14 +242,14 @@ def read_segments(path: Path) -> pa.Table:
 
             table = pq.read_table(file)
         elif suffix == ".csv":
-            table = pl.read_csv(file).to_arrow()
+            table = _frame_to_arrow(pl.read_csv(file), file)
         elif suffix == ".json":
             data = json.loads(file.read_text())
             if isinstance(data, Mapping):
                 data = data.get("segments")
             if not isinstance(data, list):
                 raise SegmentError(f'{file}: expected a list of segments or {{"segments": [...]}}')
-            table = pl.DataFrame(data).to_arrow() if data else pa.table({c: [] for c in REQUIRED})
+            table = _frame_to_arrow(pl.DataFrame(data), file) if data else pa.table({c: [] for c in REQUIRED})
         else:
             raise SegmentError(
                 f"{file}: segments must be .parquet, .csv or .json (or a folder with segments.parquet)"
@@ -251,6 +265,10 @@ def read_segments(path: Path) -> pa.Table:
     missing = [c for c in REQUIRED if c not in table.column_names]
     if missing:
         raise SegmentError(f"{file}: missing column(s) {missing}; segments need {list(REQUIRED)}")
+    if table.num_rows == 0 and suffix in (".csv", ".json"):
+        raise SegmentError(
+            f"{file}: no segments (the file has no rows); expected one row per segment: {', '.join(REQUIRED)}"
+        )
     for col in ("episode_index", "start", "end"):
         typ = table.column(col).type
         if not pa.types.is_integer(typ):

@@ -144,6 +144,8 @@ def info(
     out.print(f"cameras: {', '.join(summary['cameras']) or '(none)'}")
     for cam, eps in summary["missing_videos"].items():
         out.print(f"[yellow]missing videos[/] {cam}: {len(eps)} of {summary['episodes']} episodes")
+    for line in summary["problems"]:
+        out.print(f"[yellow]warning:[/] {line}", highlight=False, soft_wrap=True)
 
 
 @app.command("llm-prompt")

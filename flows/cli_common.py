@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import re
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any, NoReturn, TypeVar
@@ -87,6 +88,10 @@ def load(params: Path | None, overrides: Sequence[str] = ()) -> Params:
 _RANGE = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
 
 
+MAX_EPISODES = 1_000_000
+"""The most episodes ``--episodes`` may list (``0-100000000000`` ran out of memory before this limit)."""
+
+
 def parse_episodes(spec: str | None) -> list[int] | None:
     """``"0,2,5-7"`` -> ``[0, 2, 5, 6, 7]``; ``None`` stays ``None``. Empty lists, reversed ranges,
     duplicates and anything else malformed are errors naming the offending part."""
@@ -107,8 +112,16 @@ def parse_episodes(spec: str | None) -> list[int] | None:
         b = int(m.group(2)) if m.group(2) is not None else a
         if b < a:
             fail(InputError(f"--episodes {spec!r}: range {part.strip()!r} is reversed; write {b}-{a}"))
+        if len(out) + b - a + 1 > MAX_EPISODES:
+            fail(
+                InputError(
+                    f"--episodes {spec!r}: lists {len(out) + b - a + 1:,} episodes; at most {MAX_EPISODES:,} "
+                    "(no dataset has more)"
+                )
+            )
         out.extend(range(a, b + 1))
-    dup = sorted({e for e in out if out.count(e) > 1})
+    counts = Counter(out)
+    dup = sorted(e for e, n in counts.items() if n > 1)
     if dup:
         fail(InputError(f"--episodes {spec!r}: episode(s) {dup} listed more than once"))
     if not out:

@@ -188,7 +188,7 @@ def run(
     params_path = _params_path(project, params)
     p = load(params_path, overrides)  # exits 2 naming the key, before any stage or server starts
     root, origin = _resolve(dataset, revision)
-    from flows.plan import RunConfig, plan_run
+    from flows.plan import RunConfig, check_data_folder, plan_run
     from tasks.locks import data_lock
 
     cfg = RunConfig.make(
@@ -204,6 +204,8 @@ def run(
         workers,
         origin,
     )
+    if cfg.dataset is not None:  # refused before the lock: nothing may be written into a dataset
+        guarded(check_data_folder, cfg.data, cfg.dataset)
     try:
         with data_lock(cfg.data, wait):
             plan = guarded(plan_run, cfg, p)

@@ -219,3 +219,17 @@ def plan_run(cfg: RunConfig, params: Params) -> RunPlan:
         if not step.prepared.up_to_date:
             blocked = True
     return RunPlan(planned)
+
+
+def check_data_folder(data: Path, dataset: Path) -> None:
+    """Refuse a ``--data`` folder that is the dataset or lies inside it, before anything is written
+    (the run's lock, ``.runs``, a stage folder would otherwise land in the person's dataset)."""
+    from tasks.contract import OutputError
+
+    d, ds = Path(data).resolve(), Path(dataset).resolve()
+    if d == ds or ds in d.parents:
+        how = "is" if d == ds else "lies inside"
+        raise OutputError(
+            f"--data {d} {how} the dataset {ds}; refusing to write the run's stage folders and lock there. "
+            "Choose a data folder outside the dataset"
+        )

@@ -161,6 +161,10 @@ def load_info(root: Path) -> DatasetInfo:
         raw = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path}: not valid JSON (not UTF-8 text: byte {exc.start} is {exc.object[exc.start : exc.start + 1]!r})") from None
+    if not isinstance(raw, dict):
+        raise DatasetError(f"{path}: expected a JSON object with codebase_version, fps and features, got {type(raw).__name__}")
     version = raw.get("codebase_version")
     if version not in SUPPORTED_VERSIONS:
         raise DatasetError(
@@ -228,10 +232,33 @@ class DatasetReader:
     def episodes(self) -> dict[int, EpisodeMeta]:
         if self._episodes is None:
             if self.info.codebase_version == "v3.0":
-                self._episodes = self._episodes_v3()
+                episodes, where = self._episodes_v3(), "meta/episodes/"
             else:
-                self._episodes = self._episodes_v2()
+                episodes, where = self._episodes_v2(), "meta/episodes.jsonl"
+            if not episodes:
+                raise DatasetError(
+                    f"{self.root / where}: lists no episodes (meta/info.json says total_episodes "
+                    f"{self.info.total_episodes}); an empty dataset has nothing to label or compile"
+                )
+            self._episodes = episodes
         return self._episodes
+
+    def problems(self) -> list[str]:
+        """Where the episode metadata disagrees with ``meta/info.json``'s totals (an episode cut or lost
+        from ``meta/episodes``), one line each; ``espada info`` prints them."""
+        lengths = [m.length for m in self.episodes.values()]
+        out = []
+        if self.info.total_episodes and len(lengths) != self.info.total_episodes:
+            out.append(
+                f"{self.root}: the episode metadata lists {len(lengths)} episodes but meta/info.json says "
+                f"total_episodes {self.info.total_episodes}"
+            )
+        if self.info.total_frames and sum(lengths) != self.info.total_frames:
+            out.append(
+                f"{self.root}: the episodes' lengths sum to {sum(lengths)} frames but meta/info.json says "
+                f"total_frames {self.info.total_frames} (an episode length cut or changed in the metadata?)"
+            )
+        return out
 
     @property
     def episode_indices(self) -> list[int]:
@@ -539,6 +566,7 @@ class DatasetReader:
                 if any(cam in c for c in missing.values())
             },
             "tasks": sorted({t for m in self.episodes.values() for t in m.tasks}),
+            "problems": self.problems(),
         }
 
 

@@ -400,7 +400,7 @@ def lineage_cmd(
     ] = False,
 ) -> None:
     """The chain of stages back to the raw dataset: hashes, params, code, backend, inputs, times and machines."""
-    from flows.lineage import lineage, stale_code, verify
+    from flows.lineage import lineage, stale_code, unverifiable, verify
 
     nodes = guarded(lineage, path)
     drifts = verify(nodes) if verify_ else []
@@ -409,6 +409,7 @@ def lineage_cmd(
         doc: dict[str, Any] = {"chain": [n.to_json() for n in nodes], "stale_code": stale}
         if verify_:
             doc["drift"] = [str(d) for d in drifts]
+            doc["unverifiable"] = unverifiable(nodes)
         sys.stdout.write(json.dumps(doc, indent=2, default=str) + "\n")
     else:
         out = Console(soft_wrap=True, highlight=False)
@@ -456,7 +457,11 @@ def lineage_cmd(
             for d in drifts[1:]:
                 console.print(f"  {d}", soft_wrap=True, highlight=False)
             raise typer.Exit(1)
-        console.print(f"verified: {len(nodes)} artefact(s), every hash matches")
+        console.print(
+            f"verified: {len(nodes)} artefact(s), every hash, row count and recorded field matches"
+        )
+        for line in unverifiable(nodes):
+            console.print(f"  not checkable: {line}", soft_wrap=True, highlight=False)
 
 
 def report_cmd(

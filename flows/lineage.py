@@ -13,17 +13,21 @@ returns the nodes in run order, raw dataset first, each with its run record when
   folder replaced by another run's output);
 * the manifest's own fingerprint does not follow from its params, code and inputs (edited params);
 * an input that is a stage's output folder has no readable manifest (a deleted or corrupt manifest is
-  a drift, never a "raw" input).
+  a drift, never a "raw" input);
+* an output's ``rows`` differ from the Parquet file's row count;
+* the manifest's ``metrics`` or ``backend`` differ from what the run that wrote it recorded in its run
+  record (:func:`unverifiable` names the folders without one, where these two cannot be checked).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tasks.contract import project_root, read_run_record, resolve_recorded
+from tasks.contract import project_root, read_run_record, record_path, resolve_recorded
 from tasks.errors import EspadaError
 from tasks.hashing import MANIFEST, parts_sha256, tree_sha256
 from tasks.manifest import InputRef, ManifestError, StageManifest, fingerprint, read_manifest
@@ -227,6 +231,27 @@ def verify(nodes: Iterable[LineageNode]) -> list[Drift]:
             found = tree_sha256(p) if p.exists() else None
             if found != o.sha256:
                 drifts.append(Drift(str(p), m.stage, o.sha256, found))
+            rows = _parquet_rows(p)
+            if rows != o.rows and found is not None:
+                drifts.append(
+                    Drift(str(p), m.stage, None, None, f"the manifest records {o.rows} rows, the file has {rows}")
+                )
+        recorded = (node.run or {}).get("manifest")
+        if isinstance(recorded, dict):
+            for key in ("metrics", "backend"):
+                was, now = _plain(recorded.get(key)), _plain(getattr(m, key))
+                if was != now:
+                    keys = sorted(k for k in {*was, *now} if was.get(k) != now.get(k)) if isinstance(was, dict) and isinstance(now, dict) else []
+                    drifts.append(
+                        Drift(
+                            str(node.path / MANIFEST),
+                            m.stage,
+                            None,
+                            None,
+                            f"its {key} {keys} differ from what the run that wrote it recorded "
+                            f"(in {record_path(node.path, m.sha256)}; the manifest was edited)",
+                        )
+                    )
         found = tree_sha256(node.path)
         if found != m.sha256:
             drifts.append(Drift(f"{node.path} (folder content)", m.stage, m.sha256, found))
@@ -247,6 +272,40 @@ def verify(nodes: Iterable[LineageNode]) -> list[Drift]:
             if found_in != ref.sha256:
                 drifts.append(Drift(f"input {ref.name!r} = {ref.path}", m.stage, ref.sha256, found_in))
     return drifts
+
+
+def _parquet_rows(path: Path) -> int | None:
+    """Rows of a Parquet output file (what a manifest's ``outputs[].rows`` records), else ``None``."""
+    if path.suffix != ".parquet" or not path.is_file():
+        return None
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return int(pq.read_metadata(path).num_rows)
+    except (OSError, pa.ArrowInvalid):
+        return None
+
+
+def _plain(value: Any) -> Any:
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def unverifiable(nodes: Iterable[LineageNode]) -> list[str]:
+    """The manifest fields :func:`verify` could not recompute or compare, one line per stage folder.
+
+    Hashes, row counts and the fingerprint (stage, params, code, inputs, episodes) are recomputed from
+    the files; ``metrics`` and ``backend`` can only be compared with the run record the run wrote beside
+    the data folder (``.runs/``), which a folder pulled with dvc or copied from elsewhere does not have.
+    """
+    out = []
+    for node in nodes:
+        if node.manifest is not None and not isinstance((node.run or {}).get("manifest"), dict):
+            out.append(
+                f"{node.path}: metrics and backend (no run record of the run that wrote it here, e.g. pulled "
+                "with dvc, or written by an older espada)"
+            )
+    return out
 
 
 def stale_code(nodes: Iterable[LineageNode]) -> list[str]:

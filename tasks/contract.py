@@ -544,6 +544,8 @@ def write_run_record(
         "git_commit": git_commit(Path(__file__).parent),
         "inputs": {r.name: str(resolve_recorded(r.path, p.root)) for r in p.refs},
         "workers": current().workers,
+        # what the run wrote into fields no hash covers: `espada lineage --verify` compares them
+        "manifest": {"metrics": manifest.metrics, "backend": manifest.backend},
     }
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
     tmp.write_text(json.dumps(doc, indent=2, default=str) + "\n")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -426,6 +427,19 @@ class CompileParams(_Section):
     """How episodes go through lerobot's API: whole columns at once, or lerobot's per-frame loop."""
     vcodec: VideoCodec = "libsvtav1"
     """Video codec for re-encoded cameras: lerobot 0.4.4's ``VALID_VIDEO_CODECS`` (a test checks the list)."""
+
+    @field_validator("repo_id")
+    @classmethod
+    def _repo_id(cls, v: str | None) -> str | None:
+        # the hub's rule (huggingface_hub.utils.validate_repo_id): [namespace/]name, letters, digits,
+        # '-', '_', '.', no '--' or '..', not starting or ending with '-' or '.', at most 96 characters
+        part = r"(?!.*(--|\.\.))[A-Za-z0-9_](?:[A-Za-z0-9_.-]*[A-Za-z0-9_])?"
+        if v is not None and (len(v) > 96 or not re.fullmatch(rf"(?:{part}/)?{part}", v)):
+            raise ValueError(
+                f"{v!r} is not a hub repo id; expected NAME or NAMESPACE/NAME of letters, digits, '-', '_' "
+                "and '.' (no '..', no path)"
+            )
+        return v
 
     @field_validator("factors")
     @classmethod

@@ -112,3 +112,33 @@ def test_a_cached_run_shows_the_params_in_effect(chain: Path) -> None:
     assert run.state == "up_to_date"
     assert run.manifest.params["propagate"] == PropagateParams().model_dump(mode="json")
     assert "compile" not in run.manifest.params
+
+
+@pytest.mark.parametrize(
+    ("field", "edit"),
+    [
+        ("metrics", lambda d: d["metrics"].update(replicas=d["metrics"]["replicas"] + 1)),
+        ("backend", lambda d: d["backend"].update(lerobot="9.9.9")),
+        ("rows", lambda d: d["outputs"][0].update(rows=(d["outputs"][0]["rows"] or 0) + 5)),
+    ],
+)
+def test_an_edited_field_no_hash_covers_is_caught(chain: Path, field: str, edit: object) -> None:
+    """Bad input (issue 29): editing metrics, backend or outputs[].rows used to pass --verify."""
+    path = chain / "compiled" / "manifest.json"
+    doc = json.loads(path.read_text())
+    assert callable(edit)
+    edit(doc)
+    path.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    found = drifts(chain)
+    want = "rows, the file has" if field == "rows" else f"its {field} ["
+    assert any("compiled" in d and want in d for d in found), found
+    code, out = verify_cli(chain)
+    assert code == 1 and want in out, out
+
+
+def test_verify_names_what_it_cannot_check(chain: Path) -> None:
+    """Without the run record (a folder pulled with dvc), metrics and backend cannot be compared: said."""
+    shutil.rmtree(chain / ".runs" / "compiled")
+    code, out = verify_cli(chain)
+    assert code == 0 and "not checkable:" in out and "compiled: metrics and backend" in out, out
+    assert "prop: metrics and backend" not in out

@@ -204,8 +204,7 @@ def run(
         workers,
         origin,
     )
-    if cfg.dataset is not None:  # refused before the lock: nothing may be written into a dataset
-        guarded(check_data_folder, cfg.data, cfg.dataset)
+    guarded(check_data_folder, cfg.data, cfg.dataset)  # before the lock: nothing written before a refusal
     try:
         with data_lock(cfg.data, wait):
             plan = guarded(plan_run, cfg, p)

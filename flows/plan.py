@@ -221,15 +221,26 @@ def plan_run(cfg: RunConfig, params: Params) -> RunPlan:
     return RunPlan(planned)
 
 
-def check_data_folder(data: Path, dataset: Path) -> None:
-    """Refuse a ``--data`` folder that is the dataset or lies inside it, before anything is written
-    (the run's lock, ``.runs``, a stage folder would otherwise land in the person's dataset)."""
+def check_data_folder(data: Path, dataset: Path | None) -> None:
+    """Refuse a ``--data`` folder that is the dataset or lies inside it, or cannot be written, before
+    anything is written (the run's lock, ``.runs``, a stage folder would otherwise land in the person's
+    dataset, or fail with a traceback)."""
     from tasks.contract import OutputError
 
-    d, ds = Path(data).resolve(), Path(dataset).resolve()
-    if d == ds or ds in d.parents:
-        how = "is" if d == ds else "lies inside"
+    d = Path(data).resolve()
+    if dataset is not None:
+        ds = Path(dataset).resolve()
+        if d == ds or ds in d.parents:
+            how = "is" if d == ds else "lies inside"
+            raise OutputError(
+                f"--data {d} {how} the dataset {ds}; refusing to write the run's stage folders and lock "
+                "there. Choose a data folder outside the dataset"
+            )
+    existing = d
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not os.access(existing, os.W_OK | os.X_OK):
         raise OutputError(
-            f"--data {d} {how} the dataset {ds}; refusing to write the run's stage folders and lock there. "
-            "Choose a data folder outside the dataset"
+            f"--data {d}: {existing} is not writable; a run writes its stage folders, lock and .runs/ there. "
+            "Choose a writable data folder"
         )

@@ -174,10 +174,30 @@ def check_overlap(out_path: Path, inputs: Mapping[str, Path | None]) -> None:
             )
 
 
+def check_writable(out: Path) -> None:
+    """Refuse, before any work, an output whose folder someone made read-only (it would be replaced
+    without a word, leaving its ``.NAME.old-*`` behind) or whose parent cannot be written (the staging
+    folder, ``.runs/`` and the lock live there)."""
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(
+            f"--out {out}: {parent} is not writable; espada writes the output, its staging folder and "
+            f"{RUNS}/ there. Choose an --out in a writable folder"
+        )
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise OutputError(
+            f"--out {out}: the folder is read-only (someone protected it); refusing to replace it. Make it "
+            "writable again, or choose another --out"
+        )
+
+
 def check_output(stage: str, out_dir: Path, inputs: Mapping[str, Path]) -> None:
     """Refuse an output folder that overlaps an input or is not an earlier output of ``stage``."""
     out = Path(out_dir).resolve()
     check_overlap(out, inputs)
+    check_writable(out)
     if not out.exists():
         return
     if not out.is_dir():

@@ -204,6 +204,10 @@ def run(
         workers,
         origin,
     )
+    if cfg.dataset is not None:  # its metadata (an empty or binary one) before any server or stage starts
+        from tasks.dataset.reader import DatasetReader
+
+        guarded(lambda: DatasetReader(cfg.dataset).episodes)
     guarded(check_data_folder, cfg.data, cfg.dataset)  # before the lock: nothing written before a refusal
     try:
         with data_lock(cfg.data, wait):

@@ -11,7 +11,7 @@ import hashlib
 import json
 import re
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import polars as pl
@@ -141,6 +141,19 @@ BREAKS: dict[str, tuple[Callable[[Path], object], str]] = {
         lambda ds: (ds / "meta" / "info.json").write_text("{fps: 30"),
         r"meta/info.json: not valid JSON",
     ),
+    # the hostile probe's cases (issue 29)
+    "info.json binary": (
+        lambda ds: (ds / "meta" / "info.json").write_bytes(b"\x00\x01\x89PNG\r\n\x1a\n"),
+        r"meta/info.json: not valid JSON \(not UTF-8 text: byte 2",
+    ),
+    "info.json a list": (
+        lambda ds: (ds / "meta" / "info.json").write_text("[30, 26]"),
+        r"meta/info.json: expected a JSON object with codebase_version, fps and features, got list",
+    ),
+    "no episodes listed": (  # was blamed on the seed file
+        lambda ds: (ds / "meta" / "episodes.jsonl").write_text(""),
+        r"meta/episodes.jsonl: lists no episodes \(meta/info.json says total_episodes 10\)",
+    ),
 }
 
 
@@ -190,6 +203,7 @@ def test_a_broken_dataset_publishes_nothing_where_there_was_no_output(case: dict
         ("1,x", r"'x' is not an episode index"),
         ("0-3,2", r"episode\(s\) \[2\] listed more than once"),
         ("42", r"episode 42 does not exist; the dataset has episodes 0-9"),
+        ("0-100000000000", r"lists 100,000,000,001 episodes; at most 1,000,000"),  # was a MemoryError
     ],
 )
 def test_bad_episode_lists_are_errors_not_empty_outputs(
@@ -221,6 +235,18 @@ PARAMS: dict[str, tuple[bytes, str]] = {
         r"propagate.gripper moved to the top-level section 'gripper'",
     ),
     "not a mapping": (b"- 1\n- 2\n", r"expected a mapping of stage sections, got list"),
+    "repo_id a path": (
+        b"compile:\n  repo_id: ../../../x\n",
+        r"compile.repo_id: Value error, '../../../x' is not a hub repo id",
+    ),
+    "alias bomb": (  # 9 levels of 9 aliases: 9**9 strings; took 9 s and printed a 28 MB error
+        b"a: &a [x,x,x,x,x,x,x,x,x]\n"
+        + b"".join(
+            f"{n}: &{n} [{','.join([f'*{p}'] * 9)}]\n".encode() for p, n in zip("abcdefgh", "bcdefghi")
+        )
+        + b"propagate: {rho: *i}\n",
+        r"its aliases expand it beyond 100,000 nodes \(an alias bomb\?\)",
+    ),
 }
 
 
@@ -240,6 +266,7 @@ def test_a_bad_params_file_is_rejected_at_load(
     assert code == 2 and re.search(message, output), output
     assert "Traceback" not in output and digest(case["out"]) == earlier
     assert params.read_bytes() == text
+    assert len(output) < 1000, "one short line, not the expanded document"
 
 
 def test_bad_overrides_are_rejected_like_the_file(case: dict[str, Path], earlier: dict[str, str]) -> None:
@@ -248,6 +275,12 @@ def test_bad_overrides_are_rejected_like_the_file(case: dict[str, Path], earlier
         ("--compile.vcodec=divx", "compile.vcodec"),
         ("--propagate", "unexpected argument '--propagate'"),
         ("--nosuch.key=1", "nosuch: Extra inputs are not permitted"),
+        ("--compile.repo_id=../../../x", "'../../../x' is not a hub repo id"),
+        (
+            "--propagate.rho=[&a [1,1,1,1,1,1,1,1,1,1], &b [*a,*a,*a,*a,*a,*a,*a,*a,*a,*a], "
+            "&c [*b,*b,*b,*b,*b,*b,*b,*b,*b,*b], &d [*c,*c,*c,*c,*c,*c,*c,*c,*c,*c], [*d,*d,*d,*d,*d,*d,*d,*d,*d,*d]]",
+            "an alias bomb",
+        ),
     ):
         code, output, _ = run(
             "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
@@ -390,3 +423,165 @@ def test_evaluate_plot_and_report_never_write_into_an_input(case: dict[str, Path
         with pytest.raises(OutputError, match="refusing to write there"):
             render_report(record, out)
     assert digest(ds) == before and digest(case["out"]) == labels
+
+
+# -- the hostile probe's cases (issue 29) beyond the tables above --------------------------------------
+SEEDS: dict[str, tuple[str, str]] = {
+    "header only": ("episode_index,start,end,label\n", r"seed.csv: no segments \(the file has no rows\)"),
+    "integer beyond 64 bits": (
+        "episode_index,start,end,label\n1,0,100000000000000000000000000000000,casual\n",
+        r"seed.csv: column 'end' holds 100000000000000000000000000000000, beyond a 64-bit integer",
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(SEEDS))
+def test_a_bad_seed_file_names_the_real_cause(
+    case: dict[str, Path], earlier: dict[str, str], name: str
+) -> None:
+    """Was "type large_string" (header only) and "'_pli128'" (a huge integer)."""
+    text, message = SEEDS[name]
+    case["seed"].write_text(text)
+    code, output, _ = run(
+        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
+        "--out", str(case["out"]),
+    )  # fmt: skip
+    assert code == 2 and re.search(message, output), output
+    assert "Traceback" not in output and digest(case["out"]) == earlier
+
+
+def test_an_empty_dataset_is_an_error_for_info_and_seed_labels(case: dict[str, Path]) -> None:
+    """`info` said "episodes: 0" and `seed_labels` wrote 0 segments with exit 0."""
+    ds = case["ds"]
+    (ds / "meta" / "episodes.jsonl").write_text("")
+    before = digest(ds)
+    for args in (
+        ["info", str(ds)],
+        ["stage", "seed_labels", "--dataset", str(ds), "--out", str(case["out"])],
+    ):
+        code, output, _ = run(*args)
+        assert code == 2 and "lists no episodes (meta/info.json says total_episodes 10)" in output, output
+        assert "Traceback" not in output and output.count("error:") == 1
+    assert digest(ds) == before and not case["out"].exists()
+
+
+def test_info_flags_metadata_that_disagrees_with_its_totals(case: dict[str, Path]) -> None:
+    """An episode length cut in meta/episodes.jsonl was not flagged."""
+    path = case["ds"] / "meta" / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    rec = json.loads(lines[3])
+    rec["length"] -= 50
+    lines[3] = json.dumps(rec)
+    path.write_text("\n".join(lines) + "\n")
+    code, output, _ = run("info", str(case["ds"]))
+    assert code == 0, output
+    assert (
+        "warning:" in output
+        and "lengths sum to 4186 frames but meta/info.json says total_frames 4236" in output
+    )
+    code, output, _ = run("info", str(case["ds"]), "--json")
+    assert json.loads(output)["problems"], output
+
+
+def test_binary_info_json_is_one_line_for_info_and_run(
+    case: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (case["ds"] / "meta" / "info.json").write_bytes(b"\x00\x01\x89PNG")
+    monkeypatch.setenv("PREFECT_HOME", str(case["tmp"] / ".prefect"))
+    data = case["tmp"] / "data"
+    for args in (
+        ["info", str(case["ds"])],
+        ["run", "--dataset", str(case["ds"]), "--data", str(data), "--project", str(case["tmp"]), "--no-dvc"],
+    ):
+        code, output, _ = run(*args)
+        assert code == 2 and "meta/info.json: not valid JSON (not UTF-8 text" in output, output
+        assert "Traceback" not in output
+    assert not data.exists()
+
+
+def test_run_on_an_empty_v3_dataset_is_one_line_before_anything_starts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Was a ZeroDivisionError."""
+    from tests.factories import make_v3_dataset
+
+    ds = make_v3_dataset(tmp_path / "v3", lengths=[20, 30], dim=4)
+    for f in (ds / "meta" / "episodes").rglob("*.parquet"):
+        pq.write_table(pq.read_table(f).slice(0, 0), f)
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / ".prefect"))
+    data = tmp_path / "data"
+    code, output, _ = run(
+        "run", "--dataset", str(ds), "--data", str(data), "--project", str(tmp_path), "--no-dvc"
+    )
+    assert (
+        code == 2 and "meta/episodes: lists no episodes (meta/info.json says total_episodes 2)" in output
+    ), output
+    assert "Traceback" not in output and not data.exists()
+
+
+def test_run_refuses_a_data_folder_in_the_dataset_before_writing_anything(
+    case: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`run --dataset D --data D` refused, but first wrote D/.espada.lock."""
+    ds = case["ds"]
+    before = sorted(p.relative_to(ds) for p in ds.rglob("*"))
+    monkeypatch.setenv("PREFECT_HOME", str(case["tmp"] / ".prefect"))
+    for data, how in ((ds, "is the dataset"), (ds / "sub", "lies inside the dataset")):
+        code, output, _ = run("run", "--dataset", str(ds), "--data", str(data), "--project", str(case["tmp"]))
+        assert code == 2 and f"--data {data} {how}" in output and "Traceback" not in output, output
+    assert sorted(p.relative_to(ds) for p in ds.rglob("*")) == before, "nothing written into the dataset"
+
+
+@pytest.fixture
+def protect() -> Iterator[Callable[[Path], None]]:
+    """Make a folder unwritable the way this user can: ``chmod a-w`` (root ignores modes: ``chattr +i``)."""
+    import os
+    import subprocess
+
+    done: list[Path] = []
+
+    def apply(folder: Path) -> None:
+        if os.geteuid() == 0:
+            if subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode:
+                pytest.skip("running as root without chattr +i: a folder cannot be made unwritable")
+        else:
+            folder.chmod(0o555)
+        done.append(folder)
+
+    yield apply
+    for folder in done:
+        if os.geteuid() == 0:
+            subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
+        else:
+            folder.chmod(0o755)
+
+
+def test_a_read_only_output_folder_is_refused_not_replaced(
+    case: dict[str, Path], earlier: dict[str, str], protect: Callable[[Path], None]
+) -> None:
+    """It was replaced without a word, leaving `.labels.old-*` (as root: a PermissionError traceback)."""
+    protect(case["out"])
+    code, output, _ = run(
+        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
+        "--out", str(case["out"]), "--propagate.rho=0.2",
+    )  # fmt: skip
+    assert code == 2 and "the folder is read-only (someone protected it); refusing to replace it" in output, (
+        output
+    )
+    assert "Traceback" not in output and digest(case["out"]) == earlier
+    assert not list(case["tmp"].glob(".labels.*"))
+
+
+def test_a_read_only_output_parent_is_one_line(
+    case: dict[str, Path], protect: Callable[[Path], None]
+) -> None:
+    """It was a PermissionError traceback on `.runs`."""
+    parent = case["tmp"] / "ro"
+    parent.mkdir()
+    protect(parent)
+    code, output, _ = run(
+        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
+        "--out", str(parent / "labels"),
+    )  # fmt: skip
+    assert code == 2 and f"{parent} is not writable" in output and "Traceback" not in output, output
+    assert list(parent.iterdir()) == []

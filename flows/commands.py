@@ -204,10 +204,10 @@ def run(
         workers,
         origin,
     )
-    if cfg.dataset is not None:  # its metadata (an empty or binary one) before any server or stage starts
+    if (user_dataset := cfg.dataset) is not None:  # its metadata (empty, binary) before anything starts
         from tasks.dataset.reader import DatasetReader
 
-        guarded(lambda: DatasetReader(cfg.dataset).episodes)
+        guarded(lambda: DatasetReader(user_dataset).episodes)
     guarded(check_data_folder, cfg.data, cfg.dataset)  # before the lock: nothing written before a refusal
     try:
         with data_lock(cfg.data, wait):
@@ -460,9 +460,7 @@ def lineage_cmd(
             for d in drifts[1:]:
                 console.print(f"  {d}", soft_wrap=True, highlight=False)
             raise typer.Exit(1)
-        console.print(
-            f"verified: {len(nodes)} artefact(s), every hash, row count and recorded field matches"
-        )
+        console.print(f"verified: {len(nodes)} artefact(s), every hash, row count and recorded field matches")
         for line in unverifiable(nodes):
             console.print(f"  not checkable: {line}", soft_wrap=True, highlight=False)
 

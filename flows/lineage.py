@@ -234,14 +234,24 @@ def verify(nodes: Iterable[LineageNode]) -> list[Drift]:
             rows = _parquet_rows(p)
             if rows != o.rows and found is not None:
                 drifts.append(
-                    Drift(str(p), m.stage, None, None, f"the manifest records {o.rows} rows, the file has {rows}")
+                    Drift(
+                        str(p),
+                        m.stage,
+                        None,
+                        None,
+                        f"the manifest records {o.rows} rows, the file has {rows}",
+                    )
                 )
         recorded = (node.run or {}).get("manifest")
         if isinstance(recorded, dict):
             for key in ("metrics", "backend"):
                 was, now = _plain(recorded.get(key)), _plain(getattr(m, key))
                 if was != now:
-                    keys = sorted(k for k in {*was, *now} if was.get(k) != now.get(k)) if isinstance(was, dict) and isinstance(now, dict) else []
+                    keys = (
+                        sorted(k for k in {*was, *now} if was.get(k) != now.get(k))
+                        if isinstance(was, dict) and isinstance(now, dict)
+                        else []
+                    )
                     drifts.append(
                         Drift(
                             str(node.path / MANIFEST),

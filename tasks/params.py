@@ -615,7 +615,10 @@ class _UniqueKeyLoader(yaml.SafeLoader):
             sizes[id(n)] = total
             if total > MAX_YAML_NODES:
                 raise yaml.composer.ComposerError(
-                    None, None, f"its aliases expand it beyond {MAX_YAML_NODES:,} nodes (an alias bomb?)", n.start_mark
+                    None,
+                    None,
+                    f"its aliases expand it beyond {MAX_YAML_NODES:,} nodes (an alias bomb?)",
+                    n.start_mark,
                 )
             return total
 
@@ -640,6 +643,8 @@ def _mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = Fals
 
 
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+YamlLoader = _UniqueKeyLoader
+"""The loader every YAML reader of the project uses (params, overrides, keyframe files)."""
 
 
 def read_yaml(path: Path) -> Any:
@@ -690,7 +695,9 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str], where: str =
         try:
             parsed = yaml.load(value, Loader=_UniqueKeyLoader) if value.strip() else None
         except yaml.YAMLError as exc:
-            raise ParamsError(f"{where}{text}: the value is not valid YAML ({' '.join(str(exc).split())})") from None
+            raise ParamsError(
+                f"{where}{text}: the value is not valid YAML ({' '.join(str(exc).split())})"
+            ) from None
         node = out
         for depth, part in enumerate(parts[:-1]):
             if depth and part not in node:  # a mapping key (compile.factors): merge into its default

@@ -143,7 +143,9 @@ def select_cameras(
         parts = []
         if missing:
             ex = reader.episodes[missing[0]].videos.get(cam)
-            where = ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
+            where = (
+                ex.path.relative_to(reader.root).as_posix() if ex else "not listed in the episode metadata"
+            )
             parts.append(
                 f"source video missing for {len(missing)} of {len(chosen)} compiled episodes "
                 f"(episodes {_ranges(missing)}; first: {where})"

@@ -162,9 +162,13 @@ def load_info(root: Path) -> DatasetInfo:
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
     except UnicodeDecodeError as exc:
-        raise DatasetError(f"{path}: not valid JSON (not UTF-8 text: byte {exc.start} is {exc.object[exc.start : exc.start + 1]!r})") from None
+        raise DatasetError(
+            f"{path}: not valid JSON (not UTF-8 text: byte {exc.start} is {exc.object[exc.start : exc.start + 1]!r})"
+        ) from None
     if not isinstance(raw, dict):
-        raise DatasetError(f"{path}: expected a JSON object with codebase_version, fps and features, got {type(raw).__name__}")
+        raise DatasetError(
+            f"{path}: expected a JSON object with codebase_version, fps and features, got {type(raw).__name__}"
+        )
     version = raw.get("codebase_version")
     if version not in SUPPORTED_VERSIONS:
         raise DatasetError(

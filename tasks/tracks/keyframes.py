@@ -31,6 +31,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tasks.errors import InputError, MissingInputError
+from tasks.params import YamlLoader
 
 
 class Keyframe(BaseModel):
@@ -100,7 +101,7 @@ def load_keyframes(path: str | Path | None, entities: list[str]) -> Keyframes:
         raise MissingInputError(f"{path}: keyframe file (tracks.keyframes in params.yaml) not found")
     text = path.read_text()
     try:
-        raw: Any = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+        raw: Any = json.loads(text) if path.suffix.lower() == ".json" else yaml.load(text, Loader=YamlLoader)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
         raise InputError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({exc})") from exc
     if isinstance(raw, dict) and "keyframes" in raw:

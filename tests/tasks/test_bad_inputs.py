@@ -242,7 +242,8 @@ PARAMS: dict[str, tuple[bytes, str]] = {
     "alias bomb": (  # 9 levels of 9 aliases: 9**9 strings; took 9 s and printed a 28 MB error
         b"a: &a [x,x,x,x,x,x,x,x,x]\n"
         + b"".join(
-            f"{n}: &{n} [{','.join([f'*{p}'] * 9)}]\n".encode() for p, n in zip("abcdefgh", "bcdefghi")
+            f"{n}: &{n} [{','.join([f'*{p}'] * 9)}]\n".encode()
+            for p, n in zip("abcdefgh", "bcdefghi", strict=True)
         )
         + b"propagate: {rho: *i}\n",
         r"its aliases expand it beyond 100,000 nodes \(an alias bomb\?\)",

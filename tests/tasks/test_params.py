@@ -38,3 +38,40 @@ def test_paper_settings_are_expressible(tmp_path: Path) -> None:
     path.write_text("compile:\n  factors: {precision: 1, casual: 3}\npropagate:\n  rho: auto\n")
     p = load_params(path)
     assert p.compile.factors["casual"] == 3 and p.propagate.rho == "auto"
+
+
+def test_an_override_of_a_mapping_merges_into_it(tmp_path: Path) -> None:
+    """The README's own `--compile.factors.casual=3` failed: the override replaced the whole mapping."""
+    assert load_params(None, ["--compile.factors.casual=3"]).compile.factors == {"precision": 2, "casual": 3}
+    path = tmp_path / "params.yaml"
+    path.write_text("compile:\n  factors: {precision: 1, casual: 6}\n")
+    assert load_params(path, ["--compile.factors.casual=3"]).compile.factors == {"precision": 1, "casual": 3}
+    assert load_params(path, ["--compile.factors={casual: 5, precision: 2}"]).compile.factors == {
+        "casual": 5,
+        "precision": 2,
+    }
+    with pytest.raises(ParamsError, match="a factor for 'precision' is required"):
+        load_params(path, ["--compile.factors={casual: 5}"])  # a whole mapping given is the whole mapping
+
+
+def test_yaml_aliases_are_limited_in_every_reader(tmp_path: Path) -> None:
+    """A 300-byte alias bomb took 9 s and printed a 28 MB error; a few aliases stay fine."""
+    from tasks.params import MAX_YAML_NODES
+    from tasks.tracks.keyframes import load_keyframes
+
+    levels = "a: &a [x,x,x,x,x,x,x,x,x]\n" + "".join(
+        f"{n}: &{n} [{','.join([f'*{p}'] * 9)}]\n" for p, n in zip("abcdefgh", "bcdefghi", strict=True)
+    )
+    assert len(levels) < 350 and MAX_YAML_NODES < 9**9
+    path = tmp_path / "params.yaml"
+    path.write_text(levels + "propagate: {rho: *i}\n")
+    with pytest.raises(ParamsError, match="alias bomb") as err:
+        load_params(path)
+    assert len(str(err.value)) < 500
+    keyframes = tmp_path / "keyframes.yaml"
+    keyframes.write_text(levels + "keyframes: *i\n")
+    with pytest.raises(ValueError, match="alias bomb"):
+        load_keyframes(keyframes, ["cube"])
+    path.write_text("defaults: &d {rho: 0.2}\npropagate: *d\n")  # ordinary aliases still work
+    with pytest.raises(ParamsError, match="defaults: Extra inputs"):
+        load_params(path)

@@ -191,7 +191,7 @@ def run(
     params_path = _params_path(project, params)
     p = load(params_path, overrides)  # exits 2 naming the key, before any stage or server starts
     root, origin = _resolve(dataset, revision)
-    from flows.plan import RunConfig, plan_run
+    from flows.plan import RunConfig, check_data_folder, plan_run
     from tasks.locks import data_lock
 
     cfg = RunConfig.make(
@@ -207,6 +207,11 @@ def run(
         workers,
         origin,
     )
+    if (user_dataset := cfg.dataset) is not None:  # its metadata (empty, binary) before anything starts
+        from tasks.dataset.reader import DatasetReader
+
+        guarded(lambda: DatasetReader(user_dataset).episodes)
+    guarded(check_data_folder, cfg.data, cfg.dataset)  # before the lock: nothing written before a refusal
     try:
         with data_lock(cfg.data, wait):
             plan = guarded(plan_run, cfg, p)
@@ -397,7 +402,7 @@ def lineage_cmd(
     ] = False,
 ) -> None:
     """The chain of stages back to the raw dataset: hashes, params, code, backend, inputs, times and machines."""
-    from flows.lineage import lineage, stale_code, verify
+    from flows.lineage import lineage, stale_code, unverifiable, verify
 
     nodes = guarded(lineage, path)
     drifts = verify(nodes) if verify_ else []
@@ -406,6 +411,7 @@ def lineage_cmd(
         doc: dict[str, Any] = {"chain": [n.to_json() for n in nodes], "stale_code": stale}
         if verify_:
             doc["drift"] = [str(d) for d in drifts]
+            doc["unverifiable"] = unverifiable(nodes)
         sys.stdout.write(json.dumps(doc, indent=2, default=str) + "\n")
     else:
         out = Console(soft_wrap=True, highlight=False)
@@ -453,7 +459,9 @@ def lineage_cmd(
             for d in drifts[1:]:
                 console.print(f"  {d}", soft_wrap=True, highlight=False)
             raise typer.Exit(1)
-        console.print(f"verified: {len(nodes)} artefact(s), every hash matches")
+        console.print(f"verified: {len(nodes)} artefact(s), every hash, row count and recorded field matches")
+        for line in unverifiable(nodes):
+            console.print(f"  not checkable: {line}", soft_wrap=True, highlight=False)
 
 
 def report_cmd(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -467,6 +468,19 @@ class CompileParams(_Section):
     contact_window: int = Field(5, ge=0)
     """Frames either side of a gripper event that are contact frames."""
 
+    @field_validator("repo_id")
+    @classmethod
+    def _repo_id(cls, v: str | None) -> str | None:
+        # the hub's rule (huggingface_hub.utils.validate_repo_id): [namespace/]name, letters, digits,
+        # '-', '_', '.', no '--' or '..', not starting or ending with '-' or '.', at most 96 characters
+        part = r"(?!.*(--|\.\.))[A-Za-z0-9_](?:[A-Za-z0-9_.-]*[A-Za-z0-9_])?"
+        if v is not None and (len(v) > 96 or not re.fullmatch(rf"(?:{part}/)?{part}", v)):
+            raise ValueError(
+                f"{v!r} is not a hub repo id; expected NAME or NAMESPACE/NAME of letters, digits, '-', '_' "
+                "and '.' (no '..', no path)"
+            )
+        return v
+
     @field_validator("factors")
     @classmethod
     def _factors(cls, v: dict[str, int]) -> dict[str, int]:
@@ -618,8 +632,45 @@ def parse_params(data: dict[str, Any] | None, where: str = "params.yaml") -> Par
         raise ParamsError(f"{where}: invalid parameters\n" + "\n".join(lines)) from None
 
 
+MAX_YAML_NODES = 100_000
+"""The most nodes a YAML document may expand to through its aliases (``*a``): a 300-byte alias bomb
+expands to billions, which took 9 s and printed a 28 MB error before this limit."""
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """YAML's safe loader, refusing a mapping that repeats a key (YAML itself keeps the last one)."""
+    """YAML's safe loader, refusing a mapping that repeats a key (YAML itself keeps the last one) and a
+    document whose aliases expand it beyond :data:`MAX_YAML_NODES` nodes (an alias bomb)."""
+
+    def compose_document(self) -> Any:
+        node = super().compose_document()
+        sizes: dict[int, int] = {}
+
+        def expanded(n: yaml.Node, depth: int) -> int:
+            if id(n) in sizes:
+                return sizes[id(n)]
+            if depth > 200:
+                raise yaml.composer.ComposerError(None, None, "nested deeper than 200 levels", n.start_mark)
+            sizes[id(n)] = MAX_YAML_NODES + 1  # a recursive alias counts as too big
+            total = 1
+            if isinstance(n, yaml.MappingNode):
+                for k, v in n.value:
+                    total += expanded(k, depth + 1) + expanded(v, depth + 1)
+            elif isinstance(n, yaml.SequenceNode):
+                for c in n.value:
+                    total += expanded(c, depth + 1)
+            sizes[id(n)] = total
+            if total > MAX_YAML_NODES:
+                raise yaml.composer.ComposerError(
+                    None,
+                    None,
+                    f"its aliases expand it beyond {MAX_YAML_NODES:,} nodes (an alias bomb?)",
+                    n.start_mark,
+                )
+            return total
+
+        if node is not None:
+            expanded(node, 0)
+        return node
 
 
 def _mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
@@ -638,6 +689,8 @@ def _mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = Fals
 
 
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+YamlLoader = _UniqueKeyLoader
+"""The loader every YAML reader of the project uses (params, overrides, keyframe files)."""
 
 
 def read_yaml(path: Path) -> Any:
@@ -660,6 +713,15 @@ def read_yaml(path: Path) -> Any:
         raise ParamsError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
 
 
+def _default_mapping(path: Sequence[str]) -> dict[str, Any]:
+    """The default value at ``path`` (``["compile", "factors"]``) when it is a mapping, else ``{}``: an
+    override ``--compile.factors.casual=3`` changes one factor and keeps the others."""
+    node: Any = Params().model_dump(mode="json")
+    for part in path:
+        node = node.get(part) if isinstance(node, dict) else None
+    return dict(node) if isinstance(node, dict) else {}
+
+
 def apply_overrides(data: dict[str, Any], overrides: Sequence[str], where: str = "--") -> dict[str, Any]:
     """``["propagate.rho=0.1", "compile.factors.casual=3"]`` merged into a params document.
 
@@ -679,9 +741,13 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str], where: str =
         try:
             parsed = yaml.load(value, Loader=_UniqueKeyLoader) if value.strip() else None
         except yaml.YAMLError as exc:
-            raise ParamsError(f"{where}{text}: the value is not valid YAML ({exc})") from None
+            raise ParamsError(
+                f"{where}{text}: the value is not valid YAML ({' '.join(str(exc).split())})"
+            ) from None
         node = out
-        for part in parts[:-1]:
+        for depth, part in enumerate(parts[:-1]):
+            if depth and part not in node:  # a mapping key (compile.factors): merge into its default
+                node[part] = _default_mapping(parts[: depth + 1])
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
                 raise ParamsError(f"{where}{text}: {part} is a value, not a section")

@@ -6,6 +6,7 @@ stages:
     cmd: espada stage sample --out data/01_sample --params params.yaml
     deps:
     - tasks/__init__.py
+    - tasks/atomic.py
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
@@ -14,9 +15,9 @@ stages:
     - tasks/errors.py
     - tasks/execution.py
     - tasks/hashing.py
+    - tasks/identity.py
     - tasks/locks.py
     - tasks/manifest.py
-    - tasks/params.py
     - tasks/process.py
     - tasks/progress.py
     - tasks/sample/__init__.py
@@ -26,15 +27,17 @@ stages:
     - tasks/sample/stage.py
     - tasks/sample/tables.py
     - tasks/schemas.py
-    - tasks/stages.py
     params:
     - sample
+    - stage_code.yaml:
+      - sample
     outs:
     - data/01_sample
   relations:
     cmd: espada stage relations --dataset data/01_sample --out data/03_relations --params params.yaml
     deps:
     - tasks/__init__.py
+    - tasks/atomic.py
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
@@ -42,24 +45,26 @@ stages:
     - tasks/errors.py
     - tasks/execution.py
     - tasks/hashing.py
+    - tasks/identity.py
     - tasks/locks.py
     - tasks/manifest.py
-    - tasks/params.py
     - tasks/relations/__init__.py
     - tasks/relations/compute.py
     - tasks/schemas.py
-    - tasks/stages.py
     - data/01_sample/meta
     - data/01_sample/sim/oracle.parquet
     - data/01_sample/sim/cameras.json
     params:
     - relations
+    - stage_code.yaml:
+      - relations
     outs:
     - data/03_relations
   seed_labels:
     cmd: espada stage seed_labels --dataset data/01_sample --relations data/03_relations --out data/04_seed_labels --params params.yaml
     deps:
     - tasks/__init__.py
+    - tasks/atomic.py
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
@@ -70,9 +75,9 @@ stages:
     - tasks/execution.py
     - tasks/gripper.py
     - tasks/hashing.py
+    - tasks/identity.py
     - tasks/locks.py
     - tasks/manifest.py
-    - tasks/params.py
     - tasks/propagate/__init__.py
     - tasks/propagate/seeds.py
     - tasks/schemas.py
@@ -83,7 +88,6 @@ stages:
     - tasks/seed_labels/stage.py
     - tasks/seed_labels/vlm.py
     - tasks/segments.py
-    - tasks/stages.py
     - tasks/tracks/__init__.py
     - tasks/tracks/weights.py
     - tasks/video.py
@@ -93,12 +97,15 @@ stages:
     params:
     - seed_labels
     - gripper
+    - stage_code.yaml:
+      - seed_labels
     outs:
     - data/04_seed_labels
   propagate:
     cmd: espada stage propagate --dataset data/01_sample --seed-labels data/04_seed_labels --out data/05_propagate --params params.yaml
     deps:
     - tasks/__init__.py
+    - tasks/atomic.py
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
@@ -107,9 +114,9 @@ stages:
     - tasks/execution.py
     - tasks/gripper.py
     - tasks/hashing.py
+    - tasks/identity.py
     - tasks/locks.py
     - tasks/manifest.py
-    - tasks/params.py
     - tasks/progress.py
     - tasks/propagate/__init__.py
     - tasks/propagate/dtw.py
@@ -119,19 +126,21 @@ stages:
     - tasks/propagate/transfer.py
     - tasks/schemas.py
     - tasks/segments.py
-    - tasks/stages.py
     - data/01_sample/meta
     - data/01_sample/data
     - data/04_seed_labels
     params:
     - propagate
     - gripper
+    - stage_code.yaml:
+      - propagate
     outs:
     - data/05_propagate
   compile:
     cmd: espada stage compile --dataset data/01_sample --labels data/05_propagate --out data/06_compile --params params.yaml
     deps:
     - tasks/__init__.py
+    - tasks/atomic.py
     - tasks/code.py
     - tasks/compile/__init__.py
     - tasks/compile/labels.py
@@ -146,18 +155,19 @@ stages:
     - tasks/errors.py
     - tasks/execution.py
     - tasks/hashing.py
+    - tasks/identity.py
     - tasks/locks.py
     - tasks/manifest.py
-    - tasks/params.py
     - tasks/progress.py
     - tasks/schemas.py
     - tasks/segments.py
-    - tasks/stages.py
     - tasks/video.py
     - data/01_sample/meta
     - data/01_sample/data
     - data/05_propagate
     params:
     - compile
+    - stage_code.yaml:
+      - compile
     outs:
     - data/06_compile

@@ -545,28 +545,37 @@ def dvc_yaml_cmd(
     params: Annotated[Path | None, typer.Option("--params")] = None,
     project: ProjectOpt = Path("."),
     check: Annotated[
-        bool, typer.Option("--check", help="Exit 1 if dvc.yaml differs from what would be written.")
+        bool,
+        typer.Option(
+            "--check", help="Exit 1 if dvc.yaml or stage_code.yaml differs from what would be written."
+        ),
     ] = False,
 ) -> None:
-    """Write dvc.yaml from the stage declarations and params.yaml (one DVC stage per stage that applies)."""
-    from flows.dvc import render_dvc_yaml
+    """Write dvc.yaml from the stage declarations and params.yaml (one DVC stage per stage that applies),
+    and stage_code.yaml (each stage's hash of its part of tasks/params.py and tasks/stages.py)."""
+    from flows.dvc import STAGE_CODE, person_inputs, refresh_stage_code, render_dvc_yaml, render_stage_code
+    from tasks.atomic import write_text
 
     params_path = _params_path(project, params)
-    from flows.dvc import person_inputs
-
     person, drawn = person_inputs(Path(project))
     text = render_dvc_yaml(load(params_path), person_seed=person, person_keyframes=drawn)
     target = Path(project) / "dvc.yaml"
+    code = Path(project) / STAGE_CODE
     if check:
-        if not target.is_file() or target.read_text() != text:
-            console.print(
-                f"[bold red]stale:[/] {target} differs from `espada dvc-yaml` output; regenerate it"
-            )
+        stale = [
+            p
+            for p, want in ((target, text), (code, render_stage_code()))
+            if not p.is_file() or p.read_text() != want
+        ]
+        for p in stale:
+            console.print(f"[bold red]stale:[/] {p} differs from `espada dvc-yaml` output; regenerate it")
+        if stale:
             raise typer.Exit(1)
-        console.print(f"{target}: up to date")
+        console.print(f"{target}, {code}: up to date")
         return
-    target.write_text(text)
-    console.print(f"wrote {target}")
+    write_text(target, text)
+    guarded(refresh_stage_code, Path(project))
+    console.print(f"wrote {target} and {code}")
 
 
 def push_cmd(

@@ -11,10 +11,7 @@ Frame ranges are half-open ``[start, end)`` in the episode's own ``frame_index``
 
 from __future__ import annotations
 
-import os
-import tempfile
-from collections.abc import Iterable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +19,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from tasks.atomic import atomic_path
 from tasks.errors import EspadaError
 
 LABELS = ("casual", "precision")
@@ -219,29 +217,6 @@ def conform(table: pa.Table, schema: pa.Schema, where: str) -> pa.Table:
         if bad:
             raise SchemaError(f"{where}: column 'label' has value(s) {sorted(bad)}; expected one of {LABELS}")
     return out
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; a published file gets the user's umask
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def write_table(data: pa.Table | pl.DataFrame | Mapping[str, Any], path: Path, schema: str) -> pa.Table:

@@ -22,6 +22,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from tasks import identity
 from tasks.code import closure_files, files_sha256
 
 if TYPE_CHECKING:
@@ -83,17 +84,29 @@ class Stage:
         module, fn = self.merge.split(":")
         return getattr(importlib.import_module(module), fn)
 
+    @property
+    def code_modules(self) -> tuple[str, ...]:
+        """The modules whose import closures are the stage's code: its entry, the contract, its merge."""
+        merge = (self.merge.split(":")[0],) if self.merge else ()
+        return (self.module, *CONTRACT_MODULES, *merge)
+
     @cached_property
     def code_files(self) -> tuple[Path, ...]:
-        """Source files (relative to the source root) whose contents make the stage's code version."""
-        modules = [self.module, *CONTRACT_MODULES]
-        if self.merge:
-            modules.append(self.merge.split(":")[0])
-        return closure_files(*modules)
+        """Source files (relative to the source root) hashed whole for the stage's code version (and its
+        ``dvc.yaml`` code deps): its closure but the shared declarations, which count only in part
+        (:attr:`interface_sha256`, :mod:`tasks.identity`)."""
+        files = closure_files(*self.code_modules)
+        return tuple(f for f in files if f not in identity.SHARED_FILES)
+
+    @cached_property
+    def interface_sha256(self) -> str:
+        """Hash of what the stage depends on in ``tasks/params.py`` and ``tasks/stages.py``: its params
+        sections' schema and code, its declaration without help text, the contract version."""
+        return identity.interface_sha256(self)
 
     @cached_property
     def code_sha256(self) -> str:
-        return files_sha256(self.code_files)
+        return identity.code_sha256(files_sha256(self.code_files), self.interface_sha256)
 
     def input(self, name: str) -> Input:
         for i in self.inputs:

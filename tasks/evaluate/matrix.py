@@ -30,6 +30,7 @@ The matrix trains the state ACT of the ``cpu`` profile; on a machine with a GPU 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import resource
@@ -271,7 +272,12 @@ def code_version(entries: tuple[str, ...], stages: tuple[str, ...] = ()) -> str:
     from tasks.stages import STAGES
 
     files = set(source_files(entries)) | {f for name in stages for f in STAGES[name].code_files}
-    return files_sha256(tuple(sorted(files, key=lambda f: f.as_posix())))
+    digest = files_sha256(tuple(sorted(files, key=lambda f: f.as_posix())))
+    if not stages:
+        return digest
+    # a stage's code files leave out the shared declarations; its interface hash covers its part of them
+    parts = [digest, *(f"{name}:{STAGES[name].interface_sha256}" for name in stages)]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
 
 LABEL_STAGES = ("relations", "seed_labels", "propagate")

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 import tasks.code as code_mod
 from flows.cli import app
-from flows.dvc import dvc_yaml
+from flows.dvc import STAGE_CODE, dvc_yaml
 from tasks.code import closure_files, files_sha256
 from tasks.params import Params, load_params
 from tasks.stages import STAGES
@@ -32,7 +32,7 @@ def test_dvc_yaml_is_generated_from_the_declarations() -> None:
         assert stage["deps"][: len(code)] == code, (
             f"{name}: dvc.yaml code deps differ from the import closure"
         )
-        assert stage["params"] == list(spec.params)
+        assert stage["params"] == [*spec.params, {STAGE_CODE: [name]}]
         assert stage["outs"] == [f"data/{spec.folder}"]
         assert stage["cmd"].startswith(f"espada stage {name} ")
     committed = yaml.safe_load((ROOT / "dvc.yaml").read_text())

@@ -13,7 +13,7 @@ export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
 
-.PHONY: setup demo test test-fast lint format bench clean
+.PHONY: setup demo test test-fast test-random lint format bench clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -41,6 +41,15 @@ test: setup
 # The inner loop: everything but the end-to-end tests marked slow (about 1.5 minutes on 2 cores).
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow" -x
+
+# The fast subset in three fixed random orders (pytest-randomly: test order and the random/numpy seeds a
+# test starts from): a test that needs another to run first, or one that leaves state behind, fails here.
+RANDOM_SEEDS ?= 1 2 3
+test-random: setup
+	@for seed in $(RANDOM_SEEDS); do \
+	  echo "== pytest -p randomly --randomly-seed=$$seed"; \
+	  $(PY) -m pytest -q -m "not slow" -x -p randomly --randomly-seed=$$seed || exit 1; \
+	done
 
 lint: setup
 	$(VENV)/bin/ruff check .

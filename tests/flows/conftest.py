@@ -209,6 +209,19 @@ def make_project(dest: Path, overrides: dict | None = None, source: Path = ROOT)
     return dest
 
 
+def copy_project(source: Path, dest: Path) -> Path:
+    """A project of its own holding ``source``'s code, params, outputs, ``dvc.lock`` and DVC cache: a test
+    that changes a project changes its copy, so no test depends on what another did first."""
+    root = make_project(dest, source=source)
+    shutil.copy2(source / "params.yaml", root / "params.yaml")
+    for rel in ("data", ".dvc/cache", ".espada-cache"):
+        if (source / rel).is_dir():
+            shutil.copytree(source / rel, root / rel, dirs_exist_ok=True, symlinks=True)
+    if (source / "dvc.lock").is_file():
+        shutil.copy2(source / "dvc.lock", root / "dvc.lock")
+    return root
+
+
 @pytest.fixture(scope="session")
 def user_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small state-only LeRobot v3.0 dataset without simulator ground truth (a "user" dataset)."""
@@ -223,6 +236,12 @@ def project_a(tmp_path_factory: pytest.TempPathFactory, prefect_server: str) -> 
     root = make_project(tmp_path_factory.mktemp("a") / "project")
     proc = run_cli("run", "--json", cwd=root, timeout=600)
     return root, json.loads(proc.stdout)
+
+
+@pytest.fixture
+def project_a_copy(tmp_path: Path, project_a: tuple[Path, dict]) -> tuple[Path, dict]:
+    """A copy of project A (code, outputs, dvc.lock) for one test to change; the record of A's run."""
+    return copy_project(project_a[0], tmp_path / "project"), project_a[1]
 
 
 def parquet_tables(data: Path) -> dict[str, object]:

@@ -6,23 +6,14 @@ Each test edits its own copy of project A (code and outputs), never the tree or 
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import pytest
 
-from tests.flows.conftest import make_project, run_cli, run_dvc
+from tests.flows.conftest import run_cli, run_dvc
 from tests.tasks.test_code_hash import add_evaluate_option, change_a_propagate_default, edit, reword_help
 
 pytestmark = pytest.mark.slow
-
-
-def copy_with_outputs(dest: Path, project: Path) -> Path:
-    """A new project holding ``project``'s code, params, outputs and ``dvc.lock``."""
-    root = make_project(dest, source=project)
-    shutil.copytree(project / "data", root / "data", dirs_exist_ok=True)
-    shutil.copy2(project / "dvc.lock", root / "dvc.lock")
-    return root
 
 
 def states(root: Path) -> dict[str, str]:
@@ -34,10 +25,8 @@ def dvc_changed(root: Path) -> list[str]:
     return sorted(json.loads(run_dvc("status", "--json", cwd=root).stdout or "{}"))
 
 
-def test_a_new_evaluate_option_and_reworded_help_rerun_nothing(
-    tmp_path: Path, project_a: tuple[Path, dict]
-) -> None:
-    root = copy_with_outputs(tmp_path / "project", project_a[0])
+def test_a_new_evaluate_option_and_reworded_help_rerun_nothing(project_a_copy: tuple[Path, dict]) -> None:
+    root = project_a_copy[0]
     assert dvc_changed(root) == []
     edit(root / "tasks" / "params.py", add_evaluate_option)
     edit(root / "tasks" / "stages.py", reword_help)
@@ -48,9 +37,9 @@ def test_a_new_evaluate_option_and_reworded_help_rerun_nothing(
 
 
 def test_a_propagate_default_reruns_propagate_and_what_reads_it(
-    tmp_path: Path, project_a: tuple[Path, dict]
+    project_a_copy: tuple[Path, dict], project_a: tuple[Path, dict]
 ) -> None:
-    root = copy_with_outputs(tmp_path / "project", project_a[0])
+    root = project_a_copy[0]
     edit(root / "tasks" / "params.py", change_a_propagate_default)
     run_cli("dvc-yaml", cwd=root)
     assert dvc_changed(root) == ["propagate"]

@@ -16,6 +16,7 @@ from tasks.params import load_params
 from tests.flows.conftest import (
     ESPADA,
     TINY_PARAMS,
+    copy_project,
     make_project,
     project_env,
     run_cli,
@@ -39,10 +40,16 @@ def stage_folders(data: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def project_b(tmp_path_factory: pytest.TempPathFactory, project_a: tuple[Path, dict]) -> Path:
-    """A copy of project A's code after one `dvc repro` from scratch."""
+    """A copy of project A's code after one `dvc repro` from scratch (read only: see ``project_b_copy``)."""
     root = make_project(tmp_path_factory.mktemp("b") / "project", source=project_a[0])
     run_dvc("repro", cwd=root)
     return root
+
+
+@pytest.fixture
+def project_b_copy(tmp_path: Path, project_b: Path) -> Path:
+    """A copy of project B (code, outputs, dvc.lock, DVC cache) for one test to change."""
+    return copy_project(project_b, tmp_path / "project")
 
 
 def ran_stages(dvc_output: str) -> list[str]:
@@ -53,8 +60,8 @@ def states(record: dict) -> dict[str, str]:
     return {s["stage"]: s["state"] for s in record["stages"]}
 
 
-def test_run_records_its_outputs_with_dvc(project_a: tuple[Path, dict]) -> None:
-    root, record = project_a
+def test_run_records_its_outputs_with_dvc(project_a_copy: tuple[Path, dict]) -> None:
+    root, record = project_a_copy
     assert states(record) == {
         "sample": "Completed",
         "tracks": "Skipped",
@@ -93,28 +100,28 @@ def test_run_and_repro_produce_byte_identical_outputs_and_locks(
     assert (project_a[0] / "dvc.lock").read_bytes() == (project_b / "dvc.lock").read_bytes()
 
 
-def test_second_repro_runs_nothing(project_b: Path) -> None:
-    assert ran_stages(run_dvc("repro", cwd=project_b).stdout) == []
+def test_second_repro_runs_nothing(project_b_copy: Path) -> None:
+    assert ran_stages(run_dvc("repro", cwd=project_b_copy).stdout) == []
 
 
-def test_rho_change_reruns_only_propagate_and_compile(project_b: Path) -> None:
-    write_params(project_b / "params.yaml", {**TINY_PARAMS, "propagate": {"rho": 0.1}})
-    assert ran_stages(run_dvc("repro", cwd=project_b).stdout) == ["propagate", "compile"]
+def test_rho_change_reruns_only_propagate_and_compile(project_b_copy: Path) -> None:
+    write_params(project_b_copy / "params.yaml", {**TINY_PARAMS, "propagate": {"rho": 0.1}})
+    assert ran_stages(run_dvc("repro", cwd=project_b_copy).stdout) == ["propagate", "compile"]
 
 
-def test_dvc_exp_run_sets_a_parameter_the_dvc_way(project_b: Path) -> None:
+def test_dvc_exp_run_sets_a_parameter_the_dvc_way(project_b_copy: Path) -> None:
     """`dvc exp run -S propagate.rho=0.15` (DVC's own override convention, as the README documents):
     only propagate and compile rerun, the manifest records the value, the experiment is listed."""
-    proc = run_dvc("exp", "run", "-S", "propagate.rho=0.15", cwd=project_b)
+    proc = run_dvc("exp", "run", "-S", "propagate.rho=0.15", cwd=project_b_copy)
     assert ran_stages(proc.stdout) == ["propagate", "compile"]
-    assert read_manifest(project_b / "data" / "05_propagate").params["propagate"]["rho"] == 0.15
-    assert load_params(project_b / "params.yaml").propagate.rho == 0.15
-    shown = json.loads(run_dvc("exp", "show", "--json", cwd=project_b).stdout)
+    assert read_manifest(project_b_copy / "data" / "05_propagate").params["propagate"]["rho"] == 0.15
+    assert load_params(project_b_copy / "params.yaml").propagate.rho == 0.15
+    shown = json.loads(run_dvc("exp", "show", "--json", cwd=project_b_copy).stdout)
     assert "0.15" in json.dumps(shown), "dvc exp show does not list the experiment's rho"
 
 
-def test_unchanged_rerun_starts_no_server_and_runs_nothing(project_a: tuple[Path, dict]) -> None:
-    root, _ = project_a
+def test_unchanged_rerun_starts_no_server_and_runs_nothing(project_a_copy: tuple[Path, dict]) -> None:
+    root, _ = project_a_copy
     records = root / "data" / ".runs"
     before = sorted(p.name for p in records.rglob("*.json") if p.parent != records)
     # -X importtime lists every module the process imports: the no-op path needs no torch or transformers
@@ -143,9 +150,9 @@ def test_unchanged_rerun_starts_no_server_and_runs_nothing(project_a: tuple[Path
 
 
 def test_a_scheduled_style_run_against_a_server_still_records_a_flow_run(
-    project_a: tuple[Path, dict],
+    project_a_copy: tuple[Path, dict],
 ) -> None:
-    root, _ = project_a
+    root, _ = project_a_copy
     record = json.loads(run_cli("run", "--json", cwd=root).stdout)  # PREFECT_API_URL: the session server
     assert set(states(record).values()) <= {"Cached", "Skipped"}
     assert not record["run_id"].startswith("local-"), "a flow run was recorded on the server"
@@ -196,8 +203,8 @@ def test_bad_params_are_rejected_before_any_stage(tmp_path: Path) -> None:
     assert not (root / "data").exists(), "no stage may run (nor the data folder appear) with bad params"
 
 
-def test_a_second_run_on_a_busy_data_folder_refuses(project_a: tuple[Path, dict]) -> None:
-    root, _ = project_a
+def test_a_second_run_on_a_busy_data_folder_refuses(project_a_copy: tuple[Path, dict]) -> None:
+    root, _ = project_a_copy
     holder = subprocess.Popen(
         [
             sys.executable,
@@ -221,21 +228,23 @@ def test_a_second_run_on_a_busy_data_folder_refuses(project_a: tuple[Path, dict]
         stop_group(holder)
 
 
-def test_dvc_push_and_pull_through_the_default_remote(project_b: Path) -> None:
-    run_dvc("push", cwd=project_b)
-    remote = project_b.parent / "espada-dvc-remote"
+def test_dvc_push_and_pull_through_the_default_remote(project_b_copy: Path) -> None:
+    run_dvc("push", cwd=project_b_copy)
+    remote = project_b_copy.parent / "espada-dvc-remote"
     assert any(remote.rglob("*")), f"dvc push wrote nothing to {remote} (beside the repository)"
-    assert not (project_b / ".dvc-remote").exists()
-    expected = (project_b / "data" / "05_propagate" / "segments.parquet").read_bytes()
-    shutil.rmtree(project_b / "data" / "05_propagate")
-    shutil.rmtree(project_b / ".dvc" / "cache")
-    run_dvc("pull", cwd=project_b)
-    assert (project_b / "data" / "05_propagate" / "segments.parquet").read_bytes() == expected
-    assert "up to date" in run_dvc("status", cwd=project_b).stdout
+    assert not (project_b_copy / ".dvc-remote").exists()
+    expected = (project_b_copy / "data" / "05_propagate" / "segments.parquet").read_bytes()
+    shutil.rmtree(project_b_copy / "data" / "05_propagate")
+    shutil.rmtree(project_b_copy / ".dvc" / "cache")
+    run_dvc("pull", cwd=project_b_copy)
+    assert (project_b_copy / "data" / "05_propagate" / "segments.parquet").read_bytes() == expected
+    assert "up to date" in run_dvc("status", cwd=project_b_copy).stdout
 
 
-def test_parameter_overrides_are_validated_and_recorded(project_a: tuple[Path, dict], tmp_path: Path) -> None:
-    root, _ = project_a
+def test_parameter_overrides_are_validated_and_recorded(
+    project_a_copy: tuple[Path, dict], tmp_path: Path
+) -> None:
+    root, _ = project_a_copy
     data = tmp_path / "override"
     run_cli("run", "--data", str(data), "--propagate.rho=0.1", "--compile.factors.casual=3", cwd=root)
     man = json.loads((data / "05_propagate" / "manifest.json").read_text())

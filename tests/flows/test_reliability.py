@@ -25,7 +25,6 @@ from tasks.manifest import read_manifest
 from tests.flows.conftest import (
     ESPADA,
     TINY_PARAMS,
-    make_project,
     project_env,
     run_cli,
     stop_group,
@@ -77,12 +76,10 @@ def test_lock_refuses_names_the_holder_and_dies_with_it(tmp_path: Path) -> None:
 
 
 # -- SIGKILL at start-up, mid-stage and mid-publish --------------------------------------------------------
-@pytest.fixture(scope="module")
-def project_k(tmp_path_factory: pytest.TempPathFactory, prefect_server: str) -> Path:
-    """A project copy of its own after one clean run (the kill tests change its params)."""
-    root = make_project(tmp_path_factory.mktemp("k") / "project")
-    run_cli("run", cwd=root, timeout=600)
-    return root
+@pytest.fixture
+def project_k(project_a_copy: tuple[Path, dict]) -> Path:
+    """A copy of its own of project A after its clean run (each kill test changes its params)."""
+    return project_a_copy[0]
 
 
 def start_run(root: Path, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:

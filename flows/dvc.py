@@ -179,9 +179,7 @@ def refresh_dvc_yaml(project: Path, params: Params) -> str:
         return "current"
     if not any(text == render_dvc_yaml(params, a, b) for a in (False, True) for b in (False, True)):
         return "left alone"
-    tmp = target.with_name(f".dvc.yaml.tmp-{os.getpid()}")
-    tmp.write_text(want)
-    os.replace(tmp, target)
+    write_text(target, want)
     return "updated"
 
 

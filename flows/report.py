@@ -340,7 +340,7 @@ def render_report(record_path: Path, out: Path, max_episodes: int = 4) -> Path:
     )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    from tasks.schemas import atomic_path
+    from tasks.atomic import atomic_path
 
     with atomic_path(out) as tmp:
         tmp.write_text(page)

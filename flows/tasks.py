@@ -22,7 +22,7 @@ from typing import Any
 from prefect import task
 
 from flows.cache import ShardCachePolicy, record_part
-from tasks.contract import Prepared, StageResult, prepare, run_prepared
+from tasks.contract import Prepared, StageResult, prepare, publish, run_prepared
 from tasks.execution import execution
 from tasks.params import Params, parse_params
 
@@ -107,9 +107,7 @@ def shard_task(
             result: StageResult = p.stage.resolve()(
                 type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins), p.params, tmp
             )
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
+        publish(tmp, target)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

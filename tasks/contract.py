@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tasks.atomic import write_json
 from tasks.errors import EspadaError, InputError, MissingInputError
 from tasks.hashing import MANIFEST, FileHasher, hasher
 from tasks.locks import output_lock
@@ -545,10 +546,7 @@ def write_run_record(
         "inputs": {r.name: str(resolve_recorded(r.path, p.root)) for r in p.refs},
         "workers": current().workers,
     }
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}")
-    tmp.write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_json(path, doc, default=str)
 
 
 def read_run_record(out_dir: Path, sha256: str) -> dict[str, Any] | None:

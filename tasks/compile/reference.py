@@ -38,6 +38,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from tasks.atomic import atomic_path
 from tasks.dataset.reader import DatasetReader, VideoRef
 from tasks.errors import InputError
 
@@ -225,9 +226,8 @@ def _add_episode_columns(
                     continue
                 vals = [r[key].tolist() for r in rows[offset : offset + n]]
                 t = t.append_column(f"stats/{cam}/{key}", pa.array(vals))
-        tmp = f.with_name(f".{f.name}.tmp")
-        pq.write_table(t, tmp)
-        os.replace(tmp, f)
+        with atomic_path(f) as tmp:
+            pq.write_table(t, tmp)
         offset += n
 
 

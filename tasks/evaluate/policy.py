@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from tasks.atomic import atomic_path
 from tasks.code import closure_files, files_sha256
 from tasks.contract import OutputError, check_overlap, run_stage
 from tasks.errors import InputError, MissingInputError
@@ -309,19 +310,17 @@ def run_condition(job: Job) -> dict[str, Any]:
 def save_trained(path: Path, trained: Any) -> None:
     import torch
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(
-        {
-            "state_dict": trained.policy.state_dict(),
-            "spec": trained.spec.__dict__,
-            "shift": trained.norm.shift,
-            "scale": trained.norm.scale,
-            "steps": trained.steps,
-        },
-        tmp,
-    )
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(
+            {
+                "state_dict": trained.policy.state_dict(),
+                "spec": trained.spec.__dict__,
+                "shift": trained.norm.shift,
+                "scale": trained.norm.scale,
+                "steps": trained.steps,
+            },
+            tmp,
+        )
 
 
 def load_trained(path: Path, data: Any, ev: EvaluateParams) -> Any:
@@ -528,15 +527,13 @@ def _num(x: Any) -> Any:
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]], cols: list[str]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as fh:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, cols, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow(
                 {k: ("" if isinstance(r.get(k), float) and math.isnan(r[k]) else r.get(k)) for k in cols}
             )
-    os.replace(tmp, path)
 
 
 def _fmt(x: Any, spec: str) -> str:

@@ -283,7 +283,7 @@ class LlmBackend:
 
     def write(self, out_dir: Path) -> list[Path]:
         """``llm_exchanges.jsonl`` and (when a VLM ran) ``vlm_summary.json`` in ``out_dir``."""
-        from tasks.schemas import atomic_path
+        from tasks.atomic import atomic_path
         from tasks.seed_labels.vlm import SUMMARY_FILE
 
         out = [self.log.write(Path(out_dir) / EXCHANGES_FILE)]

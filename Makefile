@@ -13,15 +13,24 @@ export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
 
-.PHONY: setup demo test test-fast test-random lint format bench clean
+.PHONY: setup lock demo test test-fast test-random lint format bench clean
 
-$(VENV)/.installed: pyproject.toml
+# Installs exactly requirements.lock (every package pinned, with its hashes), then the project itself.
+$(VENV)/.installed: pyproject.toml requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) .ci/lock.py check
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q --require-hashes -r requirements.lock
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	@touch $@
 
 setup: $(VENV)/.installed
+
+# Resolve pyproject.toml's dependencies (and the dev extra) again into requirements.lock, preferring the
+# versions it already pins (uv pip compile: seconds). Run it after editing a dependency; commit both.
+lock:
+	@test -x $(PY) || { echo "no $(PY): make setup first (or PY=python3.11 make lock with uv installed)"; exit 1; }
+	$(PY) .ci/lock.py compile
 
 demo: setup
 	$(ESPADA) run
@@ -52,6 +61,7 @@ test-random: setup
 	done
 
 lint: setup
+	$(PY) .ci/lock.py check
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy

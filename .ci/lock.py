@@ -43,7 +43,9 @@ def recorded_sha256(lock: Path = LOCK) -> str | None:
 def check() -> int:
     want, got = dependencies_sha256(), recorded_sha256()
     if got is None:
-        print(f"{LOCK.name}: missing or without its '{PREFIX.strip()}' line; run `make lock`", file=sys.stderr)
+        print(
+            f"{LOCK.name}: missing or without its '{PREFIX.strip()}' line; run `make lock`", file=sys.stderr
+        )
         return 1
     if got != want:
         print(

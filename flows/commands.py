@@ -22,6 +22,7 @@ from rich.table import Table
 
 from flows.cli_common import (
     EXIT_BUSY,
+    EXTRA_ARGS,
     EpisodesOpt,
     RevisionOpt,
     WorkersOpt,
@@ -34,7 +35,7 @@ from flows.cli_common import (
 )
 from tasks.errors import EspadaError, InputError
 from tasks.locks import Busy
-from tasks.stages import ORDER, STAGES
+from tasks.stages import STAGES
 
 log = logging.getLogger(__name__)
 
@@ -249,26 +250,23 @@ def _print_train_command(compiled: str | None) -> None:
 
 def _no_op_run(cfg: Any, plan: Any, t0: float) -> dict[str, Any]:
     """Every stage is up to date: record that, like a flow run would, without starting Prefect."""
-    from flows.records import StageRun, finish_run
-    from tasks.contract import tidy
+    from flows.records import finish_run
+    from tasks.contract import CACHED, SKIPPED, StageRun, tidy
 
     t_body = time.time()
     runs = []
     for s in plan.stages:
         if s.reason is not None:
-            runs.append(StageRun(s.stage, "Skipped", reason=s.reason))
+            runs.append(StageRun(s.stage, SKIPPED, reason=s.reason))
             continue
-        man = s.prepared.current
         tidy(s.prepared.out_dir)
         runs.append(
             StageRun(
                 s.stage,
-                "Cached",
-                str(s.prepared.out_dir),
-                sha256=man.sha256,
-                rows={o.path: o.rows for o in man.outputs if o.rows is not None},
-                tasks=[{"name": s.stage, "state": "Cached"}],
-                metrics=man.metrics,
+                CACHED,
+                s.prepared.out_dir,
+                manifest=s.prepared.current,
+                tasks=[{"name": s.stage, "state": CACHED}],
             )
         )
     record = finish_run(
@@ -325,49 +323,29 @@ def _flow_run(cfg: Any, runner: str, workers: int, dask_address: str | None, t0:
     return _with_timing(record, t0, t_server, prefect, time.time())
 
 
-def flow_cmd(
-    ctx: typer.Context,
-    stage: Annotated[str, typer.Argument(help=f"One of: {', '.join(ORDER)}.")],
-    out: Annotated[Path, typer.Option("--out", help="Output folder of the stage.")],
-    dataset: Annotated[str | None, typer.Option("--dataset", help="Dataset folder or hub repo id.")] = None,
-    revision: RevisionOpt = None,
-    tracks: Annotated[Path | None, typer.Option("--tracks")] = None,
-    keyframes: Annotated[Path | None, typer.Option("--keyframes")] = None,
-    relations: Annotated[Path | None, typer.Option("--relations")] = None,
-    seed_labels: Annotated[Path | None, typer.Option("--seed-labels")] = None,
-    labels: Annotated[
-        Path | None, typer.Option("--labels", help="propagate folder (compile's input).")
-    ] = None,
-    params: Annotated[Path | None, typer.Option("--params")] = None,
-    episodes: EpisodesOpt = None,
-    project: ProjectOpt = Path("."),
-    runner: RunnerOpt = "threads",
-    workers: WorkersOpt = 2,
-    shards: ShardsOpt = 2,
-    dask_address: DaskOpt = None,
-    wait: WaitOpt = 0.0,
+def run_flow(
+    stage: str,
+    given: dict[str, Any],
+    out: Path,
+    params: Path | None,
+    episodes: str | None,
+    revision: str | None,
+    project: Path,
+    runner: str,
+    workers: int,
+    shards: int,
+    dask_address: str | None,
+    wait: float,
+    overrides: list[str],
 ) -> None:
-    """One stage as its own Prefect flow (up to date like in `espada run`; propagate fans out over shards)."""
-    if stage not in STAGES:
-        fail(InputError(f"unknown stage {stage!r}; stages: {', '.join(ORDER)}"))
+    """One stage as its own Prefect flow (what ``espada flow NAME`` runs)."""
     prefect_env(project)
-    overrides = overrides_from(ctx)
     params_path = _params_path(project, params)
     load(params_path, overrides)
-    root, _ = _resolve(dataset, revision)
-    given = {
-        "dataset": root,
-        "tracks": tracks,
-        "keyframes": keyframes,
-        "relations": relations,
-        "seed_labels": seed_labels,
-        "labels": labels,
-    }
-    declared = {i.name for i in STAGES[stage].inputs}
-    extra = sorted(k for k, v in given.items() if v is not None and k not in declared)
-    if extra:
-        fail(InputError(f"stage {stage!r} takes no {', '.join('--' + e.replace('_', '-') for e in extra)}"))
-    inputs = {k: str(Path(v).resolve()) for k, v in given.items() if v is not None}
+    inputs = {k: str(Path(v).resolve()) for k, v in given.items() if v is not None and k != "dataset"}
+    if given.get("dataset") is not None:
+        root, _ = _resolve(given["dataset"], revision)
+        inputs["dataset"] = str(Path(root).resolve())
     task_runner = _runner(runner, workers, dask_address)
     server = start_temporary_server()
     from flows.pipeline import STAGE_FLOWS
@@ -388,6 +366,46 @@ def flow_cmd(
     finally:
         stop_temporary_server(server)
     print_stages([result])
+
+
+def flow_command(spec: Any) -> Any:
+    """``espada flow NAME``, its options generated from the stage's declaration (as ``espada stage``'s)."""
+    import inspect
+
+    from flows.cli_common import OVERRIDES_HELP, OutOpt, ParamsOpt
+    from flows.stage_cli import input_parameters, option_parameter, subset_parameters
+
+    def body(**kwargs: Any) -> None:
+        ctx: typer.Context = kwargs.pop("ctx")
+        given = {i.name: kwargs.pop(i.name) for i in spec.inputs}
+        run_flow(spec.name, given, overrides=overrides_from(ctx), episodes=kwargs.pop("episodes", None),
+                 revision=kwargs.pop("revision", None), **kwargs)  # fmt: skip
+
+    params = [
+        option_parameter("ctx", typer.Context),
+        *input_parameters(spec),
+        option_parameter("out", OutOpt),
+        option_parameter("params", ParamsOpt, None),
+        *subset_parameters(spec),
+        option_parameter("project", ProjectOpt, Path(".")),
+        option_parameter("runner", RunnerOpt, "threads"),
+        option_parameter("workers", WorkersOpt, 2),
+        option_parameter("shards", ShardsOpt, 2),
+        option_parameter("dask_address", DaskOpt, None),
+        option_parameter("wait", WaitOpt, 0.0),
+    ]
+    body.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    body.__name__ = f"flow_{spec.name}"
+    body.__doc__ = (
+        f"{spec.help}\n\nAs its own Prefect flow: up to date like in `espada run`"
+        f"{'; fans out over episode shards' if spec.shardable else ''}.\n\n{OVERRIDES_HELP}"
+    )
+    return body
+
+
+flow_app = typer.Typer(no_args_is_help=True, help="Run one pipeline stage as its own Prefect flow.")
+for _spec in STAGES.values():
+    flow_app.command(_spec.name, context_settings=EXTRA_ARGS)(flow_command(_spec))
 
 
 def lineage_cmd(

@@ -21,6 +21,7 @@ import logging
 import os
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +30,9 @@ from prefect import flow
 from prefect.utilities.annotations import unmapped
 
 from flows.plan import DEFAULT_SHARDS, PlannedStage, RunConfig, plan_run, stage_episodes, stage_inputs
-from flows.records import StageRun, finish_run
+from flows.records import finish_run
 from flows.tasks import merge_task, shard_task_with_cache, stage_task
-from tasks.contract import Prepared, prepare, tidy
+from tasks.contract import CACHED, COMPLETED, SKIPPED, Prepared, StageRun, prepare, tidy
 from tasks.locks import data_lock
 from tasks.params import Params, load_params
 from tasks.stages import STAGES
@@ -68,12 +69,11 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
     if p.up_to_date:
         assert p.current is not None
         tidy(p.out_dir)
-        man = p.current.to_json()
-        tasks = [{"name": name, "state": "Cached"}]
-        state, stage_s = "Cached", None
+        done = StageRun(name, CACHED, p.out_dir, manifest=p.current)
+        tasks = [{"name": name, "state": CACHED}]
         from flows.artifacts import publish_stage
 
-        publish_stage(name, man, state, str(p.out_dir))
+        publish_stage(name, p.current.to_json(), CACHED, str(p.out_dir))
     elif p.stage.shardable and cfg.shards > 1:
         from tasks.dataset.reader import DatasetReader
 
@@ -96,34 +96,21 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
             workers=unmapped(max(1, cfg.workers // len(shards))),
         )
         parts = [f.result() for f in futures]
-        part_states = ["Cached" if f.state.name == "Cached" else "Completed" for f in futures]
-        merged = merge_task.submit(parts=parts, **call).result()
-        man = merged["manifest"]
+        part_states = [CACHED if f.state.name == "Cached" else COMPLETED for f in futures]
+        done = merge_task.submit(parts=parts, **call).result()
         tasks = [
             {"name": f"{name}-shard[{i}]", "episodes": [s[0], s[-1]], "state": st}
             for i, (s, st) in enumerate(zip(shards, part_states, strict=True))
         ]
-        tasks.append({"name": f"{name}-merge", "state": "Completed"})
-        ran = [pt["seconds"] for pt, st in zip(parts, part_states, strict=True) if st != "Cached"]
-        stage_s = (max(ran) if ran else 0.0) + float(merged["call_seconds"] or 0.0)
-        state = "Completed"
+        tasks.append({"name": f"{name}-merge", "state": COMPLETED})
+        ran = [pt["seconds"] for pt, st in zip(parts, part_states, strict=True) if st != CACHED]
+        done = replace(done, stage_seconds=(max(ran) if ran else 0.0) + float(done.stage_seconds or 0.0))
     else:
         done = stage_task.submit(**call, workers=cfg.workers).result()
-        man, state, stage_s = done["manifest"], done["state"], done["call_seconds"]
-        tasks = [{"name": name, "state": state}]
+        tasks = [{"name": name, "state": done.state}]
     seconds = time.perf_counter() - t0
-    log.info("%s: %s in %.2f s -> %s", name, state.lower(), seconds, p.out_dir)
-    return StageRun(
-        name,
-        state,
-        str(p.out_dir),
-        seconds=seconds,
-        stage_seconds=stage_s,
-        sha256=man["sha256"],
-        rows={o["path"]: o["rows"] for o in man["outputs"] if o.get("rows") is not None},
-        tasks=tasks,
-        metrics=man.get("metrics", {}),
-    )
+    log.info("%s: %s in %.2f s -> %s", name, done.state.lower(), seconds, p.out_dir)
+    return replace(done, seconds=seconds, tasks=tasks)
 
 
 def execute_pipeline(cfg: RunConfig, params: Params) -> dict[str, Any]:
@@ -134,7 +121,7 @@ def execute_pipeline(cfg: RunConfig, params: Params) -> dict[str, Any]:
     ran: list[str] = []
     for step in plan.stages:
         if step.reason is not None:
-            runs.append(StageRun(step.stage, "Skipped", reason=step.reason))
+            runs.append(StageRun(step.stage, SKIPPED, reason=step.reason))
             log.info("%s: skipped (%s)", step.stage, step.reason)
             continue
         p = step.prepared or _prepare_now(cfg, params, step, ran)

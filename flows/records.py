@@ -8,42 +8,14 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from flows.dvc import record_outputs
 from flows.plan import RunConfig
+from tasks.contract import StageRun
 
 RUNS = ".runs"
-
-
-@dataclass
-class StageRun:
-    """What one stage did in a run (the run record's rows)."""
-
-    stage: str
-    state: str
-    """``Completed`` (ran), ``Cached`` (up to date: nothing ran), ``Skipped`` (not applicable)."""
-    out_dir: str | None = None
-    reason: str | None = None
-    seconds: float = 0.0
-    """Wall time the flow waited for the stage (submission to result)."""
-    stage_seconds: float | None = None
-    """Time inside the stage's tasks in this run (``None`` when it was up to date)."""
-    sha256: str | None = None
-    rows: dict[str, int | None] = field(default_factory=dict)
-    tasks: list[dict[str, Any]] = field(default_factory=list)
-    """Per task (shards, merge): name, state."""
-    metrics: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def overhead(self) -> float | None:
-        """Orchestration time of the stage: waiting, hashing, publishing, Prefect's bookkeeping."""
-        return None if self.stage_seconds is None else max(0.0, self.seconds - self.stage_seconds)
-
-    def to_json(self) -> dict[str, Any]:
-        return asdict(self) | {"overhead": self.overhead}
 
 
 def finish_run(

@@ -88,7 +88,7 @@ def video_backend_here() -> str | None:
 def report(stage: str, run: Any) -> None:
     """One line about what the stage did, plus the training command for compile."""
     m = run.manifest
-    if run.state == "up_to_date":
+    if not run.ran:
         console.print(f"{stage}: up to date (nothing ran) -> {run.out_dir}")
     else:
         figures = [
@@ -146,6 +146,29 @@ def run_from_cli(
     return run
 
 
+def option_parameter(name: str, annotation: Any, default: Any = inspect.Parameter.empty) -> inspect.Parameter:
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation)
+
+
+def input_parameters(spec: Stage) -> list[inspect.Parameter]:
+    """The stage's declared inputs as command options (``--dataset``, ``--seed-labels``, ...), with
+    ``--revision`` beside a dataset; ``espada stage NAME`` and ``espada flow NAME`` both take these."""
+    params = []
+    for inp in spec.inputs:
+        kind = str if inp.name == "dataset" else Path
+        default = ... if inp.required else None
+        annotation = Annotated[kind if inp.required else kind | None, typer.Option(inp.option, help=inp.help)]  # type: ignore[valid-type]
+        params.append(option_parameter(inp.name, annotation, default))
+    if any(i.name == "dataset" for i in spec.inputs):
+        params.append(option_parameter("revision", RevisionOpt, None))
+    return params
+
+
+def subset_parameters(spec: Stage) -> list[inspect.Parameter]:
+    """``--episodes`` where the stage takes an episode subset."""
+    return [option_parameter("episodes", EpisodesOpt, None)] if spec.subset else []
+
+
 def _command(spec: Stage) -> Any:
     def body(**kwargs: Any) -> None:
         ctx: typer.Context = kwargs.pop("ctx")
@@ -162,45 +185,19 @@ def _command(spec: Stage) -> Any:
             overrides_from(ctx),
         )
 
-    params = [inspect.Parameter("ctx", inspect.Parameter.KEYWORD_ONLY, annotation=typer.Context)]
-    for inp in spec.inputs:
-        kind = str if inp.name == "dataset" else Path
-        default = ... if inp.required else None
-        annotation = Annotated[kind if inp.required else kind | None, typer.Option(inp.option, help=inp.help)]  # type: ignore[valid-type]
-        params.append(
-            inspect.Parameter(
-                inp.name, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation
-            )
-        )
-    params.append(inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=OutOpt))
-    params.append(
-        inspect.Parameter("params", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=ParamsOpt)
-    )
-    if spec.subset:
-        params.append(
-            inspect.Parameter(
-                "episodes", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=EpisodesOpt
-            )
-        )
-    if any(i.name == "dataset" for i in spec.inputs):
-        params.append(
-            inspect.Parameter(
-                "revision", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=RevisionOpt
-            )
-        )
-    params.append(
-        inspect.Parameter("workers", inspect.Parameter.KEYWORD_ONLY, default=2, annotation=WorkersOpt)
-    )
-    params.append(
-        inspect.Parameter(
+    params = [
+        option_parameter("ctx", typer.Context),
+        *input_parameters(spec),
+        option_parameter("out", OutOpt),
+        option_parameter("params", ParamsOpt, None),
+        *subset_parameters(spec),
+        option_parameter("workers", WorkersOpt, 2),
+        option_parameter(
             "force",
-            inspect.Parameter.KEYWORD_ONLY,
-            default=False,
-            annotation=Annotated[
-                bool, typer.Option("--force", help="Run even when the output is up to date.")
-            ],
-        )
-    )
+            Annotated[bool, typer.Option("--force", help="Run even when the output is up to date.")],
+            False,
+        ),
+    ]
     body.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     body.__name__ = f"stage_{spec.name}"
     body.__doc__ = f"{spec.help}\n\n{OVERRIDES_HELP}"

@@ -16,13 +16,14 @@ import os
 import shutil
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from prefect import task
 
 from flows.cache import ShardCachePolicy, record_part
-from tasks.contract import Prepared, StageResult, prepare, publish, run_prepared
+from tasks.contract import Prepared, StageResult, StageRun, prepare, publish, run_prepared
 from tasks.execution import execution
 from tasks.params import Params, parse_params
 
@@ -45,14 +46,10 @@ def _prepare(
     )
 
 
-def _run_summary(run: Any, call_seconds: float) -> dict[str, Any]:
-    return {
-        "state": "Cached" if run.state == "up_to_date" else "Completed",
-        "manifest": run.manifest.to_json(),
-        "seconds": run.seconds,
-        "call_seconds": call_seconds if run.state == "ran" else None,
-        "record": str(run.record) if run.record else None,
-    }
+def _finished(run: StageRun, t0: float) -> StageRun:
+    """``run`` with the task's own time (preparing included) as the stage's time when it ran."""
+    assert run.manifest is not None
+    return replace(run, stage_seconds=time.perf_counter() - t0 if run.ran else None)
 
 
 @task(name="stage", task_run_name="{name}", persist_result=False)
@@ -64,16 +61,15 @@ def stage_task(
     episodes: list[int] | None = None,
     origins: dict[str, dict[str, str]] | None = None,
     workers: int = 2,
-) -> dict[str, Any]:
+) -> StageRun:
     """Run one stage through the contract (up-to-date check, staging, manifest, publish)."""
     from flows.artifacts import progress_sink, publish_stage
 
     t0 = time.perf_counter()
     with execution(workers=workers, progress=False), progress_sink(name):
-        run = run_prepared(_prepare(name, inputs, params, out_dir, episodes, origins))
-    summary = _run_summary(run, time.perf_counter() - t0)
-    publish_stage(name, summary["manifest"], summary["state"], out_dir)
-    return summary
+        run = _finished(run_prepared(_prepare(name, inputs, params, out_dir, episodes, origins)), t0)
+    publish_stage(name, run.manifest.to_json() if run.manifest else {}, run.state, out_dir)
+    return run
 
 
 def part_dir(out_dir: Path, fingerprint: str, index: int) -> Path:
@@ -133,7 +129,7 @@ def merge_task(
     parts: list[dict[str, Any]],
     episodes: list[int] | None = None,
     origins: dict[str, dict[str, str]] | None = None,
-) -> dict[str, Any]:
+) -> StageRun:
     """Merge the shard parts into the stage's staging folder and publish it through the contract."""
     t0 = time.perf_counter()
     p = _prepare(name, inputs, params, out_dir, episodes, origins)
@@ -143,10 +139,9 @@ def merge_task(
     def produce(_inputs: Any, view: Params, staging: Path) -> StageResult:
         return merge(dirs, view, staging, parts[0]["backend"] if parts else {})
 
-    run = run_prepared(p, produce=produce, force=True)
+    run = _finished(run_prepared(p, produce=produce, force=True), t0)
     shutil.rmtree(p.out_dir.parent / f".{p.out_dir.name}.parts", ignore_errors=True)
-    summary = _run_summary(run, time.perf_counter() - t0)
     from flows.artifacts import publish_stage
 
-    publish_stage(name, summary["manifest"], summary["state"], out_dir)
-    return summary
+    publish_stage(name, run.manifest.to_json() if run.manifest else {}, run.state, out_dir)
+    return run

@@ -23,7 +23,7 @@ wrote with deterministic ``metrics`` and ``backend`` facts (``timings`` go to th
    ``PARENT/.runs/NAME/<output sha256[:16]>.json``, read back by ``espada lineage``.
 
     run = run_stage("propagate", {"dataset": ds, "seed_labels": seed}, params, Path("data/05_propagate"))
-    run.manifest.metrics["precision_fraction"], run.state  # "ran" or "up_to_date"
+    run.metrics["precision_fraction"], run.state  # "Completed" (it ran) or "Cached" (up to date)
 """
 
 from __future__ import annotations
@@ -120,14 +120,69 @@ class Prepared:
         return self.current is not None
 
 
+COMPLETED, CACHED, SKIPPED = "Completed", "Cached", "Skipped"
+"""What a stage did: it ran; it was up to date, so nothing ran; it does not apply to this run."""
+
+
 @dataclass
 class StageRun:
-    manifest: StageManifest
+    """What one stage did: the one result type of :func:`run_stage`, of the flows' stage tasks and of a
+    run record's rows (:meth:`to_json`)."""
+
+    stage: str
     state: str
-    """``ran`` or ``up_to_date``."""
-    out_dir: Path
-    seconds: float
+    """:data:`COMPLETED`, :data:`CACHED` or :data:`SKIPPED`."""
+    out_dir: Path | None = None
+    reason: str | None = None
+    """Why it was skipped."""
+    seconds: float = 0.0
+    """Wall time of the call (:func:`run_prepared`), or of the flow's wait for the stage (submission to
+    result, its shards and merge included)."""
+    stage_seconds: float | None = None
+    """Time inside the stage's own work in this run (``None`` when it was up to date)."""
+    manifest: StageManifest | None = None
     record: Path | None = None
+    """The contract's record of the execution (``PARENT/.runs/NAME/<sha256[:16]>.json``) when it ran."""
+    tasks: list[dict[str, Any]] = field(default_factory=list)
+    """Per flow task (the stage, or its shards and merge): name, state."""
+
+    @property
+    def ran(self) -> bool:
+        return self.state == COMPLETED
+
+    @property
+    def sha256(self) -> str | None:
+        return self.manifest.sha256 if self.manifest is not None else None
+
+    @property
+    def rows(self) -> dict[str, int | None]:
+        outputs = self.manifest.outputs if self.manifest is not None else []
+        return {o.path: o.rows for o in outputs if o.rows is not None}
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        return dict(self.manifest.metrics) if self.manifest is not None else {}
+
+    @property
+    def overhead(self) -> float | None:
+        """Orchestration time of the stage: waiting, hashing, publishing, Prefect's bookkeeping."""
+        return None if self.stage_seconds is None else max(0.0, self.seconds - self.stage_seconds)
+
+    def to_json(self) -> dict[str, Any]:
+        """The run record's row for the stage."""
+        return {
+            "stage": self.stage,
+            "state": self.state,
+            "out_dir": str(self.out_dir) if self.out_dir is not None else None,
+            "reason": self.reason,
+            "seconds": self.seconds,
+            "stage_seconds": self.stage_seconds,
+            "sha256": self.sha256,
+            "rows": self.rows,
+            "tasks": list(self.tasks),
+            "metrics": self.metrics,
+            "overhead": self.overhead,
+        }
 
 
 # -- paths ---------------------------------------------------------------------------------------------
@@ -334,7 +389,8 @@ def run_prepared(p: Prepared, produce: Producer | None = None, force: bool = Fal
         sweep(p.out_dir)
         if p.up_to_date and not force:
             assert p.current is not None
-            return StageRun(p.current, "up_to_date", p.out_dir, time.perf_counter() - t0)
+            seconds = time.perf_counter() - t0
+            return StageRun(p.stage.name, CACHED, p.out_dir, seconds=seconds, manifest=p.current)
         started = time.time()
         with staging(p.out_dir) as tmp:
             fn = produce or p.stage.resolve()
@@ -343,7 +399,16 @@ def run_prepared(p: Prepared, produce: Producer | None = None, force: bool = Fal
             (tmp / MANIFEST).write_text(manifest.dumps())
         finished = time.time()
         record = write_run_record(p, manifest, result, started, finished)
-    return StageRun(manifest, "ran", p.out_dir, time.perf_counter() - t0, record)
+    seconds = time.perf_counter() - t0
+    return StageRun(
+        p.stage.name,
+        COMPLETED,
+        p.out_dir,
+        seconds=seconds,
+        stage_seconds=seconds,
+        manifest=manifest,
+        record=record,
+    )
 
 
 def run_stage(

@@ -61,7 +61,9 @@ def run(
     from tasks.params import Params
 
     p = params if params is not None else Params()
-    return run_stage(stage, dict(inputs), p, out, episodes).manifest
+    manifest = run_stage(stage, dict(inputs), p, out, episodes).manifest
+    assert manifest is not None, f"{stage}: the contract returned no manifest"
+    return manifest
 
 
 def params_with(**sections: Any) -> Params:

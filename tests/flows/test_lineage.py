@@ -109,6 +109,6 @@ def test_a_cached_run_shows_the_params_in_effect(chain: Path) -> None:
         Params(compile=CompileParams(chunk_size=77)),  # a section propagate does not read
         chain / "prop",
     )
-    assert run.state == "up_to_date"
+    assert run.state == "Cached" and run.manifest is not None
     assert run.manifest.params["propagate"] == PropagateParams().model_dump(mode="json")
     assert "compile" not in run.manifest.params

@@ -65,7 +65,7 @@ def edit(path: Path, change: Callable[[str, ast.Module], list[tuple[ast.AST, str
     data = text.encode()
     edits = sorted(
         (
-            (starts[n.lineno - 1] + n.col_offset, starts[n.end_lineno - 1] + n.end_col_offset, new)  # type: ignore[attr-defined,operator]
+            (starts[n.lineno - 1] + n.col_offset, starts[n.end_lineno - 1] + n.end_col_offset, new)  # type: ignore[attr-defined]
             for n, new in change(text, ast.parse(text))
         ),
         reverse=True,
@@ -94,7 +94,7 @@ def reword_docstrings(text: str, tree: ast.Module) -> list[tuple[ast.AST, str]]:
         if isinstance(node, ast.ClassDef):
             for stmt in node.body:
                 if isinstance(stmt, ast.Expr) and isinstance(stmt.value, ast.Constant):
-                    out.append((stmt.value, repr(f"Reworded: {stmt.value.value}")))
+                    out.append((stmt.value, repr(f"Reworded: {stmt.value.value!s}")))
     return out
 
 
@@ -107,7 +107,7 @@ def reword_help(text: str, tree: ast.Module) -> list[tuple[ast.AST, str]]:
             if pos is not None and len(node.args) > pos:
                 arg = node.args[pos]
                 if isinstance(arg, ast.Constant):
-                    out.append((arg, repr(f"Reworded: {arg.value}")))
+                    out.append((arg, repr(f"Reworded: {arg.value!s}")))
         if isinstance(node, ast.Assign) and any(
             isinstance(t, ast.Name) and t.id == "DATASET" for t in node.targets
         ):

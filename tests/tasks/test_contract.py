@@ -39,7 +39,8 @@ def ds(tmp_path: Path, raw: Path) -> Path:
 
 def seed(ds: Path, out: Path, params: Params | None = None) -> tuple[str, str]:
     run = run_stage("seed_labels", {"dataset": ds}, params or Params(), out)
-    return run.state, run.manifest.sha256
+    assert run.sha256 is not None
+    return run.state, run.sha256
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -49,9 +50,9 @@ def snapshot(folder: Path) -> dict[str, bytes]:
 # -- up to date ----------------------------------------------------------------------------------------
 def test_unchanged_rerun_is_up_to_date_and_touches_nothing(ds: Path, tmp_path: Path) -> None:
     out = tmp_path / "data" / "seed"
-    assert seed(ds, out)[0] == "ran"
+    assert seed(ds, out)[0] == "Completed"
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
-    assert seed(ds, out)[0] == "up_to_date"
+    assert seed(ds, out)[0] == "Cached"
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
 
 
@@ -59,24 +60,24 @@ def test_contents_decide_not_paths_or_mtimes(ds: Path, tmp_path: Path) -> None:
     out = tmp_path / "data" / "seed"
     seed(ds, out)
     (ds / "meta" / "info.json").touch()
-    assert seed(ds, out)[0] == "up_to_date", "a new mtime with the same content is the same input"
+    assert seed(ds, out)[0] == "Cached", "a new mtime with the same content is the same input"
     moved = tmp_path / "elsewhere" / "raw"
     shutil.copytree(ds, moved)
-    assert seed(moved, out)[0] == "up_to_date", "the same content at another path is the same input"
+    assert seed(moved, out)[0] == "Cached", "the same content at another path is the same input"
     # One changed value in an episode's data file (not only meta/) is a new input.
     data = next((ds / "data").rglob("*.parquet"))
     t = pq.read_table(data)
     pq.write_table(t.slice(0, t.num_rows), data, compression="snappy")  # same rows, other bytes
-    assert seed(ds, out)[0] == "ran"
+    assert seed(ds, out)[0] == "Completed"
 
 
 def test_only_the_sections_a_stage_declares_count(ds: Path, tmp_path: Path) -> None:
     out = tmp_path / "data" / "seed"
     seed(ds, out)
     other = Params(propagate=PropagateParams(rho=0.1), compile=CompileParams(chunk_size=50))
-    assert seed(ds, out, other)[0] == "up_to_date"
-    assert seed(ds, out, Params(gripper=GripperParams(lookahead=6)))[0] == "ran"
-    assert seed(ds, out, Params(seed_labels=SeedLabelsParams(rules={"l_min": 10})))[0] == "ran"
+    assert seed(ds, out, other)[0] == "Cached"
+    assert seed(ds, out, Params(gripper=GripperParams(lookahead=6)))[0] == "Completed"
+    assert seed(ds, out, Params(seed_labels=SeedLabelsParams(rules={"l_min": 10})))[0] == "Completed"
     man = read_manifest(out)
     assert set(man.params) == {"seed_labels", "gripper"} and man.params["seed_labels"]["rules"]["l_min"] == 10
 
@@ -94,9 +95,9 @@ def test_missing_edited_or_corrupt_output_runs_again(ds: Path, tmp_path: Path) -
     table = out / "segments.parquet"
     expected = table.read_bytes()
     table.unlink()
-    assert seed(ds, out) == ("ran", sha) and table.read_bytes() == expected
+    assert seed(ds, out) == ("Completed", sha) and table.read_bytes() == expected
     pq.write_table(pq.read_table(table), table, compression="snappy")  # same rows, other bytes: an edit
-    assert seed(ds, out) == ("ran", sha)
+    assert seed(ds, out) == ("Completed", sha)
     (out / "manifest.json").write_text('{"stage": "seed_labels", "fingerprint"')  # truncated
     with pytest.raises(OutputError, match="unreadable"):
         seed(ds, out)
@@ -132,7 +133,7 @@ def test_a_foreign_or_other_stage_folder_is_refused_and_left_untouched(ds: Path,
         )
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert seed(ds, empty)[0] == "ran"  # an empty folder is fine
+    assert seed(ds, empty)[0] == "Completed"  # an empty folder is fine
 
 
 def test_killed_runs_leftovers_are_swept_by_the_next_run(ds: Path, tmp_path: Path) -> None:
@@ -204,7 +205,8 @@ def test_manifests_are_byte_identical_across_runs_and_projects(raw: Path, tmp_pa
 def test_run_records_hold_times_and_machines(ds: Path, tmp_path: Path) -> None:
     out = tmp_path / "seed"
     run = run_stage("seed_labels", {"dataset": ds}, Params(), out)
-    record = read_run_record(out, run.manifest.sha256)
+    assert run.sha256 is not None
+    record = read_run_record(out, run.sha256)
     assert record is not None and record["stage"] == "seed_labels"
     assert record["finished"] >= record["started"] and record["host"] and record["out_dir"] == str(out)
     assert record["inputs"]["dataset"] == str(ds.resolve())

@@ -55,6 +55,29 @@ def test_cli_commands_come_from_the_declarations() -> None:
         for inp in spec.inputs:
             assert inp.option in res.output, f"espada stage {name}: no {inp.option} option"
         assert ("--episodes" in res.output) == spec.subset
+        flow = runner.invoke(app, ["flow", name, "--help"], terminal_width=200)
+        assert flow.exit_code == 0, flow.output
+        for inp in spec.inputs:
+            assert inp.option in flow.output, f"espada flow {name}: no {inp.option} option"
+        assert ("--episodes" in flow.output) == spec.subset and "--shards" in flow.output
+
+
+def test_espada_flow_hands_the_declared_inputs_to_the_stage_flow(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import flows.commands as commands
+
+    calls: list[dict] = []
+    monkeypatch.setattr(commands, "run_flow", lambda *a, **kw: calls.append({"args": a, **kw}))
+    seed = tmp_path / "seed"
+    args = ["flow", "propagate", "--dataset", "ds", "--seed-labels", str(seed), "--out", str(tmp_path / "p")]
+    res = CliRunner().invoke(app, [*args, "--shards", "3", "--episodes", "0-2", "--propagate.rho=0.1"])
+    assert res.exit_code == 0, res.output
+    (call,) = calls
+    assert call["args"][:2] == ("propagate", {"dataset": "ds", "seed_labels": seed})
+    assert call["shards"] == 3 and call["episodes"] == "0-2" and call["overrides"] == ["--propagate.rho=0.1"]
+    res = CliRunner().invoke(app, [*args, "--labels", str(seed)])
+    assert res.exit_code == 2 and "--labels" in res.output, "an input propagate does not declare is refused"
 
 
 def test_the_code_hash_follows_every_module_a_stage_imports(

@@ -343,8 +343,8 @@ def run_flow(
     params_path = _params_path(project, params)
     load(params_path, overrides)
     inputs = {k: str(Path(v).resolve()) for k, v in given.items() if v is not None and k != "dataset"}
-    if given.get("dataset") is not None:
-        root, _ = _resolve(given["dataset"], revision)
+    root, _ = _resolve(given.get("dataset"), revision)
+    if root is not None:
         inputs["dataset"] = str(Path(root).resolve())
     task_runner = _runner(runner, workers, dask_address)
     server = start_temporary_server()

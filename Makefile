@@ -13,12 +13,15 @@ export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
 
-.PHONY: setup ffmpeg-libs demo test test-fast lint format bench clean
+.PHONY: setup ffmpeg-libs lock demo test test-fast test-random lint format bench clean
 
-$(VENV)/.installed: pyproject.toml
+# Installs exactly requirements.lock (every package pinned, with its hashes), then the project itself.
+$(VENV)/.installed: pyproject.toml requirements.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) .ci/lock.py check
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q --require-hashes -r requirements.lock
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	@touch $@
 
 setup: $(VENV)/.installed ffmpeg-libs
@@ -39,6 +42,12 @@ ffmpeg-libs:
 	  fi; \
 	fi
 
+# Resolve pyproject.toml's dependencies (and the dev extra) again into requirements.lock, preferring the
+# versions it already pins (uv pip compile: seconds). Run it after editing a dependency; commit both.
+lock:
+	@test -x $(PY) || { echo "no $(PY): make setup first (or PY=python3.11 make lock with uv installed)"; exit 1; }
+	$(PY) .ci/lock.py compile
+
 demo: setup
 	$(ESPADA) run
 	$(ESPADA) evaluate segments --pred data/05_propagate --truth data/01_sample
@@ -58,7 +67,17 @@ test: setup
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow" -x
 
+# The fast subset in three fixed random orders (pytest-randomly: test order and the random/numpy seeds a
+# test starts from): a test that needs another to run first, or one that leaves state behind, fails here.
+RANDOM_SEEDS ?= 1 2 3
+test-random: setup
+	@for seed in $(RANDOM_SEEDS); do \
+	  echo "== pytest -p randomly --randomly-seed=$$seed"; \
+	  $(PY) -m pytest -q -m "not slow" -x -p randomly --randomly-seed=$$seed || exit 1; \
+	done
+
 lint: setup
+	$(PY) .ci/lock.py check
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy

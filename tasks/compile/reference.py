@@ -28,7 +28,6 @@ writing of the state/action part of the dataset (with the rows' source timestamp
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass

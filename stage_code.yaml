@@ -2,8 +2,8 @@
 # tasks/params.py and tasks/stages.py (its params sections' schema and code, its declaration without help
 # text, the contract version; see tasks/identity.py). dvc.yaml lists each stage's key as a param.
 sample: 003abe4d1767784474d7af2cb840642bc2d86f3744d91d9349d0496850677e5c
-tracks: 40c457a370193243790b89747554b7b3de3b0302624b7f6b265c5ac0e9b53a23
+tracks: beb394f24f0386f835588aa6787e4fd9bd94694f1bfebeca376b6decb2397f02
 relations: 9bf4a4108383f49ae4f22a4c673643e71240551b62bcee0436301355006603c7
 seed_labels: c6379346567436aa5e8fa56a6815f8a550203288fd38cf142390a45049fd469d
-propagate: 1d036d6bd6d57a860a3e895d3b4ce0d0ed1c8b13c4aa2fb833002c5be6884b18
-compile: 0aeaa37b4865179ce2fe087ffb153e37271c9dfdc087f6bbeade02860b7eefb9
+propagate: 0c1ddf170b8d6e1869cce544eb299d8c2c1c0e89c597c924884be78a81cd80db
+compile: aaed28914c5a3309e8de5346bea1ad3d0d47da89e04ed61a81d86776c9dee425

@@ -187,6 +187,9 @@ def run(
     overrides = overrides_from(ctx)
     params_path = _params_path(project, params)
     p = load(params_path, overrides)  # exits 2 naming the key, before any stage or server starts
+    dataset, revision, episodes, data, declared = _project_dataset(
+        project, p, dataset, revision, episodes, data
+    )
     root, origin = _resolve(dataset, revision)
     from flows.plan import RunConfig, plan_run
     from tasks.locks import data_lock
@@ -203,9 +206,15 @@ def run(
         overrides,
         workers,
         origin,
+        declared,
     )
     try:
         with data_lock(cfg.data, wait):
+            if declared and root is not None:
+                from flows.project import SOURCE, write_source
+                from tasks.contract import cache_db
+
+                write_source(cfg.data / SOURCE, root, origin, p, cache_db(cfg.project))
             plan = guarded(plan_run, cfg, p)
             if plan.up_to_date and not always_flow and not os.environ.get("PREFECT_API_URL"):
                 record = _no_op_run(cfg, plan, t0)
@@ -232,6 +241,37 @@ def run(
     _print_train_command(record.get("final"))
     if as_json:
         sys.stdout.write(json.dumps(record, indent=2, default=str) + "\n")
+
+
+def _project_dataset(
+    project: Path,
+    p: Any,
+    dataset: str | None,
+    revision: str | None,
+    episodes: str | None,
+    data: Path | None,
+) -> tuple[str | None, str | None, str | None, Path | None, bool]:
+    """The run's dataset, revision, episodes and data folder, taking ``params.yaml``'s ``dataset``
+    section (``espada init``) for what the command line leaves out; the last value says whether the
+    run is exactly that declared dataset and subset (the project's ``dvc.yaml`` pipeline)."""
+    ds = p.dataset
+    if ds.spec is None:
+        return dataset, revision, episodes, data, False
+    declared_spec = ds.spec if ds.repo_id else str(Path(project, ds.spec))
+    if dataset is None:
+        dataset, revision = declared_spec, ds.revision if revision is None else revision
+    if episodes is None and dataset == declared_spec:
+        episodes = ds.episodes
+    default_data = Path(project) / "data" / str(ds.name)
+    same = (
+        dataset == declared_spec
+        and revision == ds.revision
+        and parse_episodes(episodes) == parse_episodes(ds.episodes)
+        and (data is None or data.resolve() == default_data.resolve())
+    )
+    if data is None and same:
+        data = default_data
+    return dataset, revision, episodes, data, same
 
 
 def _print_train_command(compiled: str | None) -> None:
@@ -314,6 +354,7 @@ def _flow_run(cfg: Any, runner: str, workers: int, dask_address: str | None, t0:
             overrides=list(cfg.overrides),
             workers=cfg.workers,
             origin=dict(cfg.origin) or None,
+            project_dataset=cfg.project_dataset,
         )
     except (EspadaError, DvcError) as exc:
         if isinstance(exc, Busy):
@@ -554,8 +595,9 @@ def dvc_yaml_cmd(
     params_path = _params_path(project, params)
     from flows.dvc import person_inputs
 
-    person, drawn = person_inputs(Path(project))
-    text = render_dvc_yaml(load(params_path), person_seed=person, person_keyframes=drawn)
+    p = load(params_path)
+    person, drawn = person_inputs(Path(project), p)
+    text = render_dvc_yaml(p, person_seed=person, person_keyframes=drawn, project=Path(project))
     target = Path(project) / "dvc.yaml"
     if check:
         if not target.is_file() or target.read_text() != text:
@@ -580,3 +622,71 @@ def push_cmd(
 
     url = guarded(push_compiled, folder, repo_id, private=private, branch=branch)
     console.print(f"pushed {folder} -> {url}")
+
+
+def init_cmd(
+    dataset: Annotated[
+        str | None,
+        typer.Argument(help="Hub repo id (user/name) or dataset folder; omit for the built-in sample."),
+    ] = None,
+    directory: Annotated[
+        Path, typer.Argument(help="Project folder (made if missing; default: here).")
+    ] = Path("."),
+    revision: RevisionOpt = None,
+    episodes: EpisodesOpt = None,
+) -> None:
+    """Make a project for a dataset: git repo, .dvc/, params.yaml naming the dataset, and its dvc.yaml.
+
+    Then `espada run`, `dvc repro`, `dvc exp run -S ...` and `dvc push`/`pull` there are one pipeline.
+    Inside an existing project it sets params.yaml's dataset section and regenerates dvc.yaml.
+    """
+    from flows.project import init_project
+
+    if episodes is not None:
+        parse_episodes(episodes)  # a malformed subset is reported before anything is written
+    done = guarded(init_project, directory, dataset, revision, episodes)
+    for step in done["done"]:
+        console.print(f"  {step}")
+    what = done["dataset"] or "the built-in sample"
+    console.print(f"project {done['project']}: {what}; next: espada run (or dvc repro)", soft_wrap=True)
+
+
+def dataset_id_cmd(
+    out: Annotated[Path, typer.Option("--out", help="Identity folder (data/<name>/00_source).")],
+    params: Annotated[Path, typer.Option("--params", help="params.yaml naming the dataset.")] = Path(
+        "params.yaml"
+    ),
+) -> None:
+    """Write the identity of params.yaml's dataset: repo id/revision/path and a hash per part stages read.
+
+    dvc.yaml's `source` stage (always run by dvc repro; the hashes are memoised): the stages depend on
+    these files instead of on a copy of the dataset.
+    """
+    from flows.project import write_source
+    from tasks.contract import cache_db
+
+    p = load(params)
+    if p.dataset.spec is None:
+        fail(InputError(f"{params}: no dataset section naming a repo_id or path (see espada init)"))
+    project = Path(params).resolve().parent
+    spec = p.dataset.repo_id or str(project / str(p.dataset.path))
+    root, origin = _resolve(spec, p.dataset.revision)
+    assert root is not None
+    changed = guarded(write_source, out, root, origin, p, cache_db(project))
+    console.print(f"{out}: {'written' if changed else 'unchanged'} ({spec})")
+
+
+def metrics_cmd(
+    data: Annotated[Path, typer.Option("--data", help="Data folder holding the stage folders.")],
+    truth: Annotated[
+        Path | None,
+        typer.Option(
+            "--truth", help="Dataset with ground-truth phases (sim/phases.parquet) for frame accuracy."
+        ),
+    ] = None,
+) -> None:
+    """Write DATA/metrics.json and DATA/plots/*.csv from the stage folders (dvc.yaml's metrics stage)."""
+    from flows.project import METRICS, write_metrics
+
+    doc = guarded(write_metrics, data, truth)
+    console.print(f"wrote {Path(data) / METRICS}: {', '.join(doc) or 'no stage output yet'}")

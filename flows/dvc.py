@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -28,10 +29,10 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
-from flows.plan import PERSON_KEYFRAMES, PERSON_SEED
 from tasks.errors import EspadaError
 from tasks.hashing import file_sha256
 from tasks.params import Params
+from tasks.schemas import atomic_path
 from tasks.stages import ORDER, STAGES, plan_stages
 
 if TYPE_CHECKING:
@@ -60,22 +61,70 @@ def _exists_in(part: str, produced: set[str]) -> bool:
     return part in produced or any(p.startswith(part + "/") or part.startswith(p + "/") for p in produced)
 
 
+CODE_OPTION = "--code-sha256"
+"""``espada stage`` option naming the stage code a ``dvc.yaml`` command was generated for (projects
+whose code is the installed package, not files in the project: see :func:`code_in_project`)."""
+
+
+def code_in_project(project: Path | None) -> bool:
+    """Whether the stages' source files lie in ``project`` (a checkout of this repository, or a copy of
+    it), so ``dvc.yaml`` can name them as deps. Elsewhere (a project made by ``espada init``) the code
+    is the installed package: each command then carries the stage's code hash (:data:`CODE_OPTION`),
+    which DVC records with the command, and ``espada stage`` refuses to run other code than it names."""
+    if project is None:
+        return True
+    from tasks.code import ROOT
+
+    mine = Path(project).resolve() / "tasks" / "stages.py"
+    return mine.is_file() and mine.samefile(ROOT / "tasks" / "stages.py")
+
+
+def _dataset_args(params: Params) -> list[str]:
+    """``--dataset`` (and ``--revision``) of a project dataset, interpolated by DVC from params.yaml
+    (so DVC tracks those keys, and ``dvc exp run -S dataset.revision=...`` re-runs what reads them)."""
+    ds = params.dataset
+    args = ["--dataset ${dataset.repo_id}" if ds.repo_id is not None else "--dataset ${dataset.path}"]
+    if ds.revision is not None:
+        args.append("--revision ${dataset.revision}")
+    return args
+
+
 def dvc_yaml(
     params: Params,
-    data: str = "data",
+    data: str | None = None,
     params_file: str = "params.yaml",
     person_seed: bool = False,
     person_keyframes: bool = False,
+    project: Path | None = None,
 ) -> dict[str, Any]:
-    """The ``dvc.yaml`` document for the default (sample) pipeline under ``params``; ``person_seed``: a
-    person's seed labels exist in ``data/labels/seed`` (the seed_labels stage then publishes them);
-    ``person_keyframes``: ``data/labels/keyframes.yaml`` exists (the studio's keyframes, the tracks
-    stage's input unless ``tracks.keyframes`` names a file), as ``espada run`` decides."""
-    plan = plan_stages(params, True, (True, params.sample.render != "none"))
+    """The ``dvc.yaml`` document for the pipeline under ``params``: the sample's, or with a
+    ``dataset`` section (``espada init``) that dataset's, under ``data/<name>/`` with a ``source``
+    stage for its identity (:mod:`flows.project`). ``person_seed``/``person_keyframes``: a person's
+    inputs exist at their declared defaults (``Input.default``: the seed_labels stage publishes the
+    seed, the tracks stage reads the keyframes unless ``tracks.keyframes`` names a file), as
+    ``espada run`` decides. ``project``: where the file goes (see :func:`code_in_project`)."""
+    from flows.project import COST_PLOT, METRICS, SOURCE, SPEEDUP_PLOT, part_file
+
+    user = params.dataset.spec is not None
+    if data is None:
+        data = "data" if not user else f"data/{params.dataset.name}"
+    files_as_deps = code_in_project(project)
+    plan = plan_stages(
+        params, not user, (True, params.sample.render != "none") if not user else (False, False)
+    )
     produced = _produced(params)
+    present = {"manual": person_seed, "keyframes": person_keyframes}
     stages: dict[str, Any] = {}
     ran: dict[str, str] = {}
     raw = f"{data}/{STAGES['sample'].folder}"
+    source = f"{data}/{SOURCE}"
+    if user:
+        stages["source"] = {
+            "cmd": f"espada dataset-id --params {params_file} --out {source}",
+            "params": ["dataset"] if params_file == "params.yaml" else [{params_file: ["dataset"]}],
+            "outs": [source],
+            "always_changed": True,
+        }
     for name in ORDER:
         if plan[name] is not None:
             continue
@@ -84,44 +133,87 @@ def dvc_yaml(
         args = [f"espada stage {name}"]
         upstream: list[str] = []
         for inp in spec.inputs:
-            if inp.name == "dataset":
-                args.append(f"--dataset {raw}")
-                upstream += [f"{raw}/{p}" for p in inp.parts if _exists_in(p, produced)] or [raw]
-            elif inp.name == "keyframes":
-                kf = params.tracks.keyframes or (f"{data}/{PERSON_KEYFRAMES}" if person_keyframes else None)
-                if kf:
-                    args.append(f"{inp.option} {kf}")
-                    upstream.append(kf)
-            elif inp.name == "manual":
-                if person_seed:
-                    args.append(f"{inp.option} {data}/{PERSON_SEED}")
-                    upstream.append(f"{data}/{PERSON_SEED}")
+            if inp.name == "dataset" and inp.upstream is None:
+                if user:
+                    args += _dataset_args(params)
+                    upstream += [f"{source}/{part_file(p)}" for p in inp.parts]
+                else:
+                    args.append(f"--dataset {raw}")
+                    upstream += [f"{raw}/{p}" for p in inp.parts if _exists_in(p, produced)] or [raw]
+            elif inp.param is not None or inp.default is not None:
+                path = inp.named_by(params) or (f"{data}/{inp.default}" if present.get(inp.name) else None)
+                if path:
+                    args.append(f"{inp.option} {path}")
+                    upstream.append(path)
             elif inp.upstream in ran:
                 args.append(f"{inp.option} {ran[inp.upstream]}")
                 upstream.append(ran[inp.upstream])
+        if user and spec.subset and params.dataset.episodes is not None:
+            args.append("--episodes ${dataset.episodes}")
         args += [f"--out {out}", f"--params {params_file}"]
+        if not files_as_deps:
+            args.append(f"{CODE_OPTION} {spec.code_sha256}")
         stages[name] = {
             "cmd": " ".join(args),
-            "deps": [p.as_posix() for p in spec.code_files] + upstream,
+            "deps": ([p.as_posix() for p in spec.code_files] if files_as_deps else []) + upstream,
             "params": list(spec.params)
             if params_file == "params.yaml"
             else [{params_file: list(spec.params)}],
             "outs": [out],
         }
         ran[name] = out
+    truth = "" if user else f" --truth {raw}"
+    stages["metrics"] = {
+        "cmd": f"espada metrics --data {data}{truth}",
+        "deps": [
+            f"{ran['seed_labels']}/manifest.json",
+            ran["propagate"],
+            f"{ran['compile']}/manifest.json",
+            f"{ran['compile']}/replicas.parquet",
+        ]
+        + ([] if user else [f"{raw}/sim/phases.parquet"]),
+        "metrics": [{f"{data}/{METRICS}": {"cache": False}}],
+        "plots": [
+            {
+                f"{data}/{SPEEDUP_PLOT}": {
+                    "cache": False,
+                    "x": "replicas",
+                    "y": "speedup",
+                    "template": "bar_horizontal",
+                    "title": "speed-up of the compiled replicas (histogram)",
+                }
+            },
+            {
+                f"{data}/{COST_PLOT}": {
+                    "cache": False,
+                    "x": "episode_index",
+                    "y": "dtw_cost_per_frame",
+                    "template": "bar_horizontal",
+                    "title": "DTW cost per frame of each propagated episode",
+                }
+            },
+        ],
+    }
     return {"stages": stages}
 
 
-def render_dvc_yaml(params: Params, person_seed: bool = False, person_keyframes: bool = False) -> str:
-    doc = dvc_yaml(params, person_seed=person_seed, person_keyframes=person_keyframes)
+def render_dvc_yaml(
+    params: Params, person_seed: bool = False, person_keyframes: bool = False, project: Path | None = None
+) -> str:
+    doc = dvc_yaml(params, person_seed=person_seed, person_keyframes=person_keyframes, project=project)
     return HEADER + yaml.safe_dump(doc, sort_keys=False, width=1000)
 
 
-def person_inputs(project: Path) -> tuple[bool, bool]:
-    """Whether ``project/data`` holds a person's seed labels and drawn tracking keyframes (what
-    ``espada studio`` saves), the two inputs ``dvc.yaml`` names only when they exist."""
-    data = Path(project) / "data"
-    return (data / PERSON_SEED / "segments.parquet").is_file(), (data / PERSON_KEYFRAMES).is_file()
+def person_inputs(project: Path, params: Params | None = None) -> tuple[bool, bool]:
+    """Whether the project's data folder (``data/``, or ``data/<name>`` for a project dataset) holds a
+    person's seed labels and drawn tracking keyframes at their declared defaults (``Input.default``,
+    what ``espada studio`` saves), the two inputs ``dvc.yaml`` names only when they exist."""
+    from flows.project import data_folder
+
+    data = Path(project) / (data_folder(params) if params is not None else "data")
+    seed = STAGES["seed_labels"].input("manual").default_in(data)
+    keyframes = STAGES["tracks"].input("keyframes").default_in(data)
+    return seed is not None, keyframes is not None
 
 
 def refresh_dvc_yaml(project: Path, params: Params) -> str:
@@ -134,16 +226,27 @@ def refresh_dvc_yaml(project: Path, params: Params) -> str:
     if not target.is_file():
         return "left alone"
     text = target.read_text()
-    seed, keyframes = person_inputs(project)
-    want = render_dvc_yaml(params, person_seed=seed, person_keyframes=keyframes)
+    seed, keyframes = person_inputs(project, params)
+    want = render_dvc_yaml(params, person_seed=seed, person_keyframes=keyframes, project=project)
     if text == want:
         return "current"
-    if not any(text == render_dvc_yaml(params, a, b) for a in (False, True) for b in (False, True)):
+
+    # Generated for some state of those inputs, or for other installed code (the hash in commands).
+    def same(a: str, b: str) -> bool:
+        return _CODE_RE.sub(CODE_OPTION, a) == _CODE_RE.sub(CODE_OPTION, b)
+
+    if not any(
+        same(text, render_dvc_yaml(params, a, b, project=project))
+        for a in (False, True)
+        for b in (False, True)
+    ):
         return "left alone"
-    tmp = target.with_name(f".dvc.yaml.tmp-{os.getpid()}")
-    tmp.write_text(want)
-    os.replace(tmp, target)
+    with atomic_path(target) as tmp:
+        tmp.write_text(want)
     return "updated"
+
+
+_CODE_RE = re.compile(re.escape(CODE_OPTION) + r" [0-9a-f]+")
 
 
 def dvc_stage_names(path: Path) -> set[str]:
@@ -245,13 +348,20 @@ def remember_recorded(project: Path, stage_hashes: Mapping[str, str | None]) -> 
     )
 
 
+EXTRA_STAGES = ("source", "metrics")
+"""``dvc.yaml`` stages that are not pipeline stages: a project dataset's identity, and the metrics."""
+
+
 def lock_is_current(project: Path, stages: Sequence[str]) -> bool:
-    """``dvc status`` finds nothing changed for ``stages`` (e.g. right after ``git clone && dvc pull``)."""
+    """``dvc status`` finds nothing changed for ``stages`` (e.g. right after ``git clone && dvc pull``);
+    the ``source`` stage's standing "always changed" (it re-hashes the dataset on every ``dvc repro``)
+    does not count, its output does."""
     out = run_dvc(project, ["status", "--json", *stages])
     try:
-        return not json.loads(out or "{}")
+        found = json.loads(out or "{}")
     except json.JSONDecodeError:
         return False
+    return all(v == ["always changed"] for v in found.values())
 
 
 def record_outputs(cfg: RunConfig, runs: Sequence[Any]) -> dict[str, Any]:
@@ -274,7 +384,7 @@ def record_outputs(cfg: RunConfig, runs: Sequence[Any]) -> dict[str, Any]:
             "recorded": False,
             "reason": f"dvc.yaml has no stage(s) {missing}; regenerate it with 'espada dvc-yaml'",
         }
-    lacking = missing_param_sections(cfg.project, applied)
+    lacking = missing_param_sections(cfg.project, [*applied, *(s for s in EXTRA_STAGES if s in declared)])
     if lacking:
         sections = sorted({s for v in lacking.values() for s in v})
         return {
@@ -285,6 +395,7 @@ def record_outputs(cfg: RunConfig, runs: Sequence[Any]) -> dict[str, Any]:
                 "(an empty mapping such as 'relations: {}' takes the defaults)"
             ),
         }
+    applied += [s for s in EXTRA_STAGES if s in declared]  # the dataset's identity, the metrics
     hashes = {r.stage: r.sha256 for r in runs if r.state != "Skipped"}
     nothing_ran = all(r.state in ("Cached", "Skipped") for r in runs)
     if nothing_ran and already_recorded(cfg.project, hashes):

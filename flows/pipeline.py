@@ -194,10 +194,22 @@ def pipeline_flow(
     overrides: list[str] | None = None,
     workers: int = 2,
     origin: dict[str, str] | None = None,
+    project_dataset: bool = False,
 ) -> dict[str, Any]:
     """sample -> tracks -> relations -> seed_labels -> propagate -> compile, each stage up to date or run."""
     cfg = RunConfig.make(
-        project, data, params, dataset, shards, record_dvc, wait, episodes, overrides or (), workers, origin
+        project,
+        data,
+        params,
+        dataset,
+        shards,
+        record_dvc,
+        wait,
+        episodes,
+        overrides or (),
+        workers,
+        origin,
+        project_dataset,
     )
     p = load_params(cfg.params_path, cfg.overrides)
     with data_lock(cfg.data, cfg.wait):

@@ -25,12 +25,12 @@ from tasks.params import Params
 from tasks.stages import ORDER, STAGES, oracle_rows, plan_stages
 
 DEFAULT_SHARDS = 2
-PERSON_SEED = "labels/seed"
+PERSON_SEED = str(STAGES["seed_labels"].input("manual").default)
 """A person's seed labels inside the data folder (``espada studio`` saves them here): when present, the
-seed_labels stage publishes them as they are instead of segmenting."""
-PERSON_KEYFRAMES = "labels/keyframes.yaml"
+seed_labels stage publishes them as they are instead of segmenting (declared as ``Input.default``)."""
+PERSON_KEYFRAMES = str(STAGES["tracks"].input("keyframes").default)
 """Tracking keyframes a person drew in ``espada studio`` (its default file, inside the data folder): the
-tracks stage's ``keyframes`` input when ``tracks.keyframes`` names no file."""
+tracks stage's ``keyframes`` input when ``tracks.keyframes`` names no file (``Input.default``)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,9 @@ class RunConfig:
     record_dvc: bool = True
     wait: float | None = 0.0
     """Seconds to wait for another run holding the data folder (``None``: forever)."""
+    project_dataset: bool = False
+    """The dataset and episodes are those ``params.yaml``'s ``dataset`` section names (``espada init``),
+    so this run is the project's ``dvc.yaml`` pipeline, under ``data/<name>/``."""
 
     @classmethod
     def make(
@@ -67,6 +70,7 @@ class RunConfig:
         overrides: Sequence[str] = (),
         workers: int = 2,
         origin: Mapping[str, str] | None = None,
+        project_dataset: bool = False,
     ) -> RunConfig:
         root = Path(project).resolve()
         ds = under(root, dataset) if dataset else None
@@ -89,6 +93,7 @@ class RunConfig:
             max(1, workers),
             record_dvc,
             wait,
+            project_dataset,
         )
 
     @property
@@ -105,11 +110,10 @@ class RunConfig:
     @property
     def is_dvc_pipeline(self) -> bool:
         """True when this run produces exactly what ``dvc.yaml`` describes (so DVC may record it)."""
+        sample = self.dataset is None and self.episodes is None and self.data == self.project / "data"
         return (
-            self.dataset is None
-            and self.episodes is None
+            (sample or self.project_dataset)
             and not self.overrides
-            and self.data == self.project / "data"
             and self.params_path == self.project / "params.yaml"
             and (self.project / "dvc.yaml").is_file()
         )
@@ -148,18 +152,15 @@ class RunPlan:
 
 def stage_inputs(cfg: RunConfig, params: Params, stage: str, ran: Sequence[str]) -> dict[str, Path | None]:
     """The inputs of ``stage`` in a run: the raw dataset, the folders of upstream stages that apply,
-    and, for tracks, ``tracks.keyframes`` (else the studio's :data:`PERSON_KEYFRAMES` when it exists)."""
+    and the declared person inputs (``Input.param``, else ``Input.default`` when it exists: the tracks
+    stage's keyframes, the seed_labels stage's manual seed)."""
     inputs: dict[str, Path | None] = {}
     for inp in STAGES[stage].inputs:
         if inp.upstream is None and inp.name == "dataset":
             inputs[inp.name] = cfg.raw
-        elif inp.name == "keyframes":
-            kf = params.tracks.keyframes
-            drawn = cfg.data / PERSON_KEYFRAMES
-            inputs[inp.name] = under(cfg.project, kf) if kf else (drawn if drawn.is_file() else None)
-        elif inp.name == "manual":
-            person = cfg.data / PERSON_SEED
-            inputs[inp.name] = person if (person / "segments.parquet").is_file() else None
+        elif inp.param is not None or inp.default is not None:
+            named = inp.named_by(params)
+            inputs[inp.name] = under(cfg.project, named) if named else inp.default_in(cfg.data)
         elif inp.upstream is not None and inp.upstream in ran:
             inputs[inp.name] = cfg.out(inp.upstream)
         elif not inp.required:

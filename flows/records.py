@@ -49,7 +49,12 @@ class StageRun:
 def finish_run(
     cfg: RunConfig, runs: Sequence[StageRun], t_start: float, flow_name: str, run_id: str
 ) -> dict[str, Any]:
-    """Record the outputs with DVC when this is the project's pipeline, and write the run record."""
+    """Write the metrics (``DATA/metrics.json``, ``DATA/plots/``), record the outputs with DVC when this
+    is the project's pipeline, and write the run record."""
+    from flows.project import write_metrics
+
+    if {"propagate", "compile"} <= {r.stage for r in runs if r.out_dir}:  # a whole pipeline's run
+        write_metrics(cfg.data, cfg.raw if cfg.dataset is None else None)
     dvc = record_outputs(cfg, runs)
     finished = time.time()
     final = next((r.out_dir for r in runs if r.stage == "compile" and r.out_dir), None)

@@ -25,6 +25,7 @@ from flows.cli_common import (
     RevisionOpt,
     WorkersOpt,
     console,
+    fail,
     guarded,
     load,
     overrides_from,
@@ -121,11 +122,21 @@ def run_from_cli(
     force: bool,
     revision: str | None,
     overrides: list[str],
+    code: str | None = None,
 ) -> Any:
     from tasks.contract import run_stage
     from tasks.dataset.hub import resolve_dataset
+    from tasks.errors import InputError
     from tasks.execution import execution
 
+    installed = STAGES[stage].code_sha256
+    if code is not None and code != installed:
+        fail(
+            InputError(
+                f"--code-sha256 {code[:16]}: this command was generated for other code of stage {stage!r} "
+                f"than the installed espada's ({installed[:16]}); regenerate dvc.yaml with 'espada dvc-yaml'"
+            )
+        )
     p = load(params, overrides)
     inputs: dict[str, Path | None] = {}
     origins: dict[str, dict[str, str]] = {}
@@ -160,6 +171,7 @@ def _command(spec: Stage) -> Any:
             kwargs.pop("force"),
             kwargs.pop("revision", None),
             overrides_from(ctx),
+            kwargs.pop("code_sha256"),
         )
 
     params = [inspect.Parameter("ctx", inspect.Parameter.KEYWORD_ONLY, annotation=typer.Context)]
@@ -198,6 +210,21 @@ def _command(spec: Stage) -> Any:
             default=False,
             annotation=Annotated[
                 bool, typer.Option("--force", help="Run even when the output is up to date.")
+            ],
+        )
+    )
+    params.append(
+        inspect.Parameter(
+            "code_sha256",
+            inspect.Parameter.KEYWORD_ONLY,
+            default=None,
+            annotation=Annotated[
+                str | None,
+                typer.Option(
+                    "--code-sha256",
+                    help="Refuse to run unless the stage's installed code has this hash (dvc.yaml of a "
+                    "project outside the checkout records the code it was generated for this way).",
+                ),
             ],
         )
     )

@@ -43,10 +43,33 @@ class Input:
     required: bool = True
     parts: tuple[str, ...] = ()
     """Sub-paths the stage reads (its identity hashes only those); ``()``: the whole file or folder."""
+    default: str | None = None
+    """Where a run finds this input when nothing names it: a path under the data folder (a person's
+    input ``espada studio`` saves there), used by ``espada run`` and in ``dvc.yaml`` when it exists."""
+    present: str | None = None
+    """The file under ``default`` whose existence means the default is there (``None``: ``default``
+    itself)."""
+    param: str | None = None
+    """``section.key`` of ``params.yaml`` naming this input's file; when set, it wins over ``default``."""
 
     @property
     def option(self) -> str:
         return "--" + self.name.replace("_", "-")
+
+    def named_by(self, params: Params) -> str | None:
+        """The file ``params`` names for this input (:attr:`param`), if any."""
+        if self.param is None:
+            return None
+        section, key = self.param.split(".", 1)
+        value = getattr(getattr(params, section), key)
+        return None if value is None else str(value)
+
+    def default_in(self, data: Path) -> Path | None:
+        """``data/default`` when it is there (see :attr:`present`), else ``None``."""
+        if self.default is None:
+            return None
+        path = Path(data) / self.default
+        return path if (path / self.present if self.present else path).is_file() else None
 
 
 @dataclass(frozen=True)
@@ -126,8 +149,10 @@ STAGES: dict[str, Stage] = {
                     "keyframes",
                     None,
                     "YAML/JSON of user boxes or points at chosen frames (grounded_sam2 seeding and "
-                    "correction; the pipeline passes tracks.keyframes).",
+                    "correction; the pipeline passes tracks.keyframes, else DATA/labels/keyframes.yaml).",
                     required=False,
+                    default="labels/keyframes.yaml",
+                    param="tracks.keyframes",
                 ),
             ),
             params=("tracks",),
@@ -171,6 +196,8 @@ STAGES: dict[str, Stage] = {
                     "a person's seed labels (an espada studio labels/seed folder, or a .csv/.json/.parquet "
                     "segments file): published as given instead of segmenting (espada run passes DATA/labels/seed).",
                     required=False,
+                    default="labels/seed",
+                    present="segments.parquet",
                 ),
             ),
             params=("seed_labels", "gripper"),

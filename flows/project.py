@@ -1,0 +1,370 @@
+"""A project for a user's own dataset: ``espada init``, the dataset's identity for DVC, and DVC metrics.
+
+``espada init DATASET [--episodes 1,2] [DIR]`` makes (or completes) a project folder: a git repository,
+``.dvc/``, a ``params.yaml`` whose ``dataset`` section names the dataset (repo id and revision, or a
+path) and the episode subset, and the ``dvc.yaml`` generated for it (:func:`flows.dvc.dvc_yaml`). Then
+``espada run``, ``dvc repro`` and ``dvc exp run -S ...`` are the same pipeline.
+
+DVC never copies the dataset. What identifies it is :func:`write_source`'s folder
+``data/<name>/00_source/``: ``dataset.json`` (repo id, revision or path: nothing machine-specific) and
+one ``<part>.sha256`` file per part a stage reads (``meta``, ``data``, ``videos``, ...), the same
+content hashes the stage manifests record. ``dvc.yaml``'s ``source`` stage rewrites it on every
+``dvc repro`` (``always_changed``, cheap: hashes are memoised on size and mtime), and each stage depends on
+the files of exactly the parts it reads, so an edited episode file re-runs what reads it and nothing else.
+
+:func:`write_metrics` writes ``data/<name>/metrics.json`` and the ``plots/`` tables from the stage
+folders (their manifests and tables: deterministic, no timings), which ``dvc.yaml`` declares as DVC
+metrics and plots (``dvc exp show``, ``dvc metrics diff``, ``dvc plots diff``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import subprocess
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from tasks.errors import EspadaError, InputError
+from tasks.hashing import hasher
+from tasks.params import Params
+from tasks.schemas import atomic_path
+from tasks.stages import STAGES
+
+SOURCE = "00_source"
+"""The dataset's identity folder under the data folder (the ``source`` stage of ``dvc.yaml``)."""
+METRICS = "metrics.json"
+PLOTS = "plots"
+SPEEDUP_PLOT = f"{PLOTS}/speedup.csv"
+COST_PLOT = f"{PLOTS}/episode_cost.csv"
+
+
+class ProjectError(EspadaError, ValueError):
+    """A project cannot be made or read as asked."""
+
+
+def source_parts() -> tuple[str, ...]:
+    """Every part of the raw dataset some stage reads (the union of the ``dataset`` inputs' parts)."""
+    parts: set[str] = set()
+    for spec in STAGES.values():
+        for inp in spec.inputs:
+            if inp.name == "dataset" and inp.upstream is None:
+                parts.update(inp.parts)
+    return tuple(sorted(parts))
+
+
+def part_file(part: str) -> str:
+    """The identity file of a dataset part (``sim/oracle.parquet`` -> ``sim__oracle.parquet.sha256``)."""
+    return part.replace("/", "__") + ".sha256"
+
+
+def data_folder(params: Params) -> str:
+    """The data folder relative to the project: ``data`` for the sample, ``data/<name>`` for a dataset."""
+    name = params.dataset.name
+    return "data" if name is None else f"data/{name}"
+
+
+def source_identity(
+    root: Path, origin: Mapping[str, str], params: Params, cache: Path | None
+) -> dict[str, str]:
+    """File name -> content of the identity folder for the dataset at ``root``."""
+    ds = params.dataset
+    ident: dict[str, Any] = {"repo_id": ds.repo_id, "revision": ds.revision, "path": ds.path}
+    if origin.get("revision") and ds.revision is not None:
+        ident["resolved_revision"] = origin["revision"]  # the hub snapshot's commit for a branch or tag
+    files = {"dataset.json": json.dumps(ident, indent=1, sort_keys=True) + "\n"}
+    h = hasher(cache)
+    for part in source_parts():
+        path = Path(root) / part
+        files[part_file(part)] = (h.tree(path) if path.exists() else "absent") + "\n"
+    return files
+
+
+def write_source(
+    out: Path, root: Path, origin: Mapping[str, str], params: Params, cache: Path | None
+) -> bool:
+    """Write the identity folder ``out`` (see the module docstring); returns whether anything changed.
+    Each file is replaced atomically, and only when its content differs."""
+    changed = False
+    out = Path(out)
+    want = source_identity(root, origin, params, cache)
+    for name, text in want.items():
+        target = out / name
+        if target.is_file() and target.read_text() == text:
+            continue
+        with atomic_path(target) as tmp:
+            tmp.write_text(text)
+        changed = True
+    for stale in out.glob("*.sha256") if out.is_dir() else ():
+        if stale.name not in want:  # a part no stage reads any more
+            stale.unlink()
+            changed = True
+    return changed
+
+
+# -- metrics -------------------------------------------------------------------------------------------
+def _manifest_metrics(folder: Path) -> dict[str, Any] | None:
+    from tasks.manifest import ManifestError, read_manifest
+
+    try:
+        return dict(read_manifest(folder).metrics)
+    except ManifestError:
+        return None
+
+
+def stage_metrics(data: Path, dataset: Path | None) -> dict[str, Any]:
+    """Per stage, the figures to compare runs by (see :func:`write_metrics`)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    data = Path(data)
+    out: dict[str, Any] = {}
+    seed = _manifest_metrics(data / STAGES["seed_labels"].folder)
+    if seed is not None:
+        eps = seed.get("episodes") or {}
+        out["seed_labels"] = {
+            "episodes": len(eps),
+            "segments": sum(int(e.get("segments", 0)) for e in eps.values() if isinstance(e, dict)),
+            "manual": any(isinstance(e, dict) and e.get("input") == "manual" for e in eps.values()),
+        }
+    prop_dir = data / STAGES["propagate"].folder
+    prop = _manifest_metrics(prop_dir)
+    if prop is not None:
+        fig: dict[str, Any] = {
+            "episodes": prop.get("episodes"),
+            "frames": prop.get("frames"),
+            "precision_fraction": _round(prop.get("precision_fraction")),
+            "forced_fraction": _round(prop.get("forced_fraction")),
+            "dtw_cost_per_frame": _round(_mean([c for _, c in episode_costs(prop_dir)])),
+        }
+        truth = None if dataset is None else Path(dataset) / "sim" / "phases.parquet"
+        if truth is not None and truth.is_file():
+            from tasks.evaluate.segments import evaluate_segments
+
+            acc = evaluate_segments(prop_dir, Path(dataset))["overall"]["frame_accuracy"]  # type: ignore[arg-type]
+            fig["frame_accuracy"] = _round(acc)
+        out["propagate"] = fig
+    comp_dir = data / STAGES["compile"].folder
+    comp = _manifest_metrics(comp_dir)
+    if comp is not None:
+        fig = {k: comp.get(k) for k in ("source_episodes", "frames_in", "frames_out", "replicas")}
+        fig["mean_speedup"] = _round(comp.get("mean_speedup"))
+        fig["K_prime"] = comp.get("chunk_horizon")
+        replicas = comp_dir / "replicas.parquet"
+        if replicas.is_file():
+            labels = pq.read_table(replicas, columns=["label"]).column("label")
+            fig["precision_fraction_out"] = _round(
+                (pc.sum(pc.equal(labels, "precision")).as_py() or 0) / max(len(labels), 1)
+            )
+        out["compile"] = fig
+    return out
+
+
+def _round(v: Any) -> Any:
+    return round(float(v), 6) if isinstance(v, int | float) and not isinstance(v, bool) else v
+
+
+def _mean(values: list[float]) -> float | None:
+    return sum(values) / len(values) if values else None
+
+
+def episode_costs(prop_dir: Path) -> list[tuple[int, float]]:
+    """Per propagated (non-seed) episode, its DTW cost divided by its frame count."""
+    import pyarrow.parquet as pq
+
+    segs_path, frames_path = prop_dir / "segments.parquet", prop_dir / "frame_labels.parquet"
+    if not segs_path.is_file() or not frames_path.is_file():
+        return []
+    segs = pq.read_table(segs_path, columns=["episode_index", "seed_episode", "dtw_cost"]).to_pylist()
+    eps = pq.read_table(frames_path, columns=["episode_index"]).column("episode_index").to_numpy()
+    import numpy as np
+
+    ids, counts = np.unique(eps, return_counts=True)
+    length = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+    seen: dict[int, float] = {}
+    for r in segs:
+        e = int(r["episode_index"])
+        if e in seen or r["dtw_cost"] is None or e == r["seed_episode"] or not length.get(e):
+            continue
+        seen[e] = float(r["dtw_cost"]) / length[e]
+    return sorted(seen.items())
+
+
+def speedups(comp_dir: Path, prop_dir: Path) -> list[tuple[int, int, float]]:
+    """Per compiled replica episode: (replica episode, source episode, source frames / replica frames)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    replicas, frames = comp_dir / "replicas.parquet", prop_dir / "frame_labels.parquet"
+    if not replicas.is_file() or not frames.is_file():
+        return []
+    t = pq.read_table(replicas, columns=["replica_episode", "source_episode"])
+    rep, src = t.column("replica_episode").to_numpy(), t.column("source_episode").to_numpy()
+    ids, first, counts = np.unique(rep, return_index=True, return_counts=True)
+    eps = pq.read_table(frames, columns=["episode_index"]).column("episode_index").to_numpy()
+    sids, scounts = np.unique(eps, return_counts=True)
+    source_len = dict(zip(sids.tolist(), scounts.tolist(), strict=True))
+    out = []
+    for r, f, n in zip(ids.tolist(), first.tolist(), counts.tolist(), strict=True):
+        s = int(src[f])
+        if source_len.get(s):
+            out.append((int(r), s, round(source_len[s] / n, 6)))
+    return out
+
+
+HIST_BIN = 0.5
+"""Width of the speed-up histogram's bins."""
+
+
+def histogram(values: list[float]) -> list[tuple[str, int]]:
+    """Counts of ``values`` in bins of :data:`HIST_BIN` (``"2.5-3.0"``), every bin from the lowest to
+    the highest present, empty ones included."""
+    import math
+
+    if not values:
+        return []
+    lo, hi = (math.floor(v / HIST_BIN) for v in (min(values), max(values)))
+    counts = dict.fromkeys(range(lo, hi + 1), 0)
+    for v in values:
+        counts[math.floor(v / HIST_BIN)] += 1
+    return [(f"{b * HIST_BIN:.1f}-{(b + 1) * HIST_BIN:.1f}", n) for b, n in counts.items()]
+
+
+def _csv(header: list[str], rows: list[tuple[Any, ...]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def write_metrics(data: Path, dataset: Path | None) -> dict[str, Any]:
+    """``DATA/metrics.json`` (per stage: frames, replicas, mean speed-up, K', precision fraction, DTW cost
+    per frame, frame accuracy where the dataset has ground-truth phases) and the plot tables
+    ``DATA/plots/speedup.csv`` (the histogram of the replicas' speed-ups) and ``DATA/plots/episode_cost.csv``. Only values
+    computed from the stage folders: two runs of the same outputs write the same bytes."""
+    data = Path(data)
+    doc = stage_metrics(data, dataset)
+    files = {
+        METRICS: json.dumps(doc, indent=2, sort_keys=True) + "\n",
+        SPEEDUP_PLOT: _csv(
+            ["speedup", "replicas"],
+            histogram(
+                [
+                    s
+                    for _, _, s in speedups(
+                        data / STAGES["compile"].folder, data / STAGES["propagate"].folder
+                    )
+                ]
+            ),
+        ),
+        COST_PLOT: _csv(
+            ["episode_index", "dtw_cost_per_frame"],
+            [(e, round(c, 6)) for e, c in episode_costs(data / STAGES["propagate"].folder)],
+        ),
+    }
+    for name, text in files.items():
+        target = data / name
+        if target.is_file() and target.read_text() == text:
+            continue
+        with atomic_path(target) as tmp:
+            tmp.write_text(text)
+    return doc
+
+
+# -- espada init ---------------------------------------------------------------------------------------
+GITIGNORE = """\
+/.espada-cache/
+/.prefect/
+.runs/
+.espada.lock
+"""
+"""What a project keeps out of git: memos, Prefect's home, run records (times and hosts: they stay on the
+machine that ran) and the data folder's lock. DVC adds its outputs itself; the metrics, the plots and a
+person's labels (``data/<name>/labels/``) are committed to git."""
+
+
+def _git(project: Path, *args: str) -> None:
+    proc = subprocess.run(["git", *args], cwd=project, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise ProjectError(f"git {' '.join(args)} (in {project}) failed: {proc.stderr.strip()}")
+
+
+def init_project(
+    project: Path, dataset: str | None, revision: str | None, episodes: str | None
+) -> dict[str, Any]:
+    """Make ``project`` a project for ``dataset`` (see the module docstring); returns what was done.
+
+    An existing ``params.yaml`` keeps its other sections (only ``dataset`` is set); an existing git
+    repository and ``.dvc/`` are kept. ``dataset=None`` makes a project for the built-in sample."""
+    from flows.dvc import person_inputs, render_dvc_yaml, run_dvc
+    from tasks.dataset.hub import resolve_dataset
+    from tasks.params import ParamsError, load_params, parse_params
+
+    project = Path(project).resolve()
+    project.mkdir(parents=True, exist_ok=True)
+    params_path = project / "params.yaml"
+    doc: dict[str, Any] = {}
+    if params_path.is_file():
+        load_params(params_path)  # a malformed file is reported before anything is changed
+        doc = yaml.safe_load(params_path.read_text()) or {}
+    section: dict[str, Any] = {}
+    if dataset is not None:
+        is_path = Path(dataset).expanduser().exists() or not _looks_like_repo_id(dataset)
+        if is_path:
+            resolve_dataset(dataset, revision)  # a missing folder or a revision on a folder: clear errors
+            rel = Path(dataset).expanduser().resolve()
+            try:
+                section["path"] = rel.relative_to(project).as_posix()
+            except ValueError:
+                section["path"] = str(rel)
+        else:
+            section["repo_id"] = dataset
+            if revision is not None:
+                section["revision"] = revision
+        if episodes is not None:
+            section["episodes"] = episodes
+    elif revision is not None or episodes is not None:
+        raise InputError("--revision and --episodes need a DATASET (the sample's size is sample.episodes)")
+    doc = {"dataset": section, **{k: v for k, v in doc.items() if k != "dataset"}}
+    defaults = Params().model_dump(mode="json")
+    for name, values in defaults.items():  # every section written out: DVC records what a stage reads
+        if name != "dataset":
+            doc.setdefault(name, values)
+    try:
+        params = parse_params(doc, str(params_path))
+    except ParamsError as exc:
+        raise ProjectError(str(exc)) from None
+    done: list[str] = []
+    if not (project / ".git").exists():
+        _git(project, "init", "-q")
+        done.append("git init")
+    if not (project / ".dvc").is_dir():
+        run_dvc(project, ["init", "-q"])
+        done.append("dvc init")
+    gi = project / ".gitignore"
+    text = gi.read_text() if gi.is_file() else ""
+    missing = [ln for ln in GITIGNORE.splitlines() if ln not in text.splitlines()]
+    if missing:
+        with atomic_path(gi) as tmp:
+            tmp.write_text(
+                text + ("" if not text or text.endswith("\n") else "\n") + "\n".join(missing) + "\n"
+            )
+    with atomic_path(params_path) as tmp:
+        tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
+    done.append(f"wrote {params_path.name}")
+    seed, keyframes = person_inputs(project, params)
+    with atomic_path(project / "dvc.yaml") as tmp:
+        tmp.write_text(render_dvc_yaml(params, seed, keyframes, project=project))
+    done.append("wrote dvc.yaml")
+    return {"project": str(project), "dataset": section or None, "done": done}
+
+
+def _looks_like_repo_id(text: str) -> bool:
+    from tasks.dataset.hub import REPO_ID
+
+    return bool(REPO_ID.match(text))

@@ -161,3 +161,27 @@ stages:
     - compile
     outs:
     - data/06_compile
+  metrics:
+    cmd: espada metrics --data data --truth data/01_sample
+    deps:
+    - data/04_seed_labels/manifest.json
+    - data/05_propagate
+    - data/06_compile/manifest.json
+    - data/06_compile/replicas.parquet
+    - data/01_sample/sim/phases.parquet
+    metrics:
+    - data/metrics.json:
+        cache: false
+    plots:
+    - data/plots/speedup.csv:
+        cache: false
+        x: replicas
+        y: speedup
+        template: bar_horizontal
+        title: speed-up of the compiled replicas (histogram)
+    - data/plots/episode_cost.csv:
+        cache: false
+        x: episode_index
+        y: dtw_cost_per_frame
+        template: bar_horizontal
+        title: DTW cost per frame of each propagated episode

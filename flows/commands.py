@@ -438,20 +438,56 @@ def lineage_cmd(
         bool, typer.Option("--verify", help="Recompute every hash; exit 1 at the first drift.")
     ] = False,
 ) -> None:
-    """The chain of stages back to the raw dataset: hashes, params, code, backend, inputs, times and machines."""
-    from flows.lineage import lineage, stale_code, verify
+    """The chain of stages back to the raw dataset: hashes, params, code, backend, inputs, times and machines.
 
+    In a DVC project also the dvc.lock entry that records the artefact and the git commit that
+    recorded it; --verify first pulls from the DVC remote what the chain reads and this checkout lacks,
+    and checks the folders against dvc.lock too.
+    """
+    from flows.lineage import (
+        dvc_drift,
+        dvc_entry,
+        fetch_missing,
+        lineage,
+        owning_folder,
+        source_of,
+        stale_code,
+        verify,
+    )
+
+    fetched = guarded(fetch_missing, path) if verify_ and Path(path).exists() else []
     nodes = guarded(lineage, path)
-    drifts = verify(nodes) if verify_ else []
+    drifts = [*verify(nodes), *guarded(dvc_drift, nodes)] if verify_ else []
     stale = stale_code(nodes)
+    owner = owning_folder(path)
+    entry = dvc_entry(owner) if owner is not None else None
+    source = source_of(nodes)
+    if fetched:
+        console.print(f"fetched from the DVC remote: {', '.join(fetched)}", soft_wrap=True, highlight=False)
     if as_json:
-        doc: dict[str, Any] = {"chain": [n.to_json() for n in nodes], "stale_code": stale}
+        doc: dict[str, Any] = {
+            "chain": [n.to_json() for n in nodes],
+            "stale_code": stale,
+            "dvc": entry,
+            "source": source,
+        }
         if verify_:
             doc["drift"] = [str(d) for d in drifts]
+            doc["fetched"] = fetched
         sys.stdout.write(json.dumps(doc, indent=2, default=str) + "\n")
     else:
         out = Console(soft_wrap=True, highlight=False)
         from rich.markup import escape
+
+        if source is not None:
+            where = source["repo_id"] or source["path"]
+            rev = f" revision {source['revision']}" if source["revision"] else ""
+            out.print(
+                f"[bold]source[/]  {escape(str(where))}{rev}  sha256 {source['sha256'][:16]} [{', '.join(source['parts'])}]"
+            )
+        if entry is not None:
+            commit = (entry["commit"] or "not committed yet")[:12]
+            out.print(f"[bold]dvc.lock[/]  stage {entry['stage']}, recorded in commit {commit}")
 
         for n in nodes:
             out.print(f"[bold]{n.stage}[/]  {n.path}  sha256 {(n.sha256 or '?')[:16]}")

@@ -257,3 +257,115 @@ def stale_code(nodes: Iterable[LineageNode]) -> list[str]:
         if m is not None and m.stage in STAGES and STAGES[m.stage].code_sha256 != m.code:
             out.append(m.stage)
     return out
+
+
+# -- the DVC side of an audit: which dvc.lock entry and commit recorded the artefact, its source -----------
+def dvc_entry(folder: Path) -> dict[str, Any] | None:
+    """The ``dvc.lock`` entry whose output is the stage folder ``folder``, with the git commit that
+    recorded it (the oldest commit whose ``dvc.lock`` holds that output hash; ``None`` while the entry
+    is not committed). ``None`` when no project ``dvc.lock`` records the folder."""
+    import subprocess
+
+    import yaml
+
+    root = project_root(Path(folder).parent)
+    lock_path = root / "dvc.lock"
+    if not lock_path.is_file():
+        return None
+    lock = yaml.safe_load(lock_path.read_text()) or {}
+    rel = (
+        Path(folder).resolve().relative_to(root).as_posix()
+        if Path(folder).resolve().is_relative_to(root)
+        else None
+    )
+    for name, entry in (lock.get("stages") or {}).items():
+        outs = entry.get("outs") or []
+        if not any(o.get("path") == rel for o in outs):
+            continue
+        md5 = next(o.get("md5") for o in outs if o.get("path") == rel)
+        proc = subprocess.run(
+            ["git", "log", "--format=%H", "-S", str(md5), "--", "dvc.lock"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        commits = proc.stdout.split() if proc.returncode == 0 else []
+        return {
+            "stage": name,
+            "project": str(root),
+            "commit": commits[-1] if commits else None,
+            "lock": entry,
+        }
+    return None
+
+
+def source_of(nodes: Iterable[LineageNode]) -> dict[str, Any] | None:
+    """The raw dataset the chain starts from: its origin (repo id, revision) and content hashes as the
+    first stage that read it recorded them."""
+    for node in nodes:
+        m = node.manifest
+        for ref in m.inputs if m is not None else ():
+            if (
+                ref.name == "dataset"
+                and STAGES.get(m.stage)
+                and STAGES[m.stage].input("dataset").upstream is None
+            ):
+                return {
+                    "repo_id": (ref.origin or {}).get("repo_id"),
+                    "revision": (ref.origin or {}).get("revision"),
+                    "path": ref.path,
+                    "parts": list(ref.parts),
+                    "sha256": ref.sha256,
+                    "read_by": m.stage,
+                }
+    return None
+
+
+def missing_upstream(nodes: Iterable[LineageNode]) -> list[Path]:
+    """Recorded inputs of the chain that are not on disk (an upstream folder not pulled yet)."""
+    out = []
+    for node in nodes:
+        for up in node.upstream:
+            if not Path(up).exists():
+                out.append(Path(up))
+    return out
+
+
+def fetch_missing(start: Path) -> list[str]:
+    """``dvc pull`` the outputs of ``dvc.lock`` that the chain behind ``start`` reads and this checkout
+    lacks (each pulled once, until the chain is whole); returns their paths."""
+    from flows.dvc import run_dvc
+
+    fetched: list[str] = []
+    for _ in range(len(STAGES) + 1):
+        missing = missing_upstream(lineage(start))
+        if not missing:
+            break
+        root = project_root(Path(start).resolve().parent)
+        todo = [p for p in missing if p.resolve().is_relative_to(root) and str(p) not in fetched]
+        if not todo:
+            break
+        run_dvc(root, ["pull", "-q", *(p.resolve().relative_to(root).as_posix() for p in todo)])
+        fetched += [str(p) for p in todo]
+    return fetched
+
+
+def dvc_drift(nodes: Iterable[LineageNode]) -> list[Drift]:
+    """Stage folders of the chain whose content is not what ``dvc.lock`` records (``dvc status``)."""
+    from flows.dvc import run_dvc
+
+    found: list[Drift] = []
+    entries = [(n, dvc_entry(n.path)) for n in nodes if n.manifest is not None]
+    by_root: dict[str, list[str]] = {}
+    for _, e in entries:
+        if e is not None:
+            by_root.setdefault(e["project"], []).append(e["stage"])
+    import json
+
+    for root, stages in by_root.items():
+        status = json.loads(run_dvc(Path(root), ["status", "--json", *stages]) or "{}")
+        for stage, changes in status.items():
+            if changes != ["always changed"]:
+                found.append(Drift(f"dvc.lock stage {stage!r}", stage, None, None, f"dvc status: {changes}"))
+    return found

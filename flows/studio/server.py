@@ -370,12 +370,15 @@ class Studio:
         return out | ({"dvc_yaml": self.refresh_dvc_yaml()} if mode != "reviewed" else {})
 
     def refresh_dvc_yaml(self) -> str:
-        """After a seed or keyframe change in the project's own data folder: ``dvc.yaml`` names it too
-        (:func:`flows.dvc.refresh_dvc_yaml`); elsewhere (a user dataset's ``data/<name>/``, which the
-        sample pipeline's ``dvc.yaml`` does not describe) nothing to do."""
+        """After a seed or keyframe change in the data folder of the project's pipeline (``data/``, or
+        ``data/<name>/`` of the dataset ``params.yaml`` names, see ``espada init``): ``dvc.yaml`` names
+        it too (:func:`flows.dvc.refresh_dvc_yaml`); elsewhere (another dataset's folder, which the
+        project's ``dvc.yaml`` does not describe) nothing to do."""
         from flows.dvc import refresh_dvc_yaml
+        from flows.project import data_folder
 
-        if Path(self.paths.data).resolve() != Path(self.paths.project).resolve() / "data":
+        mine = Path(self.paths.project).resolve() / data_folder(self.params)
+        if Path(self.paths.data).resolve() != mine:
             return "left alone"
         return refresh_dvc_yaml(Path(self.paths.project), self.params)
 

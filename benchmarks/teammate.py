@@ -8,35 +8,147 @@ Alice clones this repository (HEAD) into a temporary folder, runs the sample pip
 ``dvc.lock`` and ``dvc push``es to the default remote, which sits beside the clones. Bob, in a sibling
 folder, runs the README's three commands; the script times each, checks that no stage ran (every stage
 ``Cached``) and that both ``dvc.lock`` files are byte-identical. Results: ``benchmarks/results/teammate.json``.
+
+    .venv/bin/python benchmarks/teammate.py --g1
+
+The same on a user dataset project over a real S3 API: the G1 subset (``tests/data/g1_pick_bottle``)
+under ``HF_LEROBOT_HOME/my-lab/g1_pick_bottle``, Alice's project made by ``espada init my-lab/g1_pick_bottle
+--episodes 1,2``, a DVC remote on moto's S3 server on 127.0.0.1 (started and stopped here), and Bob with
+his own copy of the dataset under the same repo id. Target: Bob's ``espada run`` under 3 s. Results:
+``benchmarks/results/teammate_g1_s3.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import shutil
+import socket
 import subprocess
+import sys
 import tempfile
+import time
+import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 
 import yaml
-from clone_env import BIN, timed
+from clone_env import BIN, env_for, timed
 
 ROOT = Path(__file__).resolve().parents[1]
 GIT = ["git", "-c", "user.email=bench@espada", "-c", "user.name=bench"]
+G1_REPO = "my-lab/g1_pick_bottle"
 
 
 def folder_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+@contextlib.contextmanager
+def s3_server() -> Iterator[str]:
+    """moto's S3 API server on a free 127.0.0.1 port (``moto[server]``), stopped by its pid."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(200):
+            try:
+                urllib.request.urlopen(url, timeout=2).read()
+                break
+            except OSError:
+                time.sleep(0.3)
+        else:
+            raise RuntimeError(f"moto server did not answer on {url}")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def g1_round_trip(out: Path) -> int:
+    """Alice and Bob on the G1 project over S3 (see the module docstring)."""
+    espada, dvc = str(BIN / "espada"), str(BIN / "dvc")
+    side = Path(tempfile.mkdtemp(prefix="espada-teammate-g1-"))
+    os.environ.update(
+        AWS_ACCESS_KEY_ID="bench", AWS_SECRET_ACCESS_KEY="bench", AWS_DEFAULT_REGION="us-east-1"
+    )
+    try:
+        with s3_server() as url:
+            import boto3
+
+            boto3.client("s3", endpoint_url=url).create_bucket(Bucket="lab")
+            for who in ("alice", "bob"):
+                shutil.copytree(ROOT / "tests" / "data" / "g1_pick_bottle", side / f"{who}-home" / G1_REPO)
+            alice, bob = side / "alice", side / "bob"
+            os.environ["HF_LEROBOT_HOME"] = str(side / "alice-home")
+            subprocess.run(
+                [espada, "init", G1_REPO, str(alice), "--episodes", "1,2"],
+                check=True,
+                env=env_for(alice.parent),
+            )
+            subprocess.run([dvc, "remote", "add", "-d", "lab", "s3://lab/espada"], cwd=alice, check=True)
+            subprocess.run([dvc, "remote", "modify", "lab", "endpointurl", url], cwd=alice, check=True)
+            print("alice: espada run (G1 episodes 1,2) ...", flush=True)
+            scratch, _ = timed([espada, "run"], alice)
+            subprocess.run([*GIT, "add", "-A"], cwd=alice, check=True)
+            subprocess.run([*GIT, "commit", "-qm", "G1 pipeline"], cwd=alice, check=True)
+            push, _ = timed([dvc, "push", "-q"], alice)
+            os.environ["HF_LEROBOT_HOME"] = str(side / "bob-home")
+            clone, _ = timed(["git", "clone", "-q", str(alice), str(bob)], side, alice)
+            pull, _ = timed([dvc, "pull", "-q"], bob)
+            rerun, text = timed([espada, "run", "--json"], bob)
+            repro, repro_out = timed([dvc, "repro"], bob)
+            record = json.loads(text)
+            states = {s["stage"]: s["state"] for s in record["stages"]}
+            if set(states.values()) - {"Cached", "Skipped"}:
+                raise RuntimeError(f"bob's espada run recomputed stages: {states}")
+            ran = [ln for ln in repro_out.splitlines() if ln.startswith("Running stage")]
+            result = {
+                "head": subprocess.run(
+                    ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+                ).stdout.strip(),
+                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                "dataset": f"{G1_REPO} (tests/data/g1_pick_bottle), episodes 1,2",
+                "remote": "S3 API (moto server on 127.0.0.1)",
+                "alice_seconds": {"espada run from scratch": round(scratch, 2), "dvc push": round(push, 2)},
+                "bob_seconds": {
+                    "git clone": round(clone, 2),
+                    "dvc pull": round(pull, 2),
+                    "espada run": round(rerun, 2),
+                    "dvc repro": round(repro, 2),
+                },
+                "bob_states": states,
+                "bob_dvc_repro_ran": ran,
+                "dvc_lock_identical": (alice / "dvc.lock").read_bytes() == (bob / "dvc.lock").read_bytes(),
+                "bob_espada_run_under_3s": rerun < 3.0,
+            }
+    finally:
+        shutil.rmtree(side, ignore_errors=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    print(f"-> {out}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=50, help="sample.episodes (default 50, the project's)")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "teammate.json")
+    ap.add_argument("--g1", action="store_true", help="the G1 subset as a project, over an S3 API remote")
+    ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
+    if args.g1:
+        return g1_round_trip(args.out or ROOT / "benchmarks" / "results" / "teammate_g1_s3.json")
+    args.out = args.out or ROOT / "benchmarks" / "results" / "teammate.json"
     espada, dvc = str(BIN / "espada"), str(BIN / "dvc")
     side = Path(tempfile.mkdtemp(prefix="espada-teammate-"))
     try:

@@ -215,6 +215,10 @@ def run(
                 from tasks.contract import cache_db
 
                 write_source(cfg.data / SOURCE, root, origin, p, cache_db(cfg.project))
+            if cfg.is_dvc_pipeline and cfg.record_dvc:
+                from flows.dvc import refresh_dvc_yaml
+
+                refresh_dvc_yaml(cfg.project, p)  # a seed saved by hand, another espada: dvc.yaml follows
             plan = guarded(plan_run, cfg, p)
             if plan.up_to_date and not always_flow and not os.environ.get("PREFECT_API_URL"):
                 record = _no_op_run(cfg, plan, t0)

@@ -148,8 +148,13 @@ def dvc_yaml(
             elif inp.upstream in ran:
                 args.append(f"{inp.option} {ran[inp.upstream]}")
                 upstream.append(ran[inp.upstream])
-        if user and spec.subset and params.dataset.episodes is not None:
-            args.append("--episodes ${dataset.episodes}")
+        if user and spec.subset and params.dataset.episode_list is not None:
+            if name == "seed_labels":  # the seed episode of the subset, as espada run takes it
+                from flows.plan import seed_episode_of
+
+                args.append(f"--episodes {seed_episode_of(params.dataset.episode_list, params)}")
+            else:
+                args.append("--episodes ${dataset.episodes}")
         args += [f"--out {out}", f"--params {params_file}"]
         if not files_as_deps:
             args.append(f"{CODE_OPTION} {spec.code_sha256}")

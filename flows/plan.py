@@ -177,15 +177,21 @@ def stage_episodes(cfg: RunConfig, params: Params, stage: str) -> list[int] | No
         return None
     if stage != "seed_labels":
         return list(cfg.episodes)
+    return [seed_episode_of(cfg.episodes, params)]
+
+
+def seed_episode_of(episodes: Sequence[int], params: Params) -> int:
+    """The episode seed_labels segments in a run of the subset ``episodes``: the configured one, which
+    must be in the subset, or the subset's first (``dvc.yaml`` of a project dataset names it too)."""
     seed = params.seed_labels.seed_episode
     if seed is None:
-        return [min(cfg.episodes)]
-    if seed not in cfg.episodes:
+        return min(episodes)
+    if seed not in episodes:
         raise InputError(
-            f"seed_labels.seed_episode {seed} is not among --episodes {list(cfg.episodes)}; pass "
+            f"seed_labels.seed_episode {seed} is not among --episodes {list(episodes)}; pass "
             f"--seed_labels.seed_episode=N for one of them"
         )
-    return [seed]
+    return seed
 
 
 def plan_run(cfg: RunConfig, params: Params) -> RunPlan:

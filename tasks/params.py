@@ -511,6 +511,17 @@ class DatasetParams(_Section):
         return self.repo_id or self.path
 
     @property
+    def episode_list(self) -> list[int] | None:
+        """:attr:`episodes` as indices (``"1,4-6"`` -> ``[1, 4, 5, 6]``)."""
+        if self.episodes is None:
+            return None
+        out: list[int] = []
+        for part in self.episodes.split(","):
+            a, _, b = part.partition("-")
+            out.extend(range(int(a), int(b or a) + 1))
+        return out
+
+    @property
     def name(self) -> str | None:
         """The data folder's name under ``data/``: the repo id's or the path's last part."""
         spec = self.spec

@@ -83,6 +83,9 @@ def test_init_makes_a_project_whose_dvc_yaml_names_the_dataset_by_identity(
         f"{DATA}/04_seed_labels",
     ]
     assert f"{DATA}/{SOURCE}/videos.sha256" in stages["compile"]["deps"]
+    assert " --episodes 1 " in stages["seed_labels"]["cmd"], (
+        "the subset's seed episode, as espada run takes it"
+    )
     # outside the checkout: no source files as deps, the installed code's hash in the command
     assert not any(d.startswith("tasks/") for s in stages.values() for d in s.get("deps", []))
     assert f"{CODE_OPTION} {STAGES['propagate'].code_sha256}" in prop["cmd"]

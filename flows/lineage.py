@@ -305,12 +305,10 @@ def source_of(nodes: Iterable[LineageNode]) -> dict[str, Any] | None:
     first stage that read it recorded them."""
     for node in nodes:
         m = node.manifest
-        for ref in m.inputs if m is not None else ():
-            if (
-                ref.name == "dataset"
-                and STAGES.get(m.stage)
-                and STAGES[m.stage].input("dataset").upstream is None
-            ):
+        if m is None or m.stage not in STAGES:
+            continue
+        for ref in m.inputs:
+            if ref.name == "dataset" and STAGES[m.stage].input("dataset").upstream is None:
                 return {
                     "repo_id": (ref.origin or {}).get("repo_id"),
                     "revision": (ref.origin or {}).get("revision"),

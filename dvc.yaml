@@ -170,17 +170,14 @@ stages:
     - data/06_compile/replicas.parquet
     - data/01_sample/sim/phases.parquet
     metrics:
-    - data/metrics.json:
-        cache: false
+    - data/metrics.json
     plots:
     - data/plots/speedup.csv:
-        cache: false
         x: replicas
         y: speedup
         template: bar_horizontal
         title: speed-up of the compiled replicas (histogram)
     - data/plots/episode_cost.csv:
-        cache: false
         x: episode_index
         y: dtw_cost_per_frame
         template: bar_horizontal

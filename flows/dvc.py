@@ -177,11 +177,10 @@ def dvc_yaml(
             f"{ran['compile']}/replicas.parquet",
         ]
         + ([] if user else [f"{raw}/sim/phases.parquet"]),
-        "metrics": [{f"{data}/{METRICS}": {"cache": False}}],
+        "metrics": [f"{data}/{METRICS}"],
         "plots": [
             {
                 f"{data}/{SPEEDUP_PLOT}": {
-                    "cache": False,
                     "x": "replicas",
                     "y": "speedup",
                     "template": "bar_horizontal",
@@ -190,7 +189,6 @@ def dvc_yaml(
             },
             {
                 f"{data}/{COST_PLOT}": {
-                    "cache": False,
                     "x": "episode_index",
                     "y": "dtw_cost_per_frame",
                     "template": "bar_horizontal",

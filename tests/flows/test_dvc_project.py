@@ -89,7 +89,7 @@ def test_init_makes_a_project_whose_dvc_yaml_names_the_dataset_by_identity(
     # outside the checkout: no source files as deps, the installed code's hash in the command
     assert not any(d.startswith("tasks/") for s in stages.values() for d in s.get("deps", []))
     assert f"{CODE_OPTION} {STAGES['propagate'].code_sha256}" in prop["cmd"]
-    assert stages["metrics"]["metrics"] == [{f"{DATA}/metrics.json": {"cache": False}}]
+    assert stages["metrics"]["metrics"] == [f"{DATA}/metrics.json"]
 
 
 def test_init_inside_an_existing_project_keeps_its_params(tmp_path: Path, home: Path) -> None:

@@ -99,14 +99,14 @@ def test_second_repro_runs_nothing(project_b: Path) -> None:
 
 def test_rho_change_reruns_only_propagate_and_compile(project_b: Path) -> None:
     write_params(project_b / "params.yaml", {**TINY_PARAMS, "propagate": {"rho": 0.1}})
-    assert ran_stages(run_dvc("repro", cwd=project_b).stdout) == ["propagate", "compile"]
+    assert ran_stages(run_dvc("repro", cwd=project_b).stdout) == ["propagate", "compile", "metrics"]
 
 
 def test_dvc_exp_run_sets_a_parameter_the_dvc_way(project_b: Path) -> None:
     """`dvc exp run -S propagate.rho=0.15` (DVC's own override convention, as the README documents):
     only propagate and compile rerun, the manifest records the value, the experiment is listed."""
     proc = run_dvc("exp", "run", "-S", "propagate.rho=0.15", cwd=project_b)
-    assert ran_stages(proc.stdout) == ["propagate", "compile"]
+    assert ran_stages(proc.stdout) == ["propagate", "compile", "metrics"]
     assert read_manifest(project_b / "data" / "05_propagate").params["propagate"]["rho"] == 0.15
     assert load_params(project_b / "params.yaml").propagate.rho == 0.15
     shown = json.loads(run_dvc("exp", "show", "--json", cwd=project_b).stdout)

@@ -143,12 +143,12 @@ def test_a_seed_saved_in_the_project_data_folder_reaches_dvc_yaml(g1: Path, tmp_
 
     project = write_project(tmp_path / "project", G1_ENTITIES)
     params = load_params(project / "params.yaml")
-    (project / "dvc.yaml").write_text(render_dvc_yaml(params))
+    (project / "dvc.yaml").write_text(render_dvc_yaml(params, project=project))
     studio = Studio(StudioPaths.make(g1, None, project / "data", project), score_on_start=False)
     assert studio.save_labels(1, {"mode": "seed", "segments": segs(EP1)})["dvc_yaml"] == "updated"
     stage = yaml.safe_load((project / "dvc.yaml").read_text())["stages"]["seed_labels"]
     assert "--manual data/labels/seed" in stage["cmd"] and "data/labels/seed" in stage["deps"]
-    assert (project / "dvc.yaml").read_text() == render_dvc_yaml(params, person_seed=True)
+    assert (project / "dvc.yaml").read_text() == render_dvc_yaml(params, person_seed=True, project=project)
     assert studio.save_labels(2, {"mode": "add_seed", "segments": segs(EP2)})["dvc_yaml"] == "current"
     (project / "dvc.yaml").write_text((project / "dvc.yaml").read_text() + "# mine\n")
     assert studio.save_labels(2, {"mode": "remove_seed"})["dvc_yaml"] == "left alone"

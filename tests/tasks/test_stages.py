@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_dvc_yaml_is_generated_from_the_declarations() -> None:
     doc = dvc_yaml(load_params(ROOT / "params.yaml"))
     assert list(doc["stages"])[-1] == "metrics", "the metrics stage (DVC metrics and plots) comes last"
-    assert doc["stages"]["metrics"]["metrics"] == [{"data/metrics.json": {"cache": False}}]
+    assert doc["stages"]["metrics"]["metrics"] == ["data/metrics.json"]
     for name, stage in doc["stages"].items():
         if name == "metrics":
             continue

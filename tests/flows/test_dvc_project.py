@@ -218,7 +218,8 @@ def test_g1_project_run_repro_params_edit_experiment_seed_and_lineage(
     n = studio.lengths[1]
     thirds = [(0, n // 3, "casual"), (n // 3, 2 * n // 3, "precision"), (2 * n // 3, n, "casual")]
     body = {"mode": "seed", "segments": [{"start": a, "end": b, "label": c} for a, b, c in thirds]}
-    assert studio.save_labels(1, body)["dvc_yaml"] == "updated"
+    saved = studio.save_labels(1, body)
+    assert saved["dvc_yaml"] == "updated", (project / "dvc.yaml").read_text()
     status = dvc("status", "--json", cwd=project).stdout
     assert "seed_labels" in json.loads(status), status
     repro = dvc("repro", cwd=project).stdout

@@ -191,6 +191,9 @@ def run(
     overrides = overrides_from(ctx)
     params_path = _params_path(project, params)
     p = load(params_path, overrides)  # exits 2 naming the key, before any stage or server starts
+    dataset, revision, episodes, data, declared = _project_dataset(
+        project, p, dataset, revision, episodes, data
+    )
     root, origin = _resolve(dataset, revision)
     from flows.plan import RunConfig, check_data_folder, plan_run
     from tasks.locks import data_lock
@@ -207,6 +210,7 @@ def run(
         overrides,
         workers,
         origin,
+        declared,
     )
     if (user_dataset := cfg.dataset) is not None:  # its metadata (empty, binary) before anything starts
         from tasks.dataset.reader import DatasetReader
@@ -215,6 +219,15 @@ def run(
     guarded(check_data_folder, cfg.data, cfg.dataset)  # before the lock: nothing written before a refusal
     try:
         with data_lock(cfg.data, wait):
+            if declared and root is not None:
+                from flows.project import SOURCE, write_source
+                from tasks.contract import cache_db
+
+                write_source(cfg.data / SOURCE, root, origin, p, cache_db(cfg.project))
+            if cfg.is_dvc_pipeline and cfg.record_dvc:
+                from flows.dvc import refresh_dvc_yaml
+
+                refresh_dvc_yaml(cfg.project, p)  # a seed saved by hand, another espada: dvc.yaml follows
             plan = guarded(plan_run, cfg, p)
             if plan.up_to_date and not always_flow and not os.environ.get("PREFECT_API_URL"):
                 record = _no_op_run(cfg, plan, t0)
@@ -241,6 +254,37 @@ def run(
     _print_train_command(record.get("final"))
     if as_json:
         sys.stdout.write(json.dumps(record, indent=2, default=str) + "\n")
+
+
+def _project_dataset(
+    project: Path,
+    p: Any,
+    dataset: str | None,
+    revision: str | None,
+    episodes: str | None,
+    data: Path | None,
+) -> tuple[str | None, str | None, str | None, Path | None, bool]:
+    """The run's dataset, revision, episodes and data folder, taking ``params.yaml``'s ``dataset``
+    section (``espada init``) for what the command line leaves out; the last value says whether the
+    run is exactly that declared dataset and subset (the project's ``dvc.yaml`` pipeline)."""
+    ds = p.dataset
+    if ds.spec is None:
+        return dataset, revision, episodes, data, False
+    declared_spec = ds.spec if ds.repo_id else str(Path(project, ds.spec))
+    if dataset is None:
+        dataset, revision = declared_spec, ds.revision if revision is None else revision
+    if episodes is None and dataset == declared_spec:
+        episodes = ds.episodes
+    default_data = Path(project) / "data" / str(ds.name)
+    same = (
+        dataset == declared_spec
+        and revision == ds.revision
+        and parse_episodes(episodes) == parse_episodes(ds.episodes)
+        and (data is None or data.resolve() == default_data.resolve())
+    )
+    if data is None and same:
+        data = default_data
+    return dataset, revision, episodes, data, same
 
 
 def _print_train_command(compiled: str | None) -> None:
@@ -314,6 +358,7 @@ def _flow_run(cfg: Any, runner: str, workers: int, dask_address: str | None, t0:
             overrides=list(cfg.overrides),
             workers=cfg.workers,
             origin=dict(cfg.origin) or None,
+            project_dataset=cfg.project_dataset,
         )
     except (EspadaError, DvcError) as exc:
         if isinstance(exc, Busy):
@@ -417,21 +462,58 @@ def lineage_cmd(
         bool, typer.Option("--verify", help="Recompute every hash; exit 1 at the first drift.")
     ] = False,
 ) -> None:
-    """The chain of stages back to the raw dataset: hashes, params, code, backend, inputs, times and machines."""
-    from flows.lineage import lineage, stale_code, unverifiable, verify
+    """The chain of stages back to the raw dataset: hashes, params, code, backend, inputs, times and machines.
 
+    In a DVC project also the dvc.lock entry that records the artefact and the git commit that
+    recorded it; --verify first pulls from the DVC remote what the chain reads and this checkout lacks,
+    and checks the folders against dvc.lock too.
+    """
+    from flows.lineage import (
+        dvc_drift,
+        dvc_entry,
+        fetch_missing,
+        lineage,
+        owning_folder,
+        source_of,
+        stale_code,
+        unverifiable,
+        verify,
+    )
+
+    fetched = guarded(fetch_missing, path) if verify_ and Path(path).exists() else []
     nodes = guarded(lineage, path)
-    drifts = verify(nodes) if verify_ else []
+    drifts = [*verify(nodes), *guarded(dvc_drift, nodes)] if verify_ else []
     stale = stale_code(nodes)
+    owner = owning_folder(path)
+    entry = dvc_entry(owner) if owner is not None else None
+    source = source_of(nodes)
+    if fetched:
+        console.print(f"fetched from the DVC remote: {', '.join(fetched)}", soft_wrap=True, highlight=False)
     if as_json:
-        doc: dict[str, Any] = {"chain": [n.to_json() for n in nodes], "stale_code": stale}
+        doc: dict[str, Any] = {
+            "chain": [n.to_json() for n in nodes],
+            "stale_code": stale,
+            "dvc": entry,
+            "source": source,
+        }
         if verify_:
             doc["drift"] = [str(d) for d in drifts]
             doc["unverifiable"] = unverifiable(nodes)
+            doc["fetched"] = fetched
         sys.stdout.write(json.dumps(doc, indent=2, default=str) + "\n")
     else:
         out = Console(soft_wrap=True, highlight=False)
         from rich.markup import escape
+
+        if source is not None:
+            where = source["repo_id"] or source["path"]
+            rev = f" revision {source['revision']}" if source["revision"] else ""
+            out.print(
+                f"[bold]source[/]  {escape(str(where))}{rev}  sha256 {source['sha256'][:16]} [{', '.join(source['parts'])}]"
+            )
+        if entry is not None:
+            commit = (entry["commit"] or "not committed yet")[:12]
+            out.print(f"[bold]dvc.lock[/]  stage {entry['stage']}, recorded in commit {commit}")
 
         for n in nodes:
             out.print(f"[bold]{n.stage}[/]  {n.path}  sha256 {(n.sha256 or '?')[:16]}")
@@ -580,8 +662,9 @@ def dvc_yaml_cmd(
     from tasks.atomic import write_text
 
     params_path = _params_path(project, params)
-    person, drawn = person_inputs(Path(project))
-    text = render_dvc_yaml(load(params_path), person_seed=person, person_keyframes=drawn)
+    params_doc = load(params_path)
+    person, drawn = person_inputs(Path(project), params_doc)
+    text = render_dvc_yaml(params_doc, person_seed=person, person_keyframes=drawn, project=Path(project))
     target = Path(project) / "dvc.yaml"
     code = Path(project) / STAGE_CODE
     if check:
@@ -635,3 +718,71 @@ def push_cmd(
         return
     url = guarded(push_compiled, folder, repo_id, private=private, branch=branch, license=license)
     console.print(f"pushed {folder} -> {url}")
+
+
+def init_cmd(
+    dataset: Annotated[
+        str | None,
+        typer.Argument(help="Hub repo id (user/name) or dataset folder; omit for the built-in sample."),
+    ] = None,
+    directory: Annotated[
+        Path, typer.Argument(help="Project folder (made if missing; default: here).")
+    ] = Path("."),
+    revision: RevisionOpt = None,
+    episodes: EpisodesOpt = None,
+) -> None:
+    """Make a project for a dataset: git repo, .dvc/, params.yaml naming the dataset, and its dvc.yaml.
+
+    Then `espada run`, `dvc repro`, `dvc exp run -S ...` and `dvc push`/`pull` there are one pipeline.
+    Inside an existing project it sets params.yaml's dataset section and regenerates dvc.yaml.
+    """
+    from flows.project import init_project
+
+    if episodes is not None:
+        parse_episodes(episodes)  # a malformed subset is reported before anything is written
+    done = guarded(init_project, directory, dataset, revision, episodes)
+    for step in done["done"]:
+        console.print(f"  {step}")
+    what = done["dataset"] or "the built-in sample"
+    console.print(f"project {done['project']}: {what}; next: espada run (or dvc repro)", soft_wrap=True)
+
+
+def dataset_id_cmd(
+    out: Annotated[Path, typer.Option("--out", help="Identity folder (data/<name>/00_source).")],
+    params: Annotated[Path, typer.Option("--params", help="params.yaml naming the dataset.")] = Path(
+        "params.yaml"
+    ),
+) -> None:
+    """Write the identity of params.yaml's dataset: repo id/revision/path and a hash per part stages read.
+
+    dvc.yaml's `source` stage (always run by dvc repro; the hashes are memoised): the stages depend on
+    these files instead of on a copy of the dataset.
+    """
+    from flows.project import write_source
+    from tasks.contract import cache_db
+
+    p = load(params)
+    if p.dataset.spec is None:
+        fail(InputError(f"{params}: no dataset section naming a repo_id or path (see espada init)"))
+    project = Path(params).resolve().parent
+    spec = p.dataset.repo_id or str(project / str(p.dataset.path))
+    root, origin = _resolve(spec, p.dataset.revision)
+    assert root is not None
+    changed = guarded(write_source, out, root, origin, p, cache_db(project))
+    console.print(f"{out}: {'written' if changed else 'unchanged'} ({spec})")
+
+
+def metrics_cmd(
+    data: Annotated[Path, typer.Option("--data", help="Data folder holding the stage folders.")],
+    truth: Annotated[
+        Path | None,
+        typer.Option(
+            "--truth", help="Dataset with ground-truth phases (sim/phases.parquet) for frame accuracy."
+        ),
+    ] = None,
+) -> None:
+    """Write DATA/metrics.json and DATA/plots/*.csv from the stage folders (dvc.yaml's metrics stage)."""
+    from flows.project import METRICS, write_metrics
+
+    doc = guarded(write_metrics, data, truth)
+    console.print(f"wrote {Path(data) / METRICS}: {', '.join(doc) or 'no stage output yet'}")

@@ -26,6 +26,7 @@ from flows.cli_common import (
     RevisionOpt,
     WorkersOpt,
     console,
+    fail,
     guarded,
     load,
     overrides_from,
@@ -119,11 +120,21 @@ def run_from_cli(
     force: bool,
     revision: str | None,
     overrides: list[str],
+    code: str | None = None,
 ) -> Any:
     from tasks.contract import run_stage
     from tasks.dataset.hub import resolve_dataset
+    from tasks.errors import InputError
     from tasks.execution import execution
 
+    installed = STAGES[stage].code_sha256
+    if code is not None and code != installed:
+        fail(
+            InputError(
+                f"--code-sha256 {code[:16]}: this command was generated for other code of stage {stage!r} "
+                f"than the installed espada's ({installed[:16]}); regenerate dvc.yaml with 'espada dvc-yaml'"
+            )
+        )
     p = load(params, overrides)
     inputs: dict[str, Path | None] = {}
     origins: dict[str, dict[str, str]] = {}
@@ -182,6 +193,7 @@ def _command(spec: Stage) -> Any:
             kwargs.pop("force"),
             kwargs.pop("revision", None),
             overrides_from(ctx),
+            kwargs.pop("code_sha256"),
         )
 
     params = [
@@ -195,6 +207,18 @@ def _command(spec: Stage) -> Any:
             "force",
             Annotated[bool, typer.Option("--force", help="Run even when the output is up to date.")],
             False,
+        ),
+        option_parameter(
+            "code_sha256",
+            Annotated[
+                str | None,
+                typer.Option(
+                    "--code-sha256",
+                    help="Refuse to run unless the stage's installed code has this hash (dvc.yaml of a "
+                    "project outside the checkout records the code it was generated for this way).",
+                ),
+            ],
+            None,
         ),
     ]
     body.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]

@@ -23,7 +23,7 @@ import yaml
 from typer.testing import CliRunner
 
 from flows.cli import app
-from flows.dvc import CODE_OPTION, dvc_yaml
+from flows.dvc import CODE_OPTION, STAGE_CODE, dvc_yaml
 from flows.project import SOURCE, part_file, write_source
 from tasks.params import load_params
 from tasks.stages import STAGES
@@ -151,7 +151,9 @@ def test_the_sample_pipeline_outside_the_checkout_depends_on_no_source_file(tmp_
         if name in STAGES:
             assert stage["cmd"].endswith(f"{CODE_OPTION} {STAGES[name].code_sha256}")
     inside = dvc_yaml(load_params(None), project=Path(__file__).resolve().parents[2])
-    assert "tasks/stages.py" in inside["stages"]["propagate"]["deps"]
+    assert "tasks/propagate/stage.py" in inside["stages"]["propagate"]["deps"]
+    assert {STAGE_CODE: ["propagate"]} in inside["stages"]["propagate"]["params"]
+    assert not any(STAGE_CODE in str(p) for s in doc["stages"].values() for p in s.get("params", []))
 
 
 # -- the pipeline on the G1 subset as a project (slow) --------------------------------------------------

@@ -204,9 +204,11 @@ def test_a_stage_reads_its_own_sections_and_imports_of_params() -> None:
 
 def test_dvc_depends_on_the_stage_code_file_not_the_shared_modules() -> None:
     stages = dvc_yaml(Params())["stages"]
+    assert set(STAGES) & set(stages), "no pipeline stage in dvc.yaml"
     for name, stage in stages.items():
-        assert not {p.as_posix() for p in identity.SHARED_FILES} & set(stage["deps"]), name
-        assert {STAGE_CODE: [name]} in stage["params"]
+        assert not {p.as_posix() for p in identity.SHARED_FILES} & set(stage.get("deps", [])), name
+        if name in STAGES:  # the project's own steps (the dataset's identity, the metrics) run no stage code
+            assert {STAGE_CODE: [name]} in stage["params"]
     committed = (ROOT / STAGE_CODE).read_text()
     assert committed == render_stage_code(), f"{STAGE_CODE} is stale: run `espada dvc-yaml`"
     assert yaml.safe_load(committed) == {n: s.interface_sha256 for n, s in STAGES.items()}

@@ -35,6 +35,7 @@ from flows.cli_common import (
     parse_episodes,
     set_verbose,
 )
+from flows.server_cli import server_app
 from flows.stage_cli import stage_app
 from flows.studio.command import studio_cmd
 from tasks.errors import InputError
@@ -49,6 +50,7 @@ app.add_typer(stage_app, name="stage")
 app.add_typer(sample_app, name="sample")
 app.add_typer(evaluate_app, name="evaluate")
 app.add_typer(plot_app, name="plot")
+app.add_typer(server_app, name="server")
 app.command("run", context_settings=EXTRA_ARGS)(commands.run)
 app.command("flow", context_settings=EXTRA_ARGS)(commands.flow_cmd)
 app.command("lineage")(commands.lineage_cmd)

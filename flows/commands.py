@@ -67,6 +67,13 @@ def prefect_env(project: Path) -> None:
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
     os.environ.setdefault("DVC_NO_ANALYTICS", "1")
     logging.getLogger("httpx").setLevel(logging.WARNING)
+    if not os.environ.get("PREFECT_API_URL"):  # `espada server start`'s server, when it answers
+        from flows.server_cli import running_server_url
+
+        url = running_server_url(project)
+        if url:
+            os.environ["PREFECT_API_URL"] = url
+            log.info("reusing the project's Prefect server at %s (espada server status)", url)
 
 
 def _params_path(project: Path, params: Path | None) -> Path | None:
@@ -279,12 +286,19 @@ def _no_op_run(cfg: Any, plan: Any, t0: float) -> dict[str, Any]:
 
 
 def _with_timing(
-    record: dict[str, Any], t0: float, t_flow: float, prefect: float | None, done: float
+    record: dict[str, Any],
+    t0: float,
+    t_flow: float,
+    prefect: float | None,
+    done: float,
+    server_s: float | None = None,
 ) -> dict[str, Any]:
     record["timing"] = {
         "process_to_command": round(t0 - record["process_started"], 3),
         "command_to_flow_call": round(t_flow - t0, 3),
         "prefect_startup": None if prefect is None else round(prefect, 3),
+        "temporary_server": server_s is not None,
+        "server_startup": None if server_s is None else round(server_s, 3),
         "flow_body": round(record["finished"] - record["started"], 3),
         "flow_shutdown": round(done - record["finished"], 3),
         "total": round(done - record["process_started"], 3),
@@ -297,6 +311,7 @@ def _flow_run(cfg: Any, runner: str, workers: int, dask_address: str | None, t0:
     task_runner = _runner(runner, workers, dask_address)
     t_server = time.time()
     server = start_temporary_server()
+    server_s = None if server is None else time.time() - t_server
     from flows.dvc import DvcError
     from flows.pipeline import pipeline_flow
 
@@ -322,7 +337,7 @@ def _flow_run(cfg: Any, runner: str, workers: int, dask_address: str | None, t0:
     finally:
         stop_temporary_server(server)
     prefect = (record["started"] - t_flow) + (t_flow - t_server)
-    return _with_timing(record, t0, t_server, prefect, time.time())
+    return _with_timing(record, t0, t_server, prefect, time.time(), server_s)
 
 
 def flow_cmd(

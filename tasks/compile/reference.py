@@ -235,7 +235,7 @@ def _add_aggregate_stats(root: Path, stats: Mapping[str, list[dict[str, np.ndarr
     """The cameras' dataset-level statistics (lerobot's own aggregation) in ``meta/stats.json``."""
     if not stats:
         return
-    from lerobot.datasets.compute_stats import aggregate_stats
+    from tasks.dataset.lerobot_v3 import aggregate_stats
 
     path = root / "meta" / "stats.json"
     doc = json.loads(path.read_text()) if path.is_file() else {}

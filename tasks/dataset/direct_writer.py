@@ -189,7 +189,7 @@ def _quantiles(
     ``k <= BINS - 1`` with ``edge[k] <= v`` (or 0), found by :func:`_bin_index`. Counts compare in
     float64, as numpy's ``searchsorted`` compares an integer column with float64 edges, and where
     float32 values compare as they do in float32 (the padding is never counted)."""
-    from lerobot.datasets.compute_stats import DEFAULT_QUANTILES
+    from tasks.dataset.lerobot_v3 import DEFAULT_QUANTILES
 
     start = (lo - 1e-10)[:, None]
     stop = (hi + 1e-10)[:, None]
@@ -227,7 +227,7 @@ def episode_stats(episodes: Sequence[Mapping[str, np.ndarray]]) -> list[dict[str
     The mean, std, min and max are lerobot's numpy calls on each episode's own arrays (a reduction's
     result depends on the array's layout); the quantiles of all columns of all the episodes are
     computed together, one pass per edge dtype and power of two of the episode length."""
-    from lerobot.datasets.compute_stats import DEFAULT_QUANTILES, get_feature_stats
+    from tasks.dataset.lerobot_v3 import DEFAULT_QUANTILES, get_feature_stats
 
     keys = [f"q{int(q * 100):02d}" for q in DEFAULT_QUANTILES]
     out: list[dict[str, dict[str, np.ndarray]]] = []
@@ -347,7 +347,7 @@ class StatsFold:
 
     def add(self, stats: Mapping[str, Mapping[str, np.ndarray]]) -> None:
         """Fold one episode's statistics (:func:`episode_stats`) in."""
-        from lerobot.datasets.compute_stats import aggregate_stats
+        from tasks.dataset.lerobot_v3 import aggregate_stats
 
         if self._first is None and not self._sums:
             self._first = {k: dict(v) for k, v in stats.items()}
@@ -483,12 +483,12 @@ class DirectWriter:
         chunks_size: int | None = None,
         data_files_size_in_mb: int | None = None,
     ) -> None:
-        from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
-        from lerobot.datasets.utils import (
+        from tasks.dataset.lerobot_v3 import (
+            CODEBASE_VERSION,
             DEFAULT_FEATURES,
-            _validate_feature_names,
             create_empty_dataset_info,
-            get_hf_features_from_features,
+            hf_features,
+            validate_feature_names,
         )
 
         if not supports(features):
@@ -497,7 +497,7 @@ class DirectWriter:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=False)
         all_features = {**{k: dict(v) for k, v in features.items()}, **DEFAULT_FEATURES}
-        _validate_feature_names(all_features)
+        validate_feature_names(all_features)
         self.features = all_features
         self.info = create_empty_dataset_info(
             CODEBASE_VERSION,
@@ -509,7 +509,7 @@ class DirectWriter:
             data_files_size_in_mb,
             None,
         )
-        hf = get_hf_features_from_features(all_features)
+        hf = hf_features(all_features)
         self.schema = hf.arrow_schema
         self.hf_keys = list(hf)
         self.tasks: Any = None  # pandas DataFrame of task_index by task, as lerobot keeps it
@@ -620,7 +620,7 @@ class DirectWriter:
         return pa.Table.from_arrays(arrays, schema=self.schema)
 
     def _save_data(self, buffer: Mapping[str, np.ndarray], n: int) -> dict[str, int]:
-        from lerobot.datasets.utils import get_file_size_in_mb, update_chunk_file_indices
+        from tasks.dataset.lerobot_v3 import get_file_size_in_mb, update_chunk_file_indices
 
         if self._writer is not None:  # lerobot's rule for starting a new data file
             latest = self.root / self.info["data_path"].format(
@@ -664,7 +664,7 @@ class DirectWriter:
         episode_stats: Mapping[str, Mapping[str, np.ndarray]],
         extra: Mapping[str, Any],
     ) -> None:
-        from lerobot.datasets.utils import (
+        from tasks.dataset.lerobot_v3 import (
             DEFAULT_EPISODES_PATH,
             get_file_size_in_mb,
             update_chunk_file_indices,
@@ -706,7 +706,7 @@ class DirectWriter:
             self._flush_metadata()
 
     def _flush_metadata(self) -> None:
-        from lerobot.datasets.utils import DEFAULT_EPISODES_PATH
+        from tasks.dataset.lerobot_v3 import DEFAULT_EPISODES_PATH
 
         if not self._meta_buffer:
             return
@@ -732,7 +732,7 @@ class DirectWriter:
     def finalize(self) -> None:
         """Close the Parquet files and write ``meta/episodes``, ``meta/tasks.parquet``, ``info.json`` and
         ``stats.json`` (with sorted keys: no :func:`tasks.dataset.writer.canonical_stats` needed)."""
-        from lerobot.datasets.utils import STATS_PATH, serialize_dict, write_info, write_tasks
+        from tasks.dataset.lerobot_v3 import STATS_PATH, serialize_dict, write_info, write_tasks
 
         self._close_data()
         self._compute_stats()

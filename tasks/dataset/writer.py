@@ -129,8 +129,6 @@ class EpisodeWriter:
         chunks_size: int | None = None,
         data_files_size_in_mb: int | None = None,
     ) -> None:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
         from tasks.dataset import direct_writer
 
         self.mode = mode
@@ -164,6 +162,8 @@ class EpisodeWriter:
                 lerobot.__version__,
                 ", ".join(direct_writer.CHECKED_LEROBOT),
             )
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset  # torch: not on the direct path
+
         kwargs: dict[str, Any] = {}
         if mode == "bulk" and self.video_keys:
             kwargs = {"streaming_encoding": True, "encoder_queue_maxsize": int(max_episode_frames) + 1}

@@ -27,6 +27,7 @@ def imported_packages(stderr: str) -> set[str]:
 
 
 def run_stage_process(stage: str, *args: str, cwd: Path) -> set[str]:
+    """``espada stage STAGE ARGS`` under ``-X importtime``; the top-level packages it imported."""
     proc = subprocess.run(
         [sys.executable, "-X", "importtime", ESPADA, "stage", stage, *args],
         cwd=cwd,
@@ -40,7 +41,7 @@ def run_stage_process(stage: str, *args: str, cwd: Path) -> set[str]:
 
 
 @pytest.mark.slow
-def test_seed_labels_and_propagate_processes_import_no_torch(tmp_path: Path, g1_root: Path) -> None:
+def test_seed_labels_propagate_and_reference_compile_processes_import_no_torch(tmp_path: Path, g1_root: Path) -> None:
     seed = tmp_path / "seed"
     imported = run_stage_process(
         "seed_labels", "--dataset", str(g1_root), "--out", str(seed), cwd=tmp_path
@@ -60,4 +61,21 @@ def test_seed_labels_and_propagate_processes_import_no_torch(tmp_path: Path, g1_
         cwd=tmp_path,
     )
     assert (prop / "frame_labels.parquet").is_file()
+    assert "tasks" in imported and not HEAVY & imported, sorted(HEAVY & imported)
+    # compile by reference, writing the whole LeRobot dataset (the direct writer: no LeRobotDataset)
+    (tmp_path / "params.yaml").write_text("compile:\n  video: reference\n")
+    out = tmp_path / "compiled"
+    imported = run_stage_process(
+        "compile",
+        "--dataset",
+        str(g1_root),
+        "--labels",
+        str(prop),
+        "--params",
+        str(tmp_path / "params.yaml"),
+        "--out",
+        str(out),
+        cwd=tmp_path,
+    )
+    assert (out / "meta" / "info.json").is_file() and (out / "data").is_dir()
     assert "tasks" in imported and not HEAVY & imported, sorted(HEAVY & imported)

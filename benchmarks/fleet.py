@@ -39,7 +39,9 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.scale import FPS, write_dataset, write_seed_labels  # noqa: E402
 
-CAMERAS = tuple(f"observation.images.{c}" for c in ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"))
+CAMERAS = tuple(
+    f"observation.images.{c}" for c in ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
+)
 HEIGHT, WIDTH = 48, 64
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 STAT_KEYS = ("min", "max", "mean", "std", "q01", "q10", "q50", "q90", "q99")
@@ -93,7 +95,9 @@ def write_fleet_dataset(root: Path, episodes: int, frames: int) -> list[list[int
     meta = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
     table = pq.read_table(meta)
     for c, cam in enumerate(CAMERAS):
-        video_info = write_camera_video(root / VIDEO_PATH.format(video_key=cam, chunk_index=0, file_index=0), frames, c)
+        video_info = write_camera_video(
+            root / VIDEO_PATH.format(video_key=cam, chunk_index=0, file_index=0), frames, c
+        )
         info["features"][cam] = {
             "dtype": "video",
             "shape": [HEIGHT, WIDTH, 3],
@@ -152,8 +156,10 @@ def check_frames(source: Path, compiled: Path, samples: int = 100, seed: int = 0
     out = LeRobotDataset("fleet/compiled", root=compiled, video_backend="pyav")
     rep = read_table(compiled / REPLICAS_FILE, "replicas").to_pandas()
     if out.num_frames != len(rep) or sorted(out.meta.video_keys) != sorted(CAMERAS):
-        raise SystemExit(f"{compiled}: {out.num_frames} rows and cameras {out.meta.video_keys}; expected "
-                         f"{len(rep)} rows and {sorted(CAMERAS)}")
+        raise SystemExit(
+            f"{compiled}: {out.num_frames} rows and cameras {out.meta.video_keys}; expected "
+            f"{len(rep)} rows and {sorted(CAMERAS)}"
+        )
     starts = np.asarray(src.meta.episodes["dataset_from_index"])
     rows = np.random.default_rng(seed).choice(len(rep), size=min(samples, len(rep)), replace=False)
     for i in rows:
@@ -161,8 +167,10 @@ def check_frames(source: Path, compiled: Path, samples: int = 100, seed: int = 0
         got, want = out[int(i)], src[int(starts[r.source_episode] + r.source_frame)]
         for cam in CAMERAS:
             if not np.array_equal(got[cam].numpy(), want[cam].numpy()):
-                raise SystemExit(f"{compiled}: row {i} camera {cam} is not source episode "
-                                 f"{r.source_episode} frame {r.source_frame}")
+                raise SystemExit(
+                    f"{compiled}: row {i} camera {cam} is not source episode "
+                    f"{r.source_episode} frame {r.source_frame}"
+                )
     return {"rows_checked": len(rows), "frames_checked": len(rows) * len(CAMERAS)}
 
 
@@ -237,7 +245,9 @@ def plot(results: list[dict[str, Any]], path: Path) -> None:
         ax.grid(True, alpha=0.3)
         ax.legend()
     loads = ", ".join(f"N={r['episodes']}: {r['stages']['propagate']['load_average_1m']}" for r in results)
-    fig.suptitle(f"espada stage propagate / compile (video: reference); 1-min load average {loads}", fontsize=9)
+    fig.suptitle(
+        f"espada stage propagate / compile (video: reference); 1-min load average {loads}", fontsize=9
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 

@@ -15,6 +15,7 @@ imports Prefect: the liveness check is one HTTP request.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -117,7 +118,9 @@ def start_server(project: Path, port: int | None = None, timeout: float = 300.0)
     port = port or free_port()
     url = f"http://{HOST}:{port}/api"
     if answers(url, timeout=1.0):
-        raise ServerError(f"port {port} on {HOST} already serves a Prefect API that this project did not start")
+        raise ServerError(
+            f"port {port} on {HOST} already serves a Prefect API that this project did not start"
+        )
     env = dict(os.environ, PREFECT_HOME=str(home), PREFECT_SERVER_ANALYTICS_ENABLED="false")
     env.pop("PREFECT_API_URL", None)
     prefect = Path(sys.executable).with_name("prefect")
@@ -140,7 +143,9 @@ def start_server(project: Path, port: int | None = None, timeout: float = 300.0)
             )
         if time.monotonic() > deadline:
             _end_group(proc.pid)
-            raise ServerError(f"prefect server did not answer on {url} within {timeout:.0f} s; see {home / LOG_FILE}")
+            raise ServerError(
+                f"prefect server did not answer on {url} within {timeout:.0f} s; see {home / LOG_FILE}"
+            )
         time.sleep(0.5)
     state = {"url": url, "pid": proc.pid, "port": port, "started": time.time(), "home": str(home)}
     with atomic_path(state_path(project)) as tmp:
@@ -165,10 +170,8 @@ def _end_group(pid: int, grace: float = 30.0) -> None:
         if not pid_alive(pid):
             return
         time.sleep(0.2)
-    try:
+    with contextlib.suppress(ProcessLookupError):
         os.killpg(pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
 
 
 def stop_server(project: Path) -> dict[str, Any] | None:
@@ -185,7 +188,9 @@ def stop_server(project: Path) -> dict[str, Any] | None:
 @server_app.command("start")
 def start_cmd(
     project: ProjectOpt = Path("."),
-    port: Annotated[int | None, typer.Option("--port", help="Port on 127.0.0.1 (default: a free one).")] = None,
+    port: Annotated[
+        int | None, typer.Option("--port", help="Port on 127.0.0.1 (default: a free one).")
+    ] = None,
     timeout: Annotated[float, typer.Option("--timeout", help="Seconds to wait for it to answer.")] = 300.0,
 ) -> None:
     """Start the project's Prefect server in the background; later `espada run`s report to it."""
@@ -194,7 +199,9 @@ def start_cmd(
     except ServerError as exc:
         fail(exc)
     word = "already running" if state.get("reused") else "started"
-    console.print(f"Prefect server {word}: {state['url']} (pid {state['pid']}); stop it with `espada server stop`")
+    console.print(
+        f"Prefect server {word}: {state['url']} (pid {state['pid']}); stop it with `espada server stop`"
+    )
 
 
 @server_app.command("stop")

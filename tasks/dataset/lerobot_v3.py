@@ -211,7 +211,8 @@ def aggregate_stats(
                 _validate_stat_value(stat_value, stat_key, feature_key)
     data_keys = {key for stats in stats_list for key in stats}
     return {
-        key: aggregate_feature_stats([stats[key] for stats in stats_list if key in stats]) for key in data_keys
+        key: aggregate_feature_stats([stats[key] for stats in stats_list if key in stats])
+        for key in data_keys
     }
 
 

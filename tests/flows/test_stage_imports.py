@@ -41,11 +41,11 @@ def run_stage_process(stage: str, *args: str, cwd: Path) -> set[str]:
 
 
 @pytest.mark.slow
-def test_seed_labels_propagate_and_reference_compile_processes_import_no_torch(tmp_path: Path, g1_root: Path) -> None:
+def test_seed_labels_propagate_and_reference_compile_processes_import_no_torch(
+    tmp_path: Path, g1_root: Path
+) -> None:
     seed = tmp_path / "seed"
-    imported = run_stage_process(
-        "seed_labels", "--dataset", str(g1_root), "--out", str(seed), cwd=tmp_path
-    )
+    imported = run_stage_process("seed_labels", "--dataset", str(g1_root), "--out", str(seed), cwd=tmp_path)
     assert "tasks" in imported and not HEAVY & imported, sorted(HEAVY & imported)
     prop = tmp_path / "prop"
     imported = run_stage_process(

@@ -251,14 +251,17 @@ def test_episode_stats_equal_lerobots_compute_episode_stats(cols: list[np.ndarra
 def test_stats_fold_equals_lerobots_running_aggregate(monkeypatch: pytest.MonkeyPatch) -> None:
     import lerobot.datasets.compute_stats as cs
 
+    import tasks.dataset.lerobot_v3 as ours  # lerobot's aggregate_stats, which the fold calls
+
     aggregate_stats = cs.aggregate_stats
     calls: list[int] = []
 
     def counted(stats_list: list[dict[str, dict]]) -> dict[str, dict[str, np.ndarray]]:
         calls.append(len(stats_list))
-        return aggregate_stats(stats_list)
+        return ours_aggregate(stats_list)
 
-    monkeypatch.setattr(cs, "aggregate_stats", counted)
+    ours_aggregate = ours.aggregate_stats
+    monkeypatch.setattr(ours, "aggregate_stats", counted)
     for dim in (1, 5):
         calls.clear()
         episodes = [cols for _, cols, _ in _episodes(24, dim, (2, 90), seed=dim)]

@@ -51,12 +51,14 @@ def test_info_template_and_features() -> None:
         **lr_utils.DEFAULT_FEATURES,
     }
     for args in ((50, features, False, "aloha", None, None, None), (30, features, True, None, 10, 5, 7)):
-        assert ours.create_empty_dataset_info("v3.0", *args) == lr_utils.create_empty_dataset_info("v3.0", *args)
+        assert ours.create_empty_dataset_info("v3.0", *args) == lr_utils.create_empty_dataset_info(
+            "v3.0", *args
+        )
     mine, theirs = ours.hf_features(features), lr_utils.get_hf_features_from_features(features)
     assert mine == theirs and mine.arrow_schema == theirs.arrow_schema and list(mine) == list(theirs)
     with pytest.raises(ValueError, match="Feature names should not contain '/'"):
         ours.validate_feature_names({"a/b": {}})
-    with pytest.raises(ValueError, match="observation.images.top"):
+    with pytest.raises(ValueError, match=r"observation\.images\.top"):
         ours.hf_features({"observation.images.top": {"dtype": "video", "shape": (4, 4, 3)}})
 
 
@@ -92,7 +94,9 @@ def test_serialize_write_info_and_tasks(tmp_path: Path) -> None:
     info = {"fps": 50, "name": "ünïcode", "features": {"a": {"shape": [1]}}}
     ours.write_info(info, tmp_path / "ours")
     lr_utils.write_info(info, tmp_path / "theirs")
-    assert (tmp_path / "ours/meta/info.json").read_bytes() == (tmp_path / "theirs/meta/info.json").read_bytes()
+    assert (tmp_path / "ours/meta/info.json").read_bytes() == (
+        tmp_path / "theirs/meta/info.json"
+    ).read_bytes()
     tasks = pd.DataFrame({"task_index": [0, 1]}, index=pd.Index(["pick", "place"], name="task"))
     ours.write_tasks(tasks, tmp_path / "ours")
     lr_utils.write_tasks(tasks, tmp_path / "theirs")

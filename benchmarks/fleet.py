@@ -20,8 +20,11 @@ Results (one JSON per N, and ``fleet.png`` plotting time and memory against N) g
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
+import multiprocessing
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -140,6 +143,7 @@ def run_stage_process(args: list[str], cwd: Path) -> dict[str, Any]:
         "wall_s": round(wall, 2),
         "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
         "peak_rss_mib": round(usage.ru_maxrss / 1024, 1),
+        "parent_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "load_average_1m": load_average(),
     }
 
@@ -182,7 +186,11 @@ def run_fleet(episodes: int, frames: int, work: Path, check: bool = True) -> dic
     dataset = work / "dataset"
     shutil.rmtree(dataset, ignore_errors=True)
     t = time.perf_counter()
-    bounds = write_fleet_dataset(dataset, episodes, frames)
+    # written in a child process: a stage process forked from a parent that held the dataset's arrays
+    # would report that parent's RSS as its own peak (ru_maxrss counts the pages it had at fork)
+    spawn = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn) as pool:
+        bounds = pool.submit(write_fleet_dataset, dataset, episodes, frames).result()
     seed = work / "seed" / "segments.parquet"
     write_seed_labels(seed, bounds[0])
     write_s = time.perf_counter() - t

@@ -365,7 +365,9 @@ class StatsFold:
         counts_b = {int(st["count"][0]) for st in stats.values()}
         ext = {e: self._extrema_of(stats, e) for e in ("min", "max")} if b is not None else {}
         if b is None or len(counts_b) != 1 or not self._exact(b, ext):
-            self._first = aggregate_stats([total if total is not None else self.result(), dict(stats)])
+            so_far = total if total is not None else self.result()
+            assert so_far is not None  # the fold has started: it holds the statistics so far
+            self._first = aggregate_stats([so_far, dict(stats)])
             self._sums = {}
             return
         # aggregate_feature_stats on the concatenated vectors

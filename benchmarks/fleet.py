@@ -228,8 +228,9 @@ def run_fleet(episodes: int, frames: int, work: Path, check: bool = True) -> dic
         "compiled": {k: summary[k] for k in ("frames_out", "replicas", "mean_speedup")},
         "cpu_count": os.cpu_count(),
     }
-    if check:
-        result["frames_equal_source"] = check_frames(dataset, data / "06_compile")
+    if check:  # in a child as well: this process stays small for the next N's stage processes
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn) as pool:
+            result["frames_equal_source"] = pool.submit(check_frames, dataset, data / "06_compile").result()
     return result
 
 

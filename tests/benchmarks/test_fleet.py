@@ -25,9 +25,10 @@ def test_tiny_fleet_compiles_by_reference_to_the_source_frames(tmp_path: Path) -
     compiled = tmp_path / "data" / "06_compile"
     info = json.loads((compiled / "meta" / "info.json").read_text())
     assert sorted(k for k, f in info["features"].items() if f["dtype"] == "video") == sorted(CAMERAS)
-    # the videos are shared by reference: one file per camera, linked, not one per episode
+    # the videos are shared by reference: one file per camera, not one per episode; each its own file
+    # (a reflink or a copy, never a hard link to the source: docs/compile-safety.md)
     videos = sorted((compiled / "videos").rglob("*.mp4"))
-    assert len(videos) == len(CAMERAS) and all(v.stat().st_nlink >= 2 for v in videos)
+    assert len(videos) == len(CAMERAS) and all(v.stat().st_nlink == 1 for v in videos)
 
     # the check fails when a compiled row's source frame is not the one it shows
     rep = pq.read_table(compiled / "replicas.parquet")

@@ -213,14 +213,15 @@ def test_g1_project_run_repro_params_edit_experiment_seed_and_lineage(
     dvc("checkout", "-q", cwd=project)
 
     # a person's seed (what the studio saves) is an input: dvc status shows it, dvc repro compiles from it
-    from flows.studio.server import Studio
+    from flows.studio.bodies import LabelsBody
+    from flows.studio.model import Studio
     from flows.studio.sources import StudioPaths
 
     studio = Studio(StudioPaths.make(home / REPO_ID, None, project / DATA, project), score_on_start=False)
     n = studio.lengths[1]
     thirds = [(0, n // 3, "casual"), (n // 3, 2 * n // 3, "precision"), (2 * n // 3, n, "casual")]
     body = {"mode": "seed", "segments": [{"start": a, "end": b, "label": c} for a, b, c in thirds]}
-    saved = studio.save_labels(1, body)
+    saved = studio.save_labels(1, LabelsBody.model_validate(body))  # checked as the route checks it
     assert saved["dvc_yaml"] == "updated", (project / "dvc.yaml").read_text()
     status = dvc("status", "--json", cwd=project).stdout
     assert "seed_labels" in json.loads(status), status
@@ -245,7 +246,7 @@ def test_g1_project_run_repro_params_edit_experiment_seed_and_lineage(
     kinds = [n["stage"] for n in audit["chain"]]
     assert "labels" in kinds and kinds[-1] == "compile"
     verified = run_cli("lineage", f"{DATA}/06_compile", "--verify", cwd=project)
-    assert "every hash matches" in verified.stdout + verified.stderr
+    assert "every hash, row count and recorded field matches" in verified.stdout + verified.stderr
 
 
 # -- the teammate round trip over an S3 API server (slow) ----------------------------------------------------
@@ -320,4 +321,4 @@ def test_teammate_round_trip_over_s3(
         shutil.rmtree(bob / DATA / "05_propagate")
         verified = run_cli("lineage", f"{DATA}/06_compile", "--verify", cwd=bob)
         assert "fetched from the DVC remote" in verified.stdout + verified.stderr
-        assert "every hash matches" in verified.stdout + verified.stderr
+        assert "every hash, row count and recorded field matches" in verified.stdout + verified.stderr

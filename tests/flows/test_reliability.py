@@ -113,9 +113,15 @@ def kill_once_the_server_is_up(run: subprocess.Popen[bytes]) -> None:
     """SIGKILL ``run`` as soon as its temporary Prefect server (a ``uvicorn`` child) is up, and check that
     none of its processes survives."""
 
+    def cmdline(p: psutil.Process) -> str:
+        try:
+            return " ".join(p.cmdline())
+        except psutil.Error:  # a child that exited (a zombie not yet reaped) or went away meanwhile
+            return ""
+
     def server_started() -> bool:
         kids = psutil.Process(run.pid).children(recursive=True)
-        return any("uvicorn" in " ".join(k.cmdline()) for k in kids)
+        return any("uvicorn" in cmdline(k) for k in kids)
 
     try:
         wait_for(server_started, "the temporary Prefect server to start", proc=run)

@@ -11,6 +11,7 @@ stages:
     - tasks/contract.py
     - tasks/dataset/__init__.py
     - tasks/dataset/direct_writer.py
+    - tasks/dataset/lerobot_v3.py
     - tasks/dataset/writer.py
     - tasks/errors.py
     - tasks/execution.py
@@ -155,6 +156,7 @@ stages:
     - tasks/contract.py
     - tasks/dataset/__init__.py
     - tasks/dataset/direct_writer.py
+    - tasks/dataset/lerobot_v3.py
     - tasks/dataset/reader.py
     - tasks/dataset/writer.py
     - tasks/errors.py

@@ -111,7 +111,7 @@ def test_a_wrong_option_is_caught() -> None:
 
 def test_every_script_the_docs_name_exists() -> None:
     for doc in documents():
-        for script in re.findall(r"\b((?:benchmarks|docs)/[\w/]+\.py)\b", doc.read_text()):
+        for script in re.findall(r"(?<![\w/])((?:benchmarks|docs)/[\w/]+\.py)\b", doc.read_text()):
             assert (ROOT / script).is_file(), f"{doc.relative_to(ROOT)} names {script}, which does not exist"
 
 

@@ -109,8 +109,8 @@ def write_fleet_dataset(root: Path, episodes: int, frames: int) -> list[list[int
         }
         for key, value in (("chunk_index", 0), ("file_index", 0)):
             table = table.append_column(f"videos/{cam}/{key}", pa.array([value] * episodes, pa.int64()))
-        for key, value in (("from_timestamp", 0.0), ("to_timestamp", frames / FPS)):
-            table = table.append_column(f"videos/{cam}/{key}", pa.array([value] * episodes, pa.float64()))
+        for key, seconds in (("from_timestamp", 0.0), ("to_timestamp", frames / FPS)):
+            table = table.append_column(f"videos/{cam}/{key}", pa.array([seconds] * episodes, pa.float64()))
         cs = camera_stats(c)
         for key in STAT_KEYS:
             table = table.append_column(f"stats/{cam}/{key}", pa.array([cs[key]] * episodes))

@@ -305,9 +305,11 @@ def main() -> None:
             )
             times["propagate"] = time.perf_counter() - t
             t = time.perf_counter()
-            man = run_stage(
+            compiled = run_stage(
                 "compile", {"dataset": dataset, "labels": data / "05_propagate"}, params, data / "06_compile"
-            ).manifest
+            )
+            assert compiled.manifest is not None  # a stage that ran or was current has its manifest
+            man = compiled.manifest
             times["compile"] = time.perf_counter() - t
     else:
         from flows.pipeline import STAGE_FLOWS

@@ -29,6 +29,7 @@ from typing import Any
 
 import yaml
 
+from tasks.atomic import write_text
 from tasks.errors import EspadaError, InputError
 from tasks.hashing import hasher
 from tasks.params import Params
@@ -93,12 +94,7 @@ def write_source(
     out = Path(out)
     want = source_identity(root, origin, params, cache)
     for name, text in want.items():
-        target = out / name
-        if target.is_file() and target.read_text() == text:
-            continue
-        with atomic_path(target) as tmp:
-            tmp.write_text(text)
-        changed = True
+        changed = _write_if_changed(out / name, text) or changed
     for stale in out.glob("*.sha256") if out.is_dir() else ():
         if stale.name not in want:  # a part no stage reads any more
             stale.unlink()
@@ -268,12 +264,16 @@ def write_metrics(data: Path, dataset: Path | None) -> dict[str, Any]:
         ),
     }
     for name, text in files.items():
-        target = data / name
-        if target.is_file() and target.read_text() == text:
-            continue
-        with atomic_path(target) as tmp:
-            tmp.write_text(text)
+        _write_if_changed(data / name, text)
     return doc
+
+
+def _write_if_changed(target: Path, text: str) -> bool:
+    """Replace ``target`` atomically with ``text`` unless it already holds it; whether it was written."""
+    if target.is_file() and target.read_text() == text:
+        return False
+    write_text(target, text)
+    return True
 
 
 # -- espada init ---------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ast
 import hashlib
+from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
 
@@ -37,14 +38,18 @@ def _package_of(name: str, path: Path) -> str:
     return name if path.name == "__init__.py" else name.rpartition(".")[0]
 
 
-def imported_modules(name: str, path: Path) -> set[str]:
-    """Project modules a module's source imports (at top level or inside functions)."""
+def import_statements(name: str, path: Path) -> Iterator[tuple[str, tuple[str, ...] | None]]:
+    """Every import anywhere in module ``name``'s source (``path``), at top level or inside functions, as
+    ``(module, names)``: ``import a.b`` is ``("a.b", None)``, ``from .x import y, z`` (in package ``p``)
+    ``("p.x", ("y", "z"))``. Relative imports are resolved against the module's package. The one import
+    walk of the project: the code closure (:func:`imported_modules`), a stage's slice of ``tasks.params``
+    (:mod:`tasks.identity`) and the import-cycle check (``.ci/structure.py``) all read imports here."""
     tree = ast.parse(path.read_text(), filename=str(path))
     package = _package_of(name, path)
-    found: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names)
+            for alias in node.names:
+                yield alias.name, None
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 parts = package.split(".")
@@ -52,9 +57,16 @@ def imported_modules(name: str, path: Path) -> set[str]:
                 mod = f"{base}.{node.module}" if node.module else base
             else:
                 mod = node.module or ""
-            found.add(mod)
-            # ``from tasks.propagate import dtw``: dtw may be a module of its own.
-            found.update(f"{mod}.{a.name}" for a in node.names if a.name != "*")
+            yield mod, tuple(a.name for a in node.names)
+
+
+def imported_modules(name: str, path: Path) -> set[str]:
+    """Project modules a module's source imports (at top level or inside functions)."""
+    found: set[str] = set()
+    for mod, names in import_statements(name, path):
+        found.add(mod)
+        # ``from tasks.propagate import dtw``: dtw may be a module of its own.
+        found.update(f"{mod}.{n}" for n in names or () if n != "*")
     out = set()
     for mod in found:
         if mod.split(".")[0] not in PACKAGES:

@@ -2,14 +2,16 @@
 
 A stage's code hash (its cache key's, its manifest's ``code``) is over two parts:
 
-* its **files**: the source files of its import closure (:mod:`tasks.code`) except the two shared
-  declaration modules, ``tasks/params.py`` and ``tasks/stages.py``. These are ``dvc.yaml``'s code deps;
-* its **interface** (:func:`interface`), what it depends on inside those two shared modules:
+* its **files**: the source files of its import closure (:mod:`tasks.code`) except the shared
+  declarations, the ``tasks/params/`` package (one module per section) and ``tasks/stages.py``. These
+  are ``dvc.yaml``'s code deps;
+* its **interface** (:func:`interface`), what it depends on inside those shared declarations:
 
-  - from ``tasks/params.py``: the canonical JSON schema of the params sections it reads (titles and
+  - from ``tasks/params/``: the canonical JSON schema of the params sections it reads (titles and
     descriptions stripped; types, constraints and defaults kept), and the normalised source of the
-    definitions it can run there: its section classes, the names its closure imports from
-    ``tasks.params``, the ``Params`` class cut down to its own sections, and every definition those
+    definitions it can run there (the package's modules read as one namespace: a name is defined
+    once in it): its section classes, the names its closure imports from ``tasks.params`` (or one
+    of its modules), the ``Params`` class cut down to its own sections, and every definition those
     reference (docstrings, attribute docstrings and ``description=``/``title=`` text removed);
   - from ``tasks/stages.py``: its own declaration without its help text (``Stage.help``, ``Input.help``);
   - :data:`CONTRACT_VERSION`.
@@ -18,8 +20,8 @@ So adding an ``evaluate`` option, adding a section, or rewording any help text o
 stage's hash, while a new default or validator in ``PropagateParams`` changes propagate's (and, through
 its output, what reads it).
 
-DVC agrees: a whole file is all a ``dvc.yaml`` dep can be, so ``dvc.yaml`` does not list the two shared
-modules; each stage lists its key of the generated ``stage_code.yaml`` among its ``params`` instead
+DVC agrees: a whole file is all a ``dvc.yaml`` dep can be, so ``dvc.yaml`` does not list the shared
+declaration files; each stage lists its key of the generated ``stage_code.yaml`` among its ``params`` instead
 (its interface hash, written by ``espada dvc-yaml`` and kept current by ``espada run``), and DVC re-runs
 exactly the stages whose key changed (``dvc params diff`` names them).
 """
@@ -35,18 +37,21 @@ from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from tasks.code import ROOT, closure, module_file
+from tasks.code import ROOT, closure, import_statements, module_file
 
 if TYPE_CHECKING:
     from tasks.stages import Stage
 
 CONTRACT_VERSION = 1
 """Bump when what a manifest means changes without a change to a hashed file (e.g. how
-``tasks/params.py`` loads values, or the contract code in ``tasks/stages.py``): every stage then runs
+``tasks/params/`` loads values, or the contract code in ``tasks/stages.py``): every stage then runs
 again, everywhere."""
 
 PARAMS_MODULE = "tasks.params"
-SHARED_FILES = (Path("tasks/params.py"), Path("tasks/stages.py"))
+PARAMS_DIR = Path("tasks/params")
+PARAMS_FILES = tuple(sorted(p.relative_to(ROOT) for p in (ROOT / PARAMS_DIR).glob("*.py")))
+"""The modules of the ``tasks.params`` package (one per section, the whole model, the loader)."""
+SHARED_FILES = (*PARAMS_FILES, Path("tasks/stages.py"))
 """Declaration modules every stage imports; a stage's identity covers only its part of them."""
 HELP_FIELDS = frozenset({"help"})
 """Declaration fields that are text for people (``Stage.help``, ``Input.help``)."""
@@ -110,6 +115,19 @@ def _definitions(path: Path) -> dict[str, ast.stmt]:
     return out
 
 
+@cache
+def params_definitions() -> dict[str, ast.stmt]:
+    """Top-level definitions of every module of ``tasks/params/``, as one namespace."""
+    out: dict[str, ast.stmt] = {}
+    where: dict[str, Path] = {}
+    for path in PARAMS_FILES:
+        for name, node in _definitions(path).items():
+            if name in out:
+                raise RuntimeError(f"{path} and {where[name]} both define {name!r}: a name is defined once")
+            out[name], where[name] = node, path
+    return out
+
+
 def _references(node: ast.AST) -> set[str]:
     """Names a definition refers to (string forward references included)."""
     found: set[str] = set()
@@ -133,14 +151,15 @@ def _only_fields(cls: ast.ClassDef, fields: Iterable[str]) -> ast.ClassDef:
     return cls
 
 
-def sliced_source(path: Path, roots: Iterable[str], narrow: dict[str, tuple[str, ...]]) -> dict[str, str]:
-    """Normalised source of the top-level definitions of ``path`` reachable by name from ``roots``.
+def sliced_source(
+    defs: dict[str, ast.stmt], roots: Iterable[str], narrow: dict[str, tuple[str, ...]]
+) -> dict[str, str]:
+    """Normalised source of the top-level definitions ``defs`` (by name) reachable from ``roots``.
 
     ``narrow``: classes to cut down to some of their annotated fields (``Params`` to a stage's sections):
     what the other fields refer to is then not reached. Text for people is removed (see :class:`_StripText`),
     and each definition is unparsed, so comments and formatting do not count either.
     """
-    defs = _definitions(path)
     todo = [r for r in roots if r in defs]
     seen: dict[str, str] = {}
     while todo:
@@ -162,29 +181,29 @@ def _copy(node: ast.stmt) -> ast.stmt:
 
 # -- what a stage reads of tasks.params -----------------------------------------------------------------
 def imported_names(modules: Iterable[str], target: str) -> set[str] | None:
-    """Names ``modules`` import from module ``target`` (``from target import a, b``); ``None`` when one of
-    them imports the module itself (``import target`` / ``from package import target``): all of it."""
+    """Names ``modules`` import from package ``target`` or one of its modules (``from target import a, b``,
+    ``from target.x import c``); ``None`` when one of them imports a module of it whole (``import target``,
+    ``from package import target``, ``from target import x`` for its module ``x``): all of it. The
+    package's own modules are not counted (what they refer to is followed by name)."""
     names: set[str] = set()
     parent, _, leaf = target.rpartition(".")
+
+    def inside(mod: str) -> bool:
+        return mod == target or mod.startswith(target + ".")
+
     for mod in modules:
         path = module_file(mod)
-        if path is None or mod == target:
+        if path is None or inside(mod):
             continue
-        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
-        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-            if isinstance(node, ast.Import) and any(a.name == target for a in node.names):
-                return None
-            if not isinstance(node, ast.ImportFrom):
-                continue
-            if node.level:
-                parts = package.split(".")
-                base = ".".join(parts[: len(parts) - node.level + 1])
-                source = f"{base}.{node.module}" if node.module else base
-            else:
-                source = node.module or ""
-            if source == target:
-                names.update(a.name for a in node.names)
-            elif source == parent and any(a.name == leaf for a in node.names):
+        for source, imported in import_statements(mod, path):
+            if imported is None:
+                if inside(source):
+                    return None
+            elif inside(source):
+                if any(n == "*" or module_file(f"{source}.{n}") is not None for n in imported):
+                    return None
+                names.update(imported)
+            elif source == parent and leaf in imported:
                 return None
     return names
 
@@ -232,9 +251,9 @@ def params_schema(sections: tuple[str, ...]) -> dict[str, Any]:
 
 def section_classes(sections: tuple[str, ...]) -> list[str]:
     """The class names annotating ``sections`` in ``Params`` (``propagate`` -> ``PropagateParams``)."""
-    params = _definitions(SHARED_FILES[0]).get("Params")
+    params = params_definitions().get("Params")
     if not isinstance(params, ast.ClassDef):
-        raise RuntimeError("tasks/params.py defines no class Params")
+        raise RuntimeError("tasks/params/ defines no class Params")
     found = {
         n.target.id: _references(n.annotation)
         for n in params.body
@@ -244,12 +263,12 @@ def section_classes(sections: tuple[str, ...]) -> list[str]:
 
 
 def interface(stage: Stage) -> dict[str, Any]:
-    """What ``stage`` depends on in ``tasks/params.py`` and ``tasks/stages.py`` (see the module doc)."""
+    """What ``stage`` depends on in ``tasks/params/`` and ``tasks/stages.py`` (see the module doc)."""
     modules = sorted({m for mod in stage.code_modules for m in closure(mod)})
     imported = imported_names(modules, PARAMS_MODULE)
-    defs = _definitions(SHARED_FILES[0])
+    defs = params_definitions()
     roots = set(defs) if imported is None else {*imported, *section_classes(stage.params)}
-    code = sliced_source(SHARED_FILES[0], sorted(roots), {"Params": stage.params})
+    code = sliced_source(defs, sorted(roots), {"Params": stage.params})
     return {
         "contract": CONTRACT_VERSION,
         "declaration": _plain(stage),

@@ -123,7 +123,7 @@ class Stage:
 
     @cached_property
     def interface_sha256(self) -> str:
-        """Hash of what the stage depends on in ``tasks/params.py`` and ``tasks/stages.py``: its params
+        """Hash of what the stage depends on in ``tasks/params/`` and ``tasks/stages.py``: its params
         sections' schema and code, its declaration without help text, the contract version."""
         return identity.interface_sha256(self)
 

@@ -88,7 +88,7 @@ def add_evaluate_option(text: str, tree: ast.Module) -> list[tuple[ast.AST, str]
 
 
 def reword_docstrings(text: str, tree: ast.Module) -> list[tuple[ast.AST, str]]:
-    """Every class docstring and attribute docstring of ``tasks/params.py``, reworded."""
+    """Every class docstring and attribute docstring of a ``tasks/params/`` module, reworded."""
     out: list[tuple[ast.AST, str]] = []
     for node in tree.body:
         if isinstance(node, ast.ClassDef):
@@ -147,9 +147,9 @@ def test_the_copy_hashes_like_the_tree(base: dict[str, dict[str, str]]) -> None:
 @pytest.mark.parametrize(
     ("module", "change"),
     [
-        ("tasks/params.py", add_evaluate_option),
-        ("tasks/params.py", reword_docstrings),
-        ("tasks/params.py", add_a_description),
+        ("tasks/params/evaluate.py", add_evaluate_option),
+        ("tasks/params/*.py", reword_docstrings),
+        ("tasks/params/propagate.py", add_a_description),
         ("tasks/stages.py", reword_help),
     ],
     ids=["evaluate-option", "params-docstrings", "field-descriptions", "stage-help"],
@@ -158,15 +158,20 @@ def test_edits_no_stage_runs_change_no_stage_hash(
     tmp_path: Path, base: dict[str, dict[str, str]], module: str, change: Callable
 ) -> None:
     src = source_copy(tmp_path / "src")
-    before = (src / module).read_text()
-    edit(src / module, change)
-    assert (src / module).read_text() != before
+    edited = 0
+    for path in sorted(src.glob(module)):  # a glob: every module of tasks/params/ with something to edit
+        before = path.read_text()
+        if change(before, ast.parse(before)):
+            edit(path, change)
+            assert path.read_text() != before
+            edited += 1
+    assert edited >= (len(list(src.glob(module))) + 1) // 2, f"{module}: most files had nothing to edit"
     assert hashes(src) == base
 
 
 def test_a_propagate_default_changes_only_propagate(tmp_path: Path, base: dict[str, dict[str, str]]) -> None:
     src = source_copy(tmp_path / "src")
-    edit(src / "tasks" / "params.py", change_a_propagate_default)
+    edit(src / "tasks" / "params" / "propagate.py", change_a_propagate_default)
     after = hashes(src)
     changed = sorted(n for n in base["code"] if after["code"][n] != base["code"][n])
     assert changed == ["propagate"]
@@ -191,6 +196,31 @@ def test_the_contract_version_changes_every_stage(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setattr(identity, "CONTRACT_VERSION", identity.CONTRACT_VERSION + 1)
     after = {n: identity.interface_sha256(s) for n, s in STAGES.items()}
     assert all(before[n] != after[n] for n in STAGES)
+
+
+def test_a_section_module_is_shared_not_hashed_whole() -> None:
+    """Every module of ``tasks/params/`` counts only in part (its sliced definitions), never whole."""
+    shared = {p.as_posix() for p in identity.SHARED_FILES}
+    assert {"tasks/params/propagate.py", "tasks/params/evaluate.py", "tasks/params/__init__.py"} <= shared
+    for stage in STAGES.values():
+        assert not {f.as_posix() for f in stage.code_files} & shared, stage.name
+
+
+def test_an_import_from_a_params_module_counts_like_one_from_the_package(
+    tmp_path: Path, base: dict[str, dict[str, str]]
+) -> None:
+    """``from tasks.params.evaluate import X`` in propagate's code brings X into propagate's interface
+    (and only propagate's), as ``from tasks.params import X`` would."""
+    src = source_copy(tmp_path / "src")
+    with open(src / "tasks" / "propagate" / "stage.py", "a") as f:
+        f.write("\n\ndef _evaluate_defaults() -> object:\n")
+        f.write("    from tasks.params.evaluate import EvaluateParams\n\n    return EvaluateParams()\n")
+    after = hashes(src)
+    assert sorted(n for n in base["interface"] if after["interface"][n] != base["interface"][n]) == [
+        "propagate"
+    ]
+    names = identity.imported_names(["tasks.propagate.stage"], "tasks.params")
+    assert names is not None and "PropagateParams" in names
 
 
 def test_a_stage_reads_its_own_sections_and_imports_of_params() -> None:

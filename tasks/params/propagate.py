@@ -1,0 +1,63 @@
+"""``propagate``: banded DTW label transfer from the seed episodes (paper §B)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from tasks.params.base import _Section
+
+
+class PropagateParams(_Section):
+    """propagate stage: banded DTW label transfer from seed episode(s) (paper §B)."""
+
+    rho: float | Literal["auto"] = "auto"
+    """Band half-width ``b = floor(rho * max(T0, Tk))``; the paper's default is 0.08. ``auto`` (the project
+    default) widens the band from 0.05 while the alignment cost still improves materially: demonstrations
+    differ in the tempo of each phase, not only overall, and a fixed 0.08 can clip the true alignment
+    (see ``benchmarks/sim_propagation.py`` and ``benchmarks/g1_propagation.py``)."""
+    snap_window: int = Field(12, ge=0)
+    snap_pool: int = Field(5, ge=1)
+    features: tuple[Literal["action", "kinematics", "norms", "angles"], ...] = (
+        "action",
+        "kinematics",
+        "norms",
+        "angles",
+    )
+    seed_episodes: tuple[int, ...] | None = None
+    """Which labelled episodes of the seed-labels input act as seeds; ``None``: every one."""
+    auto_rho_tol: float = Field(0.02, gt=0.0, lt=1.0)
+    """``rho: auto``: keep widening the band while the normalised cost falls by at least this fraction."""
+    auto_rho_max: float = Field(0.4, gt=0.05, le=1.0)
+    force_seeds: bool = False
+    """Apply gripper-event forcing to the seed episodes too. Off by default: a seed's labels (often a
+    person's) come back exactly as given; target episodes are always forced."""
+    min_segment_s: float = Field(0.2, ge=0.0)
+    """Shortest propagated segment, seconds: a shorter span is absorbed by its neighbours, gripper-forced
+    precision winning over casual (:mod:`tasks.propagate.refine`). Seeds keep their labels as given.
+    0.2 s removes the 1-5 frame slivers and changes no labelled figure: the shortest true segment is
+    10 frames at 50 fps on the simulator, 40 at 30 fps on the G1 (benchmarks/results/labels); 0 is off."""
+    combine: Literal["best", "vote"] = "best"
+    """Several seeds: ``best``, each target takes the labels of the seed it aligns with best; ``vote``,
+    every seed votes at every frame, weighted by its local alignment cost (:mod:`tasks.propagate.vote`)."""
+    vote_window_s: float = Field(0.5, gt=0.0)
+    """Window, seconds, over which the local alignment cost behind votes and confidence is averaged."""
+    boundary_events: tuple[Literal["gripper", "speed"], ...] = ()
+    """Move each mapped boundary to the target's signal event of the kind next to the seed's boundary
+    (gripper command onset/end, joint-speed minimum); empty: off (:mod:`tasks.propagate.refine`)."""
+    event_window_s: float = Field(0.3, gt=0.0)
+    """How far, seconds, an event may be from a boundary (seed) and from its predicted place (target)."""
+    method: Literal["dtw", "learned", "dtw+learned"] = "dtw"
+    """``dtw``: the paper's transfer; ``learned``: a frame classifier on the seeds' frames, HMM-smoothed
+    (:mod:`tasks.propagate.learned`); ``dtw+learned``: their probabilities averaged (``learned_weight``)."""
+    learned_model: Literal["gbt", "logreg"] = "gbt"
+    learned_weight: float = Field(0.5, ge=0.0, le=1.0)
+    """``dtw+learned``: the classifier's share of the per-frame precision probability."""
+
+    @field_validator("rho")
+    @classmethod
+    def _rho_range(cls, v: float | str) -> float | str:
+        if isinstance(v, float) and not 0.0 < v <= 1.0:
+            raise ValueError("rho must be in (0, 1] or 'auto' (the paper uses 0.05 to 0.10)")
+        return v

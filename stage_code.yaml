@@ -2,8 +2,8 @@
 # tasks/params.py and tasks/stages.py (its params sections' schema and code, its declaration without help
 # text, the contract version; see tasks/identity.py). dvc.yaml lists each stage's key as a param.
 sample: 003abe4d1767784474d7af2cb840642bc2d86f3744d91d9349d0496850677e5c
-tracks: 37b148baac0c5d1fc8c52f72cda32d09dd95a4dfbaee0cb3932fb132cda5a583
+tracks: 972893de535887044b1d0f3f74603b7930fae2cc707dbe15e2d54a27cf455f82
 relations: e9c5ca95cf0c42c23215667f249c1eae331d47604305c739fdda0935b563afad
-seed_labels: 4e8e82f4aa07cd76abcaf4e96e7edda4e53b540e1281a6dbad7092ed47fd9e2c
-propagate: 474aa408c856b12185fffc35904daba2a959050585ee32b08f4396c39a7bab10
-compile: d20381f6de337752179e39c0ac442550456c38fa77340acf7eb21addc6cafd5d
+seed_labels: e2637f33082662ea88f62a2d571ec8f5f42a2b2e7ee88c08db86710a80ac8df1
+propagate: 0d9c306cb68d4ab33703bc09f5dcd8daba0a3e0a4dc4464081a2c8216b3e0c1e
+compile: 50ae25b4b1cd3e8e3b2fa157db1d60ba6546bd01d22d9ad0a3fac62db3ad96e2

@@ -672,7 +672,7 @@ def dvc_yaml_cmd(
     ] = False,
 ) -> None:
     """Write dvc.yaml from the stage declarations and params.yaml (one DVC stage per stage that applies),
-    and stage_code.yaml (each stage's hash of its part of tasks/params.py and tasks/stages.py)."""
+    and stage_code.yaml (each stage's hash of its part of tasks/params/ and tasks/stages.py)."""
     from flows.dvc import STAGE_CODE, person_inputs, refresh_stage_code, render_dvc_yaml, render_stage_code
     from tasks.atomic import write_text
 

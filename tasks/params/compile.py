@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from tasks.params.base import _Section
+from tasks.params.base import MAX_FRAMES, _Section
 
 VideoCodec = Literal[
     "libsvtav1",
@@ -60,7 +60,7 @@ class CompileParams(_Section):
     stride's end (``command``), the joint pose it reached ``reached_lag`` frames after that command
     (``reached``), or its command ``reached_lag`` frames later (``lead``, ahead of the stride); grippers keep
     their command. Measured by ``espada evaluate replay`` (``docs/replay.md``)."""
-    reached_lag: int = Field(2, ge=0)
+    reached_lag: int = Field(2, ge=0, le=MAX_FRAMES)
     """``k`` of ``reached`` / ``lead``: 2 frames, the controller lag measured on both simulated ALOHA tasks
     (``|state[t + k] - action[t]|`` is smallest at ``k = 2``, ``benchmarks/results/replay``)."""
     contact_factor: int | None = Field(None, ge=1)
@@ -72,7 +72,7 @@ class CompileParams(_Section):
     """Metres of tool-point path left in a precision span below which frames are contact frames. 0.04:
     insertion replays 32/32 at 1.82x with contact frames at 1x (0.02: 22/32 at 1.97x; see
     ``benchmarks/results/replay``)."""
-    contact_window: int = Field(5, ge=0)
+    contact_window: int = Field(5, ge=0, le=MAX_FRAMES)
     """Frames either side of a gripper event that are contact frames."""
 
     @field_validator("repo_id")

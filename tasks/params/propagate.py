@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from tasks.params.base import _Section
+from tasks.params.base import MAX_FRAMES, MAX_SECONDS, _Section
 
 
 class PropagateParams(_Section):
@@ -17,8 +17,8 @@ class PropagateParams(_Section):
     default) widens the band from 0.05 while the alignment cost still improves materially: demonstrations
     differ in the tempo of each phase, not only overall, and a fixed 0.08 can clip the true alignment
     (see ``benchmarks/sim_propagation.py`` and ``benchmarks/g1_propagation.py``)."""
-    snap_window: int = Field(12, ge=0)
-    snap_pool: int = Field(5, ge=1)
+    snap_window: int = Field(12, ge=0, le=MAX_FRAMES)
+    snap_pool: int = Field(5, ge=1, le=MAX_FRAMES)
     features: tuple[Literal["action", "kinematics", "norms", "angles"], ...] = (
         "action",
         "kinematics",
@@ -33,7 +33,7 @@ class PropagateParams(_Section):
     force_seeds: bool = False
     """Apply gripper-event forcing to the seed episodes too. Off by default: a seed's labels (often a
     person's) come back exactly as given; target episodes are always forced."""
-    min_segment_s: float = Field(0.2, ge=0.0)
+    min_segment_s: float = Field(0.2, ge=0.0, le=MAX_SECONDS)
     """Shortest propagated segment, seconds: a shorter span is absorbed by its neighbours, gripper-forced
     precision winning over casual (:mod:`tasks.propagate.refine`). Seeds keep their labels as given.
     0.2 s removes the 1-5 frame slivers and changes no labelled figure: the shortest true segment is
@@ -41,12 +41,12 @@ class PropagateParams(_Section):
     combine: Literal["best", "vote"] = "best"
     """Several seeds: ``best``, each target takes the labels of the seed it aligns with best; ``vote``,
     every seed votes at every frame, weighted by its local alignment cost (:mod:`tasks.propagate.vote`)."""
-    vote_window_s: float = Field(0.5, gt=0.0)
+    vote_window_s: float = Field(0.5, gt=0.0, le=MAX_SECONDS)
     """Window, seconds, over which the local alignment cost behind votes and confidence is averaged."""
     boundary_events: tuple[Literal["gripper", "speed"], ...] = ()
     """Move each mapped boundary to the target's signal event of the kind next to the seed's boundary
     (gripper command onset/end, joint-speed minimum); empty: off (:mod:`tasks.propagate.refine`)."""
-    event_window_s: float = Field(0.3, gt=0.0)
+    event_window_s: float = Field(0.3, gt=0.0, le=MAX_SECONDS)
     """How far, seconds, an event may be from a boundary (seed) and from its predicted place (target)."""
     method: Literal["dtw", "learned", "dtw+learned"] = "dtw"
     """``dtw``: the paper's transfer; ``learned``: a frame classifier on the seeds' frames, HMM-smoothed

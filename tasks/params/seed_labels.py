@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from tasks.params.base import _Section
+from tasks.params.base import MAX_FRAMES, MAX_SECONDS, _Section
 
 
 class RulesParams(_Section):
@@ -44,7 +44,7 @@ class RulesParams(_Section):
     """Frames of a segment's own-label evidence that make it 'strong' (kept against parsimony)."""
     proprio_slow: float = Field(0.35, gt=0.0, le=1.0)
     """Proprioception fallback: joint speed below this fraction of the episode's 90th percentile is slow."""
-    event_context: int = Field(15, ge=0)
+    event_context: int = Field(15, ge=0, le=MAX_FRAMES)
     """Proprioception fallback: frames around a gripper-event window where slow motion means precision;
     farther from every event is casual."""
 
@@ -64,7 +64,7 @@ class LlmParams(_Section):
     """Float rounding of the compact prompt data."""
     max_attempts: int = Field(3, ge=1, le=10)
     """Requests per episode; an invalid answer is sent back with the validation error."""
-    timeout_s: float = Field(120.0, gt=0.0)
+    timeout_s: float = Field(120.0, gt=0.0, le=MAX_SECONDS)
     temperature: float | None = None
     """Sent only when set (some reasoning models accept only their default)."""
     max_tokens: int | None = Field(None, ge=1)

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from tasks.params.base import _Section
+from tasks.params.base import MAX_FRAMES, _Section
 
 
 class EntityPrompt(_Section):
@@ -64,7 +64,7 @@ class DepthParams(_Section):
     smoothing: Literal["median", "ema", "none"] = "median"
     """Temporal smoothing of each entity's per-frame mask depth: a centred running median (robust to
     single-frame flicker, keeps steps) or a causal EMA; missing samples are skipped, never invented."""
-    window: int = Field(5, ge=1)
+    window: int = Field(5, ge=1, le=MAX_FRAMES)
     """``median``: window in frames (odd is centred)."""
     alpha: float = Field(0.5, gt=0.0, le=1.0)
     """``ema``: weight of the new sample."""

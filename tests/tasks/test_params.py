@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -75,3 +76,27 @@ def test_yaml_aliases_are_limited_in_every_reader(tmp_path: Path) -> None:
     path.write_text("defaults: &d {rho: 0.2}\npropagate: *d\n")  # ordinary aliases still work
     with pytest.raises(ParamsError, match="defaults: Extra inputs"):
         load_params(path)
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        "propagate.snap_window=10000000000000000000000000000000000000000",
+        "propagate.vote_window_s=1.0e+40",
+        "propagate.event_window_s=1.0e+300",
+        "propagate.min_segment_s=86400.0",
+        "gripper.max_event_s=1.0e+40",
+        "gripper.pad=1000000",
+        "compile.contact_window=1000000",
+        "tracks.depth.window=1000000",
+    ],
+)
+def test_a_huge_window_or_duration_is_refused_naming_the_key(override: str) -> None:
+    key = override.split("=")[0]
+    with pytest.raises(ParamsError, match=rf"{re.escape(key)}: Input should be less than or equal to"):
+        load_params(None, [override])
+
+
+def test_the_bounds_leave_room_for_real_settings() -> None:
+    p = load_params(None, ["propagate.snap_window=5000", "propagate.vote_window_s=600.0"])
+    assert p.propagate.snap_window == 5000 and p.propagate.vote_window_s == 600.0

@@ -28,6 +28,11 @@ from tasks.hashing import tree_sha256
 PART_RECORD = ".part.json"
 
 
+def part_dir(out_dir: Path, fingerprint: str, index: int) -> Path:
+    """Where shard ``index`` of a fanned-out stage keeps its part (beside the output, hidden)."""
+    return out_dir.parent / f".{out_dir.name}.parts" / f"{fingerprint[:16]}-{index:03d}"
+
+
 def record_part(folder: Path) -> None:
     """Remember a finished part's content hash inside it (a dot-file: not part of the hash)."""
     (Path(folder) / PART_RECORD).write_text(json.dumps({"sha256": tree_sha256(folder)}))
@@ -52,8 +57,6 @@ class ShardCachePolicy(CachePolicy):
         flow_parameters: dict[str, Any],
         **kwargs: Any,
     ) -> str | None:
-        from flows.tasks import part_dir
-
         doc = [inputs["name"], inputs["fingerprint"], inputs["index"], list(inputs["episodes"])]
         key = f"{inputs['name']}-shard-" + hashlib.sha256(json.dumps(doc).encode()).hexdigest()[:40]
         folder = part_dir(Path(inputs["out_dir"]).resolve(), inputs["fingerprint"], inputs["index"])

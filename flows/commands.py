@@ -227,7 +227,8 @@ def run(
     try:
         with data_lock(cfg.data, wait):
             if declared and root is not None:
-                from flows.project import SOURCE, write_source
+                from flows.layout import SOURCE
+                from flows.project import write_source
                 from tasks.contract import cache_db
 
                 write_source(cfg.data / SOURCE, root, origin, p, cache_db(cfg.project))
@@ -797,7 +798,8 @@ def metrics_cmd(
     ] = None,
 ) -> None:
     """Write DATA/metrics.json and DATA/plots/*.csv from the stage folders (dvc.yaml's metrics stage)."""
-    from flows.project import METRICS, write_metrics
+    from flows.layout import METRICS
+    from flows.project import write_metrics
 
     doc = guarded(write_metrics, data, truth)
     console.print(f"wrote {Path(data) / METRICS}: {', '.join(doc) or 'no stage output yet'}")

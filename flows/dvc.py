@@ -142,7 +142,7 @@ def dvc_yaml(
     inputs exist at their declared defaults (``Input.default``: the seed_labels stage publishes the
     seed, the tracks stage reads the keyframes unless ``tracks.keyframes`` names a file), as
     ``espada run`` decides. ``project``: where the file goes (see :func:`code_in_project`)."""
-    from flows.project import COST_PLOT, METRICS, SOURCE, SPEEDUP_PLOT, part_file
+    from flows.layout import COST_PLOT, METRICS, SOURCE, SPEEDUP_PLOT, part_file
 
     user = params.dataset.spec is not None
     if data is None:
@@ -254,7 +254,7 @@ def person_inputs(project: Path, params: Params | None = None) -> tuple[bool, bo
     """Whether the project's data folder (``data/``, or ``data/<name>`` for a project dataset) holds a
     person's seed labels and drawn tracking keyframes at their declared defaults (``Input.default``,
     what ``espada studio`` saves), the two inputs ``dvc.yaml`` names only when they exist."""
-    from flows.project import data_folder
+    from flows.layout import data_folder
 
     data = Path(project) / (data_folder(params) if params is not None else "data")
     seed = STAGES["seed_labels"].input("manual").default_in(data)

@@ -226,7 +226,7 @@ def lerobot_viz_command(folder: Path, episode: int = 0) -> str:
 
 def print_commands(folder: Path | None, console: Any) -> None:
     """Print the training, evaluation and viewing commands of a compile output that wrote a dataset."""
-    from flows.stage_cli import video_backend_here
+    from flows.video_backend import video_backend_here
 
     if folder is None or not (Path(folder) / "compile.json").is_file():
         return

@@ -29,19 +29,13 @@ from typing import Any
 
 import yaml
 
+from flows.layout import COST_PLOT, METRICS, SPEEDUP_PLOT, part_file
 from tasks.atomic import write_text
 from tasks.errors import EspadaError, InputError
 from tasks.hashing import hasher
 from tasks.params import Params
 from tasks.schemas import atomic_path
 from tasks.stages import STAGES
-
-SOURCE = "00_source"
-"""The dataset's identity folder under the data folder (the ``source`` stage of ``dvc.yaml``)."""
-METRICS = "metrics.json"
-PLOTS = "plots"
-SPEEDUP_PLOT = f"{PLOTS}/speedup.csv"
-COST_PLOT = f"{PLOTS}/episode_cost.csv"
 
 
 class ProjectError(EspadaError, ValueError):
@@ -56,17 +50,6 @@ def source_parts() -> tuple[str, ...]:
             if inp.name == "dataset" and inp.upstream is None:
                 parts.update(inp.parts)
     return tuple(sorted(parts))
-
-
-def part_file(part: str) -> str:
-    """The identity file of a dataset part (``sim/oracle.parquet`` -> ``sim__oracle.parquet.sha256``)."""
-    return part.replace("/", "__") + ".sha256"
-
-
-def data_folder(params: Params) -> str:
-    """The data folder relative to the project: ``data`` for the sample, ``data/<name>`` for a dataset."""
-    name = params.dataset.name
-    return "data" if name is None else f"data/{name}"
 
 
 def source_identity(

@@ -182,7 +182,7 @@ def compile_section(folder: Path) -> dict[str, Any] | None:
 def _train_command(folder: Path, doc: Mapping[str, Any]) -> str:
     """The ``lerobot-train`` command ``espada run`` printed for this compile output ("" without a dataset)."""
     from flows.lerobot_commands import train_commands
-    from flows.stage_cli import video_backend_here
+    from flows.video_backend import video_backend_here
 
     if not doc.get("dataset_written") or not (folder / "meta" / "info.json").is_file():
         return ""

@@ -22,7 +22,7 @@ from typing import Any
 
 from prefect import task
 
-from flows.cache import ShardCachePolicy, record_part
+from flows.cache import ShardCachePolicy, part_dir, record_part
 from tasks.contract import Prepared, StageResult, StageRun, prepare, publish, run_prepared
 from tasks.execution import execution
 from tasks.params import Params, parse_params
@@ -70,11 +70,6 @@ def stage_task(
         run = _finished(run_prepared(_prepare(name, inputs, params, out_dir, episodes, origins)), t0)
     publish_stage(name, run.manifest.to_json() if run.manifest else {}, run.state, out_dir)
     return run
-
-
-def part_dir(out_dir: Path, fingerprint: str, index: int) -> Path:
-    """Where shard ``index`` of a fanned-out stage keeps its part (beside the output, hidden)."""
-    return out_dir.parent / f".{out_dir.name}.parts" / f"{fingerprint[:16]}-{index:03d}"
 
 
 @task(name="stage-shard", task_run_name="{name}-shard-{index}", persist_result=True, result_serializer="json")

@@ -35,12 +35,21 @@ import json
 from collections.abc import Iterable
 from functools import cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from tasks.code import ROOT, closure, import_statements, module_file
 
-if TYPE_CHECKING:
-    from tasks.stages import Stage
+
+class Stage(Protocol):
+    """What identity reads of a :class:`tasks.stages.Stage` (a protocol, so this module, which
+    ``tasks.stages`` imports, imports nothing of it back). The declaration itself is hashed whole
+    (a dataclass, help text left out, by :func:`_plain`)."""
+
+    @property
+    def code_modules(self) -> tuple[str, ...]: ...
+
+    @property
+    def params(self) -> tuple[str, ...]: ...
 
 CONTRACT_VERSION = 1
 """Bump when what a manifest means changes without a change to a hashed file (e.g. how

@@ -1,6 +1,8 @@
-"""The studio's job queue and its two jobs: scoring coverage and running the propagate flow.
+"""The studio's job queue: jobs run in order on one worker thread (the studio's two jobs, scoring
+coverage and running the propagate flow, are :func:`flows.studio.model.coverage_job` and
+:func:`flows.studio.model.propagate_job`, beside the model they work on).
 
-Jobs run one at a time, in order, on one worker thread (the labels folder has one writer); the page
+Jobs run one at a time (the labels folder has one writer); the page
 polls ``GET /api/jobs/ID`` for their progress. A job that fails on bad input (an
 :class:`~tasks.errors.EspadaError`) shows its one-line message; anything else is a bug: its
 traceback goes to the log and the page shows the exception's type and message.
@@ -18,15 +20,9 @@ import traceback
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from flows.studio import coverage as cov
-from flows.studio.propagate import run_propagate_flow
 from tasks.errors import EspadaError
-from tasks.execution import current
-
-if TYPE_CHECKING:
-    from flows.studio.model import Studio
 
 log = logging.getLogger(__name__)
 
@@ -109,54 +105,3 @@ class JobQueue:
                 log.error("job %s failed:\n%s", job.kind, traceback.format_exc())
                 job.state, job.error = "failed", f"{type(exc).__name__}: {exc}"
             job.finished = time.time()
-
-
-def coverage_job(studio: Studio, job: Job) -> dict[str, Any]:
-    """Score every episode's alignment to its best seed and keep the costs (``.studio/coverage.json``)."""
-    key = studio.current_key()
-    if key is None:
-        return {"message": "coverage: no seeds yet"}
-    seeds = sorted(studio.seeds)
-    job.progress(0, len(studio.lengths), "scoring alignment to the seeds")
-    costs = cov.seed_coverage(
-        studio.reader,
-        seeds,
-        studio.params.propagate,
-        progress=lambda d, t: job.progress(d, t, f"scoring alignment to seed(s) {seeds}: {d}/{t}"),
-        workers=current().workers,
-    )
-    cov.save_costs(studio.costs_path(), key, costs)
-    studio.set_costs(costs, key)
-    return {"message": f"coverage: {len(costs)} episodes scored against seed(s) {seeds}"}
-
-
-def propagate_job(studio: Studio, job: Job) -> dict[str, Any]:
-    """Run the propagate flow from the current seeds into ``LABELS/propagated``, then score coverage."""
-    paths = studio.paths
-    seed = paths.seed_source()
-    if seed is None:
-        raise NoSeedError(f"no seed labels: save an episode as the seed first (it goes to {paths.seed_dir})")
-    record = run_propagate_flow(
-        paths.dataset,
-        seed,
-        paths.propagated_dir,
-        paths.params_path,
-        paths.project,
-        shards=max(1, min(studio.shards, len(studio.lengths))),
-        progress=job.progress,
-    )
-    studio.reload()
-    if studio.costs_current() is None:
-        job.progress(0, len(studio.lengths), "scoring alignment to the seeds")
-        coverage_job(studio, job)
-    metrics = record.get("metrics", {})
-    return {
-        "message": (
-            f"propagated from seed(s) {sorted(studio.seeds)} to {metrics.get('episodes')} episodes "
-            f"({record['state'].lower()}, {record['seconds']:.1f} s) -> {paths.propagated_dir}"
-        ),
-        "state": record["state"],
-        "seconds": record["seconds"],
-        "out": str(paths.propagated_dir),
-        "metrics": metrics,
-    }

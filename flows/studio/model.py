@@ -24,10 +24,12 @@ from flows.studio import coverage as cov
 from flows.studio import keyframes as kf
 from flows.studio.bodies import KeyframeBody, KeyframeKey, LabelsBody, StudioRequestError
 from flows.studio.frames import FrameCache
-from flows.studio.jobs import Job, JobQueue, coverage_job, propagate_job
+from flows.studio.jobs import Job, JobQueue, NoSeedError
 from flows.studio.labels import SaveMode, parse_segments, sweep_leftovers, update_labels
+from flows.studio.propagate import run_propagate_flow
 from flows.studio.sources import LabelTables, StudioPaths, load_relations, open_reader, runs, speedup
 from tasks.dataset.reader import DatasetError, gripper_dims
+from tasks.execution import current
 from tasks.gripper import gripper_groups, gripper_range, hand_signal, normalise_gripper
 from tasks.schemas import LABELS, TRACKS_FILE
 from tasks.segments import Segment
@@ -299,7 +301,7 @@ class Studio:
         it too (:func:`flows.dvc.refresh_dvc_yaml`); elsewhere (another dataset's folder, which the
         project's ``dvc.yaml`` does not describe) nothing to do."""
         from flows.dvc import refresh_dvc_yaml
-        from flows.project import data_folder
+        from flows.layout import data_folder
 
         mine = Path(self.paths.project).resolve() / data_folder(self.params)
         if Path(self.paths.data).resolve() != mine:
@@ -413,3 +415,54 @@ class Studio:
             )
             self.refresh_dvc_yaml()
         return self.keyframes(body.episode)
+
+
+def coverage_job(studio: Studio, job: Job) -> dict[str, Any]:
+    """Score every episode's alignment to its best seed and keep the costs (``.studio/coverage.json``)."""
+    key = studio.current_key()
+    if key is None:
+        return {"message": "coverage: no seeds yet"}
+    seeds = sorted(studio.seeds)
+    job.progress(0, len(studio.lengths), "scoring alignment to the seeds")
+    costs = cov.seed_coverage(
+        studio.reader,
+        seeds,
+        studio.params.propagate,
+        progress=lambda d, t: job.progress(d, t, f"scoring alignment to seed(s) {seeds}: {d}/{t}"),
+        workers=current().workers,
+    )
+    cov.save_costs(studio.costs_path(), key, costs)
+    studio.set_costs(costs, key)
+    return {"message": f"coverage: {len(costs)} episodes scored against seed(s) {seeds}"}
+
+
+def propagate_job(studio: Studio, job: Job) -> dict[str, Any]:
+    """Run the propagate flow from the current seeds into ``LABELS/propagated``, then score coverage."""
+    paths = studio.paths
+    seed = paths.seed_source()
+    if seed is None:
+        raise NoSeedError(f"no seed labels: save an episode as the seed first (it goes to {paths.seed_dir})")
+    record = run_propagate_flow(
+        paths.dataset,
+        seed,
+        paths.propagated_dir,
+        paths.params_path,
+        paths.project,
+        shards=max(1, min(studio.shards, len(studio.lengths))),
+        progress=job.progress,
+    )
+    studio.reload()
+    if studio.costs_current() is None:
+        job.progress(0, len(studio.lengths), "scoring alignment to the seeds")
+        coverage_job(studio, job)
+    metrics = record.get("metrics", {})
+    return {
+        "message": (
+            f"propagated from seed(s) {sorted(studio.seeds)} to {metrics.get('episodes')} episodes "
+            f"({record['state'].lower()}, {record['seconds']:.1f} s) -> {paths.propagated_dir}"
+        ),
+        "state": record["state"],
+        "seconds": record["seconds"],
+        "out": str(paths.propagated_dir),
+        "metrics": metrics,
+    }

@@ -30,24 +30,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tasks.contract import StageInputs, StageResult
-from tasks.dataset.cameras import camera_matches
 from tasks.errors import InputError
 from tasks.params import Params, TracksParams
 from tasks.schemas import ORACLE_FILE, TRACKS, TRACKS_FILE, WORLD_CAMERA, TableWriter, read_table
-from tasks.tracks.backend import BackendRun
-
-
-def select_cameras(available: list[str], wanted: tuple[str, ...], where: str) -> list[str]:
-    """The available cameras matching ``wanted`` (all when ``wanted`` is empty), in ``available`` order."""
-    if not wanted:
-        return list(available)
-    chosen = [c for c in available if any(camera_matches(c, w) for w in wanted)]
-    if not chosen:
-        raise InputError(
-            f"{where}: none of the cameras {list(wanted)} (tracks.cameras in params.yaml) is present; "
-            f"available cameras: {available or '(none)'}"
-        )
-    return chosen
+from tasks.tracks.backend import BackendRun, select_cameras
 
 
 def _oracle_backend(

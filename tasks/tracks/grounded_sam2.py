@@ -262,7 +262,7 @@ def grounded_sam2_backend(
     """Set up the backend (weights, cameras, episodes, keyframes: every check before any frame is decoded)."""
     import torch
 
-    from tasks.tracks.build import select_cameras
+    from tasks.tracks.backend import select_cameras
 
     dataset = Path(dataset)
     reader = DatasetReader(dataset)

@@ -24,7 +24,8 @@ from typer.testing import CliRunner
 
 from flows.cli import app
 from flows.dvc import CODE_OPTION, STAGE_CODE, dvc_yaml
-from flows.project import SOURCE, part_file, write_source
+from flows.layout import SOURCE, part_file
+from flows.project import write_source
 from tasks.params import load_params
 from tasks.stages import STAGES
 from tests.flows.conftest import DVC, free_port, run_cli, stop_group

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from flows.stage_cli import train_command, video_backend_here
+from flows.stage_cli import train_command
+from flows.video_backend import video_backend_here
 
 
 @pytest.mark.slow
@@ -23,7 +24,7 @@ def test_video_backend_agrees_with_importing_torchcodec() -> None:
     )
     assert video_backend_here() == (None if loads else "pyav")
     probe = subprocess.run(
-        [sys.executable, "-c", "import sys; from flows.stage_cli import video_backend_here as v; v(); "
+        [sys.executable, "-c", "import sys; from flows.video_backend import video_backend_here as v; v(); "
          "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'torchcodec')))"],
         capture_output=True, text=True, timeout=120, check=True,
     )  # fmt: skip

@@ -103,7 +103,7 @@ def test_the_printed_lerobot_dataset_viz_command_opens_the_compiled_video_datase
 ) -> None:
     """Stock lerobot-dataset-viz decodes the compiled videos where torchcodec loads (FFmpeg installed by
     `make setup`); espada prints the command only there."""
-    from flows.stage_cli import video_backend_here
+    from flows.video_backend import video_backend_here
 
     _, lines = compiled
     if video_backend_here() is not None:

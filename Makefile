@@ -78,6 +78,7 @@ test-random: setup
 
 lint: setup
 	$(PY) .ci/lock.py check
+	$(PY) .ci/structure.py
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy

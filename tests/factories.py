@@ -12,6 +12,17 @@ if TYPE_CHECKING:
     from tasks.manifest import StageManifest
     from tasks.params import Params
 
+EPISODE_META_COLUMNS = (
+    "episode_index",
+    "length",
+    "tasks",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+)
+"""The columns of a v3.0 dataset's ``meta/episodes`` table that hand-written datasets fill in."""
+
 
 def make_v3_dataset(
     root: Path,
@@ -162,3 +173,16 @@ TINY_ACT_TRAIN: tuple[str, ...] = (
 )
 """``lerobot-train`` flags of a tiny image ACT for two CPU steps, nothing saved (appended to the command
 espada prints, which itself turns pushing off and, offline, the pretrained backbone)."""
+
+
+def espada_stage(stage: str, **options: object) -> Any:
+    """``espada stage STAGE --key value ...`` in this process, through typer's test runner (its
+    ``Result``); an option's underscores are dashes (``seed_labels=`` is ``--seed-labels``)."""
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    args = ["stage", stage]
+    for key, value in options.items():
+        args += [f"--{key.replace('_', '-')}", str(value)]
+    return CliRunner().invoke(app, args)

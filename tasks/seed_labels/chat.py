@@ -20,10 +20,10 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from tasks.errors import EspadaError
 from tasks.params import LlmParams
@@ -246,3 +246,58 @@ class ChatClient:
             record.update(answer=None, error=f"{type(exc).__name__}: {exc}")
         record.update(cached=False, latency_s=time.perf_counter() - started)
         return text, self.log.add(record)
+
+
+T = TypeVar("T")
+Message = dict[str, Any]
+
+
+@dataclass
+class Answer(Generic[T]):
+    """What :func:`ask_until_valid` got: the parsed ``value`` (``None``: no attempt gave a valid one)."""
+
+    value: T | None
+    attempt: int
+    """The attempt that gave ``value`` (the last one made when none did)."""
+    record: dict[str, Any]
+    """The exchange record of that attempt; ``first`` is the first attempt's."""
+    first: dict[str, Any]
+    errors: list[str] = field(default_factory=list)
+    """One line per failed attempt (``attempt 1: invalid answer: ...``)."""
+
+
+def ask_until_valid(
+    messages: list[Message],
+    complete: Callable[[list[Message], int], tuple[str | None, dict[str, Any]]],
+    parse: Callable[[str], T],
+    invalid: type[Exception],
+    max_attempts: int,
+    what: str,
+    retry: Callable[[str, Exception], list[Message]],
+) -> Answer[T]:
+    """Ask up to ``max_attempts`` times until ``parse`` accepts the answer text. A failed request is
+    retried as it was; an answer ``parse`` rejects (raising ``invalid``) is sent back in the conversation
+    with the messages ``retry(text, error)`` gives. Each attempt's exchange record is marked ``valid``
+    (and ``validation_error``), the LLM and VLM segmenters' one retry loop."""
+    errors: list[str] = []
+    first: dict[str, Any] | None = None
+    rec: dict[str, Any] = {}
+    attempt = 0
+    for attempt in range(1, max_attempts + 1):
+        text, rec = complete(messages, attempt)
+        first = rec if first is None else first
+        if text is None:
+            rec["valid"] = False
+            errors.append(f"attempt {attempt}: {rec['error']}")
+            continue
+        try:
+            value = parse(text)
+        except invalid as exc:
+            rec["valid"] = False
+            rec["validation_error"] = str(exc)
+            errors.append(f"attempt {attempt}: invalid {what}: {exc}")
+            messages = [*messages, *retry(text, exc)]
+            continue
+        rec["valid"] = True
+        return Answer(value, attempt, rec, first, errors)
+    return Answer(None, attempt, rec, first or {}, errors)

@@ -35,7 +35,7 @@ import numpy as np
 from jsonschema import Draft202012Validator
 
 from tasks.params import RulesParams, SeedLabelsParams
-from tasks.seed_labels.chat import ChatClient, LlmError
+from tasks.seed_labels.chat import ChatClient, LlmError, ask_until_valid
 from tasks.seed_labels.rules import (
     UNKNOWN,
     EpisodeEvidence,
@@ -349,30 +349,19 @@ def llm_segment(
         raise LlmError(f"episode {episode}: no valid gripper-object relation to show the LLM")
     messages, prompt = build_messages(ev, episode, task, summary, params)
     first_hash = client.prompt_sha256(messages)
-    errors: list[str] = []
-    segs: list[Segment] | None = None
-    rec: dict[str, Any] = {}
-    attempt = 0
-    for attempt in range(1, params.llm.max_attempts + 1):
-        text, rec = client.complete(messages, "llm", episode, attempt)
-        if text is None:
-            rec["valid"] = False
-            errors.append(f"attempt {attempt}: {rec['error']}")
-            continue
-        try:
-            segs = parse_answer(text, ev.length)
-        except AnswerError as exc:
-            rec["valid"] = False
-            rec["validation_error"] = str(exc)
-            errors.append(f"attempt {attempt}: invalid answer: {exc}")
-            messages = [
-                *messages,
-                {"role": "assistant", "content": text},
-                {"role": "user", "content": RETRY.format(error=exc)},
-            ]
-            continue
-        rec["valid"] = True
-        break
+    answer = ask_until_valid(
+        messages,
+        lambda ms, attempt: client.complete(ms, "llm", episode, attempt),
+        lambda text: parse_answer(text, ev.length),
+        AnswerError,
+        params.llm.max_attempts,
+        "answer",
+        lambda text, exc: [
+            {"role": "assistant", "content": text},
+            {"role": "user", "content": RETRY.format(error=exc)},
+        ],
+    )
+    segs, rec, attempt, errors = answer.value, answer.record, answer.attempt, answer.errors
     if segs is None:
         raise LlmError(
             f"episode {episode}: no valid answer from {client.endpoint.model} at {client.endpoint.base_url} after "

@@ -40,7 +40,14 @@ from tasks.dataset.frames import jpeg_data_url, resize_longest
 from tasks.dataset.reader import DatasetReader
 from tasks.errors import InputError
 from tasks.params import SeedLabelsParams, VlmParams
-from tasks.seed_labels.chat import ChatClient, ExchangeLog, LlmError, resolve_endpoint, sha256_json
+from tasks.seed_labels.chat import (
+    ChatClient,
+    ExchangeLog,
+    LlmError,
+    ask_until_valid,
+    resolve_endpoint,
+    sha256_json,
+)
 from tasks.seed_labels.llm import _json_body, compact_json, frame_record
 from tasks.seed_labels.rules import EpisodeEvidence
 from tasks.video import evenly_spaced, sample_frames
@@ -308,36 +315,27 @@ def summarise_episode(
         def complete(ms: list[dict[str, Any]], attempt: int) -> tuple[str | None, dict[str, Any]]:
             return client.complete(ms, "vlm", episode, attempt)
 
-    errors: list[str] = []
-    for attempt in range(1, vp.max_attempts + 1):
-        text, rec = complete(messages, attempt)
-        if attempt == 1:
-            info["prompt_sha256"] = rec["prompt_sha256"]
-        if text is None:
-            rec["valid"] = False
-            errors.append(f"attempt {attempt}: {rec['error']}")
-            continue
-        try:
-            summary = parse_summary(text, ev.length)
-        except ValueError as exc:
-            rec["valid"] = False
-            rec["validation_error"] = str(exc)
-            errors.append(f"attempt {attempt}: invalid summary: {exc}")
-            messages = [
-                *messages,
-                {"role": "assistant", "content": _text(text, vp.backend)},
-                {
-                    "role": "user",
-                    "content": _text(
-                        f"Your answer is invalid: {exc}. Reply again with only the corrected JSON object.",
-                        vp.backend,
-                    ),
-                },
-            ]
-            continue
-        rec["valid"] = True
-        info.update(attempts=attempt, errors=errors, answer_sha256=rec.get("answer_sha256"))
-        return summary, info
+    def retry(text: str, exc: Exception) -> list[dict[str, Any]]:
+        again = f"Your answer is invalid: {exc}. Reply again with only the corrected JSON object."
+        return [
+            {"role": "assistant", "content": _text(text, vp.backend)},
+            {"role": "user", "content": _text(again, vp.backend)},
+        ]
+
+    answer = ask_until_valid(
+        messages,
+        complete,
+        lambda text: parse_summary(text, ev.length),
+        ValueError,
+        vp.max_attempts,
+        "summary",
+        retry,
+    )
+    errors = answer.errors
+    if answer.value is not None:
+        info["prompt_sha256"] = answer.first["prompt_sha256"]
+        info.update(attempts=answer.attempt, errors=errors, answer_sha256=answer.record.get("answer_sha256"))
+        return answer.value, info
     raise LlmError(
         f"episode {episode}: no valid VLM summary after {vp.max_attempts} attempt(s): " + "; ".join(errors)
     )

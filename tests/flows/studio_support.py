@@ -20,6 +20,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import yaml
 
+from tests.factories import EPISODE_META_COLUMNS
+
 ROOT = Path(__file__).resolve().parents[2]
 G1_SUBSET = ROOT / "tests" / "data" / "g1_pick_bottle"
 HAND_LABELS = ROOT / "benchmarks" / "data" / "g1_hand_labels.csv"
@@ -238,18 +240,7 @@ def write_state_dataset(root: Path, lengths: list[int], dim: int = 8, fps: int =
         k: [] for k in ("episode_index", "frame_index", "timestamp", "index", "task_index")
     }
     state, action = [], []
-    meta: dict[str, list[Any]] = {
-        k: []
-        for k in (
-            "episode_index",
-            "length",
-            "tasks",
-            "data/chunk_index",
-            "data/file_index",
-            "dataset_from_index",
-            "dataset_to_index",
-        )
-    }
+    meta: dict[str, list[Any]] = {k: [] for k in EPISODE_META_COLUMNS}
     start = 0
     for ep, n in enumerate(lengths):
         q = np.cumsum(rng.normal(scale=0.02, size=(n + 1, dim)), axis=0).astype(np.float32)

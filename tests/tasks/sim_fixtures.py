@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow as pa
 
 from tasks.schemas import write_table
+from tests.factories import EPISODE_META_COLUMNS
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]])
 CAMERA = "observation.images.top"
@@ -161,18 +162,7 @@ def write_v3_dataset(
         "action": [],
         "observation.state": [],
     }
-    eps: dict[str, list] = {
-        k: []
-        for k in (
-            "episode_index",
-            "length",
-            "tasks",
-            "data/chunk_index",
-            "data/file_index",
-            "dataset_from_index",
-            "dataset_to_index",
-        )
-    }
+    eps: dict[str, list] = {k: [] for k in EPISODE_META_COLUMNS}
     start = 0
     all_actions = []
     for ep, n in enumerate(lengths):

@@ -32,7 +32,7 @@ from tasks.dataset.reader import DatasetError, DatasetReader
 from tasks.manifest import StageManifest
 from tasks.params import CompileParams, parse_params
 from tasks.schemas import LABELS, read_table, write_table
-from tests.factories import frame_labels, make_v3_dataset, params_with, run
+from tests.factories import espada_stage, frame_labels, make_v3_dataset, params_with, run
 
 
 def compile_dataset(
@@ -485,9 +485,6 @@ def test_earlier_output_is_replaced_whole_and_a_foreign_folder_is_refused(
 
 
 def test_cli_compile(tiny: tuple[Path, Path], tmp_path: Path) -> None:
-    from typer.testing import CliRunner
-
-    from flows.cli import app
 
     ds, labels = tiny
     (tmp_path / "empty").mkdir()
@@ -495,37 +492,13 @@ def test_cli_compile(tiny: tuple[Path, Path], tmp_path: Path) -> None:
     params.write_text(
         "compile:\n  factors: {precision: 1, casual: 3}\n  chunk_size: 30\n  write_dataset: false\n"
     )
-    res = CliRunner().invoke(
-        app,
-        [
-            "stage",
-            "compile",
-            "--dataset",
-            str(ds),
-            "--labels",
-            str(labels),
-            "--out",
-            str(tmp_path / "out"),
-            "--params",
-            str(params),
-        ],
+    res = espada_stage(
+        "compile", dataset=str(ds), labels=str(labels), out=str(tmp_path / "out"), params=str(params)
     )
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "out" / COMPILE_JSON).read_text())
     assert summary["factors"] == {"precision": 1, "casual": 3} and summary["replicas"] == 3 * len(LENGTHS)
-    res = CliRunner().invoke(
-        app,
-        [
-            "stage",
-            "compile",
-            "--dataset",
-            str(ds),
-            "--labels",
-            str(tmp_path / "empty"),
-            "--out",
-            str(tmp_path / "out2"),
-        ],
-    )
+    res = espada_stage("compile", dataset=str(ds), labels=str(tmp_path / "empty"), out=str(tmp_path / "out2"))
     assert res.exit_code == 2 and "frame_labels.parquet" in res.output
 
 

@@ -15,7 +15,7 @@ from tasks.propagate.seeds import read_seed_labels
 from tasks.propagate.stage import Seed, propagate_episode
 from tasks.propagate.transfer import index_map, mapped_codes, transfer_segments
 from tasks.segments import Segment, SegmentError, check_cover, codes_to_segments, segments_to_codes
-from tests.factories import params_with, run
+from tests.factories import espada_stage, params_with, run
 
 
 def _warp(x: np.ndarray, rates: list[tuple[int, float]]) -> tuple[np.ndarray, np.ndarray]:
@@ -287,28 +287,13 @@ def test_short_target_is_precision_throughout() -> None:
 
 
 def test_cli_propagate_on_a_subset(tmp_path: Path, g1_root: Path) -> None:
-    from typer.testing import CliRunner
-
-    from flows.cli import app
 
     seed = tmp_path / "seed.json"
     seed.write_text(
         json.dumps({"segments": pl.read_csv(HAND_LABELS).filter(pl.col("episode_index") == 2).to_dicts()})
     )
-    res = CliRunner().invoke(
-        app,
-        [
-            "stage",
-            "propagate",
-            "--dataset",
-            str(g1_root),
-            "--seed-labels",
-            str(seed),
-            "--out",
-            str(tmp_path / "o"),
-            "--episodes",
-            "0,3,7",
-        ],
+    res = espada_stage(
+        "propagate", dataset=str(g1_root), seed_labels=str(seed), out=str(tmp_path / "o"), episodes="0,3,7"
     )
     assert res.exit_code == 0, res.output
     import polars as pl2
@@ -316,17 +301,7 @@ def test_cli_propagate_on_a_subset(tmp_path: Path, g1_root: Path) -> None:
     assert sorted(
         pl2.read_parquet(tmp_path / "o" / "segments.parquet")["episode_index"].unique().to_list()
     ) == [0, 3, 7]
-    bad = CliRunner().invoke(
-        app,
-        [
-            "stage",
-            "propagate",
-            "--dataset",
-            str(g1_root),
-            "--seed-labels",
-            str(tmp_path / "nope.csv"),
-            "--out",
-            str(tmp_path / "p"),
-        ],
+    bad = espada_stage(
+        "propagate", dataset=str(g1_root), seed_labels=str(tmp_path / "nope.csv"), out=str(tmp_path / "p")
     )
     assert bad.exit_code == 2 and "nope.csv" in bad.output

@@ -21,6 +21,7 @@ stages:
     - tasks/manifest.py
     - tasks/process.py
     - tasks/progress.py
+    - tasks/publish.py
     - tasks/sample/__init__.py
     - tasks/sample/camera.py
     - tasks/sample/policies.py
@@ -49,6 +50,7 @@ stages:
     - tasks/identity.py
     - tasks/locks.py
     - tasks/manifest.py
+    - tasks/publish.py
     - tasks/relations/__init__.py
     - tasks/relations/compute.py
     - tasks/schemas.py
@@ -81,6 +83,7 @@ stages:
     - tasks/manifest.py
     - tasks/propagate/__init__.py
     - tasks/propagate/seeds.py
+    - tasks/publish.py
     - tasks/schemas.py
     - tasks/seed_labels/__init__.py
     - tasks/seed_labels/chat.py
@@ -128,6 +131,7 @@ stages:
     - tasks/propagate/stage.py
     - tasks/propagate/transfer.py
     - tasks/propagate/vote.py
+    - tasks/publish.py
     - tasks/schemas.py
     - tasks/segments.py
     - data/01_sample/meta
@@ -147,11 +151,14 @@ stages:
     - tasks/atomic.py
     - tasks/code.py
     - tasks/compile/__init__.py
+    - tasks/compile/cameras.py
     - tasks/compile/contact.py
     - tasks/compile/labels.py
+    - tasks/compile/plan.py
     - tasks/compile/rbd.py
     - tasks/compile/reference.py
     - tasks/compile/stage.py
+    - tasks/compile/summary.py
     - tasks/compile/targets.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
@@ -166,6 +173,7 @@ stages:
     - tasks/locks.py
     - tasks/manifest.py
     - tasks/progress.py
+    - tasks/publish.py
     - tasks/schemas.py
     - tasks/segments.py
     - tasks/video.py

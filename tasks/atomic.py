@@ -3,7 +3,7 @@
 :func:`atomic_path` hands out a temporary path beside the target (same folder, so same file system) and
 renames it onto the target only when the block succeeds; on failure the temporary file is removed and
 the target is untouched. :func:`write_text`, :func:`write_bytes` and :func:`write_json` are the common
-cases. Folders are published by :func:`tasks.contract.publish` (a whole staging folder, renamed).
+cases. Folders are published by :func:`tasks.publish.publish` (a whole staging folder, renamed).
 
     with atomic_path(out / "tracks.parquet") as tmp:
         pq.write_table(table, tmp)

@@ -1,6 +1,6 @@
 """Saving a person's labels from the page: the seed labels table, additional seeds, reviewed episodes.
 
-Each is a folder published whole (:func:`tasks.contract.staging`): ``segments.parquet`` in the
+Each is a folder published whole (:func:`tasks.publish.staging`): ``segments.parquet`` in the
 ``segments`` schema (``source = manual``) and ``labels.json`` (:data:`tasks.segments.PERSON_LABELS`),
 which names the tool, the kind (``seed_labels`` or ``reviewed_labels``) and, per episode, when it was
 saved. It is not a stage manifest: a person's labels are an input of the pipeline, never an output.
@@ -80,7 +80,7 @@ def _pid_alive(pid: int) -> bool:
 
 def sweep_leftovers(folders: Sequence[Path]) -> list[Path]:
     """Remove what a studio killed mid-save left beside ``folders`` (``.NAME.tmp-PID-*`` staging folders and
-    ``.NAME.old-PID-*`` set-aside ones, the names :func:`tasks.contract.staging` gives them); return them.
+    ``.NAME.old-PID-*`` set-aside ones, the names :func:`tasks.publish.staging` gives them); return them.
 
     A leftover of a process still running (another studio on the same labels) is left alone. When the
     folder itself is gone (killed between the two renames of a non-atomic publish), the newest set-aside

@@ -73,6 +73,7 @@ stages:
     - tasks/dataset/__init__.py
     - tasks/dataset/cameras.py
     - tasks/dataset/frames.py
+    - tasks/dataset/info.py
     - tasks/dataset/reader.py
     - tasks/errors.py
     - tasks/execution.py
@@ -113,6 +114,7 @@ stages:
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
+    - tasks/dataset/info.py
     - tasks/dataset/reader.py
     - tasks/errors.py
     - tasks/execution.py
@@ -163,6 +165,7 @@ stages:
     - tasks/contract.py
     - tasks/dataset/__init__.py
     - tasks/dataset/direct_writer.py
+    - tasks/dataset/info.py
     - tasks/dataset/lerobot_v3.py
     - tasks/dataset/reader.py
     - tasks/dataset/writer.py

@@ -152,11 +152,10 @@ def _resolve(dataset: str | None, revision: str | None) -> tuple[Path | None, di
         if revision is not None:
             fail(InputError("--revision needs --dataset REPO_ID"))
         return None, {}
-    from tasks.dataset.hub import resolve_dataset
+    from tasks.dataset.hub import require_info, resolve_dataset
 
     root, origin = guarded(resolve_dataset, dataset, revision)
-    if not (root / "meta" / "info.json").is_file():
-        fail(InputError(f"{root}: not a LeRobot dataset (no meta/info.json)"))
+    guarded(require_info, root, "the folder", InputError)
     return root, origin
 
 

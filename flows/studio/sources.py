@@ -52,12 +52,11 @@ class StudioPathsError(EspadaError, ValueError):
 def resolve_dataset(spec: str | Path) -> Path:
     """The dataset root behind ``--dataset``: a folder, or a hub repo id resolved the way lerobot does
     (:func:`tasks.dataset.hub.resolve_dataset`)."""
+    from tasks.dataset.hub import require_info
     from tasks.dataset.hub import resolve_dataset as resolve
 
     root, _ = resolve(spec)
-    if not (root / "meta" / "info.json").is_file():
-        raise DatasetError(f"{root}: not a LeRobot dataset (no meta/info.json)")
-    return root
+    return require_info(root, error=DatasetError)
 
 
 def default_data_dir(project: Path, dataset: Path) -> Path:

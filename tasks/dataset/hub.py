@@ -16,7 +16,7 @@ import os
 import re
 from pathlib import Path
 
-from tasks.errors import MissingInputError
+from tasks.errors import EspadaError, MissingInputError
 
 REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
@@ -66,10 +66,7 @@ def resolve_dataset(spec: str | Path, revision: str | None = None) -> tuple[Path
             raise MissingInputError(
                 f"dataset {text}: download into {local} failed ({type(exc).__name__}: {' '.join(str(exc).split())})"
             ) from None
-        if not (local / "meta" / "info.json").is_file():
-            raise MissingInputError(
-                f"{local}: the hub repo {text} has no meta/info.json; not a LeRobot dataset"
-            )
+        require_info(local, f"the hub repo {text}")
         commit = downloaded_revision(local)
         return local.resolve(), {"repo_id": text, **({"revision": commit} if commit else {})}
     try:
@@ -81,11 +78,18 @@ def resolve_dataset(spec: str | Path, revision: str | None = None) -> tuple[Path
         raise MissingInputError(
             f"dataset {text}{at}: not found in {where}{hint}; HF_HUB_OFFLINE=1, so nothing was downloaded"
         ) from None
-    if not (root / "meta" / "info.json").is_file():
-        raise MissingInputError(
-            f"{root}: the hub snapshot of {text} has no meta/info.json; not a LeRobot dataset"
-        )
+    require_info(root, f"the hub snapshot of {text}")
     return root.resolve(), {"repo_id": text, "revision": root.name}
+
+
+def require_info(
+    root: Path, what: str = "the folder", error: type[EspadaError] = MissingInputError
+) -> Path:
+    """``root`` when it holds ``meta/info.json``; else ``error`` naming it: ``ROOT: WHAT has no
+    meta/info.json; not a LeRobot dataset``. The one check that a resolved folder is a dataset."""
+    if not (root / "meta" / "info.json").is_file():
+        raise error(f"{root}: {what} has no meta/info.json; not a LeRobot dataset")
+    return root
 
 
 def downloaded_revision(local: Path) -> str | None:

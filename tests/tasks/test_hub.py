@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from flows.cli import app
-from tasks.dataset.hub import resolve_dataset
+from tasks.dataset.hub import require_info, resolve_dataset
 from tasks.manifest import read_manifest
 
 SHA = "0123456789abcdef0123456789abcdef01234567"
@@ -110,3 +110,25 @@ def test_online_a_repo_id_downloads_into_lerobot_home_with_its_revision(
     assert resolve_dataset("my-lab/g1_pick_bottle", revision=SHA[:8]) == (root, origin)
     with pytest.raises(FileNotFoundError, match=f"HF_LEROBOT_HOME holds revision {SHA}"):
         resolve_dataset("my-lab/g1_pick_bottle", revision="other")
+
+
+def test_a_folder_without_meta_info_is_no_dataset_in_one_checked_place(tmp_path: Path) -> None:
+    """``require_info`` is the one check (hub downloads, hub snapshots, ``--dataset`` folders, the studio)."""
+    from tasks.dataset.reader import DatasetError
+    from tasks.errors import MissingInputError
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(
+        MissingInputError, match=r"empty: the hub repo u/d has no meta/info.json; not a LeRobot"
+    ):
+        require_info(empty, "the hub repo u/d")
+    with pytest.raises(DatasetError, match=r"empty: the folder has no meta/info.json"):
+        require_info(empty, error=DatasetError)
+    (empty / "meta").mkdir()
+    (empty / "meta" / "info.json").write_text("{}")
+    assert require_info(empty) == empty
+    from flows.studio.sources import resolve_dataset as studio_dataset
+
+    with pytest.raises(DatasetError, match=r": the folder has no meta/info.json; not a LeRobot dataset"):
+        studio_dataset(tmp_path)

@@ -163,18 +163,13 @@ def card_train_command(folder: Path, repo_id: str) -> str:
 
 def sample_task(folder: Path) -> str | None:
     """The gym-aloha task id when the compile output's source is espada's simulated sample, else ``None``."""
-    from flows.lineage import lineage
-    from tasks.errors import EspadaError
+    from flows.lineage import upstream
 
-    try:
-        nodes = lineage(Path(folder))
-    except (EspadaError, OSError, ValueError):
+    node = upstream(folder, "sample")
+    if node is None or node.manifest is None:
         return None
-    for node in nodes:
-        if node.manifest is not None and node.manifest.stage == "sample":
-            section = node.manifest.params.get("sample", node.manifest.params)
-            return ALOHA_TASKS.get(str(section.get("task", "")))
-    return None
+    section = node.manifest.params.get("sample", node.manifest.params)
+    return ALOHA_TASKS.get(str(section.get("task", "")))
 
 
 def eval_command(folder: Path, policy: str = "act") -> str | None:

@@ -193,6 +193,17 @@ def lineage(path: Path) -> list[LineageNode]:
     return order
 
 
+def upstream(path: Path, stage: str) -> LineageNode | None:
+    """The nearest output of ``stage`` in the lineage of the output at ``path`` (a compile output's
+    ``relations`` or ``sample``), or ``None`` when there is none or the lineage cannot be read: the
+    viewers and the printed commands use it for what is optional to them."""
+    try:
+        nodes = lineage(Path(path))
+    except (EspadaError, OSError, ValueError):
+        return None
+    return next((n for n in nodes if n.manifest is not None and n.manifest.stage == stage), None)
+
+
 @dataclass(frozen=True)
 class Drift:
     artefact: str

@@ -55,18 +55,11 @@ def episode_rows(root: Path, episode: int) -> tuple[Any, dict[str, np.ndarray]]:
 
 def find_relations(root: Path) -> Path | None:
     """``relations.parquet`` upstream of a compile output (through its lineage), else ``None``."""
-    from flows.lineage import lineage
-    from tasks.errors import EspadaError
+    from flows.lineage import upstream
 
-    try:
-        nodes = lineage(Path(root))
-    except (EspadaError, OSError, ValueError):
-        return None
-    for node in nodes:
-        if node.manifest is not None and node.manifest.stage == "relations":
-            path = Path(node.path) / "relations.parquet"
-            return path if path.is_file() else None
-    return None
+    node = upstream(root, "relations")
+    path = None if node is None else Path(node.path) / "relations.parquet"
+    return path if path is not None and path.is_file() else None
 
 
 def relation_series(relations: Path, episode: int, frames: np.ndarray) -> dict[str, np.ndarray]:

@@ -12,7 +12,9 @@ import pytest
 from typer.testing import CliRunner
 
 from flows.cli import app
-from flows.lineage import lineage, verify
+from flows.lerobot_commands import sample_task
+from flows.lineage import lineage, upstream, verify
+from flows.viz import find_relations
 from tasks.contract import run_stage
 from tasks.params import CompileParams, Params, PropagateParams
 from tests.factories import make_v3_dataset
@@ -142,3 +144,12 @@ def test_verify_names_what_it_cannot_check(chain: Path) -> None:
     code, out = verify_cli(chain)
     assert code == 0 and "not checkable:" in out and "compiled: metrics and backend" in out, out
     assert "prop: metrics and backend" not in out
+
+
+def test_upstream_finds_the_nearest_output_of_a_stage_or_none(chain: Path, tmp_path: Path) -> None:
+    """The one lineage lookup ``espada viz`` (relations) and the printed commands (sample) share."""
+    node = upstream(chain / "compiled", "propagate")
+    assert node is not None and Path(node.path).resolve() == (chain / "prop").resolve()
+    assert upstream(chain / "compiled", "relations") is None  # not in this chain
+    assert upstream(tmp_path / "nowhere", "propagate") is None  # no lineage to read
+    assert find_relations(chain / "compiled") is None and sample_task(chain / "compiled") is None

@@ -49,6 +49,17 @@ def case(tmp_path: Path, g1_root: Path) -> dict[str, Path]:
     return {"ds": ds, "seed": seed, "out": tmp_path / "labels", "tmp": tmp_path}
 
 
+def propagate(
+    case: dict[str, Path], *flags: str, out: Path | None = None
+) -> tuple[int, str, BaseException | None]:
+    """``espada stage propagate`` on the case's dataset and seed into its ``--out`` (or ``out``)."""
+    where = case["out"] if out is None else out
+    return run(
+        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]), "--out", str(where),
+        *flags,
+    )  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def good_labels(tmp_path_factory: pytest.TempPathFactory, g1_root: Path) -> Path:
     """A good propagate output of the unbroken dataset (made once; each case gets a copy)."""
@@ -186,10 +197,7 @@ def test_a_broken_dataset_is_one_clear_line_and_changes_nothing(
 def test_a_broken_dataset_publishes_nothing_where_there_was_no_output(case: dict[str, Path]) -> None:
     brk, message = BREAKS["truncated data file"]
     brk(case["ds"])
-    code, output, _ = run(
-        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
-        "--out", str(case["out"]),
-    )  # fmt: skip
+    code, output, _ = propagate(case)
     assert code == 2 and re.search(message, output) and "Traceback" not in output, output
     assert not case["out"].exists() and not list(case["tmp"].glob(".labels.*"))
 
@@ -209,10 +217,7 @@ def test_a_broken_dataset_publishes_nothing_where_there_was_no_output(case: dict
 def test_bad_episode_lists_are_errors_not_empty_outputs(
     case: dict[str, Path], earlier: dict[str, str], episodes: str, message: str
 ) -> None:
-    code, output, _ = run(
-        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
-        "--out", str(case["out"]), "--episodes", episodes,
-    )  # fmt: skip
+    code, output, _ = propagate(case, "--episodes", episodes)
     import re
 
     assert code == 2 and re.search(message, output), output
@@ -258,10 +263,7 @@ def test_a_bad_params_file_is_rejected_at_load(
     text, message = PARAMS[name]
     params = case["tmp"] / "params.yaml"
     params.write_bytes(text)
-    code, output, _ = run(
-        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
-        "--out", str(case["out"]), "--params", str(params),
-    )  # fmt: skip
+    code, output, _ = propagate(case, "--params", str(params))
     import re
 
     assert code == 2 and re.search(message, output), output
@@ -283,10 +285,7 @@ def test_bad_overrides_are_rejected_like_the_file(case: dict[str, Path], earlier
             "an alias bomb",
         ),
     ):
-        code, output, _ = run(
-            "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
-            "--out", str(case["out"]), flag,
-        )  # fmt: skip
+        code, output, _ = propagate(case, flag)
         assert code == 2 and message in output, (flag, output)
         assert "Traceback" not in output and digest(case["out"]) == earlier, flag
 
@@ -443,10 +442,7 @@ def test_a_bad_seed_file_names_the_real_cause(
     """Was "type large_string" (header only) and "'_pli128'" (a huge integer)."""
     text, message = SEEDS[name]
     case["seed"].write_text(text)
-    code, output, _ = run(
-        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
-        "--out", str(case["out"]),
-    )  # fmt: skip
+    code, output, _ = propagate(case)
     assert code == 2 and re.search(message, output), output
     assert "Traceback" not in output and digest(case["out"]) == earlier
 
@@ -562,10 +558,7 @@ def test_a_read_only_output_folder_is_refused_not_replaced(
 ) -> None:
     """It was replaced without a word, leaving `.labels.old-*` (as root: a PermissionError traceback)."""
     protect(case["out"])
-    code, output, _ = run(
-        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
-        "--out", str(case["out"]), "--propagate.rho=0.2",
-    )  # fmt: skip
+    code, output, _ = propagate(case, "--propagate.rho=0.2")
     assert code == 2 and "the folder is read-only (someone protected it); refusing to replace it" in output, (
         output
     )
@@ -580,9 +573,6 @@ def test_a_read_only_output_parent_is_one_line(
     parent = case["tmp"] / "ro"
     parent.mkdir()
     protect(parent)
-    code, output, _ = run(
-        "stage", "propagate", "--dataset", str(case["ds"]), "--seed-labels", str(case["seed"]),
-        "--out", str(parent / "labels"),
-    )  # fmt: skip
+    code, output, _ = propagate(case, out=parent / "labels")
     assert code == 2 and f"{parent} is not writable" in output and "Traceback" not in output, output
     assert list(parent.iterdir()) == []

@@ -32,6 +32,8 @@ from tests.factories import TINY_ACT_TRAIN, frame_labels, params_with, run
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from tasks.manifest import StageManifest
+
 CAM = "observation.images.top"
 G1_CAM = "observation.images.cam_high"
 LENGTHS = [24, 18]
@@ -199,13 +201,7 @@ def test_a_reflink_is_used_where_the_file_system_has_one(tmp_path: Path) -> None
 def test_video_none_drops_the_cameras_and_keeps_the_rest(v3: tuple[Path, Path], tmp_path: Path) -> None:
     ds, labels = v3
     out = tmp_path / "none"
-    run(
-        "compile",
-        out,
-        params_with(compile=CompileParams(chunk_size=10, video="none")),
-        dataset=ds,
-        labels=labels,
-    )
+    compile_with(ds, labels, out, CompileParams(chunk_size=10, video="none"))
     compiled = _load(out)
     rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
     assert compiled.meta.video_keys == [] and not (out / "videos").exists()
@@ -217,13 +213,7 @@ def test_video_none_drops_the_cameras_and_keeps_the_rest(v3: tuple[Path, Path], 
 def test_reencode_keeps_the_old_behaviour_and_is_lossy(v3: tuple[Path, Path], tmp_path: Path) -> None:
     ds, labels = v3
     out = tmp_path / "re"
-    run(
-        "compile",
-        out,
-        params_with(compile=CompileParams(chunk_size=10, video="reencode")),
-        dataset=ds,
-        labels=labels,
-    )
+    compile_with(ds, labels, out, CompileParams(chunk_size=10, video="reencode"))
     compiled, source = _load(out), _load(ds)
     rep = read_table(out / REPLICAS_FILE, "replicas").to_pandas()
     starts = np.cumsum([0, *LENGTHS])
@@ -234,6 +224,19 @@ def test_reencode_keeps_the_old_behaviour_and_is_lossy(v3: tuple[Path, Path], tm
     assert 0 < np.mean(err) < 0.5, "re-encoding changes pixels"
     ts = pq.read_table(next((out / "data").rglob("*.parquet")), columns=["timestamp", "frame_index"])
     np.testing.assert_allclose(ts["timestamp"].to_numpy(), ts["frame_index"].to_numpy() / 50, atol=1e-6)
+
+
+def compile_with(ds: Path, labels: Path, out: Path, cp: CompileParams, **run_kwargs: Any) -> StageManifest:
+    """Compile ``ds`` with ``labels`` into ``out`` under compile parameters ``cp`` (the rest default)."""
+    return run("compile", out, params_with(compile=cp), dataset=ds, labels=labels, **run_kwargs)
+
+
+def camera_warnings(ds: Path, labels: Path, out: Path, cp: CompileParams, episodes: list[int]) -> list[str]:
+    """Compile ``episodes`` as :func:`compile_with` does; the :class:`MissingCameraWarning` lines it gave."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        compile_with(ds, labels, out, cp, episodes=episodes)
+    return [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
 
 
 def _plain(t: pa.DataType) -> pa.DataType:
@@ -250,24 +253,10 @@ def _compile_both_ways(
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run(
-            "compile",
-            out / "direct",
-            params_with(compile=CompileParams()),
-            dataset=ds,
-            labels=labels,
-            **run_kwargs,
-        )
+        compile_with(ds, labels, out / "direct", CompileParams(), **run_kwargs)
         with monkeypatch.context() as m:
             m.setattr(direct_writer, "lerobot_checked", lambda: False)
-            run(
-                "compile",
-                out / "lerobot",
-                params_with(compile=CompileParams()),
-                dataset=ds,
-                labels=labels,
-                **run_kwargs,
-            )
+            compile_with(ds, labels, out / "lerobot", CompileParams(), **run_kwargs)
     return out / "direct", out / "lerobot"
 
 
@@ -346,31 +335,11 @@ def test_missing_videos_drop_the_camera_or_the_episodes(g1_two: tuple[Path, Path
             for e, m in DatasetReader(ds).episodes.items()
         ]
     ).write_csv(labels)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        run(
-            "compile",
-            tmp_path / "nocam",
-            params_with(compile=CompileParams()),
-            episodes=[0, 1, 2],
-            dataset=ds,
-            labels=labels,
-        )
-    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    lines = camera_warnings(ds, labels, tmp_path / "nocam", CompileParams(), [0, 1, 2])
     assert len(lines) == 1 and "left out of the compiled dataset" in lines[0] and "episodes 0" in lines[0]
     assert _load(tmp_path / "nocam").meta.video_keys == []
     keep = CompileParams(missing_video="drop_episodes")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        run(
-            "compile",
-            tmp_path / "some",
-            params_with(compile=keep),
-            episodes=[0, 1, 2],
-            dataset=ds,
-            labels=labels,
-        )
-    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    lines = camera_warnings(ds, labels, tmp_path / "some", keep, [0, 1, 2])
     assert len(lines) == 1 and "those episodes are left out" in lines[0]
     summary = json.loads((tmp_path / "some" / COMPILE_JSON).read_text())
     assert summary["episodes"] == [1, 2] and summary["cameras"] == [G1_CAM]
@@ -404,27 +373,12 @@ def test_a_broken_source_video_follows_missing_video(
             labels=labels,
         )
     assert not (tmp_path / "f").exists()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        run(
-            "compile",
-            tmp_path / "cam",
-            params_with(compile=CompileParams()),
-            episodes=[1, 2],
-            dataset=ds,
-            labels=labels,
-        )
-    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    lines = camera_warnings(ds, labels, tmp_path / "cam", CompileParams(), [1, 2])
     assert len(lines) == 1 and "left out of the compiled dataset" in lines[0] and name in lines[0], lines
     assert _load(tmp_path / "cam").meta.video_keys == []
     assert not list((tmp_path / "cam").rglob("*.mp4"))
     keep = CompileParams(missing_video="drop_episodes")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        run(
-            "compile", tmp_path / "eps", params_with(compile=keep), episodes=[1, 2], dataset=ds, labels=labels
-        )
-    lines = [str(w.message) for w in caught if issubclass(w.category, MissingCameraWarning)]
+    lines = camera_warnings(ds, labels, tmp_path / "eps", keep, [1, 2])
     assert len(lines) == 1 and "those episodes are left out" in lines[0] and name in lines[0], lines
     summary = json.loads((tmp_path / "eps" / COMPILE_JSON).read_text())
     assert summary["episodes"] == [2] and summary["cameras"] == [G1_CAM]

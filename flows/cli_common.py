@@ -156,3 +156,27 @@ def overrides_from(ctx: typer.Context) -> list[str]:
             )
         out.append(arg)
     return out
+
+
+ProjectOpt = Annotated[
+    Path, typer.Option("--project", help="Project root (params.yaml, dvc.yaml, .espada-cache/).")
+]
+
+
+def _params_path(project: Path, params: Path | None) -> Path | None:
+    if params is not None:
+        return params
+    default = Path(project) / "params.yaml"
+    return default if default.is_file() else None
+
+
+def _resolve(dataset: str | None, revision: str | None) -> tuple[Path | None, dict[str, str]]:
+    if dataset is None:
+        if revision is not None:
+            fail(InputError("--revision needs --dataset REPO_ID"))
+        return None, {}
+    from tasks.dataset.hub import require_info, resolve_dataset
+
+    root, origin = guarded(resolve_dataset, dataset, revision)
+    guarded(require_info, root, "the folder", InputError)
+    return root, origin

@@ -28,6 +28,7 @@ nav:
       - design/caching.md
       - design/parameters.md
       - design/bad-input.md
+      - design/structure.md
   - Stages:
       - stages/sample.md
       - stages/datasets.md

@@ -28,7 +28,7 @@ def dvc_changed(root: Path) -> list[str]:
 def test_a_new_evaluate_option_and_reworded_help_rerun_nothing(project_a_copy: tuple[Path, dict]) -> None:
     root = project_a_copy[0]
     assert dvc_changed(root) == []
-    edit(root / "tasks" / "params.py", add_evaluate_option)
+    edit(root / "tasks" / "params" / "evaluate.py", add_evaluate_option)
     edit(root / "tasks" / "stages.py", reword_help)
     run_cli("dvc-yaml", cwd=root)
     assert dvc_changed(root) == [], "dvc sees a stage changed by an evaluate option or help text"
@@ -40,7 +40,7 @@ def test_a_propagate_default_reruns_propagate_and_what_reads_it(
     project_a_copy: tuple[Path, dict], project_a: tuple[Path, dict]
 ) -> None:
     root = project_a_copy[0]
-    edit(root / "tasks" / "params.py", change_a_propagate_default)
+    edit(root / "tasks" / "params" / "propagate.py", change_a_propagate_default)
     run_cli("dvc-yaml", cwd=root)
     assert dvc_changed(root) == ["propagate"]
     got = states(root)

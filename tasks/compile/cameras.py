@@ -41,7 +41,7 @@ def select_cameras(
         if info.features[cam].dtype != "video":
             reason = "image-dtype camera (frames stored in Parquet) is not supported by compile"
             warnings.warn(
-                f"{reader.root}: camera {cam!r} left out: {reason}", MissingCameraWarning, stacklevel=3
+                f"{reader.root}: camera {cam!r} left out: {reason}", MissingCameraWarning, stacklevel=4
             )
             skipped[cam] = reason
             continue
@@ -85,7 +85,7 @@ def select_cameras(
                 f"{reader.root}: camera {cam!r}: {reason}; those episodes are left out (compile.missing_video: "
                 f"drop_episodes), {len(chosen)} compiled with the camera",
                 MissingCameraWarning,
-                stacklevel=3,
+                stacklevel=4,
             )
             continue
         skipped[cam] = reason
@@ -93,7 +93,7 @@ def select_cameras(
             f"{reader.root}: camera {cam!r} left out of the compiled dataset: {reason}; every episode is compiled "
             "without it (compile.missing_video: drop_episodes keeps the camera for the episodes that have it)",
             MissingCameraWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
     return tuple(keep), chosen, skipped
 

@@ -453,7 +453,7 @@ def select_episodes(
         if params.require_all:
             raise LabelsError(f"{what}: compile.require_all is true; label them or pass --episodes")
         warnings.warn(
-            f"{what}: {'not in --episodes' if subset else 'no labels'}", LeftOutWarning, stacklevel=2
+            f"{what}: {'not in --episodes' if subset else 'no labels'}", LeftOutWarning, stacklevel=3
         )
     return chosen
 

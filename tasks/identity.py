@@ -51,6 +51,7 @@ class Stage(Protocol):
     @property
     def params(self) -> tuple[str, ...]: ...
 
+
 CONTRACT_VERSION = 1
 """Bump when what a manifest means changes without a change to a hashed file (e.g. how
 ``tasks/params/`` loads values, or the contract code in ``tasks/stages.py``): every stage then runs

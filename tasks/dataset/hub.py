@@ -82,9 +82,7 @@ def resolve_dataset(spec: str | Path, revision: str | None = None) -> tuple[Path
     return root.resolve(), {"repo_id": text, "revision": root.name}
 
 
-def require_info(
-    root: Path, what: str = "the folder", error: type[EspadaError] = MissingInputError
-) -> Path:
+def require_info(root: Path, what: str = "the folder", error: type[EspadaError] = MissingInputError) -> Path:
     """``root`` when it holds ``meta/info.json``; else ``error`` naming it: ``ROOT: WHAT has no
     meta/info.json; not a LeRobot dataset``. The one check that a resolved folder is a dataset."""
     if not (root / "meta" / "info.json").is_file():

@@ -33,7 +33,6 @@ from tasks.atomic import write_text
 from tasks.errors import EspadaError, InputError
 from tasks.hashing import hasher
 from tasks.params import Params
-from tasks.schemas import atomic_path
 from tasks.stages import STAGES
 
 SOURCE = "00_source"
@@ -350,16 +349,11 @@ def init_project(
     text = gi.read_text() if gi.is_file() else ""
     missing = [ln for ln in GITIGNORE.splitlines() if ln not in text.splitlines()]
     if missing:
-        with atomic_path(gi) as tmp:
-            tmp.write_text(
-                text + ("" if not text or text.endswith("\n") else "\n") + "\n".join(missing) + "\n"
-            )
-    with atomic_path(params_path) as tmp:
-        tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
+        write_text(gi, text + ("" if not text or text.endswith("\n") else "\n") + "\n".join(missing) + "\n")
+    write_text(params_path, yaml.safe_dump(doc, sort_keys=False))
     done.append(f"wrote {params_path.name}")
     seed, keyframes = person_inputs(project, params)
-    with atomic_path(project / "dvc.yaml") as tmp:
-        tmp.write_text(render_dvc_yaml(params, seed, keyframes, project=project))
+    write_text(project / "dvc.yaml", render_dvc_yaml(params, seed, keyframes, project=project))
     done.append("wrote dvc.yaml")
     return {"project": str(project), "dataset": section or None, "done": done}
 

@@ -195,6 +195,9 @@ def run(
     """
     t0 = time.time()
     prefect_env(project)
+    from flows.code_memo import prime
+
+    prime()  # every stage's code hash, without parsing its import closure when the code is unchanged
     overrides = overrides_from(ctx)
     params_path = _params_path(project, params)
     p = load(params_path, overrides)  # exits 2 naming the key, before any stage or server starts

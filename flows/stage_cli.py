@@ -127,6 +127,9 @@ def run_from_cli(
     from tasks.errors import InputError
     from tasks.execution import execution
 
+    from flows.code_memo import prime
+
+    prime()  # the code hashes from the memo when the source tree is unchanged (dvc repro runs each stage)
     installed = STAGES[stage].code_sha256
     if code is not None and code != installed:
         fail(

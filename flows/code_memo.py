@@ -58,7 +58,9 @@ def source_signature(root: Path = ROOT) -> str:
     for pkg in PACKAGES:
         for path in sorted((root / pkg).rglob("*.py")):
             st = path.stat()
-            h.update(f"{path.relative_to(root).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ino}\n".encode())
+            h.update(
+                f"{path.relative_to(root).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ino}\n".encode()
+            )
     return h.hexdigest()
 
 

@@ -222,13 +222,16 @@ def run(
         origin,
         declared,
     )
-    if (user_dataset := cfg.dataset) is not None:  # its metadata (empty, binary) before anything starts
+    if (user_dataset := cfg.dataset) is not None and not _all_cached(cfg, p):
+        # its metadata (empty, binary) before anything is written or started; when every stage is
+        # cached, the dataset hashes to what those stages read without error, so the check is moot
         from tasks.dataset.reader import DatasetReader
 
         guarded(lambda: DatasetReader(user_dataset).episodes)
     guarded(check_data_folder, cfg.data, cfg.dataset)  # before the lock: nothing written before a refusal
     try:
         with data_lock(cfg.data, wait):
+            plan = guarded(plan_run, cfg, p)
             if declared and root is not None:
                 from flows.project import SOURCE, write_source
                 from tasks.contract import cache_db
@@ -238,7 +241,6 @@ def run(
                 from flows.dvc import refresh_dvc_yaml
 
                 refresh_dvc_yaml(cfg.project, p)  # a seed saved by hand, another espada: dvc.yaml follows
-            plan = guarded(plan_run, cfg, p)
             if plan.up_to_date and not always_flow and not os.environ.get("PREFECT_API_URL"):
                 record = _no_op_run(cfg, plan, t0)
             else:
@@ -264,6 +266,17 @@ def run(
     _print_train_command(record.get("final"))
     if as_json:
         sys.stdout.write(json.dumps(record, indent=2, default=str) + "\n")
+
+
+def _all_cached(cfg: Any, p: Any) -> bool:
+    """Whether a plan made now, outside the data folder's lock, finds every stage up to date (it reads
+    and hashes, writes nothing); any failure counts as "no", and the run then plans again under the lock."""
+    from flows.plan import plan_run
+
+    try:
+        return plan_run(cfg, p).up_to_date
+    except Exception:  # the checks that follow report bad input one line at a time
+        return False
 
 
 def _project_dataset(
@@ -773,8 +786,9 @@ def dataset_id_cmd(
 ) -> None:
     """Write the identity of params.yaml's dataset: repo id/revision/path and a hash per part stages read.
 
-    dvc.yaml's `source` stage (always run by dvc repro; the hashes are memoised): the stages depend on
-    these files instead of on a copy of the dataset.
+    dvc.yaml's `source` stage (run by dvc repro when params.yaml's dataset section, or a dataset folder
+    named by path, changes; the hashes are memoised): the stages depend on these files instead of on a
+    copy of the dataset.
     """
     from flows.project import write_source
     from tasks.contract import cache_db

@@ -156,11 +156,17 @@ def dvc_yaml(
     raw = f"{data}/{STAGES['sample'].folder}"
     source = f"{data}/{SOURCE}"
     if user:
+        # What identifies the dataset, as DVC can see it: params.yaml's dataset section (repo id, revision,
+        # path, episodes) and, for a dataset named by path, the folder itself (DVC hashes it, memoised on
+        # its state database, and copies nothing). A repo id resolves to a folder outside the project
+        # whose place differs per machine (HF_LEROBOT_HOME, the hub cache), which no dvc.lock entry can
+        # name identically on two machines: there DVC sees the repo id and revision, and `espada run`
+        # re-hashes the folder (docs/dvc-project.md).
         stages["source"] = {
             "cmd": f"espada dataset-id --params {params_file} --out {source}",
+            **({"deps": ["${dataset.path}"]} if params.dataset.path is not None else {}),
             "params": ["dataset"] if params_file == "params.yaml" else [{params_file: ["dataset"]}],
             "outs": [source],
-            "always_changed": True,
         }
     for name in ORDER:
         if plan[name] is not None:
@@ -397,8 +403,8 @@ EXTRA_STAGES = ("source", "metrics")
 
 def lock_is_current(project: Path, stages: Sequence[str]) -> bool:
     """``dvc status`` finds nothing changed for ``stages`` (e.g. right after ``git clone && dvc pull``);
-    the ``source`` stage's standing "always changed" (it re-hashes the dataset on every ``dvc repro``)
-    does not count, its output does."""
+    an ``always changed`` stage (the ``source`` stage of a ``dvc.yaml`` from an older espada) does not
+    count, its output does."""
     out = run_dvc(project, ["status", "--json", *stages])
     try:
         found = json.loads(out or "{}")

@@ -163,18 +163,22 @@ def card_train_command(folder: Path, repo_id: str) -> str:
 
 def sample_task(folder: Path) -> str | None:
     """The gym-aloha task id when the compile output's source is espada's simulated sample, else ``None``."""
-    from flows.lineage import lineage
+    from tasks.contract import project_root, resolve_recorded
     from tasks.errors import EspadaError
+    from tasks.manifest import read_manifest
 
-    try:
-        nodes = lineage(Path(folder))
+    try:  # the compile output's raw dataset is the sample stage's folder (no need to walk the whole chain)
+        refs = {r.name: r for r in read_manifest(Path(folder)).inputs}
+        if "dataset" not in refs:
+            return None
+        source = resolve_recorded(refs["dataset"].path, project_root(Path(folder).resolve().parent))
+        upstream = read_manifest(source)
     except (EspadaError, OSError, ValueError):
         return None
-    for node in nodes:
-        if node.manifest is not None and node.manifest.stage == "sample":
-            section = node.manifest.params.get("sample", node.manifest.params)
-            return ALOHA_TASKS.get(str(section.get("task", "")))
-    return None
+    if upstream.stage != "sample":
+        return None
+    section = upstream.params.get("sample", upstream.params)
+    return ALOHA_TASKS.get(str(section.get("task", "")))
 
 
 def eval_command(folder: Path, policy: str = "act") -> str | None:

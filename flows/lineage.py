@@ -31,7 +31,6 @@ from tasks.contract import project_root, read_run_record, record_path, resolve_r
 from tasks.errors import EspadaError
 from tasks.hashing import MANIFEST, parts_sha256, tree_sha256
 from tasks.manifest import InputRef, ManifestError, StageManifest, fingerprint, read_manifest
-from tasks.segments import PERSON_LABELS
 from tasks.stages import STAGES
 
 
@@ -141,6 +140,8 @@ def lineage(path: Path) -> list[LineageNode]:
     start = owning_folder(path)
     if start is None:
         raise LineageError(f"{path}: not inside a stage output folder (no {MANIFEST} here or above)")
+    from tasks.segments import PERSON_LABELS  # tables and their schemas: imported only when walking
+
     nodes: dict[Path, LineageNode] = {}
     order: list[LineageNode] = []
 

@@ -8,9 +8,10 @@ path) and the episode subset, and the ``dvc.yaml`` generated for it (:func:`flow
 DVC never copies the dataset. What identifies it is :func:`write_source`'s folder
 ``data/<name>/00_source/``: ``dataset.json`` (repo id, revision or path: nothing machine-specific) and
 one ``<part>.sha256`` file per part a stage reads (``meta``, ``data``, ``videos``, ...), the same
-content hashes the stage manifests record. ``dvc.yaml``'s ``source`` stage rewrites it on every
-``dvc repro`` (``always_changed``, cheap: hashes are memoised on size and mtime), and each stage depends on
-the files of exactly the parts it reads, so an edited episode file re-runs what reads it and nothing else.
+content hashes the stage manifests record. ``dvc.yaml``'s ``source`` stage rewrites it when params.yaml's
+``dataset`` section changes or, for a dataset named by path, when the folder does (``espada run`` always
+re-hashes it: hashes are memoised on size and mtime), and each stage depends on the files of exactly the
+parts it reads, so an edited episode file re-runs what reads it and nothing else.
 
 :func:`write_metrics` writes ``data/<name>/metrics.json`` and the ``plots/`` tables from the stage
 folders (their manifests and tables: deterministic, no timings), which ``dvc.yaml`` declares as DVC
@@ -41,6 +42,8 @@ METRICS = "metrics.json"
 PLOTS = "plots"
 SPEEDUP_PLOT = f"{PLOTS}/speedup.csv"
 COST_PLOT = f"{PLOTS}/episode_cost.csv"
+METRICS_MEMO = "metrics-memo.json"
+"""In the project's cache: per data folder, what its metrics files were last written from (a no-op run skips them)."""
 
 
 class ProjectError(EspadaError, ValueError):
@@ -237,12 +240,62 @@ def _csv(header: list[str], rows: list[tuple[Any, ...]]) -> str:
     return buf.getvalue()
 
 
-def write_metrics(data: Path, dataset: Path | None) -> dict[str, Any]:
+def metrics_key(data: Path, dataset: Path | None) -> str:
+    """What the metrics are computed from: the manifests of the stage folders they read (each names its
+    outputs' content hashes), the ground-truth file's stat, and the source tree's signature (the code)."""
+    import hashlib
+
+    from flows.code_memo import source_signature
+
+    h = hashlib.sha256(source_signature().encode())
+    for stage in ("seed_labels", "propagate", "compile"):
+        manifest = Path(data) / STAGES[stage].folder / "manifest.json"
+        h.update(f"\0{stage}\0".encode())
+        h.update(manifest.read_bytes() if manifest.is_file() else b"absent")
+    truth = None if dataset is None else Path(dataset) / "sim" / "phases.parquet"
+    if truth is not None and truth.is_file():
+        st = truth.stat()
+        h.update(f"\0truth\0{truth.resolve()}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ino}".encode())
+    return h.hexdigest()
+
+
+def _text_sha(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _memo_hit(data: Path, memo: Path, key: str) -> dict[str, Any] | None:
+    """The metrics document when ``memo`` says the files under ``data`` were written for ``key`` and they
+    still hold what was written, else ``None``."""
+    try:
+        entry = json.loads(memo.read_text()).get(str(data.resolve()))
+        if not isinstance(entry, dict) or entry.get("key") != key:
+            return None
+        files = entry.get("files") or {}
+        if set(files) != {METRICS, SPEEDUP_PLOT, COST_PLOT}:
+            return None
+        texts = {name: (data / name).read_text() for name in files}
+    except (OSError, ValueError, AttributeError):
+        return None
+    if any(_text_sha(texts[name]) != sha for name, sha in files.items()):
+        return None
+    doc = json.loads(texts[METRICS])
+    return doc if isinstance(doc, dict) else None
+
+
+def write_metrics(data: Path, dataset: Path | None, memo: Path | None = None) -> dict[str, Any]:
     """``DATA/metrics.json`` (per stage: frames, replicas, mean speed-up, K', precision fraction, DTW cost
     per frame, frame accuracy where the dataset has ground-truth phases) and the plot tables
     ``DATA/plots/speedup.csv`` (the histogram of the replicas' speed-ups) and ``DATA/plots/episode_cost.csv``. Only values
-    computed from the stage folders: two runs of the same outputs write the same bytes."""
+    computed from the stage folders: two runs of the same outputs write the same bytes.
+
+    ``memo`` (a JSON file in the project's ``.espada-cache/``): skip the computation when the files were
+    last written from the same stage manifests and code (:func:`metrics_key`) and still hold that text."""
     data = Path(data)
+    key = metrics_key(data, dataset) if memo is not None else ""
+    if memo is not None and (hit := _memo_hit(data, memo, key)) is not None:
+        return hit
     doc = stage_metrics(data, dataset)
     files = {
         METRICS: json.dumps(doc, indent=2, sort_keys=True) + "\n",
@@ -264,6 +317,14 @@ def write_metrics(data: Path, dataset: Path | None) -> dict[str, Any]:
     }
     for name, text in files.items():
         _write_if_changed(data / name, text)
+    if memo is not None:
+        try:
+            known = json.loads(memo.read_text()) if memo.is_file() else {}
+        except (OSError, ValueError):
+            known = {}
+        known = known if isinstance(known, dict) else {}
+        known[str(data.resolve())] = {"key": key, "files": {n: _text_sha(t) for n, t in files.items()}}
+        write_text(memo, json.dumps(known, indent=1, sort_keys=True) + "\n")
     return doc
 
 

@@ -23,10 +23,10 @@ def finish_run(
 ) -> dict[str, Any]:
     """Write the metrics (``DATA/metrics.json``, ``DATA/plots/``), record the outputs with DVC when this
     is the project's pipeline, and write the run record."""
-    from flows.project import write_metrics
+    from flows.project import METRICS_MEMO, write_metrics
 
     if {"propagate", "compile"} <= {r.stage for r in runs if r.out_dir}:  # a whole pipeline's run
-        write_metrics(cfg.data, cfg.raw if cfg.dataset is None else None)
+        write_metrics(cfg.data, cfg.raw if cfg.dataset is None else None, cfg.cache / METRICS_MEMO)
     dvc = record_outputs(cfg, runs)
     finished = time.time()
     final = next((r.out_dir for r in runs if r.stage == "compile" and r.out_dir), None)

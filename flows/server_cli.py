@@ -31,8 +31,8 @@ from typing import Annotated, Any
 import typer
 
 from flows.cli_common import console, fail
+from tasks.atomic import atomic_path
 from tasks.errors import EspadaError
-from tasks.schemas import atomic_path
 
 STATE_FILE = "espada-server.json"
 LOG_FILE = "espada-server.log"

@@ -122,12 +122,11 @@ def run_from_cli(
     overrides: list[str],
     code: str | None = None,
 ) -> Any:
+    from flows.code_memo import prime
     from tasks.contract import run_stage
     from tasks.dataset.hub import resolve_dataset
     from tasks.errors import InputError
     from tasks.execution import execution
-
-    from flows.code_memo import prime
 
     prime()  # the code hashes from the memo when the source tree is unchanged (dvc repro runs each stage)
     installed = STAGES[stage].code_sha256

@@ -91,6 +91,10 @@ def resolve_dataset(spec: str | Path, revision: str | None = None) -> tuple[Path
 def downloaded_revision(local: Path) -> str | None:
     """The commit ``meta/info.json`` was downloaded at into ``local`` (huggingface_hub's local-dir
     metadata), or ``None`` for a folder that was not downloaded that way."""
+    # huggingface_hub keeps it at <local>/.cache/huggingface/download/<file>.metadata; asking it for a
+    # folder that has none would import it (most of a second) and create that .cache/ in the dataset.
+    if not (Path(local) / ".cache" / "huggingface" / "download" / "meta" / "info.json.metadata").is_file():
+        return None
     from huggingface_hub._local_folder import read_download_metadata
 
     meta = read_download_metadata(Path(local), "meta/info.json")

@@ -73,7 +73,8 @@ def test_init_makes_a_project_whose_dvc_yaml_names_the_dataset_by_identity(
     assert doc == dvc_yaml(params, project=project)
     stages = doc["stages"]
     assert list(stages) == ["source", "seed_labels", "propagate", "compile", "metrics"]
-    assert stages["source"]["always_changed"] is True and stages["source"]["outs"] == [f"{DATA}/{SOURCE}"]
+    assert stages["source"]["outs"] == [f"{DATA}/{SOURCE}"] and "always_changed" not in stages["source"]
+    assert "deps" not in stages["source"] and stages["source"]["params"] == ["dataset"]
     prop = stages["propagate"]
     # the dataset is named by repo id (resolved on each machine), its identity by the parts read
     assert "--dataset ${dataset.repo_id}" in prop["cmd"] and "--episodes ${dataset.episodes}" in prop["cmd"]
@@ -131,6 +132,39 @@ def test_the_identity_changes_only_for_the_part_that_changed(tmp_path: Path, hom
     assert changed == [part_file("data")]
 
 
+def test_the_source_stage_is_clean_when_untouched_and_reruns_when_the_dataset_changes(
+    tmp_path: Path, home: Path
+) -> None:
+    """``dvc status`` names the source stage only when what identifies the dataset changed: params.yaml's
+    dataset section, and for a dataset named by path its folder (never "always changed")."""
+    by_id = make_g1_project(tmp_path / "by-id", tmp_path)
+    assert ran_stages(dvc("repro", "source", cwd=by_id).stdout) == ["source"]
+    assert json.loads(dvc("status", "source", "--json", cwd=by_id).stdout) == {}
+    assert ran_stages(dvc("repro", "source", cwd=by_id).stdout) == []
+    params = yaml.safe_load((by_id / "params.yaml").read_text())
+    params["dataset"]["episodes"] = "1"
+    (by_id / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    assert "source" in json.loads(dvc("status", "source", "--json", cwd=by_id).stdout)
+    assert ran_stages(dvc("repro", "source", cwd=by_id).stdout) == ["source"]
+
+    copy = tmp_path / "datasets" / "g1"
+    shutil.copytree(home / REPO_ID, copy)
+    by_path = tmp_path / "by-path"
+    run_cli("init", str(copy), str(by_path), "--episodes", "1,2", cwd=tmp_path)
+    doc = yaml.safe_load((by_path / "dvc.yaml").read_text())
+    assert doc["stages"]["source"]["deps"] == ["${dataset.path}"]
+    ident = by_path / "data" / "g1" / SOURCE
+    assert ran_stages(dvc("repro", "source", cwd=by_path).stdout) == ["source"]
+    assert json.loads(dvc("status", "source", "--json", cwd=by_path).stdout) == {}
+    before = (ident / part_file("data")).read_text()
+    parquet = next((copy / "data").rglob("*.parquet"))
+    parquet.write_bytes(parquet.read_bytes() + b"\0")
+    assert "source" in json.loads(dvc("status", "source", "--json", cwd=by_path).stdout)
+    assert ran_stages(dvc("repro", "source", cwd=by_path).stdout) == ["source"]
+    assert (ident / part_file("data")).read_text() != before, "the edited part has a new hash"
+    assert (ident / part_file("meta")).is_file()
+
+
 def test_a_command_generated_for_other_code_refuses_to_run(tmp_path: Path) -> None:
     res = CliRunner().invoke(
         app,
@@ -182,9 +216,10 @@ def test_g1_project_run_repro_params_edit_experiment_seed_and_lineage(
         "a run leaves nothing untracked or ignored wrongly"
     )
 
-    # dvc repro right after: nothing to do but re-hash the dataset (its identity is unchanged)
+    # dvc repro right after: nothing to do, and dvc status is clean (no "always changed" stage)
     repro = dvc("repro", cwd=project).stdout
-    assert ran_stages(repro) == ["source"], repro
+    assert ran_stages(repro) == [], repro
+    assert json.loads(dvc("status", "--json", cwd=project).stdout) == {}
     assert git("status", "--porcelain", cwd=project) == "", "dvc repro changed a tracked file"
 
     # a params edit re-runs only what depends on it
@@ -192,7 +227,7 @@ def test_g1_project_run_repro_params_edit_experiment_seed_and_lineage(
     params["propagate"]["snap_window"] = 8
     (project / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     repro = dvc("repro", cwd=project).stdout
-    assert ran_stages(repro) == ["source", "propagate", "compile", "metrics"], repro
+    assert ran_stages(repro) == ["propagate", "compile", "metrics"], repro
     git("commit", "-qam", "snap_window 8", cwd=project)
 
     # an experiment: DVC's own table shows the new speed-up and K' beside the old
@@ -226,7 +261,7 @@ def test_g1_project_run_repro_params_edit_experiment_seed_and_lineage(
     status = dvc("status", "--json", cwd=project).stdout
     assert "seed_labels" in json.loads(status), status
     repro = dvc("repro", cwd=project).stdout
-    assert ran_stages(repro) == ["source", "seed_labels", "propagate", "compile", "metrics"], repro
+    assert ran_stages(repro) == ["seed_labels", "propagate", "compile", "metrics"], repro
     from tasks.schemas import read_table
 
     seg = read_table(project / DATA / "05_propagate" / "segments.parquet", "segments").to_pylist()
@@ -314,7 +349,7 @@ def test_teammate_round_trip_over_s3(
         assert set(states.values()) <= {"Cached", "Skipped"}, states
         assert record["dvc"]["recorded"], record["dvc"]
         repro = dvc("repro", cwd=bob).stdout
-        assert ran_stages(repro) == ["source"], repro
+        assert ran_stages(repro) == [], repro
         assert (bob / "dvc.lock").read_bytes() == (alice / "dvc.lock").read_bytes()
         assert git("status", "--porcelain", cwd=bob) == ""
         # the audit fetches what it lacks from the remote: Bob deletes an upstream folder

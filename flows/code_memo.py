@@ -5,13 +5,13 @@ re-parse the whole import closure of every stage.
 A stage's code identity (:attr:`tasks.stages.Stage.code_files`, ``interface_sha256``, ``code_sha256``,
 :mod:`tasks.identity`) is a pure function of the source files under ``tasks/`` and ``flows/``, the
 Python version and pydantic's (the params' JSON schema). :func:`prime` computes a signature over those
-(each ``.py`` file's relative path, size, ``mtime_ns`` and inode: the trick :class:`tasks.hashing.FileHasher`
-and DVC's state database use), and either fills the stages' cached properties from the memo written for
-that signature or computes them and writes the memo. An edited source file changes its stat, hence the
-signature, hence a fresh computation: the memo never answers for other code.
+(each ``.py`` file's relative path and content: reading and hashing the tree takes milliseconds, parsing
+every stage's import closure takes seconds), and either fills the stages' cached properties from the
+memo written for that signature or computes them and writes the memo. Any edit to a source file changes
+the signature, hence a fresh computation: the memo never answers for other code.
 
 The memo lives in the user's cache (``$ESPADA_CODE_MEMO``, else ``$XDG_CACHE_HOME/espada`` or
-``~/.cache/espada``), one file per source tree; ``ESPADA_CODE_MEMO=off`` disables it. It sits outside
+``~/.cache/espada``): one file, the last :data:`KEEP` source trees; ``ESPADA_CODE_MEMO=off`` disables it. It sits outside
 every stage's import closure on purpose: how the hashes are memoised is not code a stage runs.
 
     from flows.code_memo import prime
@@ -50,36 +50,33 @@ def memo_dir() -> Path | None:
 
 
 def source_signature(root: Path = ROOT) -> str:
-    """Hash of what a code identity is computed from: every ``.py`` file's path, size, mtime and inode
-    under the project's packages, the source root itself, Python's version and pydantic's."""
+    """Hash of what a code identity is computed from: every ``.py`` file's relative path and content
+    under the project's packages, Python's version and pydantic's (about 15 ms for the whole tree)."""
     import pydantic
 
-    h = hashlib.sha256(f"v{VERSION}\0{root}\0{sys.version}\0{pydantic.VERSION}\n".encode())
+    h = hashlib.sha256(f"v{VERSION}\0{sys.version}\0{pydantic.VERSION}\n".encode())
     for pkg in PACKAGES:
         for path in sorted((root / pkg).rglob("*.py")):
-            st = path.stat()
-            h.update(
-                f"{path.relative_to(root).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ino}\n".encode()
-            )
+            h.update(f"{path.relative_to(root).as_posix()}\0".encode())
+            h.update(hashlib.sha256(path.read_bytes()).digest())
     return h.hexdigest()
 
 
-def memo_file(root: Path = ROOT) -> Path | None:
+def memo_file() -> Path | None:
     where = memo_dir()
-    if where is None:
-        return None
-    return where / f"code-{hashlib.sha256(str(root).encode()).hexdigest()[:16]}.json"
+    return None if where is None else where / "code-identity.json"
 
 
-def _read(path: Path, signature: str) -> dict[str, Any] | None:
+KEEP = 32
+"""Source trees remembered (several checkouts and branches on one machine)."""
+
+
+def _load(path: Path) -> dict[str, Any]:
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
-        return None
-    if not isinstance(doc, dict) or doc.get("signature") != signature:
-        return None
-    stages = doc.get("stages")
-    return stages if isinstance(stages, dict) else None
+        return {}
+    return doc if isinstance(doc, dict) and doc.get("version") == VERSION else {}
 
 
 def prime() -> str:
@@ -91,8 +88,10 @@ def prime() -> str:
     if path is None:
         return "off"
     signature = source_signature()  # before computing: an edit during the computation misses next time
-    found = _read(path, signature)
-    if found is not None and set(found) == set(STAGES):
+    known = _load(path)
+    trees = known.get("trees") if isinstance(known.get("trees"), dict) else {}
+    found = trees.get(signature)
+    if isinstance(found, dict) and set(found) == set(STAGES):
         for name, stage in STAGES.items():
             entry = found[name]
             values = vars(stage)  # a frozen dataclass's cached properties live in its __dict__
@@ -100,19 +99,18 @@ def prime() -> str:
             values.setdefault("interface_sha256", str(entry["interface_sha256"]))
             values.setdefault("code_sha256", str(entry["code_sha256"]))
         return "memo"
-    doc = {
-        "signature": signature,
-        "stages": {
-            name: {
-                "code_files": [p.as_posix() for p in stage.code_files],
-                "interface_sha256": stage.interface_sha256,
-                "code_sha256": stage.code_sha256,
-            }
-            for name, stage in STAGES.items()
-        },
+    trees = {k: v for k, v in trees.items() if k != signature}
+    trees = dict(list(trees.items())[-(KEEP - 1) :])  # the oldest go first
+    trees[signature] = {
+        name: {
+            "code_files": [p.as_posix() for p in stage.code_files],
+            "interface_sha256": stage.interface_sha256,
+            "code_sha256": stage.code_sha256,
+        }
+        for name, stage in STAGES.items()
     }
     try:
-        write_text(path, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+        write_text(path, json.dumps({"version": VERSION, "trees": trees}, indent=1) + "\n")
     except OSError as exc:  # a read-only cache only costs the next command the same computation
         log.debug("could not write the code memo %s: %s", path, exc)
     return "computed"

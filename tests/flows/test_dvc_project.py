@@ -165,6 +165,31 @@ def test_the_source_stage_is_clean_when_untouched_and_reruns_when_the_dataset_ch
     assert (ident / part_file("meta")).is_file()
 
 
+def test_metrics_are_not_recomputed_from_the_same_stage_folders(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``write_metrics`` with a memo (what a no-op ``espada run`` passes) skips the computation only while
+    the stage manifests and the files it wrote are what they were."""
+    import flows.project as project
+
+    data, memo = tmp_path / "data", tmp_path / ".espada-cache" / project.METRICS_MEMO
+    first = project.write_metrics(data, None, memo)
+    calls: list[Path] = []
+    real = project.stage_metrics
+    monkeypatch.setattr(project, "stage_metrics", lambda d, ds: calls.append(d) or real(d, ds))
+    assert project.write_metrics(data, None, memo) == first and calls == [], "recomputed unchanged metrics"
+    (data / project.METRICS).write_text('{"edited": 1}\n')  # an edited output file
+    project.write_metrics(data, None, memo)
+    assert len(calls) == 1 and json.loads((data / project.METRICS).read_text()) == first
+    manifest = data / STAGES["compile"].folder / "manifest.json"
+    manifest.parent.mkdir(parents=True)
+    manifest.write_text('{"stage": "compile"}')  # another stage output
+    project.write_metrics(data, None, memo)
+    assert len(calls) == 2
+    project.write_metrics(data, None, None)
+    assert len(calls) == 3, "without a memo the metrics are always computed"
+
+
 def test_a_command_generated_for_other_code_refuses_to_run(tmp_path: Path) -> None:
     res = CliRunner().invoke(
         app,

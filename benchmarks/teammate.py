@@ -97,20 +97,38 @@ def g1_round_trip(out: Path) -> int:
             )
             subprocess.run([dvc, "remote", "add", "-d", "lab", "s3://lab/espada"], cwd=alice, check=True)
             subprocess.run([dvc, "remote", "modify", "lab", "endpointurl", url], cwd=alice, check=True)
-            print("alice: espada run (G1 episodes 1,2) ...", flush=True)
-            scratch, _ = timed([espada, "run"], alice)
+            print("alice: espada run (G1 episodes 1,2, at nice 10) ...", flush=True)
+            scratch, _ = timed(["nice", "-n", "10", espada, "run"], alice)
             subprocess.run([*GIT, "add", "-A"], cwd=alice, check=True)
             subprocess.run([*GIT, "commit", "-qm", "G1 pipeline"], cwd=alice, check=True)
             push, _ = timed([dvc, "push", "-q"], alice)
             os.environ["HF_LEROBOT_HOME"] = str(side / "bob-home")
             clone, _ = timed(["git", "clone", "-q", str(alice), str(bob)], side, alice)
             pull, _ = timed([dvc, "pull", "-q"], bob)
-            rerun, text = timed([espada, "run", "--json"], bob)
+            # Bob's espada run three times: right after the pull (the first run asks dvc status once),
+            # again, and once with a code memo of its own (a machine where espada never ran before).
+            runs: dict[str, dict[str, object]] = {}
+            for label, memo in (
+                ("first after dvc pull", None),
+                ("again", None),
+                ("code identity not yet memoised on the machine", str(side / "bob-code-memo")),
+            ):
+                if memo is not None:
+                    os.environ["ESPADA_CODE_MEMO"] = memo
+                load = os.getloadavg()
+                wall, text = timed([espada, "run", "--json"], bob)
+                os.environ.pop("ESPADA_CODE_MEMO", None)
+                record = json.loads(text)
+                states = {s["stage"]: s["state"] for s in record["stages"]}
+                if set(states.values()) - {"Cached", "Skipped"}:
+                    raise RuntimeError(f"bob's espada run recomputed stages: {states}")
+                runs[label] = {
+                    "seconds": round(wall, 2),
+                    "load_average_1_5_15_min_before": [round(v, 2) for v in load],
+                    "dvc": record["dvc"].get("note") or record["dvc"].get("reason"),
+                }
+            rerun = float(runs["first after dvc pull"]["seconds"])  # type: ignore[arg-type]
             repro, repro_out = timed([dvc, "repro"], bob)
-            record = json.loads(text)
-            states = {s["stage"]: s["state"] for s in record["stages"]}
-            if set(states.values()) - {"Cached", "Skipped"}:
-                raise RuntimeError(f"bob's espada run recomputed stages: {states}")
             ran = [ln for ln in repro_out.splitlines() if ln.startswith("Running stage")]
             result = {
                 "head": subprocess.run(
@@ -126,10 +144,16 @@ def g1_round_trip(out: Path) -> int:
                     "espada run": round(rerun, 2),
                     "dvc repro": round(repro, 2),
                 },
+                "bob_espada_runs": runs,
+                "cpu_cores": os.cpu_count(),
                 "bob_states": states,
                 "bob_dvc_repro_ran": ran,
                 "dvc_lock_identical": (alice / "dvc.lock").read_bytes() == (bob / "dvc.lock").read_bytes(),
                 "bob_espada_run_under_3s": rerun < 3.0,
+                "status_after_repro": json.loads(
+                    subprocess.run([dvc, "status", "--json"], cwd=bob, capture_output=True, text=True).stdout
+                    or "{}"
+                ),
             }
     finally:
         shutil.rmtree(side, ignore_errors=True)

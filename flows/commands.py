@@ -487,17 +487,30 @@ for _spec in STAGES.values():
 
 
 def lineage_cmd(
-    path: Annotated[Path, typer.Argument(help="A stage output folder or a file inside one.")],
+    path: Annotated[
+        Path,
+        typer.Argument(
+            help="A stage output folder or a file inside one; or the dataset card (README.md) espada push "
+            "wrote, or a published (downloaded) copy of a compiled dataset."
+        ),
+    ],
     as_json: Annotated[bool, typer.Option("--json")] = False,
     verify_: Annotated[
         bool, typer.Option("--verify", help="Recompute every hash; exit 1 at the first drift.")
     ] = False,
+    project: Annotated[
+        Path,
+        typer.Option(
+            "--project", help="The project a card or a published copy is matched in (its compile outputs)."
+        ),
+    ] = Path("."),
 ) -> None:
     """The chain of stages back to the raw dataset: hashes, params, code, backend, inputs, times and machines.
 
     In a DVC project also the dvc.lock entry that records the artefact and the git commit that
     recorded it; --verify first pulls from the DVC remote what the chain reads and this checkout lacks,
-    and checks the folders against dvc.lock too.
+    and checks the folders against dvc.lock too. A dataset card or a published copy is matched, by its
+    compile output's sha256 and fingerprint, to the project's compile output, and audited from there.
     """
     from flows.lineage import (
         dvc_drift,
@@ -507,10 +520,20 @@ def lineage_cmd(
         owning_folder,
         source_of,
         stale_code,
+        start_of_audit,
         unverifiable,
         verify,
     )
 
+    path, started = guarded(start_of_audit, path, project)
+    if started is not None:
+        console.print(
+            started.get("note")
+            or f"{started['kind']} {started['from']}: compile output sha256 {started['sha256'][:16]} "
+            f"= {started['folder']}",
+            soft_wrap=True,
+            highlight=False,
+        )
     fetched = guarded(fetch_missing, path) if verify_ and Path(path).exists() else []
     nodes = guarded(lineage, path)
     drifts = [*verify(nodes), *guarded(dvc_drift, nodes)] if verify_ else []
@@ -526,6 +549,7 @@ def lineage_cmd(
             "stale_code": stale,
             "dvc": entry,
             "source": source,
+            "start": started,
         }
         if verify_:
             doc["drift"] = [str(d) for d in drifts]

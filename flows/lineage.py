@@ -22,6 +22,7 @@ returns the nodes in run order, raw dataset first, each with its run record when
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -437,3 +438,91 @@ def dvc_drift(nodes: Iterable[LineageNode]) -> list[Drift]:
             if changes != ["always changed"]:
                 found.append(Drift(f"dvc.lock stage {stage!r}", stage, None, None, f"dvc status: {changes}"))
     return found
+
+
+# -- where an audit starts: a compile folder, the card `espada push` wrote, or a published copy ---------
+CARD_LINEAGE = re.compile(r"compile output sha256 `([0-9a-f]{64})`, fingerprint `([0-9a-f]{64})`")
+"""The card's lineage line (:func:`flows.push.card_description`)."""
+
+
+def card_identity(card: Path) -> tuple[str, str]:
+    """The compile output sha256 and fingerprint a dataset card written by ``espada push`` names."""
+    try:
+        text = Path(card).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LineageError(f"{card}: cannot read it as a dataset card ({exc})") from None
+    found = CARD_LINEAGE.search(text)
+    if found is None:
+        raise LineageError(
+            f"{card}: not a dataset card written by espada push (no line 'Lineage: compile output sha256 "
+            "`...`, fingerprint `...`')"
+        )
+    return found.group(1), found.group(2)
+
+
+def compile_folders(project: Path) -> list[Path]:
+    """The compile output folders of ``project``: those its ``dvc.lock`` records, then any
+    ``data/06_compile`` or ``data/<name>/06_compile`` on disk."""
+    import yaml
+
+    root = Path(project).resolve()
+    found: list[Path] = []
+    lock = root / "dvc.lock"
+    if lock.is_file():
+        doc = yaml.safe_load(lock.read_text()) or {}
+        for name, entry in (doc.get("stages") or {}).items():
+            if name == "compile":
+                found += [root / o["path"] for o in entry.get("outs") or [] if o.get("path")]
+    folder = STAGES["compile"].folder
+    found += [root / "data" / folder, *sorted((root / "data").glob(f"*/{folder}"))]
+    out: list[Path] = []
+    for f in found:
+        if f.resolve() not in out and (f / MANIFEST).is_file():
+            out.append(f.resolve())
+    return out
+
+
+def start_of_audit(path: Path, project: Path) -> tuple[Path, dict[str, Any] | None]:
+    """The stage folder an audit of ``path`` starts from, and how it was found.
+
+    A dataset card (``README.md`` as ``espada push`` wrote it) names the compile output's sha256 and
+    fingerprint; a published copy of a compiled dataset (downloaded from the hub: the files ``espada
+    push`` uploads, its ``manifest.json`` among them) carries them in its manifest. Either is matched
+    to the compile output of ``project`` with the same two hashes, and the audit starts there: the same
+    chain, ``dvc.lock`` entry, commit, source and seed as an audit of that folder. Anything else (a
+    stage folder of the project, a file in one) starts where it is, with ``None``."""
+    path = Path(path)
+    if path.is_file() and path.suffix.lower() == ".md":
+        kind = "dataset card"
+        sha, fp = card_identity(path)
+    else:
+        owner = owning_folder(path) if path.exists() else None
+        if owner is None or dvc_entry(owner) is not None:
+            return path, None
+        try:
+            manifest = read_manifest(owner)
+        except ManifestError:
+            return path, None
+        if manifest.stage != "compile":
+            return path, None
+        kind = "published compiled dataset"
+        sha, fp = manifest.sha256, manifest.fingerprint
+    candidates = compile_folders(project)
+    for folder in candidates:
+        try:
+            m = read_manifest(folder)
+        except ManifestError:
+            continue
+        if m.sha256 == sha and m.fingerprint == fp:
+            how = {"from": str(path), "kind": kind, "sha256": sha, "fingerprint": fp, "folder": str(folder)}
+            return folder, how
+    looked = ", ".join(str(f) for f in candidates) or "none found"
+    message = (
+        f"{path}: {kind} of the compile output sha256 {sha[:16]} (fingerprint {fp[:16]}); no compile output "
+        f"of the project {Path(project).resolve()} has it (compile outputs there: {looked}). Run it in the "
+        "project that produced it, at the commit whose dvc.lock records it, after 'dvc pull'"
+    )
+    if kind == "dataset card":
+        raise LineageError(message)
+    return path, {"from": str(path), "kind": kind, "sha256": sha, "fingerprint": fp, "folder": None,
+                  "note": message}  # fmt: skip

@@ -308,6 +308,21 @@ def test_g1_project_run_repro_params_edit_experiment_seed_and_lineage(
     verified = run_cli("lineage", f"{DATA}/06_compile", "--verify", cwd=project)
     assert "every hash, row count and recorded field matches" in verified.stdout + verified.stderr
 
+    # the same audit from the card espada push writes, and from a published copy of the compiled dataset
+    from flows.push import plan_push
+
+    compiled = project / DATA / "06_compile"
+    plan = plan_push(compiled, "my-lab/g1_pick_bottle_espada", "mit")
+    copy = tmp_path / "hub" / "g1_pick_bottle_espada"
+    for rel in plan["files"]:
+        (copy / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(compiled / rel, copy / rel)
+    (copy / "README.md").write_text(plan["card"])
+    for start in (copy / "README.md", copy):
+        doc = json.loads(run_cli("lineage", str(start), "--json", cwd=project).stdout)
+        assert doc["start"]["folder"] == str(compiled.resolve()), doc["start"]
+        assert (doc["dvc"], doc["source"], doc["chain"]) == (audit["dvc"], audit["source"], audit["chain"])
+
 
 # -- the teammate round trip over an S3 API server (slow) ----------------------------------------------------
 @contextlib.contextmanager

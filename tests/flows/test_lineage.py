@@ -142,3 +142,75 @@ def test_verify_names_what_it_cannot_check(chain: Path) -> None:
     code, out = verify_cli(chain)
     assert code == 0 and "not checkable:" in out and "compiled: metrics and backend" in out, out
     assert "prop: metrics and backend" not in out
+
+
+# -- an audit from what a reader of the hub has: the dataset card, or the published copy ----------------
+@pytest.fixture
+def published(tmp_path: Path) -> tuple[Path, Path, Path]:
+    """A project whose compile output was pushed: (project, the card espada push writes, a downloaded
+    copy of the pushed files with that card as its README.md), the last two outside the project."""
+    from flows.push import plan_push
+    from tasks.stages import STAGES
+
+    project = tmp_path / "project"
+    (project / ".git").mkdir(parents=True)
+    data = project / "data"
+    raw = make_v3_dataset(data / "raw", lengths=[50, 60, 55], dim=4)
+    p = Params(compile=CompileParams(chunk_size=20))
+    run_stage("seed_labels", {"dataset": raw}, p, data / "seed")
+    run_stage("propagate", {"dataset": raw, "seed_labels": data / "seed"}, p, data / "prop")
+    compiled = data / STAGES["compile"].folder
+    run_stage("compile", {"dataset": raw, "labels": data / "prop"}, p, compiled)
+    plan = plan_push(compiled, "me/raw_espada", "mit")
+    card = tmp_path / "hub" / "card" / "README.md"
+    card.parent.mkdir(parents=True)
+    card.write_text(plan["card"])
+    copy = tmp_path / "hub" / "me" / "raw_espada"
+    for rel in plan["files"]:
+        (copy / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(compiled / rel, copy / rel)
+    (copy / "README.md").write_text(plan["card"])
+    return project, card, copy
+
+
+def audit(*args: str) -> tuple[int, dict, str]:
+    res = CliRunner().invoke(app, ["lineage", *args, "--json"])
+    return res.exit_code, json.loads(res.stdout) if res.exit_code == 0 else {}, res.output
+
+
+def test_the_card_and_a_published_copy_reach_the_same_audit(published: tuple[Path, Path, Path]) -> None:
+    project, card, copy = published
+    from tasks.stages import STAGES
+
+    code, direct, out = audit(str(project / "data" / STAGES["compile"].folder))
+    assert code == 0, out
+    for start in (card, copy, copy / "README.md"):
+        code, doc, out = audit(str(start), "--project", str(project))
+        assert code == 0, out
+        assert doc["start"]["from"] == str(start) and doc["start"]["folder"] == str(
+            (project / "data" / STAGES["compile"].folder).resolve()
+        )
+        assert doc["chain"] == direct["chain"] and doc["source"] == direct["source"], start
+        assert [n["stage"] for n in doc["chain"]] == ["raw", "seed_labels", "propagate", "compile"]
+    res = CliRunner().invoke(app, ["lineage", str(card), "--project", str(project), "--verify"])
+    assert res.exit_code == 0 and "every hash, row count and recorded field matches" in res.output, res.output
+
+
+def test_a_card_of_another_compile_output_is_one_clear_line(
+    published: tuple[Path, Path, Path], tmp_path: Path
+) -> None:
+    project, card, copy = published
+    bad = tmp_path / "bad.md"
+    bad.write_text(CARD_TEMPLATE_WITHOUT_LINEAGE)
+    res = CliRunner().invoke(app, ["lineage", str(bad), "--project", str(project)])
+    assert res.exit_code == 2 and "not a dataset card written by espada push" in res.output, res.output
+    res = CliRunner().invoke(app, ["lineage", str(card), "--project", str(tmp_path / "elsewhere")])
+    assert res.exit_code == 2 and "no compile output of the project" in res.output, res.output
+    assert "Traceback" not in res.output
+    # a published copy that matches nothing is still audited from its own manifest, with a note
+    code, doc, output = audit(str(copy), "--project", str(tmp_path / "elsewhere"))
+    assert code == 0 and doc["start"]["folder"] is None, output
+    assert "no compile output" in doc["start"]["note"]
+
+
+CARD_TEMPLATE_WITHOUT_LINEAGE = "---\nlicense: mit\n---\n# A dataset card\n\nNo lineage line here.\n"

@@ -505,8 +505,15 @@ def lock_records_workspace(project: Path, stages: Sequence[str]) -> bool:
     except (OSError, yaml.YAMLError):
         return False
     cache = root / ".dvc" / "cache" / "files" / "md5"
-    if "cache" in ((root / ".dvc" / "config").read_text() if (root / ".dvc" / "config").is_file() else ""):
-        return False  # a configured cache (dir, type): dvc status knows where it is
+    import configparser
+
+    config = configparser.ConfigParser()
+    try:
+        config.read([root / ".dvc" / "config", root / ".dvc" / "config.local"])
+    except configparser.Error:
+        return False
+    if config.has_option("cache", "dir"):
+        return False  # the cache lies elsewhere: dvc status knows where
     md5 = _Md5(root / ".espada-cache" / "dvc-md5.json")
     files: dict[str, Any] = {"params.yaml": params}
     try:

@@ -24,8 +24,6 @@ import yaml
 
 from tests.flows.conftest import DVC, project_env, run_cli
 
-pytestmark = pytest.mark.slow
-
 ROOT = Path(__file__).resolve().parents[2]
 REPO_ID = "my-lab/g1_pick_bottle"
 DATA = "data/g1_pick_bottle"
@@ -115,6 +113,7 @@ def save_a_seed(project: Path, home: Path) -> list[tuple[int, int, str]]:
     return thirds
 
 
+@pytest.mark.slow
 def test_the_readme_and_docs_project_commands_on_the_g1_subset(
     tmp_path: Path, g1_root: Path, prefect_server: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -89,7 +89,8 @@ def prime() -> str:
         return "off"
     signature = source_signature()  # before computing: an edit during the computation misses next time
     known = _load(path)
-    trees = known.get("trees") if isinstance(known.get("trees"), dict) else {}
+    stored = known.get("trees")
+    trees: dict[str, Any] = stored if isinstance(stored, dict) else {}
     found = trees.get(signature)
     if isinstance(found, dict) and set(found) == set(STAGES):
         for name, stage in STAGES.items():

@@ -25,6 +25,7 @@ import contextlib
 import json
 import os
 import platform
+import resource
 import shutil
 import socket
 import subprocess
@@ -116,7 +117,10 @@ def g1_round_trip(out: Path) -> int:
                 if memo is not None:
                     os.environ["ESPADA_CODE_MEMO"] = memo
                 load = os.getloadavg()
+                before = resource.getrusage(resource.RUSAGE_CHILDREN)
                 wall, text = timed([espada, "run", "--json"], bob)
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
                 os.environ.pop("ESPADA_CODE_MEMO", None)
                 record = json.loads(text)
                 states = {s["stage"]: s["state"] for s in record["stages"]}
@@ -124,6 +128,7 @@ def g1_round_trip(out: Path) -> int:
                     raise RuntimeError(f"bob's espada run recomputed stages: {states}")
                 runs[label] = {
                     "seconds": round(wall, 2),
+                    "cpu_seconds": round(cpu, 2),  # user + system, the command and its children
                     "load_average_1_5_15_min_before": [round(v, 2) for v in load],
                     "dvc": record["dvc"].get("note") or record["dvc"].get("reason"),
                 }

@@ -176,7 +176,12 @@ def test_metrics_are_not_recomputed_from_the_same_stage_folders(
     first = project.write_metrics(data, None, memo)
     calls: list[Path] = []
     real = project.stage_metrics
-    monkeypatch.setattr(project, "stage_metrics", lambda d, ds: calls.append(d) or real(d, ds))
+
+    def counted(d: Path, ds: Path | None) -> dict:
+        calls.append(d)
+        return real(d, ds)
+
+    monkeypatch.setattr(project, "stage_metrics", counted)
     assert project.write_metrics(data, None, memo) == first and calls == [], "recomputed unchanged metrics"
     (data / project.METRICS).write_text('{"edited": 1}\n')  # an edited output file
     project.write_metrics(data, None, memo)

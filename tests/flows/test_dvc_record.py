@@ -42,8 +42,9 @@ def test_the_lock_check_without_dvc_agrees_with_dvc_status(tmp_path: Path) -> No
     run_dvc("init", "-q", cwd=tmp_path)
     (tmp_path / "params.yaml").write_text("a:\n  n: 1\n  f: 0.5\nname: x\nother: 3\n")
     (tmp_path / "in.txt").write_text("input\n")
-    stage = {
-        "cmd": "mkdir -p out/sub && cp in.txt out/a.txt && echo ${name} > out/sub/b.txt",
+    cmd = "mkdir -p out/sub && cp in.txt out/a.txt && echo ${name} > out/sub/b.txt"
+    stage: dict[str, object] = {
+        "cmd": cmd,
         "deps": ["in.txt"],
         "params": ["a", "name"],
         "outs": ["out"],
@@ -61,7 +62,7 @@ def test_the_lock_check_without_dvc_agrees_with_dvc_status(tmp_path: Path) -> No
         (tmp_path / "out" / "sub" / "b.txt", "y\n"),  # an output file
         (tmp_path / "in.txt", "other input\n"),  # a dep
         (tmp_path / "params.yaml", "a:\n  n: 2\n  f: 0.5\nname: x\nother: 3\n"),  # a param it reads
-        (tmp_path / "dvc.yaml", yaml.safe_dump({"stages": {"s": {**stage, "cmd": stage["cmd"] + " "}}})),
+        (tmp_path / "dvc.yaml", yaml.safe_dump({"stages": {"s": {**stage, "cmd": cmd + " "}}})),
     ]
     for path, text in edits:
         before = path.read_text()

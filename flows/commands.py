@@ -184,6 +184,9 @@ def run(
     """
     t0 = time.time()
     prefect_env(project)
+    from flows.code_memo import prime
+
+    prime()  # every stage's code hash, without parsing its import closure when the code is unchanged
     overrides = overrides_from(ctx)
     params_path = _params_path(project, params)
     p = load(params_path, overrides)  # exits 2 naming the key, before any stage or server starts
@@ -208,13 +211,16 @@ def run(
         origin,
         declared,
     )
-    if (user_dataset := cfg.dataset) is not None:  # its metadata (empty, binary) before anything starts
+    if (user_dataset := cfg.dataset) is not None and not _all_cached(cfg, p):
+        # its metadata (empty, binary) before anything is written or started; when every stage is
+        # cached, the dataset hashes to what those stages read without error, so the check is moot
         from tasks.dataset.reader import DatasetReader
 
         guarded(lambda: DatasetReader(user_dataset).episodes)
     guarded(check_data_folder, cfg.data, cfg.dataset)  # before the lock: nothing written before a refusal
     try:
         with data_lock(cfg.data, wait):
+            plan = guarded(plan_run, cfg, p)
             if declared and root is not None:
                 from flows.layout import SOURCE
                 from flows.project import write_source
@@ -225,7 +231,6 @@ def run(
                 from flows.dvc import refresh_dvc_yaml
 
                 refresh_dvc_yaml(cfg.project, p)  # a seed saved by hand, another espada: dvc.yaml follows
-            plan = guarded(plan_run, cfg, p)
             if plan.up_to_date and not always_flow and not os.environ.get("PREFECT_API_URL"):
                 record = _no_op_run(cfg, plan, t0)
             else:
@@ -251,6 +256,17 @@ def run(
     _print_train_command(record.get("final"))
     if as_json:
         sys.stdout.write(json.dumps(record, indent=2, default=str) + "\n")
+
+
+def _all_cached(cfg: Any, p: Any) -> bool:
+    """Whether a plan made now, outside the data folder's lock, finds every stage up to date (it reads
+    and hashes, writes nothing); any failure counts as "no", and the run then plans again under the lock."""
+    from flows.plan import plan_run
+
+    try:
+        return plan_run(cfg, p).up_to_date
+    except Exception:  # the checks that follow report bad input one line at a time
+        return False
 
 
 def _project_dataset(

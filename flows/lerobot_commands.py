@@ -163,12 +163,21 @@ def card_train_command(folder: Path, repo_id: str) -> str:
 
 def sample_task(folder: Path) -> str | None:
     """The gym-aloha task id when the compile output's source is espada's simulated sample, else ``None``."""
-    from flows.lineage import upstream
+    from tasks.contract import project_root, resolve_recorded
+    from tasks.errors import EspadaError
+    from tasks.manifest import read_manifest
 
-    node = upstream(folder, "sample")
-    if node is None or node.manifest is None:
+    try:  # the compile output's raw dataset is the sample stage's folder (no need to walk the whole chain)
+        refs = {r.name: r for r in read_manifest(Path(folder)).inputs}
+        if "dataset" not in refs:
+            return None
+        source = resolve_recorded(refs["dataset"].path, project_root(Path(folder).resolve().parent))
+        upstream = read_manifest(source)
+    except (EspadaError, OSError, ValueError):
         return None
-    section = node.manifest.params.get("sample", node.manifest.params)
+    if upstream.stage != "sample":
+        return None
+    section = upstream.params.get("sample", upstream.params)
     return ALOHA_TASKS.get(str(section.get("task", "")))
 
 

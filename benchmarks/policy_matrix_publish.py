@@ -24,6 +24,16 @@ insertion run later::
                   "frontier_precision": [1, 2], "frontier_casual": [3]}'
     --report-spec-json '[{}, {"tasks": ["insertion"], "conditions": ["original"], "frontier_task": "insertion",
                           "frontier_precision": [1, 2], "frontier_casual": [3]}]'
+
+Variant cells (``espada evaluate matrix --variants ...``) are published beside the cells already there:
+give the run's ``--variants`` (same syntax, repeatable) with its spec, e.g. into the 6,000-step matrix::
+
+    .venv/bin/python benchmarks/policy_matrix_publish.py --matrix data/eval/matrix_6k \
+        --dest benchmarks/results/policy_matrix_6k \
+        --spec-json '{"tasks": ["insertion"], "conditions": ["original"], "steps": 6000, "frontier_task": null}' \
+        --variants 'contact=espada-truth --compile.contact_factor=1'
+
+The part (with its variants) is added to ``cells/parts.json``; the report shows each variant as a row.
 """
 
 from __future__ import annotations
@@ -56,13 +66,22 @@ def running(matrix: Path) -> bool:
 
 
 def publish(
-    matrix: Path, dest: Path, spec_json: str | None, params: Path | None, report_json: str | None = None
+    matrix: Path,
+    dest: Path,
+    spec_json: str | None,
+    params: Path | None,
+    report_json: str | None = None,
+    variants: list[str] | None = None,
 ) -> int:
-    from tasks.evaluate.matrix import MatrixSpec
+    from tasks.evaluate.matrix import MatrixSpec, parse_variants
     from tasks.evaluate.matrix_report import publish_results
     from tasks.params import load_params
 
     spec = MatrixSpec.model_validate(json.loads(spec_json)) if spec_json else MatrixSpec()
+    if variants:
+        spec = MatrixSpec.model_validate(
+            {**spec.model_dump(), "variants": [*spec.variants, *parse_variants(variants)]}
+        )
     report: MatrixSpec | list[MatrixSpec] | None = None
     if report_json is not None:
         whole = json.loads(report_json)
@@ -95,12 +114,20 @@ def main() -> None:
         default=None,
         help="The whole matrix's (or a list of its parts'), when the run is a part.",
     )
+    ap.add_argument(
+        "--variants",
+        action="append",
+        default=None,
+        help="The run's --variants ('NAME=BASE --section.key=value ...'), added to its spec; repeatable.",
+    )
     ap.add_argument("--loop", type=float, default=0.0)
     ap.add_argument("--commit", action="store_true")
     args = ap.parse_args()
     while True:
         live = running(args.matrix)
-        done = publish(args.matrix, args.dest, args.spec_json, args.params, args.report_spec_json)
+        done = publish(
+            args.matrix, args.dest, args.spec_json, args.params, args.report_spec_json, args.variants
+        )
         total = len(json.loads((args.dest / "summary.json").read_text())["cells"])
         print(f"{time.strftime('%H:%M:%S')} published {done} of {total} cells", flush=True)
         if args.commit:

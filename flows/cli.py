@@ -416,10 +416,11 @@ def _matrix_spec(
     frontier_seeds: str,
     frontier_precision: str,
     frontier_casual: str,
+    variants: list[str] | None = None,
 ) -> Any:
     from pydantic import ValidationError
 
-    from tasks.evaluate.matrix import MatrixSpec
+    from tasks.evaluate.matrix import MatrixSpec, parse_variants
 
     try:
         return MatrixSpec(
@@ -435,13 +436,19 @@ def _matrix_spec(
             frontier_seeds=_ints("--frontier-seeds", frontier_seeds),
             frontier_precision=_ints("--frontier-precision", frontier_precision),
             frontier_casual=_ints("--frontier-casual", frontier_casual),
+            variants=parse_variants(variants or []),
         )
     except ValidationError as exc:
         fail(
             ValueError(
-                "; ".join(f"--{'.'.join(map(str, e['loc'])) or 'matrix'}: {e['msg']}" for e in exc.errors())
+                "; ".join(
+                    f"--{'.'.join(map(str, e['loc'])) or 'matrix'}: {e['msg'].removeprefix('Value error, ')}"
+                    for e in exc.errors()
+                )
             )
         )
+    except ValueError as exc:  # a --variants spec that does not parse
+        fail(InputError(str(exc)))
 
 
 MatrixOut = Annotated[Path, typer.Option("--out", help="Matrix folder (cells, status.json, matrix.md).")]
@@ -472,6 +479,15 @@ def evaluate_matrix_cmd(
     frontier_seeds: Annotated[str, typer.Option(help="Data seeds of the factor sweep.")] = "0,1,2",
     frontier_precision: Annotated[str, typer.Option(help="Precision factors of the sweep.")] = "1,2,3",
     frontier_casual: Annotated[str, typer.Option(help="Casual factors of the sweep.")] = "3,4,6",
+    variants: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--variants",
+            help="A named variant, 'NAME=BASE --section.key=value ...' (compile.*, evaluate.*), a cell of its "
+            "own on every task and seed; repeat it or separate specs with ';'. Only evaluate."
+            "temporal_ensemble_coeff / precision_action_steps: re-rolls BASE's policy, no training.",
+        ),
+    ] = None,
     workers: Annotated[
         int, typer.Option(min=1, help="Cells run at once (one process, one thread each).")
     ] = 2,
@@ -494,7 +510,7 @@ def evaluate_matrix_cmd(
     p = load(params)
     spec = _matrix_spec(
         tasks, seeds, conditions, episodes, rollouts, steps, max_steps or None, precision, frontier_task, frontier_seeds,
-        frontier_precision, frontier_casual,
+        frontier_precision, frontier_casual, variants,
     )  # fmt: skip
     from tasks.evaluate.matrix_report import publish_results, write_report
 

@@ -17,7 +17,8 @@ be gone, a cell folder whose ``cell.json`` carries the same key and whose files 
 is taken as is. An interrupted matrix (killed, rebooted) therefore resumes where it stopped; a cell folder
 is published whole or not at all. Cells run in ``workers`` spawned processes (one torch thread each, or
 the GPU when there is one), in plan order as their inputs become ready (``entropy`` after its seed's
-``original``); a failed cell is reported and skipped, with what depends on it, and the rest go on.
+``original``, an execution-only variant after its base cell); a failed cell is reported and skipped, with
+what depends on it, and the rest go on.
 After every cell ``status.json`` and the report (:mod:`tasks.evaluate.matrix_report`) are rewritten.
 """
 
@@ -56,6 +57,7 @@ from tasks.evaluate.matrix import (
     make_labels,
     make_sample,
     plan_cells,
+    proxy_cell,
     read_cell,
     run_cell,
     sample_params,
@@ -392,8 +394,9 @@ def build_nodes(cells: list[Cell], spec: MatrixSpec) -> list[Node]:
             if lid not in nodes:
                 nodes[lid] = Node(lid, "labels", [sid], task=c.task, seed=c.seed)
             deps.append(lid)
-        if c.condition == "entropy":
-            deps.append(cell_id(Cell(c.task, c.seed, "original")))
+        proxy = proxy_cell(c, spec)  # entropy's original, or the base an execution-only variant re-rolls
+        if proxy is not None:
+            deps.append(cell_id(proxy))
         nodes[cell_id(c)] = Node(cell_id(c), "cell", deps, cell=c, task=c.task, seed=c.seed)
     return list(nodes.values())
 
@@ -494,9 +497,8 @@ def matrix_flow(
         c = n.cell
         cp = cell_params(p, ms, c)
         labels = sdir / "labels" / "propagate" if c.condition in NEEDS_LABELS else None
-        proxy = (
-            Cell(c.task, c.seed, "original").path(root) / "policy.pt" if c.condition == "entropy" else None
-        )
+        pc = proxy_cell(c, ms)
+        proxy = pc.path(root) / "policy.pt" if pc is not None else None
         run = {"params": cp.model_dump(mode="json"), "spec": ms.model_dump(mode="json")}
         return tasks.cell.submit(
             c.as_dict(), sdir / "sample", labels, proxy, key_sections(c, cp, ms), run, c.path(root)

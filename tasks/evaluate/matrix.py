@@ -12,6 +12,10 @@ from ``evaluate.seed + k`` and rolls out from the same environment seeds ``eval_
 :mod:`tasks.evaluate.policy` (``espada-truth`` compiles from the simulator's ground-truth phases). The
 **frontier** cells are ``espada`` with other factor pairs (``precision`` x ``casual``), each with the
 ``K'`` of its own compile; the pair equal to ``compile.factors`` is the ``espada`` cell itself.
+A **variant** (:class:`Variant`, ``--variants 'NAME=BASE --section.key=value ...'``) is a base condition
+with parameter overrides, a cell of its own named ``NAME`` on every task and data seed of the matrix; one
+that overrides only :data:`EXECUTION_KEYS` is not trained: it rolls out its base cell's ``policy.pt``
+again on the same environment seeds (the base cell is a dependency, as ``original`` is of ``entropy``).
 
 :func:`run_cell` builds everything inside a temporary folder and publishes it whole at
 ``<root>/<task>/seed<k>/<cell name>/``:
@@ -33,14 +37,17 @@ import csv
 import hashlib
 import json
 import os
+import re
 import resource
+import shlex
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tasks.code import ROOT, files_sha256
 from tasks.contract import run_stage, staging
@@ -49,7 +56,7 @@ from tasks.evaluate.policy import CONDITIONS, policy_specs, prepare_condition, s
 from tasks.execution import execution
 from tasks.hashing import MANIFEST, tree_sha256
 from tasks.manifest import OutputFile, StageManifest
-from tasks.params import Params
+from tasks.params import Params, ParamsError, apply_overrides, parse_params
 
 CELL_STAGE = "evaluate_cell"
 TASKS = ("transfer_cube", "insertion")
@@ -85,6 +92,109 @@ ROLLOUT_COLUMNS = (
 )
 
 
+EXECUTION_KEYS = ("evaluate.temporal_ensemble_coeff", "evaluate.precision_action_steps")
+"""Rollout-only options (:mod:`tasks.evaluate.execution_options`): a variant overriding nothing else
+re-rolls its base cell's trained policy instead of training one."""
+VARIANT_SECTIONS = ("compile", "evaluate")
+"""The sections a variant may override: what a cell's result depends on besides the data and labels."""
+MATRIX_KEYS = tuple(
+    f"evaluate.{k}" for k in ("seed", "eval_seed", "rollouts", "steps", "max_steps", "profile")
+)
+"""Keys the matrix sets for every cell alike (pairing, budget): a variant may not override them."""
+_VARIANT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
+_FRONTIER_NAME = re.compile(r"-p\d+c\d+$")
+
+
+def override_key(item: str) -> str:
+    """``--compile.factors.casual=3`` -> ``compile.factors.casual``."""
+    return item.removeprefix("--").partition("=")[0]
+
+
+class Variant(BaseModel):
+    """A base condition with parameter overrides: one more row of the matrix, named ``name``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str
+    base: str
+    overrides: tuple[str, ...] = ()
+    """``--section.key=value`` items, the syntax of ``espada run`` (``compile`` and ``evaluate`` only)."""
+
+    @field_validator("overrides")
+    @classmethod
+    def _dashes(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(x if x.startswith("--") else f"--{x}" for x in v)
+
+    @model_validator(mode="after")
+    def _check(self) -> Variant:
+        where = f"variant {self.name!r}"
+        if not _VARIANT_NAME.match(self.name):
+            raise ValueError(f"{where}: a name is letters, digits and _.+- (it is a folder name)")
+        if self.name in CONDITIONS or _FRONTIER_NAME.search(self.name):
+            raise ValueError(f"{where}: the name is a condition's or a frontier cell's; pick another")
+        if self.base not in CONDITIONS:
+            raise ValueError(f"{where}: unknown base {self.base!r}, expected one of {', '.join(CONDITIONS)}")
+        for item in self.overrides:
+            key = override_key(item)
+            if key.split(".")[0] not in VARIANT_SECTIONS:
+                raise ValueError(
+                    f"{where}: {item}: a variant overrides {' and '.join(s + '.*' for s in VARIANT_SECTIONS)} "
+                    "only (the labels and the sample are the matrix's)"
+                )
+            if key in MATRIX_KEYS:
+                raise ValueError(f"{where}: {item}: {key} is set by the matrix for every cell alike")
+        try:
+            parse_params(
+                apply_overrides(Params().model_dump(mode="json"), self.overrides, f"{where}: --"), where
+            )
+        except ParamsError as exc:
+            raise ValueError(" ".join(str(exc).split())) from None
+        return self
+
+    @property
+    def execution_only(self) -> bool:
+        """Only rollout options are overridden: the base cell's policy is re-rolled, not retrained."""
+        return bool(self.overrides) and all(override_key(o) in EXECUTION_KEYS for o in self.overrides)
+
+    def apply(self, p: Params) -> Params:
+        """``p`` with this variant's overrides."""
+        if not self.overrides:
+            return p
+        return parse_params(
+            apply_overrides(p.model_dump(mode="json"), self.overrides), f"variant {self.name!r}"
+        )
+
+    def spec_text(self) -> str:
+        """``NAME=BASE --k=v ...``, as ``--variants`` reads it."""
+        return " ".join([f"{self.name}={self.base}", *(shlex.quote(o) for o in self.overrides)])
+
+    @classmethod
+    def parse(cls, text: str) -> Variant:
+        """``'NAME=BASE --section.key=value ...'`` (shell-style quoting inside); errors name the spec."""
+        try:
+            words = shlex.split(text)
+        except ValueError as exc:
+            raise ValueError(f"--variants {text!r}: {exc}") from None
+        head = words[0] if words else ""
+        name, sep, base = head.partition("=")
+        if not sep or not name or not base or base.startswith("-"):
+            raise ValueError(
+                f"--variants {text!r}: expected 'NAME=BASE --section.key=value ...', e.g. "
+                "'contact=espada --compile.contact_factor=1'"
+            )
+        try:
+            return cls(name=name, base=base, overrides=tuple(words[1:]))
+        except ValidationError as exc:  # one line, naming the variant
+            raise ValueError(
+                "; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors())
+            ) from None
+
+
+def parse_variants(texts: list[str] | tuple[str, ...]) -> tuple[Variant, ...]:
+    """Every ``--variants`` value (each may hold several specs separated by ``;``) as variants."""
+    return tuple(Variant.parse(t) for text in texts for t in text.split(";") if t.strip())
+
+
 class MatrixSpec(BaseModel):
     """What ``espada evaluate matrix`` runs (the command's options; ``params.yaml`` gives the rest)."""
 
@@ -111,6 +221,8 @@ class MatrixSpec(BaseModel):
     frontier_seeds: tuple[int, ...] = (0, 1, 2)
     frontier_precision: tuple[int, ...] = (1, 2, 3)
     frontier_casual: tuple[int, ...] = (3, 4, 6)
+    variants: tuple[Variant, ...] = ()
+    """Named variants (:class:`Variant`): a cell each on every task and seed of the matrix."""
 
     @model_validator(mode="after")
     def _check(self) -> MatrixSpec:
@@ -128,7 +240,14 @@ class MatrixSpec(BaseModel):
             raise ValueError("frontier factors must be >= 1")
         if not self.seeds and not (self.frontier_task and self.frontier_seeds):
             raise ValueError("nothing to run: no seeds and no frontier")
+        names = [v.name for v in self.variants]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"variants {dup}: each name once")
         return self
+
+    def variant(self, name: str) -> Variant | None:
+        return next((v for v in self.variants if v.name == name), None)
 
 
 @dataclass(frozen=True, order=True)
@@ -140,9 +259,13 @@ class Cell:
     condition: str
     factors: tuple[int, int] | None = None
     """(precision, casual) of a frontier cell; ``None``: the condition's own (``compile.factors``)."""
+    variant: str = ""
+    """The variant's name (its ``condition`` is the variant's base); empty: not a variant."""
 
     @property
     def name(self) -> str:
+        if self.variant:
+            return self.variant
         if self.factors is None:
             return self.condition
         return f"{self.condition}-p{self.factors[0]}c{self.factors[1]}"
@@ -151,17 +274,45 @@ class Cell:
         return Path(root) / self.task / f"seed{self.seed}" / self.name
 
     def as_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "task": self.task,
             "seed": self.seed,
             "condition": self.condition,
             "factors": list(self.factors) if self.factors else None,
         }
+        if self.variant:  # only then: the cache keys of the other cells stay what they were
+            d["variant"] = self.variant
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Cell:
         f = d.get("factors")
-        return cls(str(d["task"]), int(d["seed"]), str(d["condition"]), (int(f[0]), int(f[1])) if f else None)
+        return cls(
+            str(d["task"]),
+            int(d["seed"]),
+            str(d["condition"]),
+            (int(f[0]), int(f[1])) if f else None,
+            str(d.get("variant") or ""),
+        )
+
+
+def variant_cell(task: str, seed: int, v: Variant) -> Cell:
+    return Cell(task, seed, v.base, None, v.name)
+
+
+def reused_cell(cell: Cell, spec: MatrixSpec) -> Cell | None:
+    """The base cell whose trained policy an execution-only variant re-rolls (None: it trains its own)."""
+    v = spec.variant(cell.variant) if cell.variant else None
+    return Cell(cell.task, cell.seed, v.base) if v is not None and v.execution_only else None
+
+
+def proxy_cell(cell: Cell, spec: MatrixSpec) -> Cell | None:
+    """The cell whose ``policy.pt`` this cell reads: the base of an execution-only variant, or (for
+    ``entropy`` and a variant of it) the ``original`` proxy; None for the rest."""
+    reuse = reused_cell(cell, spec)
+    if reuse is not None:
+        return reuse
+    return Cell(cell.task, cell.seed, "original") if cell.condition == "entropy" else None
 
 
 def default_factors(p: Params) -> tuple[int, int]:
@@ -179,12 +330,21 @@ def cell_factors(cell: Cell, p: Params) -> tuple[int, int]:
 
 
 def plan_cells(spec: MatrixSpec, p: Params) -> list[Cell]:
-    """Every cell, in the order they should run: the matrix seed by seed (both tasks), then the frontier
-    (paper settings first); ``original`` is added wherever a frontier seed lacks it."""
+    """Every cell, in the order they should run: the matrix seed by seed (both tasks), each seed's
+    variants after its conditions, then the frontier (paper settings first); ``original`` is added
+    wherever a frontier seed lacks it. A variant brings what it needs: the base cell an execution-only
+    variant re-rolls, ``original`` for a variant of ``entropy``; its paired ``original`` is the
+    matrix's (``--conditions original``, or the cells of the folder it is published to)."""
     cells: list[Cell] = []
     for seed in spec.seeds:
         for task in spec.tasks:
             cells += [Cell(task, seed, c) for c in MATRIX_ORDER if c in spec.conditions]
+            for v in spec.variants:  # after the conditions, with the cells they need
+                need = [Cell(task, seed, "original")] if v.base == "entropy" else []  # entropy's proxy
+                if v.execution_only:
+                    need.append(Cell(task, seed, v.base))  # the policy it re-rolls
+                cells += [c for c in dict.fromkeys(need) if c not in cells]
+                cells.append(variant_cell(task, seed, v))
     if spec.frontier_task:
         grid = [(pr, ca) for pr in spec.frontier_precision for ca in spec.frontier_casual]
         grid.sort(key=lambda f: (f not in PAPER_FACTORS, f))
@@ -234,7 +394,13 @@ def cell_params(p: Params, spec: MatrixSpec, cell: Cell) -> Params:
     )
     pr, ca = cell_factors(cell, p)
     cp = p.compile.model_copy(update={"factors": {"precision": pr, "casual": ca}})
-    return sample_params(p, spec, cell.task, cell.seed).model_copy(update={"evaluate": ev, "compile": cp})
+    out = sample_params(p, spec, cell.task, cell.seed).model_copy(update={"evaluate": ev, "compile": cp})
+    v = spec.variant(cell.variant) if cell.variant else None
+    if cell.variant and v is None:
+        raise ValueError(
+            f"cell {cell.task}/seed{cell.seed}/{cell.name}: no variant {cell.variant!r} in this matrix"
+        )
+    return v.apply(out) if v is not None else out
 
 
 def key_sections(cell: Cell, p: Params, spec: MatrixSpec) -> dict[str, Any]:
@@ -246,6 +412,9 @@ def key_sections(cell: Cell, p: Params, spec: MatrixSpec) -> dict[str, Any]:
     }
     if cell.condition != "original":
         sections["compile"] = compile_section(p)
+    v = spec.variant(cell.variant) if cell.variant else None
+    if v is not None:
+        sections["variant"] = {**v.model_dump(mode="json"), "execution_only": v.execution_only}
     return sections
 
 
@@ -380,32 +549,41 @@ def run_cell(
     ev = p.evaluate
     load0 = os.getloadavg()[0]
     dataset = Path(dataset)
+    reuse = reused_cell(cell, spec)
     with staging(Path(out_dir)) as tmp:
-        prep = prepare_condition(
-            cell.condition,
-            dataset,
-            tmp,
-            p,
-            labels=labels,
-            proxy_file=proxy,
-            factors={str(k): int(v) for k, v in p.compile.factors.items()},
-            name="data",
-        )
-        acc_labels = {"entropy": tmp / "labels" / "entropy", "espada": labels}.get(cell.condition)
-        data = load_training_data(prep.train_root)
-        (spec_act,) = policy_specs(ev, prep.horizon)
-        env = make_env(cell.task, ev.max_steps)
-        t_train = time.perf_counter()
-        trained = train_policy(
-            data,
-            spec_act,
-            ev,
-            name=f"{cell.task}/seed{cell.seed}/{cell.name}",
-            log_every=max(1, ev.steps // 10),
-            precision=spec.precision,
-        )
-        train_s = time.perf_counter() - t_train
-        save_trained(tmp / "policy.pt", trained)
+        if reuse is not None:  # an execution-only variant: the base cell's policy, rolled out again
+            prep, trained, spec_act, data, base = _reuse_base(reuse, dataset, proxy, tmp, ev)
+            acc_labels = {"espada": labels}.get(cell.condition)
+            env = make_env(cell.task, ev.max_steps)
+            train_s = 0.0
+            losses = np.asarray(base["losses"])
+        else:
+            prep = prepare_condition(
+                cell.condition,
+                dataset,
+                tmp,
+                p,
+                labels=labels,
+                proxy_file=proxy,
+                factors={str(k): int(v) for k, v in p.compile.factors.items()},
+                name="data",
+            )
+            acc_labels = {"entropy": tmp / "labels" / "entropy", "espada": labels}.get(cell.condition)
+            data = load_training_data(prep.train_root)
+            (spec_act,) = policy_specs(ev, prep.horizon)
+            env = make_env(cell.task, ev.max_steps)
+            t_train = time.perf_counter()
+            trained = train_policy(
+                data,
+                spec_act,
+                ev,
+                name=f"{cell.task}/seed{cell.seed}/{cell.name}",
+                log_every=max(1, ev.steps // 10),
+                precision=spec.precision,
+            )
+            train_s = time.perf_counter() - t_train
+            save_trained(tmp / "policy.pt", trained)
+            losses = np.asarray(trained.losses)
         rows: list[dict[str, Any]] = []
         t_roll = time.perf_counter()
         act, reset = executor(trained, data, ev)
@@ -429,16 +607,16 @@ def run_cell(
         roll_s = time.perf_counter() - t_roll
         env.close()
         _write_csv(tmp / "rollouts.csv", rows, ROLLOUT_COLUMNS)
-        losses = np.asarray(trained.losses)
         every = 10
-        _write_csv(
-            tmp / "train.csv",
-            [
-                {"step": min(i + every, losses.size), "loss": float(losses[i : i + every].mean())}
-                for i in range(0, losses.size, every)
-            ],
-            ("step", "loss"),
-        )
+        if reuse is None:
+            _write_csv(
+                tmp / "train.csv",
+                [
+                    {"step": min(i + every, losses.size), "loss": float(losses[i : i + every].mean())}
+                    for i in range(0, losses.size, every)
+                ],
+                ("step", "loss"),
+            )
         steps_run = sum(r["length"] for r in rows)
         policy_s = sum(r["policy_seconds"] for r in rows)
         pr, ca = cell_factors(cell, p)
@@ -462,10 +640,11 @@ def run_cell(
             "env_seeds": [ev.eval_seed, ev.eval_seed + spec.rollouts - 1],
             "rollouts": len(rows),
             "successes": int(sum(r["success"] for r in rows)),
-            "final_loss": float(losses[-max(1, losses.size // 20) :].mean()),
+            "final_loss": float(losses[-max(1, losses.size // 20) :].mean()) if losses.size else None,
             "label_frame_accuracy": label_accuracy(acc_labels, dataset),
             "compile": prep.compile,
             "entropy": prep.entropy,
+            **_variant_record(cell, spec, reuse),
             "cost": {
                 "device": DEVICE,
                 "precision": spec.precision,
@@ -497,6 +676,54 @@ def run_cell(
             metrics={"success_rate": summary["successes"] / max(len(rows), 1)},
         )
     return summary
+
+
+def _reuse_base(
+    base: Cell, dataset: Path, policy: Path | None, tmp: Path, ev: Any
+) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+    """What an execution-only variant rolls out: its base cell's published policy and training data
+    (``policy.pt`` and ``train.csv`` copied into the variant's folder); ``base`` also holds its losses."""
+    from tasks.errors import MissingInputError
+    from tasks.evaluate.policy import Prepared, load_trained
+    from tasks.evaluate.policy_train import load_training_data
+
+    if policy is None or not Path(policy).is_file():
+        raise MissingInputError(
+            f"{policy}: an execution-only variant re-rolls its base cell's policy; none there"
+        )
+    folder = Path(policy).parent
+    info = read_cell(folder)
+    root = Path(dataset) if base.condition == "original" else folder / "compiled" / "data"
+    if info is None or not root.is_dir():
+        raise MissingInputError(f"{folder}: the base cell {base.name!r} has no cell.json or no compiled/data")
+    data = load_training_data(root)
+    trained = load_trained(Path(policy), data, ev)
+    shutil.copyfile(policy, tmp / "policy.pt")
+    shutil.copyfile(folder / "train.csv", tmp / "train.csv")
+    with (folder / "train.csv").open() as fh:
+        losses = [float(r["loss"]) for r in csv.DictReader(fh)]
+    prep = Prepared(
+        base.condition, root, int(info["chunk_size"]), info.get("compile"), [], 0.0, info.get("entropy")
+    )
+    (spec_act,) = policy_specs(ev, prep.horizon)
+    return prep, trained, spec_act, data, {"losses": losses, "key": info.get("key")}
+
+
+def _variant_record(cell: Cell, spec: MatrixSpec, reuse: Cell | None) -> dict[str, Any]:
+    """``cell.json``'s record of a variant: its base, overrides and (execution-only) the reused cell."""
+    v = spec.variant(cell.variant) if cell.variant else None
+    if v is None:
+        return {}
+    return {
+        "variant_spec": {
+            "name": v.name,
+            "base": v.base,
+            "overrides": list(v.overrides),
+            "execution_only": v.execution_only,
+            "spec": v.spec_text(),
+            "reuses_policy_of": reuse.name if reuse is not None else None,
+        }
+    }
 
 
 def _plain(sections: dict[str, Any]) -> dict[str, Any]:

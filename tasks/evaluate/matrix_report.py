@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import os
+import shlex
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -203,14 +204,17 @@ def summarise_matrix(root: Path, spec: Parts, p: Params) -> dict[str, Any]:
     out: dict[str, Any] = {"tasks": {}, "frontiers": [], "cells": [], "cpu_hours": 0.0}
     tasks = _ordered(t for part in parts for t in part.tasks)
     conditions = {c for part in parts for c in part.conditions}
+    variants = {v.name: v for part in parts for v in part.variants}
     for c in plan:
         info = done.get(c)
         st = status.get(_cell_id(c), {}).get("state", "not run")
         if st in ("done", "cached"):  # the flow said done, but the folder is not (or no longer) there
             st = "not run"
+        v = owner[c].variant(c.variant) if c.variant else None
         entry = {
             **c.as_dict(),
             "name": c.name,
+            "variant": v.spec_text() if v is not None else "",
             "state": "done" if info else st,
             "command": reproduce_command(c, owner[c]),
         }
@@ -233,7 +237,10 @@ def summarise_matrix(root: Path, spec: Parts, p: Params) -> dict[str, Any]:
             out["cpu_hours"] += cost["cpu_seconds"] / 3600
         out["cells"].append(entry)
     for task in tasks:
-        conds = [c for c in TABLE_ORDER if c in conditions and rolls.seeds(task, c)]
+        # every condition with rollouts (a variant's base is planned for it), then the variants
+        planned = {c.name for c in plan if c.task == task and not c.variant}
+        conds = [c for c in TABLE_ORDER if (c in conditions or c in planned) and rolls.seeds(task, c)]
+        conds += [n for n in variants if rolls.seeds(task, n)]
         tdoc: dict[str, Any] = {"conditions": [], "per_seed": [], "truth_gap": None}
         for cond in conds:
             s = condition_summary(rolls, task, cond)
@@ -251,6 +258,9 @@ def summarise_matrix(root: Path, spec: Parts, p: Params) -> dict[str, Any]:
                 for k in ("sample", "forward", "backward", "optimizer")
             }
             s["cpu_hours"] = sum(done[c]["cost"]["cpu_seconds"] for c in cells) / 3600
+            if cond in variants:
+                s["variant"] = variants[cond].spec_text()
+                s["execution_only"] = variants[cond].execution_only
             if cond != BASELINE and s["paired_seeds"]:
                 s["vs_original"] = paired_difference(rolls, task, cond)
             tdoc["conditions"].append(s)
@@ -268,6 +278,9 @@ def summarise_matrix(root: Path, spec: Parts, p: Params) -> dict[str, Any]:
         if rolls.seeds(task, "espada") and rolls.seeds(task, "espada-truth"):
             tdoc["truth_gap"] = paired_difference(rolls, task, "espada", baseline="espada-truth")
         tdoc["targets"] = targets(tdoc)
+        tdoc["variant_targets"] = {
+            s["condition"]: targets(tdoc, s) for s in tdoc["conditions"] if s["condition"] in variants
+        }
         out["tasks"][task] = tdoc
     for task, pairs in frontier_plan(parts, p).items():
         entries: list[dict[str, Any]] = []
@@ -314,6 +327,12 @@ def reproduce_command(c: Cell, spec: MatrixSpec) -> str:
     if spec.steps:
         common += f" --steps {spec.steps}"
     common += " --out data/eval/matrix --params params.yaml"
+    v = spec.variant(c.variant) if c.variant else None
+    if v is not None:  # the plan adds original and the base the variant re-rolls
+        return (
+            f"espada evaluate matrix --tasks {c.task} --seeds {c.seed} --conditions original "
+            f"--variants {shlex.quote(v.spec_text())} --frontier-task none {common}"
+        )
     if c.factors is not None:
         pr, ca = c.factors
         return (
@@ -334,6 +353,7 @@ def full_command(spec: MatrixSpec) -> str:
     )
     if spec.steps:
         cmd += f" --steps {spec.steps}"
+    cmd += "".join(f" --variants {shlex.quote(v.spec_text())}" for v in spec.variants)
     if spec.frontier_task:
         cmd += (
             f" --frontier-task {spec.frontier_task} --frontier-seeds {j(spec.frontier_seeds)} "
@@ -397,7 +417,8 @@ def targets(tdoc: dict[str, Any], pair: dict[str, Any] | None = None) -> dict[st
     res["success_drop_at_most_5_points"] = bool(vs["diff"] >= -0.05) if vs else None
     res["success_drop_ci_lower"] = vs["diff_lo"] if vs else None
     # espada-truth is espada with perfect labels, a reference rather than a competitor.
-    rivals = {**by, "espada": e}  # a pair stands in for the espada condition
+    # a pair (or a variant) stands in for the espada condition; other variants are no rivals
+    rivals = {**{c: s for c, s in by.items() if c in TABLE_ORDER}, "espada": e}
     tps = {
         c: s["throughput"]
         for c, s in rivals.items()
@@ -501,6 +522,14 @@ def markdown(doc: dict[str, Any], spec: Parts, p: Params) -> str:
         tg = t.get("targets") or {}
         if tg:
             lines += ["", f"Targets: {_targets_text(tg)}."]
+        for name, vt in (t.get("variant_targets") or {}).items():
+            lines += ["", f"Targets of variant {name} (in place of espada): {_targets_text(vt)}."]
+        vs_rows = [s for s in t["conditions"] if s.get("variant")]
+        if vs_rows:
+            lines += ["", "Variants: " + "; ".join(
+                f"`{s['variant']}`" + (" (re-rolls its base's policy, not retrained)" if s["execution_only"] else "")
+                for s in vs_rows
+            ) + "."]  # fmt: skip
         lines += [""]
     for fr in doc["frontiers"]:
         lines += [
@@ -766,6 +795,7 @@ def write_report(root: Path, spec: Parts, p: Params, out: Path | None = None) ->
         "task",
         "seed",
         "name",
+        "variant",
         "state",
         "successes",
         "rollouts",

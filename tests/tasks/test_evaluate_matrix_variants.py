@@ -102,8 +102,8 @@ def test_variant_cells_are_planned_with_the_cells_they_need() -> None:
     ent = spec_of("e2=entropy --evaluate.lr=0.001", conditions=())
     assert proxy_cell(Cell("insertion", 0, "entropy", None, "e2"), ent) == Cell("insertion", 0, "original")
     assert [c.name for c in plan_cells(ent, p)] == ["original", "e2"]
-    ens = spec_of("e3=entropy --evaluate.precision_action_steps=4", conditions=())
-    assert [c.name for c in plan_cells(ens, p)] == ["original", "entropy", "e3"]
+    rerolled = spec_of("e3=entropy --evaluate.precision_action_steps=4", conditions=())
+    assert [c.name for c in plan_cells(rerolled, p)] == ["original", "entropy", "e3"]
 
 
 def test_a_variant_runs_with_its_overrides_and_its_key_covers_them() -> None:

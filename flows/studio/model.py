@@ -182,6 +182,8 @@ class Studio:
             "propagated_source": str(prop.folder) if prop else None,
             "seeds": sorted(t.seed),
             "factors": factors,
+            "compiled_source": str(t.compiled.folder) if t.compiled else None,
+            "compiled_factors": t.compiled.factors if t.compiled else None,
             "costs_ready": costs is not None,
             "episodes": rows,
             "labels": list(LABELS),
@@ -197,6 +199,7 @@ class Studio:
             "prop": runs(prop.segments[ep]) if prop is not None and ep in prop.segments else None,
             "forced": prop.forced.get(ep) if prop is not None else None,
             "prop_seed": prop.seed_episode.get(ep) if prop is not None else None,
+            "compiled": t.compiled.runs.get(ep) if t.compiled is not None else None,
         }
 
     # -- one episode -------------------------------------------------------------------------------
@@ -260,6 +263,7 @@ class Studio:
             "cost": None if c is None else c.cost,
             "cost_pct": pct.get(ep),
             "best_seed": None if c is None else c.seed,
+            "compiled_factors": self.tables.compiled.factors if self.tables.compiled else None,
             "is_seed": ep in self.seeds,
             "seeds": sorted(self.seeds),
             "labels": list(LABELS),

@@ -11,8 +11,9 @@ uses for the dataset: ``data/`` for the project's sample ``data/01_sample``, els
     LABELS/keyframes.yaml                              tracking keyframes (unless tracks.keyframes names a file)
 
 Read-only, from the pipeline's data folder: ``04_seed_labels`` (the seed when no person's seed exists),
-``05_propagate`` (propagated labels, when newer than ``LABELS/propagated``), ``03_relations`` (``r_t``);
-from the dataset: ``sim/phases.parquet`` (ground truth of simulated data). The studio never writes
+``05_propagate`` (propagated labels, when newer than ``LABELS/propagated``), ``03_relations`` (``r_t``),
+``06_compile`` (the compiled frames' labels and factors, ``replicas.parquet`` + ``compile.json``: contact
+frames, see :func:`load_compiled`); from the dataset: ``sim/phases.parquet`` (ground truth of simulated data). The studio never writes
 into a stage folder the pipeline wrote.
 """
 
@@ -219,6 +220,73 @@ def load_propagated(folder: Path | None) -> Propagated | None:
     return Propagated(folder, segments, forced, seed_episode, dtw_cost, codes)
 
 
+COMPILED_CONTACT = 2
+"""Code of a compiled contact frame in :func:`load_compiled`'s runs (after casual 0 and precision 1)."""
+
+
+@dataclass(frozen=True)
+class Compiled:
+    """What the compile stage wrote about each source frame: its label, and contact frames apart."""
+
+    folder: Path
+    runs: dict[int, list[int]]
+    """Per source episode, ``[start, end, code, ...]``: 0 casual, 1 precision, 2 contact (a precision
+    frame compiled at ``compile.contact_factor``); frames in no replica are left out."""
+    factors: dict[str, int]
+    """The factors compile used, ``contact`` included when it refined precision."""
+
+
+def load_compiled(folder: Path) -> Compiled | None:
+    """The compile output's per-frame labels, from ``replicas.parquet`` (``label``, ``factor``) and
+    ``compile.json`` (``factors``, ``contact.factor``); None when there is no compile output.
+
+    A contact frame is one ``replicas.parquet`` labels precision with the contact factor; when that
+    factor equals the precision factor compile changed nothing and there are no contact frames.
+    """
+    import json
+
+    from tasks.compile.stage import COMPILE_JSON
+    from tasks.schemas import REPLICAS_FILE
+
+    rep, doc = Path(folder) / REPLICAS_FILE, Path(folder) / COMPILE_JSON
+    if not rep.is_file() or not doc.is_file():
+        return None
+    info = json.loads(doc.read_text())
+    factors = {str(k): int(v) for k, v in (info.get("factors") or {}).items()}
+    contact = (info.get("contact") or {}).get("factor")
+    if contact is not None:
+        factors["contact"] = int(contact)
+    t = pq.read_table(rep, columns=["source_episode", "source_frame", "label", "factor"]).to_pydict()
+    eps = np.asarray(t["source_episode"], dtype=np.int64)
+    frames = np.asarray(t["source_frame"], dtype=np.int64)
+    prec = np.asarray([lab == "precision" for lab in t["label"]], dtype=bool)
+    factor = np.asarray(t["factor"], dtype=np.int64)
+    is_contact = (
+        prec & (factor == int(contact))
+        if contact is not None and int(contact) != factors.get("precision")
+        else np.zeros(prec.size, bool)
+    )
+    code = np.where(is_contact, COMPILED_CONTACT, prec.astype(np.int64))
+    out: dict[int, list[int]] = {}
+    for ep in np.unique(eps):
+        m = eps == ep
+        n = int(frames[m].max()) + 1
+        per = np.full(n, -1, dtype=np.int64)
+        per[frames[m]] = np.maximum(per[frames[m]], code[m])  # a frame is contact if any row says so
+        out[int(ep)] = _code_runs(per)
+    return Compiled(Path(folder), out, factors)
+
+
+def _code_runs(codes: np.ndarray) -> list[int]:
+    """``[start, end, code, ...]`` of the runs of ``codes``, runs of -1 (no frame) left out."""
+    if codes.size == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(codes)) + 1
+    starts = np.concatenate([[0], cuts])
+    ends = np.concatenate([cuts, [codes.size]])
+    return [int(v) for a, b in zip(starts, ends, strict=True) if codes[a] >= 0 for v in (a, b, codes[a])]
+
+
 @dataclass
 class LabelTables:
     """Every label table the studio shows, keyed by episode."""
@@ -228,6 +296,7 @@ class LabelTables:
     reviewed: dict[int, list[Segment]] = field(default_factory=dict)
     truth: dict[int, list[Segment]] = field(default_factory=dict)
     propagated: Propagated | None = None
+    compiled: Compiled | None = None
 
     @classmethod
     def load(cls, paths: StudioPaths, lengths: dict[int, int]) -> LabelTables:
@@ -244,6 +313,7 @@ class LabelTables:
             reviewed=_segments(paths.reviewed_dir / SEGMENTS_FILE),
             truth=truth,
             propagated=load_propagated(paths.propagated_source()),
+            compiled=load_compiled(paths.pipeline("compile")),
         )
 
 

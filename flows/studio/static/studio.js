@@ -490,7 +490,7 @@
     var ep = state.ep, rows = [];
     var y = 6;
     rows.push({ kind: "edit", name: "edit (your labels)", y: y, h: EDIT_H }); y += EDIT_H + 6;
-    [["reviewed", "reviewed"], ["seed", "seed"], ["truth", "ground truth"], ["prop", "propagated"]].forEach(function (k) {
+    [["reviewed", "reviewed"], ["seed", "seed"], ["truth", "ground truth"], ["prop", "propagated"], ["compiled", "compiled"]].forEach(function (k) {
       if (ep[k[0]]) { rows.push({ kind: "strip", key: k[0], name: k[1], y: y, h: 12 }); y += k[0] === "prop" ? 19 : 16; }
     });
     ep.signals.forEach(function (s) { rows.push({ kind: "signal", sig: s, name: s.name, y: y + 4, h: 40 }); y += 48; });
@@ -735,6 +735,14 @@
       }
       if (ep.tasks.length) info += " · " + ep.tasks[0];
       $("ep-info").textContent = info;
+      var cf = ep.compiled_factors || {};
+      $("tl-legend").hidden = !ep.compiled;
+      $("tl-legend-contact").textContent = cf.contact === undefined
+        ? "no contact frames (compile.contact_factor off)"
+        : "contact: kept at factor " + cf.contact + " inside precision (compile.contact_factor)";
+      $("tl-legend-factors").textContent = ep.compiled
+        ? "compiled strip: what compile wrote (replicas.parquet), factors casual " + cf.casual + ", precision " + cf.precision
+        : "";
       $("btn-remove-seed").disabled = !ep.is_seed;
       var sel = $("start-from");
       sel.innerHTML = "";

@@ -1,6 +1,7 @@
 /* Label timelines on a <canvas>: shared by the studio's pages and `espada report`.
  *
- * Segments travel as flat arrays [start, end, code, start, end, code, ...] (code 0 casual, 1 precision),
+ * Segments travel as flat arrays [start, end, code, start, end, code, ...] (code 0 casual, 1 precision,
+ * 2 contact: a precision frame compile kept at compile.contact_factor),
  * frame spans (gripper-forced frames) as [start, end, ...]; frames are half-open [start, end).
  *
  *   EspadaTimeline.drawRuns(ctx, runs, {x, y, w, h, frames})    one strip
@@ -10,8 +11,8 @@
  */
 (function (root) {
   "use strict";
-  var COLOURS = { casual: "#9ecae1", precision: "#e6550d" };
-  var CODE_COLOURS = [COLOURS.casual, COLOURS.precision];
+  var COLOURS = { casual: "#9ecae1", precision: "#e6550d", contact: "#67000d" };
+  var CODE_COLOURS = [COLOURS.casual, COLOURS.precision, COLOURS.contact];
   var EMPTY = "#f0f0f0";
 
   function setupCanvas(canvas, cssW, cssH) {

@@ -78,6 +78,14 @@ def default_configs(lag: int, espada: bool) -> list[ReplayConfig]:
     ):
         c.append(ReplayConfig(f"{name} contact1", lab, p, q, contact=1))
     c.append(ReplayConfig("espada-truth 2/4 contact1 lead", "truth", 2, 4, "lead", lag, contact=1))
+    if espada:  # the propagated labels with contact frames at 1x: other distances, a faster casual
+        for name, p, q, d in [
+            ("espada 2/4 contact1 3cm", 2, 4, 0.03),
+            ("espada 2/4 contact1 5cm", 2, 4, 0.05),
+            ("espada 2/6 contact1", 2, 6, 0.04),
+            ("espada 2/6 contact1 3cm", 2, 6, 0.03),
+        ]:
+            c.append(ReplayConfig(name, "espada", p, q, contact=1, contact_distance=d))
     return c
 
 

@@ -609,26 +609,41 @@ def write_run_record(
     p: Prepared, manifest: StageManifest, result: StageResult, started: float, finished: float
 ) -> Path:
     """Times, machine and paths of the execution that produced ``manifest`` (outside the output folder)."""
+    inputs = {r.name: str(resolve_recorded(r.path, p.root)) for r in p.refs}
+    return write_record(p.stage.name, p.out_dir, manifest, result.timings, started, finished, inputs)
+
+
+def write_record(
+    stage: str,
+    out_dir: Path,
+    manifest: StageManifest,
+    timings: Mapping[str, Any],
+    started: float,
+    finished: float,
+    inputs: Mapping[str, str],
+) -> Path:
+    """The run record of ``out_dir`` (:func:`record_path`): what no hash covers (timings, host, paths).
+    Also written by the evaluation matrix's steps (:mod:`tasks.evaluate.matrix`)."""
     from tasks.execution import current
 
-    path = record_path(p.out_dir, manifest.sha256)
+    path = record_path(out_dir, manifest.sha256)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {
-        "stage": p.stage.name,
-        "out_dir": str(p.out_dir),
+        "stage": stage,
+        "out_dir": str(out_dir),
         "sha256": manifest.sha256,
         "fingerprint": manifest.fingerprint,
         "started": started,
         "finished": finished,
         "seconds": round(finished - started, 3),
-        "timings": result.timings,
+        "timings": dict(timings),
         "host": socket.gethostname(),
         "user": getpass.getuser(),
         "pid": os.getpid(),
         "python": platform.python_version(),
         "command": sys.argv,
         "git_commit": git_commit(Path(__file__).parent),
-        "inputs": {r.name: str(resolve_recorded(r.path, p.root)) for r in p.refs},
+        "inputs": dict(inputs),
         "workers": current().workers,
         # what the run wrote into fields no hash covers: `espada lineage --verify` compares them
         "manifest": {"metrics": manifest.metrics, "backend": manifest.backend},

@@ -3,18 +3,20 @@
     from flows.evaluate_matrix import run_matrix
     run_matrix(Path("data/eval/matrix"), MatrixSpec(seeds=(0, 1, 2)), params, workers=2)
 
-Three kinds of Prefect task, each cached with :class:`ContentCachePolicy` (key = the *content* of its
-input folders and files, the parameters it reads, its code version and its destination):
+Three kinds of Prefect task, each a step on the stage contract (:mod:`tasks.evaluate.matrix`) cached
+with the one fingerprint policy of :mod:`flows.cache` (key = the step's contract fingerprint and its
+destination):
 
-* ``evaluate-sample``: data seed ``k`` of a task, a freshly generated sample (``<out>/<task>/seed<k>/sample``);
+* ``evaluate-sample``: data seed ``k`` of a task, the ``sample`` stage (``<out>/<task>/seed<k>/sample``);
 * ``evaluate-labels``: ESPADA's labels of that sample (``.../labels``: relations -> rules seed -> propagate);
-* ``evaluate-cell``: one cell of :mod:`tasks.evaluate.matrix` (``.../<cell>``): its key covers the sample
-  (and labels, and for ``entropy`` the ``original`` cell's policy) by content, ``evaluate`` and ``compile``
-  params, the precision, and the code of :data:`tasks.evaluate.matrix.CELL_CODE` and the compile stage.
+* ``evaluate-cell``: one cell (``.../<cell>``): its fingerprint covers its code (the import closure of
+  :mod:`tasks.evaluate.matrix` and the compile stage's code), the parameters it depends on
+  (:func:`~tasks.evaluate.matrix_plan.key_sections`) and its inputs by content: the sample, the labels,
+  and ``original``'s policy (``entropy``) or the base cell's folder (an execution-only variant).
 
 A finished cell is never trained again: Prefect returns its cached result, and should the Prefect record
-be gone, a cell folder whose ``cell.json`` carries the same key and whose files still match its manifest
-is taken as is. An interrupted matrix (killed, rebooted) therefore resumes where it stopped; a cell folder
+be gone, a folder whose manifest carries the same fingerprint and whose files still match it is taken
+as is. Leftovers of a killed run are removed by the contract's own sweep. An interrupted matrix (killed, rebooted) therefore resumes where it stopped; a cell folder
 is published whole or not at all. Cells run in ``workers`` spawned processes (one torch thread each, or
 the GPU when there is one), in plan order as their inputs become ready (``entropy`` after its seed's
 ``original``, an execution-only variant after its base cell); a failed cell is reported and skipped, with
@@ -24,11 +26,8 @@ After every cell ``status.json`` and the report (:mod:`tasks.evaluate.matrix_rep
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
-import re
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -38,41 +37,39 @@ from pathlib import Path
 from typing import Any
 
 from prefect import Task, flow, task
-from prefect.cache_policies import CachePolicy
-from prefect.context import TaskRunContext
 from prefect.futures import PrefectFuture, as_completed
-from pydantic import BaseModel
 
+from flows.cache import FingerprintCachePolicy, published
+from tasks.atomic import write_json
+from tasks.contract import cache_db, leftovers, prepare, sweep, tidy
 from tasks.evaluate.matrix import (
-    CELL_CODE,
     CELL_FILES,
-    CELL_STAGES,
-    LABEL_STAGES,
-    LABELS_CODE,
+    CELL_STEP,
+    LABELS_STEP,
     Cell,
     MatrixSpec,
+    cell_fingerprint,
     cell_params,
-    code_version,
-    key_sections,
+    labels_fingerprint,
     make_labels,
     make_sample,
     plan_cells,
     proxy_cell,
     read_cell,
+    reused_cell,
     run_cell,
     sample_params,
+    step_inputs,
 )
-from tasks.hashing import FileHasher, hasher
-from tasks.manifest import ManifestError, StageManifest, read_manifest
+from tasks.hashing import hasher
+from tasks.locks import output_lock
+from tasks.manifest import InputRef, StageManifest, read_manifest
 from tasks.params import Params
 
 log = logging.getLogger("espada.evaluate.matrix")
 
 CACHE_DIR = ".espada-cache"
-SAMPLE_CODE = ("tasks/evaluate/matrix.py",)
-"""Besides the ``sample`` stage's own code: the code that runs it for the matrix (:func:`make_sample`)."""
 NEEDS_LABELS = ("espada", "uniform2x")
-KEY_FILE = ".espada-key"
 
 _POOL: ProcessPoolExecutor | None = None
 _POOL_WORKERS = 1
@@ -133,9 +130,11 @@ def _sample_job(out_dir: str, pjson: dict[str, Any]) -> str:
     return str(make_sample(Path(out_dir), Params.model_validate(pjson)))
 
 
-def _labels_job(dataset: str, out_dir: str, pjson: dict[str, Any], key: str) -> str:
+def _labels_job(dataset: str, out_dir: str, pjson: dict[str, Any], key: str, refs: list[InputRef]) -> str:
     _worker_logging()
-    return str(make_labels(Path(dataset), Path(out_dir), Params.model_validate(pjson), key))
+    with output_lock(Path(out_dir)):
+        sweep(Path(out_dir))
+        return str(make_labels(Path(dataset), Path(out_dir), Params.model_validate(pjson), key, refs))
 
 
 def _cell_job(
@@ -147,216 +146,87 @@ def _cell_job(
     pjson: dict[str, Any],
     sjson: dict[str, Any],
     key: str,
+    refs: list[InputRef],
 ) -> dict[str, Any]:
     _worker_logging()
-    return run_cell(
-        Cell.from_dict(cell),
-        Path(dataset),
-        Path(labels) if labels else None,
-        Path(proxy) if proxy else None,
-        Path(out_dir),
-        Params.model_validate(pjson),
-        MatrixSpec.model_validate(sjson),
-        key,
-    )
-
-
-# -- content-keyed caching ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CacheStore:
-    """Where the matrix keeps Prefect's results and its hash memo (``<project>/.espada-cache``)."""
-
-    root: Path
-
-    @property
-    def results(self) -> Path:
-        return self.root / "results"
-
-    @property
-    def hasher(self) -> FileHasher:
-        return hasher(self.root / "hashes.sqlite")
-
-
-def value_hash(value: Any, files: FileHasher) -> Any:
-    """A JSON-able fingerprint of a task argument: contents for paths, values for the rest."""
-    if isinstance(value, Path):
-        return {"sha256": files.tree(value)} if value.exists() else {"absent": True}
-    if isinstance(value, BaseModel):
-        return {type(value).__name__: value.model_dump(mode="json")}
-    if isinstance(value, dict):
-        return {str(k): value_hash(v, files) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
-    if isinstance(value, list | tuple):
-        return [value_hash(v, files) for v in value]
-    if value is None or isinstance(value, str | int | float | bool):
-        return value
-    raise TypeError(f"cannot key a matrix task on an argument of type {type(value).__name__}")
-
-
-@dataclass
-class ContentCachePolicy(CachePolicy):
-    """Key = the task's arguments by content (paths hashed), its code version and its destination.
-
-    A record whose folder is no longer published under its key (deleted, edited, rebuilt under another
-    key) is dropped when the key is computed, so Prefect runs the task again (a *refresh*) instead of
-    returning a result that describes files that are gone. Prefect's stock policies would not do:
-    ``INPUTS`` hashes a ``Path`` as its string and ``TASK_SOURCE`` sees only the task's own body.
-    """
-
-    store: CacheStore | None = None
-    stage: str = ""
-    code: str = ""
-    out_param: str = "out_dir"
-    ignore: tuple[str, ...] = ()
-    """Arguments that are not part of the key: how to run the task, not what its result depends on."""
-
-    def key_for(self, inputs: dict[str, Any]) -> str:
-        assert self.store is not None, "ContentCachePolicy needs a CacheStore"
-        files = self.store.hasher
-        doc = {
-            "stage": self.stage,
-            "code": self.code,
-            "inputs": {
-                name: (str(Path(v).resolve()) if name == self.out_param else value_hash(v, files))
-                for name, v in sorted(inputs.items())
-                if name not in self.ignore
-            },
-        }
-        return f"{self.stage}-" + hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
-
-    def compute_key(
-        self,
-        task_ctx: TaskRunContext,
-        inputs: dict[str, Any],
-        flow_parameters: dict[str, Any],
-        **kwargs: Any,
-    ) -> str | None:
-        key = self.key_for(inputs)
-        assert self.store is not None
-        record = self.store.results / key
-        if record.exists() and not _published(Path(inputs[self.out_param]), key, self.store):
-            record.unlink(missing_ok=True)
-        return key
+    with output_lock(Path(out_dir)):
+        sweep(Path(out_dir))
+        return run_cell(
+            Cell.from_dict(cell),
+            Path(dataset),
+            Path(labels) if labels else None,
+            Path(proxy) if proxy else None,
+            Path(out_dir),
+            Params.model_validate(pjson),
+            MatrixSpec.model_validate(sjson),
+            key,
+            refs,
+        )
 
 
 # -- Prefect tasks ------------------------------------------------------------------------------------
-def _options(store: CacheStore, policy: ContentCachePolicy, name: str) -> dict[str, Any]:
+def _options(results: Path, name: str, stage: str) -> dict[str, Any]:
     return {
         "name": name,
-        "cache_policy": policy,
+        "cache_policy": FingerprintCachePolicy(stage=stage),
         "persist_result": True,
-        "result_storage": store.results,
+        "result_storage": results,
         "result_serializer": "pickle",
     }
 
 
-def _intact(out_dir: Path, store: CacheStore) -> bool:
-    """Every output its manifest lists is there with the hash the manifest recorded."""
-    try:
-        man = read_manifest(out_dir)
-    except ManifestError:
-        return False
-    for o in man.outputs:
-        p = Path(out_dir) / o.path
-        if not p.exists() or store.hasher.tree(p) != o.sha256:
-            return False
-    return True
+def evaluate_sample(name: str, fingerprint: str, out_dir: Path, pjson: dict[str, Any]) -> StageManifest:
+    """The ``sample`` stage of one data seed (the contract decides whether it is up to date)."""
+    if not published(out_dir, "sample", fingerprint):
+        _in_worker(_sample_job, str(out_dir), pjson)
+    return read_manifest(out_dir)
 
 
-def _published(out_dir: Path, key: str, store: CacheStore) -> bool:
-    """``out_dir`` was published under ``key`` (its key file says so) and is still intact.
+def evaluate_labels(
+    name: str, fingerprint: str, out_dir: Path, dataset: Path, pjson: dict[str, Any], refs: list[InputRef]
+) -> StageManifest:
+    if not published(out_dir, LABELS_STEP.name, fingerprint):
+        _in_worker(_labels_job, str(dataset), str(out_dir), pjson, fingerprint, refs)
+    return read_manifest(out_dir)
 
-    Prefect's record may be gone (a cleared cache) while the folder is fine: then nothing is rebuilt.
-    The key file is a dot-file, so it is not part of the folder's content hash.
-    """
-    f = Path(out_dir) / KEY_FILE
-    if f.is_file() and f.read_text() == key:
-        return _intact(out_dir, store)
-    info = read_cell(out_dir)  # a cell records its key in cell.json
-    return info is not None and info.get("key") == key and _intact(out_dir, store)
+
+def evaluate_cell(
+    name: str,
+    fingerprint: str,
+    out_dir: Path,
+    cell: dict[str, Any],
+    dataset: Path,
+    labels: Path | None,
+    proxy: Path | None,
+    run: dict[str, Any],
+    refs: list[InputRef],
+) -> dict[str, Any]:
+    """One cell: its published folder when it is current under ``fingerprint``, else trained now. The
+    same cell planned by another matrix (other seeds, another frontier grid, the one-cell command of
+    ``cells.csv``) has the same fingerprint, so it is not trained again."""
+    info = read_cell(out_dir) if published(out_dir, CELL_STEP.name, fingerprint) else None
+    if info is not None:
+        log.info("cell %s: already published under this key, not trained again", out_dir)
+        return info
+    args = (str(labels) if labels else None, str(proxy) if proxy else None, str(out_dir))
+    return dict(
+        _in_worker(_cell_job, cell, str(dataset), *args, run["params"], run["spec"], fingerprint, refs)
+    )
 
 
 @dataclass
 class MatrixTasks:
-    """The three Prefect tasks of one run (built per run: the cache store is only known then)."""
+    """The three Prefect tasks of one run (built per run: the result store is only known then)."""
 
-    store: CacheStore
+    results: Path
     sample: Task[..., StageManifest] = field(init=False)
     labels: Task[..., StageManifest] = field(init=False)
     cell: Task[..., dict[str, Any]] = field(init=False)
 
     def __post_init__(self) -> None:
-        store = self.store
-        sample_policy = ContentCachePolicy(
-            store=store, stage="evaluate-sample", code=code_version(SAMPLE_CODE, ("sample",))
-        )
-        labels_policy = ContentCachePolicy(
-            store=store, stage="evaluate-labels", code=code_version(LABELS_CODE, LABEL_STAGES)
-        )
-        # A cell's key is its data (by content), ``sections`` (:func:`key_sections`: every parameter its
-        # result depends on) and its code; ``run`` (the whole params and matrix spec it runs with) is
-        # left out, so the same cell planned by another matrix (other seeds, another frontier grid, the
-        # one-cell command of cells.csv) is the same cell and is not trained again.
-        cell_policy = ContentCachePolicy(
-            store=store, stage="evaluate-cell", code=code_version(CELL_CODE, CELL_STAGES), ignore=("run",)
-        )
-
-        def evaluate_sample(sections: dict[str, BaseModel], out_dir: Path) -> StageManifest:
-            key = sample_policy.key_for({"sections": sections, "out_dir": out_dir})
-            if not _published(out_dir, key, store):
-                p = Params().model_copy(update=dict(sections))
-                _in_worker(_sample_job, str(out_dir), p.model_dump(mode="json"))
-                (Path(out_dir) / KEY_FILE).write_text(key)
-            man = read_manifest(out_dir)
-            return man
-
-        def evaluate_labels(dataset: Path, sections: dict[str, BaseModel], out_dir: Path) -> StageManifest:
-            key = labels_policy.key_for({"dataset": dataset, "sections": sections, "out_dir": out_dir})
-            if not _published(out_dir, key, store):
-                p = Params().model_copy(update=dict(sections))
-                _in_worker(_labels_job, str(dataset), str(out_dir), p.model_dump(mode="json"), key)
-                (Path(out_dir) / KEY_FILE).write_text(key)
-            man = read_manifest(out_dir)
-            return man
-
-        def evaluate_cell(
-            cell: dict[str, Any],
-            dataset: Path,
-            labels: Path | None,
-            proxy: Path | None,
-            sections: dict[str, Any],
-            run: dict[str, Any],
-            out_dir: Path,
-        ) -> dict[str, Any]:
-            inputs = {
-                "cell": cell,
-                "dataset": dataset,
-                "labels": labels,
-                "proxy": proxy,
-                "sections": sections,
-                "run": run,
-                "out_dir": out_dir,
-            }
-            key = cell_policy.key_for(inputs)
-            info = read_cell(out_dir)
-            if info is not None and info.get("key") == key and _intact(out_dir, store):
-                log.info("cell %s: already published under this key, not trained again", out_dir)
-            else:
-                info = _in_worker(
-                    _cell_job,
-                    cell,
-                    str(dataset),
-                    str(labels) if labels else None,
-                    str(proxy) if proxy else None,
-                    str(out_dir),
-                    run["params"],
-                    run["spec"],
-                    key,
-                )
-            return dict(info)
-
-        self.sample = task(**_options(store, sample_policy, "evaluate-sample"))(evaluate_sample)
-        self.labels = task(**_options(store, labels_policy, "evaluate-labels"))(evaluate_labels)
-        self.cell = task(**_options(store, cell_policy, "evaluate-cell"))(evaluate_cell)
+        self.sample = task(**_options(self.results, "evaluate-sample", "sample"))(evaluate_sample)
+        self.labels = task(**_options(self.results, "evaluate-labels", LABELS_STEP.name))(evaluate_labels)
+        self.cell = task(**_options(self.results, "evaluate-cell", CELL_STEP.name))(evaluate_cell)
 
 
 # -- the plan as a small DAG ---------------------------------------------------------------------------
@@ -422,33 +292,27 @@ def write_status(root: Path, nodes: list[Node], started: float) -> None:
         },
         "inputs": {n.id: {"state": n.state, "reason": n.reason} for n in nodes if n.kind != "cell"},
     }
-    tmp = Path(root) / f".status.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, Path(root) / "status.json")
+    write_json(Path(root) / "status.json", doc, indent=1)
 
 
-_TMP = re.compile(r"^\.(?P<name>.+)\.(tmp|old)-(?P<pid>\d+)-[0-9a-f]{8}$")
+def node_dir(root: Path, n: Node) -> Path:
+    """The folder a node publishes."""
+    if n.cell is not None:
+        return n.cell.path(root)
+    return seed_dir(root, n.task, n.seed) / n.kind
 
 
-def sweep_leftovers(root: Path) -> list[Path]:
-    """Remove temporary folders of cells, samples and labels whose writer process is gone (a killed
-    run leaves them; a published folder is never touched). Returns what was removed."""
-    import shutil
-
+def sweep_leftovers(root: Path, nodes: list[Node]) -> list[Path]:
+    """The contract's sweep (:func:`tasks.contract.tidy`, under each output's lock) of the staging and
+    set-aside folders a killed run left beside the nodes' folders; a published folder is never
+    touched (one a killed run had set aside is put back). Returns what was removed."""
     removed = []
-    for d in Path(root).glob("*/seed*/.*"):
-        m = _TMP.match(d.name)
-        if not m or not d.is_dir():
-            continue
-        try:
-            os.kill(int(m["pid"]), 0)
-            continue  # its writer is alive
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            continue
-        shutil.rmtree(d, ignore_errors=True)
-        removed.append(d)
+    for n in nodes:
+        out = node_dir(root, n)
+        found = leftovers(out)
+        if found:
+            tidy(out)
+            removed += [p for p in found if not p.exists()]
     return removed
 
 
@@ -470,15 +334,16 @@ def matrix_flow(
     root = Path(out).resolve()
     ms = MatrixSpec.model_validate(spec)
     p = Params.model_validate(params)
-    store = CacheStore(Path(os.environ.get("ESPADA_CACHE", Path(project).resolve() / CACHE_DIR)))
-    tasks = MatrixTasks(store)
+    results = Path(os.environ.get("ESPADA_CACHE", Path(project).resolve() / CACHE_DIR)) / "results"
+    tasks = MatrixTasks(results)
+    files = hasher(cache_db(root))
     cells = plan_cells(ms, p)
     nodes = build_nodes(cells, ms)
     by_id = {n.id: n for n in nodes}
     started = time.time()
     _POOL_WORKERS = max(1, workers)
     root.mkdir(parents=True, exist_ok=True)
-    for d in sweep_leftovers(root):
+    for d in sweep_leftovers(root, nodes):
         log.info("removed %s (left by a killed run)", d)
     n_cells = len(cells)
     log.info("matrix: %d cells (%d nodes) into %s, %d workers", n_cells, len(nodes), root, workers)
@@ -488,20 +353,27 @@ def matrix_flow(
     def submit(n: Node) -> PrefectFuture[Any]:
         sp = sample_params(p, ms, n.task, n.seed)
         sdir = seed_dir(root, n.task, n.seed)
+        pjson = sp.model_dump(mode="json")
         if n.kind == "sample":
-            return tasks.sample.submit({"sample": sp.sample}, sdir / "sample")
+            fp = prepare("sample", {}, sp, sdir / "sample", files=files).fingerprint
+            return tasks.sample.submit("sample", fp, sdir / "sample", pjson)
         if n.kind == "labels":
-            sections = {"relations": sp.relations, "seed_labels": sp.seed_labels, "propagate": sp.propagate}
-            return tasks.labels.submit(sdir / "sample", sections, sdir / "labels")
+            refs = step_inputs(LABELS_STEP, {"sample": sdir / "sample"}, root, files)
+            fp = labels_fingerprint(sp, refs)
+            return tasks.labels.submit(LABELS_STEP.name, fp, sdir / "labels", sdir / "sample", pjson, refs)
         assert n.cell is not None
         c = n.cell
         cp = cell_params(p, ms, c)
         labels = sdir / "labels" / "propagate" if c.condition in NEEDS_LABELS else None
         pc = proxy_cell(c, ms)
         proxy = pc.path(root) / "policy.pt" if pc is not None else None
+        # an execution-only variant reads its base cell's whole folder; entropy only original's policy
+        read = {"base": pc.path(root)} if reused_cell(c, ms) is not None else {"proxy": proxy}
+        refs = step_inputs(CELL_STEP, {"sample": sdir / "sample", "labels": labels, **read}, root, files)
+        fp = cell_fingerprint(c, cp, ms, refs)
         run = {"params": cp.model_dump(mode="json"), "spec": ms.model_dump(mode="json")}
         return tasks.cell.submit(
-            c.as_dict(), sdir / "sample", labels, proxy, key_sections(c, cp, ms), run, c.path(root)
+            CELL_STEP.name, fp, c.path(root), c.as_dict(), sdir / "sample", labels, proxy, run, refs
         )
 
     interrupted = True

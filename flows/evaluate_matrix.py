@@ -271,6 +271,22 @@ def build_nodes(cells: list[Cell], spec: MatrixSpec) -> list[Node]:
     return list(nodes.values())
 
 
+def cell_inputs(c: Cell, spec: MatrixSpec, root: Path) -> dict[str, Path]:
+    """What a cell reads (its manifest's inputs): its seed's sample, the labels (``espada``,
+    ``uniform2x``), and ``original``'s policy (``entropy``'s proxy) or, for an execution-only variant,
+    its base cell's whole folder (policy, compiled data and loss curve)."""
+    sdir = seed_dir(root, c.task, c.seed)
+    out = {"sample": sdir / "sample"}
+    if c.condition in NEEDS_LABELS:
+        out["labels"] = sdir / "labels" / "propagate"
+    pc = proxy_cell(c, spec)
+    if pc is not None and reused_cell(c, spec) is not None:
+        out["base"] = pc.path(root)
+    elif pc is not None:
+        out["proxy"] = pc.path(root) / "policy.pt"
+    return out
+
+
 def cell_id(c: Cell) -> str:
     return f"{c.task}/seed{c.seed}/{c.name}"
 
@@ -305,7 +321,7 @@ def node_dir(root: Path, n: Node) -> Path:
 def sweep_leftovers(root: Path, nodes: list[Node]) -> list[Path]:
     """The contract's sweep (:func:`tasks.contract.tidy`, under each output's lock) of the staging and
     set-aside folders a killed run left beside the nodes' folders; a published folder is never
-    touched (one a killed run had set aside is put back). Returns what was removed."""
+    touched (one a killed run had set aside is put back). Returns what was swept away or put back."""
     removed = []
     for n in nodes:
         out = node_dir(root, n)
@@ -344,7 +360,7 @@ def matrix_flow(
     _POOL_WORKERS = max(1, workers)
     root.mkdir(parents=True, exist_ok=True)
     for d in sweep_leftovers(root, nodes):
-        log.info("removed %s (left by a killed run)", d)
+        log.info("swept %s (left by a killed run)", d)
     n_cells = len(cells)
     log.info("matrix: %d cells (%d nodes) into %s, %d workers", n_cells, len(nodes), root, workers)
     inflight: dict[PrefectFuture[Any], Node] = {}
@@ -364,12 +380,11 @@ def matrix_flow(
         assert n.cell is not None
         c = n.cell
         cp = cell_params(p, ms, c)
-        labels = sdir / "labels" / "propagate" if c.condition in NEEDS_LABELS else None
+        reads = cell_inputs(c, ms, root)
+        labels = reads.get("labels")
         pc = proxy_cell(c, ms)
         proxy = pc.path(root) / "policy.pt" if pc is not None else None
-        # an execution-only variant reads its base cell's whole folder; entropy only original's policy
-        read = {"base": pc.path(root)} if reused_cell(c, ms) is not None else {"proxy": proxy}
-        refs = step_inputs(CELL_STEP, {"sample": sdir / "sample", "labels": labels, **read}, root, files)
+        refs = step_inputs(CELL_STEP, reads, root, files)
         fp = cell_fingerprint(c, cp, ms, refs)
         run = {"params": cp.model_dump(mode="json"), "spec": ms.model_dump(mode="json")}
         return tasks.cell.submit(

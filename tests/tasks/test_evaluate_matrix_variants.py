@@ -19,6 +19,7 @@ from tasks.evaluate.matrix import (
     Cell,
     MatrixSpec,
     Variant,
+    cell_cost,
     cell_params,
     key_sections,
     parse_variants,
@@ -194,23 +195,33 @@ def test_report_shows_each_variant_as_a_row_paired_against_original(tmp_path: Pa
     assert len(json.loads((dest / "cells" / "parts.json").read_text())) == 2
 
 
-def test_publish_script_adds_the_runs_variants_to_its_spec(tmp_path: Path) -> None:
+def test_publish_script_is_the_cli_publish_in_a_loop(tmp_path: Path) -> None:
+    """benchmarks/policy_matrix_publish.py runs ``espada evaluate matrix --report-only --publish`` with the
+    run's own options (its variants included): one publish path."""
     p = Params()
     spec = spec_of(CONTACT)
     for c in plan_cells(spec, p):
         _fake_cell(tmp_path / "run", c, spec, p, successes=1)
-    spec_json = json.dumps({k: v for k, v in spec.model_dump(mode="json").items() if k != "variants"})
     (tmp_path / "params.yaml").write_text("{}\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PREFECT_HOME=str(tmp_path / ".prefect"), HF_HUB_OFFLINE="1")
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "policy_matrix_publish.py"), "--matrix", str(tmp_path / "run"),
-         "--dest", str(tmp_path / "pub"), "--params", str(tmp_path / "params.yaml"), "--spec-json", spec_json,
+        [sys.executable, str(ROOT / "benchmarks" / "policy_matrix_publish.py"), "--",
+         "--out", str(tmp_path / "run"), "--publish", str(tmp_path / "pub"), "--params", str(tmp_path / "params.yaml"),
+         "--tasks", "insertion", "--seeds", "0", "--conditions", "original", "--frontier-task", "none",
          "--variants", CONTACT],
-        cwd=tmp_path, capture_output=True, text=True, timeout=300, check=False,
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300, check=False,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((tmp_path / "pub" / "summary.json").read_text())
     assert [c["name"] for c in summary["cells"]] == ["original", "contact"]
     assert {c["state"] for c in summary["cells"]} == {"done"}
+    parts = json.loads((tmp_path / "pub" / "cells" / "parts.json").read_text())
+    assert [v["name"] for v in parts[0]["variants"]] == ["contact"]
+    missing = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "policy_matrix_publish.py"), "--", "--out", str(tmp_path / "run")],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert missing.returncode == 2 and "--publish DIR" in missing.stderr
 
 
 def _cli(args: list[str], tmp: Path) -> subprocess.CompletedProcess[str]:
@@ -263,7 +274,11 @@ def test_matrix_flow_runs_variants_and_rerolls_without_training(tmp_path: Path) 
     assert man["params"]["compile"]["contact_factor"] == 1 and man["params"]["variant"]["base"] == "espada"
     ens = info["ens"]
     assert ens["variant_spec"]["execution_only"] and ens["variant_spec"]["reuses_policy_of"] == "espada"
-    assert ens["cost"]["train_seconds"] == 0 and ens["train_steps"] == info["espada"]["train_steps"] == 3
+    ens_cost = cell_cost(seed / "ens")
+    assert ens_cost is not None and ens_cost["train_seconds"] == 0
+    assert ens["train_steps"] == info["espada"]["train_steps"] == 3
+    ens_inputs = {i["name"]: i for i in json.loads((seed / "ens" / "manifest.json").read_text())["inputs"]}
+    assert ens_inputs["base"]["path"].endswith("insertion/seed0/espada") and "proxy" not in ens_inputs
     assert (seed / "ens" / "policy.pt").read_bytes() == (seed / "espada" / "policy.pt").read_bytes()
     assert (
         ens["chunk_size"] == info["espada"]["chunk_size"]

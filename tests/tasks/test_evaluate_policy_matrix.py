@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tasks.evaluate.matrix import Cell, MatrixSpec, cell_params, frontier_cells, plan_cells
+from tasks.evaluate.matrix import Cell, MatrixSpec, cell_cost, cell_params, frontier_cells, plan_cells
 from tasks.params import Params
 from tests.factories import TINY_EVALUATE as TINY
 
@@ -133,7 +133,11 @@ def test_matrix_flow_toy_run_resumes_and_never_retrains(tmp_path: Path) -> None:
             rows = list(csv.DictReader(fh))
         assert [int(r["env_seed"]) for r in rows] == [100_000, 100_001]  # the same for every condition
         info = json.loads((d / "cell.json").read_text())
-        assert info["train_steps"] == 3 and info["cost"]["seconds_per_step"] > 0 and info["key"]
+        assert info["train_steps"] == 3 and info["key"] and "cost" not in info  # nothing timed in the folder
+        man = json.loads((d / "manifest.json").read_text())
+        assert man["fingerprint"] == info["key"] and "sample" in {i["name"] for i in man["inputs"]}
+        cost = cell_cost(d)  # the run record beside the folder
+        assert cost is not None and cost["seconds_per_step"] > 0 and len(cost["per_rollout_seconds"]) == 2
     e = json.loads((out / "transfer_cube/seed0/espada/cell.json").read_text())
     assert e["factors_used"] == {"precision": 2, "casual": 4} and 0 < e["label_frame_accuracy"] <= 1
     p13 = json.loads((out / "transfer_cube/seed0/espada-p1c3/cell.json").read_text())
@@ -144,6 +148,7 @@ def test_matrix_flow_toy_run_resumes_and_never_retrains(tmp_path: Path) -> None:
     pub = tmp_path / "pub"
     assert (pub / "matrix.md").is_file() and (pub / "cells/transfer_cube/seed0/espada/rollouts.csv").is_file()
     assert not (pub / "cells/transfer_cube/seed0/espada/policy.pt").exists()
+    assert cell_cost(pub / "cells/transfer_cube/seed0/espada") == cell_cost(out / "transfer_cube/seed0/espada")
 
     first = _mtimes(out)
     espada(args, tmp_path)
@@ -218,17 +223,34 @@ def test_run_order_is_seed_by_seed_with_each_seeds_frontier_after_its_matrix() -
     assert "insertion/seed1/original" in entropy.deps
 
 
-def test_sweep_removes_only_leftovers_of_dead_writers(tmp_path: Path) -> None:
-    from flows.evaluate_matrix import sweep_leftovers
+def test_sweep_is_the_contracts_own_beside_each_planned_folder(tmp_path: Path) -> None:
+    """A killed run's staging folders beside a planned cell or sample are removed by the contract's sweep;
+    a folder it had set aside while the cell was gone is put back; published folders and anything
+    beside an unplanned name are left alone."""
+    from flows.evaluate_matrix import build_nodes, sweep_leftovers
+    from tasks.contract import _tmp_name
 
+    spec = MatrixSpec(
+        tasks=("transfer_cube",), seeds=(0,), conditions=("original", "espada"), frontier_task=None
+    )
+    nodes = build_nodes(plan_cells(spec, Params()), spec)
     seed = tmp_path / "transfer_cube" / "seed0"
-    gone = seed / ".espada.tmp-999999999-0123abcd"  # beyond pid_max: its writer is gone
-    alive = seed / f".original.tmp-{os.getpid()}-0123abcd"
-    published = seed / "espada"
-    for d in (gone, alive, published):
-        d.mkdir(parents=True)
-    assert sweep_leftovers(tmp_path) == [gone]
-    assert not gone.exists() and alive.is_dir() and published.is_dir()
+    espada_cell = seed / "espada"
+    espada_cell.mkdir(parents=True)
+    (espada_cell / "cell.json").write_text("{}")
+    staged = _tmp_name(espada_cell, "tmp")
+    staged.mkdir()
+    sample_tmp = _tmp_name(seed / "sample", "tmp")
+    sample_tmp.mkdir()
+    aside = _tmp_name(seed / "original", "old")  # original's previous folder, set aside by a killed publish
+    aside.mkdir()
+    (aside / "manifest.json").write_text("{}")
+    other = seed / ".notes.tmp-1-0123abcd"
+    other.mkdir()
+    removed = sweep_leftovers(tmp_path, nodes)
+    assert sorted(removed) == sorted([staged, sample_tmp, aside])
+    assert (seed / "original" / "manifest.json").is_file() and not aside.exists()
+    assert (espada_cell / "cell.json").is_file() and other.is_dir()
 
 
 def test_report_leaves_out_cells_made_with_other_parameters(tmp_path: Path) -> None:

@@ -158,9 +158,15 @@ def test_an_edit_in_the_cells_closure_changes_its_key_and_an_unrelated_edit_does
     try:
         first = _cell_code(monkeypatch)
         key = key_of(root, cell)
-        assert "tasks/evaluate/policy_train.py" in {f.as_posix() for f in code.closure_files(CELL_STEP.module)}
+        assert "tasks/evaluate/policy_train.py" in {
+            f.as_posix() for f in code.closure_files(CELL_STEP.module)
+        }
         # the report, its statistics and plots are not a cell's code: editing them retrains nothing
-        for unrelated in ("tasks/evaluate/matrix_report.py", "tasks/evaluate/matrix_plots.py", "flows/cli.py"):
+        for unrelated in (
+            "tasks/evaluate/matrix_report.py",
+            "tasks/evaluate/matrix_plots.py",
+            "flows/cli.py",
+        ):
             with (src / unrelated).open("a") as fh:
                 fh.write("\n# an edit\n")
         assert _cell_code(monkeypatch) == first and key_of(root, cell) == key

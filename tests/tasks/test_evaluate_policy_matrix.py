@@ -148,7 +148,9 @@ def test_matrix_flow_toy_run_resumes_and_never_retrains(tmp_path: Path) -> None:
     pub = tmp_path / "pub"
     assert (pub / "matrix.md").is_file() and (pub / "cells/transfer_cube/seed0/espada/rollouts.csv").is_file()
     assert not (pub / "cells/transfer_cube/seed0/espada/policy.pt").exists()
-    assert cell_cost(pub / "cells/transfer_cube/seed0/espada") == cell_cost(out / "transfer_cube/seed0/espada")
+    assert cell_cost(pub / "cells/transfer_cube/seed0/espada") == cell_cost(
+        out / "transfer_cube/seed0/espada"
+    )
 
     first = _mtimes(out)
     espada(args, tmp_path)

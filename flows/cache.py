@@ -30,8 +30,8 @@ from prefect.cache_policies import CachePolicy
 from prefect.context import TaskRunContext
 
 from tasks.atomic import write_json
-from tasks.hashing import MANIFEST, hasher, tree_sha256
-from tasks.manifest import ManifestError, read_manifest
+from tasks.contract import current
+from tasks.hashing import tree_sha256
 
 PART_RECORD = ".part.json"
 
@@ -51,16 +51,7 @@ def part_intact(folder: Path) -> bool:
 
 def published(out_dir: Path, stage: str, fingerprint: str) -> bool:
     """``out_dir`` is the output of ``stage`` under ``fingerprint`` and its files are intact."""
-    out_dir = Path(out_dir)
-    if not (out_dir / MANIFEST).is_file():
-        return False
-    try:
-        man = read_manifest(out_dir)
-    except ManifestError:
-        return False
-    if man.stage != stage or man.fingerprint != fingerprint:
-        return False
-    return bool(hasher(None).tree(out_dir) == man.sha256)
+    return current(out_dir, stage, fingerprint) is not None
 
 
 @dataclass

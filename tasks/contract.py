@@ -379,6 +379,12 @@ def prepare(
     )
 
 
+def current(out_dir: Path, name: str, fp: str, files: FileHasher | None = None) -> StageManifest | None:
+    """``out_dir``'s manifest if stage (or matrix step) ``name`` made it under fingerprint ``fp`` and its
+    files are intact; else None."""
+    return _current(Path(out_dir), name, fp, files or hasher(None))
+
+
 def _current(out_dir: Path, name: str, fp: str, files: FileHasher) -> StageManifest | None:
     """The output's manifest if it was made by this exact call and its files are intact."""
     if not (out_dir / MANIFEST).is_file():

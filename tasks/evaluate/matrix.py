@@ -46,7 +46,8 @@ import numpy as np
 from pydantic import BaseModel
 
 from tasks.atomic import atomic_path, write_json, write_text
-from tasks.contract import (
+from tasks.contract import (  # noqa: F401  (current: re-exported)
+    current,
     input_refs,
     project_root,
     read_run_record,
@@ -173,20 +174,6 @@ def write_folder_manifest(
     )
     write_text(folder / MANIFEST, man.dumps())
     return man
-
-
-def current(out_dir: Path, step: str, key: str, files: FileHasher | None = None) -> StageManifest | None:
-    """``out_dir``'s manifest when it was made by ``step`` under ``key`` and its files are intact."""
-    out_dir = Path(out_dir)
-    if not (out_dir / MANIFEST).is_file():
-        return None
-    try:
-        man = read_manifest(out_dir)
-    except ManifestError:
-        return None
-    if man.stage != step or man.fingerprint != key:
-        return None
-    return man if (files or hasher(None)).tree(out_dir) == man.sha256 else None
 
 
 def make_sample(out_dir: Path, p: Params) -> Path:

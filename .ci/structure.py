@@ -38,8 +38,6 @@ DUPLICATE_LINES = 10
 """A copied block is a run of more than this many identical (normalised) lines."""
 SKIP_DIRS = frozenset({".git", ".venv", "data", "site", "__pycache__", ".dvc", "node_modules"})
 WAIVED: dict[str, str] = {
-    "tasks/evaluate/matrix_report.py": "issue 27 item 2: the matrix is being split on another branch",
-    "tasks/evaluate/policy.py": "issue 27 item 2: the matrix is being split on another branch",
     "tasks/dataset/direct_writer.py": "issue 27 item 5: being split on another branch",
 }
 """Files over :data:`MAX_LINES` that another change splits; a waiver of a file within the limit (or gone)

@@ -103,7 +103,7 @@ stages:
     outs:
     - data/04_seed_labels
   propagate:
-    cmd: espada stage propagate --dataset data/01_sample --seed-labels data/04_seed_labels --out data/05_propagate --params params.yaml
+    cmd: espada stage propagate --dataset data/01_sample --seed-labels data/04_seed_labels --relations data/03_relations --out data/05_propagate --params params.yaml
     deps:
     - tasks/__init__.py
     - tasks/atomic.py
@@ -124,6 +124,7 @@ stages:
     - tasks/propagate/features.py
     - tasks/propagate/learned.py
     - tasks/propagate/refine.py
+    - tasks/propagate/relations.py
     - tasks/propagate/seeds.py
     - tasks/propagate/stage.py
     - tasks/propagate/transfer.py
@@ -133,6 +134,7 @@ stages:
     - data/01_sample/meta
     - data/01_sample/data
     - data/04_seed_labels
+    - data/03_relations
     params:
     - propagate
     - gripper

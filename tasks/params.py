@@ -396,9 +396,13 @@ class PropagateParams(_Section):
     every seed votes at every frame, weighted by its local alignment cost (:mod:`tasks.propagate.vote`)."""
     vote_window_s: float = Field(0.5, gt=0.0)
     """Window, seconds, over which the local alignment cost behind votes and confidence is averaged."""
-    boundary_events: tuple[Literal["gripper", "speed"], ...] = ()
+    boundary_events: tuple[Literal["gripper", "speed", "relation"], ...] = ()
     """Move each mapped boundary to the target's signal event of the kind next to the seed's boundary
-    (gripper command onset/end, joint-speed minimum); empty: off (:mod:`tasks.propagate.refine`)."""
+    (gripper command onset/end, joint-speed minimum, an ``r_t`` threshold crossing of the same pair and
+    direction: needs the relations stage's output); empty: off (:mod:`tasks.propagate.refine`)."""
+    relation_thresholds: tuple[float, ...] = Field((0.14,), min_length=1)
+    """``boundary_events: [relation]``: the ``r_t`` values (the relations' units, metres for the
+    simulator's world positions) whose crossings are events; 0.14 is the rules segmenter's ``near_zone``."""
     event_window_s: float = Field(0.3, gt=0.0)
     """How far, seconds, an event may be from a boundary (seed) and from its predicted place (target)."""
     method: Literal["dtw", "learned", "dtw+learned"] = "dtw"

@@ -229,6 +229,12 @@ STAGES: dict[str, Stage] = {
                     "seed_labels",
                     "seed_labels stage folder, or a .parquet/.csv/.json segments file a person wrote.",
                 ),
+                Input(
+                    "relations",
+                    "relations",
+                    "relations stage folder (r_t), for propagate.boundary_events: [relation]; optional.",
+                    required=False,
+                ),
             ),
             params=("propagate", "gripper"),
             outputs=("segments.parquet", "frame_labels.parquet"),

@@ -50,6 +50,12 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "3 events speed 0.3s": {"boundary_events": ("speed",), "event_window_s": 0.3},
     "3 events gripper+speed 0.3s": {"boundary_events": ("gripper", "speed"), "event_window_s": 0.3},
     "3 events gripper+speed 0.5s": {"boundary_events": ("gripper", "speed"), "event_window_s": 0.5},
+    "3 events relation 0.3s": {"boundary_events": ("relation",), "event_window_s": 0.3},
+    "3 events relation 0.05+0.14 0.3s": {
+        "boundary_events": ("relation",),
+        "event_window_s": 0.3,
+        "relation_thresholds": (0.05, 0.14),
+    },
     "4 learned gbt": {"method": "learned", "learned_model": "gbt"},
     "4 learned logreg": {"method": "learned", "learned_model": "logreg"},
     "4 dtw+learned gbt": {"method": "dtw+learned", "learned_model": "gbt"},
@@ -83,9 +89,11 @@ def propagate_targets(
     params: Params,
     targets: Sequence[int],
     stats: FeatureStats | None = None,
+    distances: Mapping[int, Mapping[str, np.ndarray]] | None = None,
 ) -> dict[int, EpisodeResult]:
-    """Labels of ``targets`` from ``seeds`` exactly as the propagate stage computes them."""
-    prop = Propagator.build(reader, dict(seeds), params, stats)
+    """Labels of ``targets`` from ``seeds`` exactly as the propagate stage computes them (``distances``:
+    the relations' ``r_t``, :func:`tasks.propagate.relations.read_distances`)."""
+    prop = Propagator.build(reader, dict(seeds), params, stats, distances)
     return {t: prop.episode(reader.read_episode(t)) for t in targets}
 
 

@@ -21,7 +21,11 @@ close, the arm comes to rest. :func:`signal_events` finds such events in one epi
 * ``gripper``: onsets and ends of gripper command motions (the first and last candidate frame of each
   DBSCAN cluster of :func:`tasks.gripper.gripper_event_frames`);
 * ``speed``: minima of the joint speed ``||Δq||`` smoothed over 0.1 s, with a prominence of at least
-  a tenth of the episode's 95th-percentile speed.
+  a tenth of the episode's 95th-percentile speed;
+* ``relation``: the frames where a gripper–object distance ``r_t`` (the relations stage's output,
+  smoothed over 0.1 s, gaps interpolated) crosses a threshold, one kind per pair, threshold and
+  direction (``relation left|cube <0.14``: coming closer than 0.14; ``>0.14``: moving away), so a seed
+  boundary next to an approach snaps only to the same pair's approach in the target.
 
 :func:`refine_boundaries` keeps, for every seed boundary ``b`` with an event ``e`` of a kind within
 ``window`` frames, the offset ``b - e``; in the target, the event of the same kind nearest to where
@@ -37,7 +41,7 @@ import numpy as np
 
 from tasks.segments import CASUAL, PRECISION
 
-EVENT_KINDS = ("gripper", "speed")
+EVENT_KINDS = ("gripper", "speed", "relation")
 SPEED_SMOOTH_S = 0.1
 SPEED_PROMINENCE = 0.1
 
@@ -99,6 +103,36 @@ def speed_minima(state: np.ndarray, fps: float) -> np.ndarray:
     return peaks.astype(np.int64)
 
 
+def _fill_gaps(x: np.ndarray) -> np.ndarray | None:
+    """``x`` with NaN runs linearly interpolated (held at the ends); ``None`` when nothing is finite."""
+    ok = np.isfinite(x)
+    if not ok.any():
+        return None
+    if ok.all():
+        return x
+    idx = np.arange(x.size)
+    return np.interp(idx, idx[ok], x[ok])
+
+
+def relation_crossings(
+    distances: Mapping[str, np.ndarray], thresholds: Sequence[float], fps: float
+) -> dict[str, np.ndarray]:
+    """Threshold crossings of each pair's ``r_t``, by ``relation PAIR <T`` (closer) / ``>T`` (away)."""
+    out: dict[str, np.ndarray] = {}
+    n = max(1, round(SPEED_SMOOTH_S * fps))
+    for pair, r in sorted(distances.items()):
+        x = _fill_gaps(np.asarray(r, dtype=np.float64))
+        if x is None or x.size < 2:
+            continue
+        s = _smooth(x, n)
+        for thr in thresholds:
+            below = s < thr
+            f = np.flatnonzero(np.diff(below.astype(np.int8))) + 1
+            out[f"relation {pair} <{thr:g}"] = f[below[f]].astype(np.int64)
+            out[f"relation {pair} >{thr:g}"] = f[~below[f]].astype(np.int64)
+    return out
+
+
 def gripper_onsets(gripper: np.ndarray, lookahead: int, threshold: float, eps: float) -> np.ndarray:
     """First and last candidate frame of every gripper-motion cluster (:mod:`tasks.gripper`)."""
     from tasks.gripper import gripper_event_frames, gripper_event_windows
@@ -116,14 +150,19 @@ def signal_events(
     lookahead: int = 4,
     threshold: float = 0.03,
     eps: float = 3.0,
+    distances: Mapping[str, np.ndarray] | None = None,
+    relation_thresholds: Sequence[float] = (0.14,),
 ) -> dict[str, np.ndarray]:
-    """Sorted event frames of one episode for each asked-for kind (module docstring)."""
+    """Sorted event frames of one episode for each asked-for kind (module docstring); ``relation``
+    gives one key per pair, threshold and direction (:func:`relation_crossings`)."""
     out: dict[str, np.ndarray] = {}
     for kind in kinds:
         if kind == "gripper" and gripper is not None and np.asarray(gripper).size:
             out[kind] = gripper_onsets(gripper, lookahead, threshold, eps)
         elif kind == "speed" and state is not None:
             out[kind] = speed_minima(state, fps)
+        elif kind == "relation" and distances:
+            out.update(relation_crossings(distances, relation_thresholds, fps))
         elif kind not in EVENT_KINDS:
             raise ValueError(f"unknown boundary event kind {kind!r}; choose from {list(EVENT_KINDS)}")
     return out

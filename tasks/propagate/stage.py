@@ -1,7 +1,7 @@
 """propagate stage: carry seed labels to every episode by banded DTW (paper §B), then force precision
 around gripper events (paper §C).
 
-    espada stage propagate --dataset DIR --seed-labels FILE|DIR --out DIR [--episodes 0-99] [--workers 2]
+    espada stage propagate --dataset DIR --seed-labels FILE|DIR [--relations DIR] --out DIR [--episodes 0-99] [--workers 2]
     propagate_labels(inputs, params, out_dir) -> StageResult   (tasks.contract; reads propagate + gripper)
 
 Writes ``OUT/segments.parquet`` (every episode; provenance: seed episode, DTW cost, band, snap offsets)
@@ -24,7 +24,8 @@ Beyond the paper, for real teleoperation whose phases differ in timing:
   length-normalised cost (``combine: best``), or every seed votes per frame weighted by its local
   alignment cost (``combine: vote``, :mod:`tasks.propagate.vote`);
 * ``boundary_events``: mapped boundaries move to the target's signal event of the seed boundary's kind
-  (:mod:`tasks.propagate.refine`); ``method: learned`` / ``dtw+learned``: a frame classifier trained on
+  (:mod:`tasks.propagate.refine`; ``relation`` events are ``r_t`` threshold crossings, read from the
+  optional ``relations`` input, :mod:`tasks.propagate.relations`); ``method: learned`` / ``dtw+learned``: a frame classifier trained on
   the seeds (:mod:`tasks.propagate.learned`);
 * ``min_segment_s``: after gripper forcing, no target span is shorter than this; ``frame_labels``
   carries a per-frame ``confidence`` (1 on seeds and forced frames).
@@ -37,7 +38,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,7 @@ from tasks.propagate.dtw import DTWResult, dtw_path
 from tasks.propagate.features import FeatureStats, episode_features
 from tasks.propagate.learned import FrameClassifier, switch_rate, viterbi_smooth
 from tasks.propagate.refine import absorb_short_runs, refine_boundary, signal_events
+from tasks.propagate.relations import read_distances
 from tasks.propagate.seeds import read_seed_labels
 from tasks.propagate.transfer import MappedSegment, index_map, mapped_codes, transfer_segments
 from tasks.propagate.vote import local_cost, quality, vote
@@ -136,6 +138,7 @@ def seed_events(
     params: PropagateParams,
     forcing: GripperParams,
     fps: float | None,
+    distances: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """Signal events of one episode for ``params.boundary_events`` (:func:`tasks.propagate.refine.signal_events`)."""
     if not params.boundary_events:
@@ -148,6 +151,8 @@ def seed_events(
         forcing.lookahead,
         forcing.threshold,
         forcing.eps,
+        distances,
+        params.relation_thresholds,
     )
 
 
@@ -188,12 +193,14 @@ def propagate_episode(
     fps: float | None = None,
     state: np.ndarray | None = None,
     classifier: FrameClassifier | None = None,
+    distances: Mapping[str, np.ndarray] | None = None,
 ) -> EpisodeResult:
     """Labels of one target episode from the seeds (module docstring: transfer, combination, forcing,
     minimum length); a seed keeps its own labels untouched unless ``params.force_seeds``.
 
-    ``state`` (joint positions) is needed for ``boundary_events: [speed]``; ``classifier`` for
-    ``method: learned`` / ``dtw+learned``."""
+    ``state`` (joint positions) is needed for ``boundary_events: [speed]``, ``distances`` (``r_t`` by
+    pair, :mod:`tasks.propagate.relations`) for ``[relation]``; ``classifier`` for ``method: learned`` /
+    ``dtw+learned``."""
     tk = features.shape[0]
     rate = fps or DEFAULT_FPS
     own = next((s for s in seeds if s.episode == episode), None)
@@ -207,7 +214,7 @@ def propagate_episode(
         segs, best_seed, cost, rho = [], seeds[0].episode, float("nan"), None
         qual = np.zeros(tk)
     else:
-        target_events = seed_events(gripper, state, params, forcing, fps)
+        target_events = seed_events(gripper, state, params, forcing, fps, distances)
         window = max(1, round(params.vote_window_s * rate))
         ev_window = max(1, round(params.event_window_s * rate))
         per_seed = []
@@ -331,6 +338,8 @@ class Propagator:
     hands: list[list[int]]
     fps: float
     classifier: FrameClassifier | None
+    distances: Mapping[int, Mapping[str, np.ndarray]] | None = None
+    """``r_t`` by episode and pair (``boundary_events: [relation]``; :mod:`tasks.propagate.relations`)."""
 
     @classmethod
     def build(
@@ -339,8 +348,14 @@ class Propagator:
         seed_segments: dict[int, list[Segment]],
         params: Params,
         stats: FeatureStats | None = None,
+        distances: Mapping[int, Mapping[str, np.ndarray]] | None = None,
     ) -> Propagator:
         pp, forcing = params.propagate, params.gripper
+        if "relation" in pp.boundary_events and distances is None:
+            raise InputError(
+                "propagate.boundary_events lists 'relation', which needs the relations stage's output "
+                "(--relations DIR, r_t); none was given: run the relations stage or drop 'relation'"
+            )
         stats = stats if stats is not None else fit_stats(reader, pp)
         dims = gripper_dims(reader.info, forcing.dims)
         g_range = gripper_range(reader, dims)
@@ -350,19 +365,21 @@ class Propagator:
         for ep, segs in sorted(seed_segments.items()):
             e = reader.read_episode(ep)
             g = hand_signal(normalise_gripper(e.action[:, list(dims)], *g_range), hands)
-            events = seed_events(g, e.state, pp, forcing, fps)
+            d = distances.get(ep) if distances is not None else None
+            events = seed_events(g, e.state, pp, forcing, fps, d)
             seeds.append(Seed(ep, stats.apply(_features(e, pp)), segs, events))
         classifier = None
         if pp.method != "dtw":
             classifier = FrameClassifier.fit([(s.features, s.codes) for s in seeds], pp.learned_model)
-        return cls(params, stats, seeds, tuple(dims), g_range, hands, fps, classifier)
+        return cls(params, stats, seeds, tuple(dims), g_range, hands, fps, classifier, distances)
 
     def episode(self, ep: Episode) -> EpisodeResult:
         pp = self.params.propagate
         x = self.stats.apply(_features(ep, pp))
         g = hand_signal(normalise_gripper(ep.action[:, list(self.dims)], *self.g_range), self.hands)
+        d = self.distances.get(ep.index) if self.distances is not None else None
         return propagate_episode(
-            self.seeds, x, ep.index, g, pp, self.params.gripper, self.fps, ep.state, self.classifier
+            self.seeds, x, ep.index, g, pp, self.params.gripper, self.fps, ep.state, self.classifier, d
         )
 
 
@@ -385,7 +402,11 @@ def propagate_labels(inputs: StageInputs, params: Params, out_dir: Path) -> Stag
     for ep in targets:
         reader.episode(ep)  # existence check with a clear message
 
-    prop = Propagator.build(reader, seed_segments, params)
+    relations = inputs.get("relations")
+    distances = None
+    if relations is not None and "relation" in pp.boundary_events:
+        distances = read_distances(relations, lengths)
+    prop = Propagator.build(reader, seed_segments, params, distances=distances)
     dims = prop.dims
     work = prop.episode
 
@@ -402,6 +423,7 @@ def propagate_labels(inputs: StageInputs, params: Params, out_dir: Path) -> Stag
             "aligner": "banded_dtw",
             "seed_episodes": sorted(seed_segments),
             "gripper_dims": list(dims),
+            **({"relation_episodes": len(distances)} if distances is not None else {}),
         },
         metrics=summarise(out_dir, pp),
     )

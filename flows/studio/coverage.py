@@ -7,8 +7,14 @@ rule (``propagate.rho``), taken at the best seed. A seed covers itself at cost 0
 label is the episode the current seeds cover worst (highest cost), optionally among the episodes
 whose videos are on disk, so the person can watch it.
 
+When the propagated labels of the current seeds carry a per-frame ``confidence`` (the propagate
+stage's ``frame_labels.parquet``, :mod:`tasks.propagate.vote`), the next seed is instead the episode
+whose labels are least sure: the lowest mean confidence (:func:`suggest_by_confidence`); the cost rule
+is the fallback when there is no confidence column.
+
     costs = seed_coverage(reader, seeds, params.propagate, progress=lambda done, total: ...)
     suggest_seed(costs, seeds, with_video={1, 2, 4, 5})
+    suggest_by_confidence({ep: mean_confidence(c) for ep, c in conf.items()}, seeds, with_video)
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from tasks.dataset.reader import DatasetReader, Episode
 from tasks.params import PropagateParams
@@ -95,6 +103,29 @@ def suggest_seed(
     """The episode covered worst by the seeds (highest cost), among ``with_video`` when given."""
     pool = [c for ep, c in costs.items() if ep not in seeds and (with_video is None or ep in with_video)]
     return max(pool, key=lambda c: (c.cost, -c.episode), default=None)
+
+
+def mean_confidence(confidence: np.ndarray) -> float | None:
+    """An episode's mean per-frame confidence (nulls left out); ``None`` when it has none."""
+    c = np.asarray(confidence, dtype=np.float64)
+    c = c[np.isfinite(c)]
+    return float(c.mean()) if c.size else None
+
+
+def suggest_by_confidence(
+    means: Mapping[int, float | None], seeds: Collection[int], with_video: Collection[int] | None = None
+) -> tuple[int, float] | None:
+    """The episode (not a seed, among ``with_video`` when given) with the lowest mean confidence, and
+    that mean; ties: the lower episode index. ``None`` when no candidate has a confidence."""
+    pool = [
+        (m, ep)
+        for ep, m in means.items()
+        if m is not None and ep not in seeds and (with_video is None or ep in with_video)
+    ]
+    if not pool:
+        return None
+    m, ep = min(pool)
+    return ep, m
 
 
 def save_costs(path: Path, key: str, costs: Mapping[int, Coverage]) -> None:

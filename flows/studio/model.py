@@ -155,6 +155,7 @@ class Studio:
         costs = self.costs_current()
         pct = cost_percentiles(costs, set(t.seed)) if costs is not None else {}
         factors: dict[str, int] = {str(k): int(v) for k, v in self.params.compile.factors.items()}
+        conf_means = self._confidence_means()
         rows = []
         for ep in sorted(self.lengths):
             codes = prop.codes.get(ep) if prop is not None else None
@@ -169,6 +170,7 @@ class Studio:
                     "cost_pct": pct.get(ep),
                     "best_seed": None if c is None else c.seed,
                     "precision": None if codes is None else round(float(codes.mean()), 4),
+                    "confidence": _r3(conf_means.get(ep)),
                     "speedup": None if codes is None else _r3(speedup(codes, factors)),
                 }
             )
@@ -260,6 +262,7 @@ class Studio:
             "cost": None if c is None else c.cost,
             "cost_pct": pct.get(ep),
             "best_seed": None if c is None else c.seed,
+            **self._confidence_of(ep),
             "is_seed": ep in self.seeds,
             "seeds": sorted(self.seeds),
             "labels": list(LABELS),
@@ -306,24 +309,83 @@ class Studio:
             return "left alone"
         return refresh_dvc_yaml(Path(self.paths.project), self.params)
 
+    # -- confidence ----------------------------------------------------------------------------------
+    def _confidence_stale(self) -> str | None:
+        """Why the propagated labels' confidence cannot rank the episodes now (``None``: it can)."""
+        prop = self.tables.propagated
+        if prop is None:
+            return "no propagated labels yet"
+        if not prop.confidence:
+            return f"the propagated labels ({prop.folder}) have no confidence column"
+        if prop.seeds != set(self.seeds):
+            return (
+                f"the propagated labels are from seed(s) {sorted(prop.seeds)}, not the current seed(s) "
+                f"{sorted(self.seeds)}: propagate again"
+            )
+        return None
+
+    def _confidence_means(self) -> dict[int, float]:
+        """Mean confidence of each propagated episode that has one (empty when stale, see above)."""
+        prop = self.tables.propagated
+        if prop is None or self._confidence_stale() is not None:
+            return {}
+        means = {ep: cov.mean_confidence(c) for ep, c in prop.confidence.items()}
+        return {ep: m for ep, m in means.items() if m is not None}
+
+    def _confidence_of(self, ep: int) -> dict[str, Any]:
+        prop = self.tables.propagated
+        c = prop.confidence.get(ep) if prop is not None else None
+        return {
+            "confidence": None if c is None else _round(c, 3),
+            "confidence_mean": _r3(cov.mean_confidence(c)) if c is not None else None,
+        }
+
     def suggest(self, with_video: bool) -> dict[str, Any]:
+        """The next seed to label: the lowest mean confidence of the propagated labels of the current
+        seeds; without one (no confidence column, or labels of other seeds), the highest alignment cost."""
         if not self.seeds:
             return {"episode": None, "reason": "no seeds yet: label an episode and save it as the seed"}
+        pool = {e for e, v in self.videos.items() if v} if with_video else None
+        means = self._confidence_means()
+        by_conf = cov.suggest_by_confidence(means, self.seeds, pool)
         costs = self.costs_current()
+        if by_conf is not None:
+            ep, m = by_conf
+            others = [v for e, v in means.items() if e not in self.seeds]
+            median = float(np.median(others))
+            c = costs.get(ep) if costs else None
+            return {
+                "episode": ep,
+                "rule": "confidence",
+                "confidence": round(m, 4),
+                "median_confidence": round(median, 4),
+                "cost": None if c is None else c.cost,
+                "best_seed": None if c is None else c.seed,
+                "with_video": with_video,
+                "reason": f"its propagated labels have the lowest mean confidence, {m:.2f} (median {median:.2f} "
+                f"over {len(others)} propagated episodes; 1 = sure)",
+            }
         if costs is None:
             return {"job": asdict(self.start_coverage())}
-        pool = {e for e, v in self.videos.items() if v} if with_video else None
         best = cov.suggest_seed(costs, self.seeds, pool)
         if best is None:
             return {"episode": None, "reason": "every candidate episode is already a seed"}
         ranked = sorted((c.cost for e, c in costs.items() if e not in self.seeds), reverse=True)
+        pct = cost_percentiles(costs, set(self.seeds)).get(best.episode)
+        median_cost = float(np.median(ranked)) if ranked else None
+        why = self._confidence_stale() or "no propagated episode among the candidates has a confidence"
         return {
             "episode": best.episode,
+            "rule": "cost",
             "cost": best.cost,
-            "cost_pct": cost_percentiles(costs, set(self.seeds)).get(best.episode),
+            "cost_pct": pct,
             "best_seed": best.seed,
             "with_video": with_video,
-            "median_cost": float(np.median(ranked)) if ranked else None,
+            "median_cost": median_cost,
+            "reason": f"the seeds cover it worst: alignment to seed {best.seed} at percentile "
+            f"{'?' if pct is None else f'{pct:.0f}'} of the episodes (100 = worst covered), cost {best.cost:.4g}"
+            + ("" if median_cost is None else f", median {median_cost:.4g}")
+            + f"; by cost because {why}",
         }
 
     # -- keyframes ---------------------------------------------------------------------------------

@@ -182,6 +182,14 @@ class Propagated:
     seed_episode: dict[int, int]
     dtw_cost: dict[int, float | None]
     codes: dict[int, np.ndarray]
+    confidence: dict[int, np.ndarray] = field(default_factory=dict)
+    """Per-frame confidence of the episodes that have one (the propagate stage's column; an older
+    table, or a writer that has none, leaves it null and the episode out)."""
+
+    @property
+    def seeds(self) -> set[int]:
+        """The seed episodes of the run (a seed's own ``seed_episode`` is itself)."""
+        return {ep for ep, s in self.seed_episode.items() if s == ep}
 
 
 def load_propagated(folder: Path | None) -> Propagated | None:
@@ -196,9 +204,16 @@ def load_propagated(folder: Path | None) -> Propagated | None:
     )
     forced_all = labels.column("forced").to_numpy(zero_copy_only=False)
     frames_all = labels.column("frame_index").to_numpy()
+    conf_col = labels.column("confidence")
+    conf_all = (
+        conf_col.to_numpy(zero_copy_only=False).astype(np.float64)
+        if conf_col.null_count < len(conf_col)
+        else None
+    )
     codes: dict[int, np.ndarray] = {}
     forced: dict[int, list[int]] = {}
     segments: dict[int, list[Segment]] = {}
+    confidence: dict[int, np.ndarray] = {}
     bounds = np.flatnonzero(np.diff(ep_sorted)) + 1
     for part in np.split(order, bounds) if order.size else []:
         ep = int(ep_col[part[0]])
@@ -207,6 +222,8 @@ def load_propagated(folder: Path | None) -> Propagated | None:
         codes[ep] = c
         forced[ep] = spans(forced_all[idx])
         segments[ep] = codes_to_segments(c)
+        if conf_all is not None and np.isfinite(conf_all[idx]).any():
+            confidence[ep] = conf_all[idx]
     seed_episode: dict[int, int] = {}
     dtw_cost: dict[int, float | None] = {}
     seg_path = folder / SEGMENTS_FILE
@@ -216,7 +233,7 @@ def load_propagated(folder: Path | None) -> Propagated | None:
             if s is not None:
                 seed_episode[int(ep)] = int(s)
             dtw_cost[int(ep)] = None if c is None else float(c)
-    return Propagated(folder, segments, forced, seed_episode, dtw_cost, codes)
+    return Propagated(folder, segments, forced, seed_episode, dtw_cost, codes, confidence)
 
 
 @dataclass

@@ -93,8 +93,7 @@
       if (s.job) { watchJob(s.job, function (j) { if (j.state === "done") { loadOverview(); suggest(); } }); return; }
       if (s.episode === null) { notice(s.reason); return; }
       state.suggested = s.episode;
-      notice("Next seed to label: episode " + s.episode + " (alignment to seed " + s.best_seed + ": percentile " +
-        fmt(s.cost_pct, 0) + " of the episodes, 100 = worst covered; cost " + fmt(s.cost, 4) + ", median " + fmt(s.median_cost, 4) +
+      notice("Next seed to label: episode " + s.episode + " (" + s.reason +
         (s.with_video ? "; among episodes with video" : "") + ")",
         [["open episode " + s.episode, function () { notice(""); go("#/episode/" + s.episode); }]]);
       if (state.view === "overview") { scrollToEpisode(s.episode); renderRows(true); }
@@ -492,6 +491,10 @@
     rows.push({ kind: "edit", name: "edit (your labels)", y: y, h: EDIT_H }); y += EDIT_H + 6;
     [["reviewed", "reviewed"], ["seed", "seed"], ["truth", "ground truth"], ["prop", "propagated"]].forEach(function (k) {
       if (ep[k[0]]) { rows.push({ kind: "strip", key: k[0], name: k[1], y: y, h: 12 }); y += k[0] === "prop" ? 19 : 16; }
+      if (k[0] === "prop" && ep.prop && ep.confidence) {
+        y += 2;
+        rows.push({ kind: "confidence", name: "confidence", y: y, h: T.CONFIDENCE_H }); y += T.CONFIDENCE_H + 18;
+      }
     });
     ep.signals.forEach(function (s) { rows.push({ kind: "signal", sig: s, name: s.name, y: y + 4, h: 40 }); y += 48; });
     return { rows: rows, height: y + 16 };
@@ -527,6 +530,8 @@
           ctx.fillRect(x - 1.5, r.y - 3, 3, r.h + 6);
         });
         ctx.strokeStyle = "#333"; ctx.strokeRect(LEFT - 0.5, r.y - 0.5, w + 1, r.h + 1);
+      } else if (r.kind === "confidence") {
+        T.drawConfidence(ctx, ep.confidence, box, ep.confidence_mean);
       } else if (r.kind === "strip") {
         T.drawRuns(ctx, ep[r.key], box);
         if (r.key === "prop" && ep.forced) T.drawSpans(ctx, ep.forced, { x: LEFT, y: r.y + r.h + 1, w: w, h: 3, frames: ep.length });

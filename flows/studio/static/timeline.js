@@ -6,6 +6,7 @@
  *   EspadaTimeline.drawRuns(ctx, runs, {x, y, w, h, frames})    one strip
  *   EspadaTimeline.drawSpans(ctx, spans, {x, y, w, h, frames})  black marks (forced frames)
  *   EspadaTimeline.drawEpisodeStrips(canvas, row, {frames})     the overview's three strips
+ *   EspadaTimeline.drawConfidence(ctx, values, box, mean)       per-frame confidence strip + legend
  *   EspadaTimeline.setupCanvas(canvas, cssW, cssH)              sized for the device pixel ratio
  */
 (function (root) {
@@ -60,6 +61,58 @@
     }
   }
 
+  /* Per-frame confidence of propagated labels (0..1, null: none) as a strip shaded from dark (unsure)
+   * to light (sure) with the value as a line over it, and under it a legend: the ramp from 0 to 1 and
+   * the episode's mean. The legend takes the 16 px below the strip. */
+  var CONFIDENCE_H = 14;
+  function confidenceColour(c) {
+    var lo = [117, 107, 177], hi = [242, 240, 247]; // purple (0) to near-white (1)
+    var t = Math.max(0, Math.min(1, c));
+    return "rgb(" + lo.map(function (a, i) { return Math.round(a + (hi[i] - a) * t); }).join(",") + ")";
+  }
+  function drawConfidence(ctx, values, box, mean) {
+    if (!values || !values.length) return;
+    var n = values.length, i;
+    ctx.fillStyle = EMPTY;
+    ctx.fillRect(box.x, box.y, box.w, box.h);
+    for (i = 0; i < n; i++) {
+      if (values[i] === null) continue;
+      var x0 = xOf(i, box), x1 = xOf(i + 1, box);
+      ctx.fillStyle = confidenceColour(values[i]);
+      ctx.fillRect(x0, box.y, Math.max(x1 - x0, 0.75), box.h);
+    }
+    ctx.strokeStyle = "#111";
+    ctx.lineWidth = 1;
+    ctx.beginPath();
+    var pen = false;
+    for (i = 0; i < n; i++) {
+      if (values[i] === null) { pen = false; continue; }
+      var x = xOf(i + 0.5, box), y = box.y + box.h - 1 - Math.max(0, Math.min(1, values[i])) * (box.h - 2);
+      if (pen) ctx.lineTo(x, y); else ctx.moveTo(x, y);
+      pen = true;
+    }
+    ctx.stroke();
+    ctx.strokeStyle = "rgba(0,0,0,0.25)";
+    ctx.strokeRect(box.x - 0.5, box.y - 0.5, box.w + 1, box.h + 1);
+    // legend: "confidence 0 [ramp] 1 (line: value; 1 = seed or gripper-forced) mean 0.83"
+    var ly = box.y + box.h + 3, lx = box.x, rw = 60;
+    ctx.save();
+    ctx.font = "10px system-ui, sans-serif";
+    ctx.textBaseline = "top";
+    ctx.fillStyle = "#555";
+    ctx.fillText("0", lx, ly);
+    for (i = 0; i < rw; i++) {
+      ctx.fillStyle = confidenceColour(i / (rw - 1));
+      ctx.fillRect(lx + 9 + i, ly + 1, 1, 9);
+    }
+    ctx.strokeStyle = "rgba(0,0,0,0.3)";
+    ctx.strokeRect(lx + 8.5, ly + 0.5, rw + 1, 10);
+    ctx.fillStyle = "#555";
+    ctx.fillText("1  confidence of the propagated label (line: the value; 1 on seeds and gripper-forced frames)" +
+      (mean === null || mean === undefined ? "" : "  \u00b7  episode mean " + mean.toFixed(2)), lx + rw + 13, ly);
+    ctx.restore();
+  }
+
   /* The overview's row: a person's labels (or the seed's), ground truth, propagated labels with the
    * gripper-forced frames as black marks under them. `opts.frames` is the shared time scale. */
   function drawEpisodeStrips(canvas, row, opts) {
@@ -86,6 +139,9 @@
     drawRuns: drawRuns,
     drawSpans: drawSpans,
     drawEpisodeStrips: drawEpisodeStrips,
+    drawConfidence: drawConfidence,
+    confidenceColour: confidenceColour,
+    CONFIDENCE_H: CONFIDENCE_H,
     xOf: xOf,
   };
 })(typeof window !== "undefined" ? window : this);

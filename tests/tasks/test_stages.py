@@ -78,7 +78,7 @@ def test_espada_flow_hands_the_declared_inputs_to_the_stage_flow(
     res = CliRunner().invoke(app, [*args, "--shards", "3", "--episodes", "0-2", "--propagate.rho=0.1"])
     assert res.exit_code == 0, res.output
     (call,) = calls
-    assert call["args"][:2] == ("propagate", {"dataset": "ds", "seed_labels": seed})
+    assert call["args"][:2] == ("propagate", {"dataset": "ds", "seed_labels": seed, "relations": None})
     assert call["shards"] == 3 and call["episodes"] == "0-2" and call["overrides"] == ["--propagate.rho=0.1"]
     res = CliRunner().invoke(app, [*args, "--labels", str(seed)])
     assert res.exit_code == 2 and "--labels" in res.output, "an input propagate does not declare is refused"

@@ -9,9 +9,11 @@ propagate stage's own code (:class:`tasks.propagate.stage.Propagator`) under one
 
 - ``one seed``: each labelled episode seeds the other three (12 seed/target pairs);
 - ``two seeds``: each pair of labelled episodes seeds the other two (12 pairs);
-- ``one + suggested``: each seed plus the second seed the studio would suggest from the one-seed run
-  (the other labelled episode with the lowest mean confidence), scored on the remaining two (8 pairs);
-  ``one + costliest`` the same with today's suggestion (the highest alignment cost).
+- ``one + suggested``: each seed plus the second seed the studio suggests from the one-seed run (the
+  other labelled episode with the lowest mean confidence, the studio's own rule
+  :func:`flows.studio.coverage.suggest_by_confidence`), scored on the remaining two (8 pairs);
+  ``one + lowest q10`` the same by the lowest 10th-percentile confidence; ``one + costliest`` the same
+  with the studio's fallback (the highest alignment cost).
 
 Reported per protocol: frame accuracy, macro segment IoU, boundary MAE (frames), slivers (predicted
 segments shorter than 0.2 s) and the shortest predicted segment. Then the new default propagates
@@ -32,6 +34,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from flows.studio.coverage import mean_confidence, suggest_by_confidence
 from tasks.contract import run_stage
 from tasks.dataset.reader import DatasetReader
 from tasks.evaluate.propagation import (
@@ -62,20 +65,31 @@ def hand_labels() -> dict[int, list[Segment]]:
 def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]], params: Params) -> dict:
     labelled = sorted(truth)
     fps = float(reader.info.fps)
-    one, by_conf, by_cost = [], {}, {}
+    one, by_conf, by_q10, by_cost = [], {}, {}, {}
     for s in labelled:
         others = [t for t in labelled if t != s]
         labels = propagate_targets(reader, {s: truth[s]}, params, others, stats)
         one += score_targets(labels, truth, fps)
-        by_conf[s] = min(others, key=lambda t: (float(np.mean(labels[t].confidence)), t))  # type: ignore[arg-type]
+        conf = {
+            t: np.ones(labels[t].length) if labels[t].confidence is None else labels[t].confidence
+            for t in others
+        }
+        pick = suggest_by_confidence({t: mean_confidence(c) for t, c in conf.items()}, [s])
+        assert pick is not None
+        by_conf[s] = pick[0]
+        by_q10[s] = min(others, key=lambda t: (float(np.quantile(conf[t], 0.1)), t))
         by_cost[s] = max(others, key=lambda t: (labels[t].cost, -t))
     two = []
     for pair in itertools.combinations(labelled, 2):
         targets = [t for t in labelled if t not in pair]
         labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats)
         two += score_targets(labels, truth, fps)
-    suggested: dict[str, list] = {"one + suggested": [], "one + costliest": []}
-    for name, pick in (("one + suggested", by_conf), ("one + costliest", by_cost)):
+    suggested: dict[str, list] = {"one + suggested": [], "one + lowest q10": [], "one + costliest": []}
+    for name, pick in (
+        ("one + suggested", by_conf),
+        ("one + lowest q10", by_q10),
+        ("one + costliest", by_cost),
+    ):
         for s in labelled:
             pair = (s, pick[s])
             targets = [t for t in labelled if t not in pair]
@@ -85,11 +99,11 @@ def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]],
         "one seed": summarise(one),
         "two seeds": summarise(two),
         **{k: summarise(v) for k, v in suggested.items()},
-        "suggestions": {"confidence": by_conf, "cost": by_cost},
+        "suggestions": {"confidence": by_conf, "q10": by_q10, "cost": by_cost},
     }
 
 
-PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + costliest")
+PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest")
 
 
 def print_table(table: dict[str, dict]) -> None:

@@ -1,7 +1,7 @@
 """Propagation accuracy on the simulator against its ground truth (issue 30's protocol).
 
     nice -n 10 .venv/bin/python benchmarks/sim_propagation.py [--episodes 50] [--results benchmarks/results/labels]
-        [--settings NAME,NAME] [--datasets NAME,NAME]
+        [--settings NAME,NAME] [--datasets NAME,NAME] [--rates 12,30,50 | --rates none]
 
 Datasets (generated once under data/bench/, then reused): ``espada sample aloha --episodes N --seed 0``
 for transfer_cube and insertion at jitter 0.3 and 0.5, and a variant no setting was tuned on
@@ -11,6 +11,13 @@ episodes 0 and 1 (two seeds, N-2 targets); episode 0's ground truth as a seed fo
 setting of :data:`tasks.evaluate.propagation.SIM_SETTINGS` and the new default run through the propagate
 stage's own code (:class:`tasks.propagate.stage.Propagator`); reported: frame accuracy, macro segment
 IoU, boundary MAE (frames), slivers (segments shorter than 0.2 s) and the shortest segment (frames).
+``boundary_events: [relation]`` reads the world-frame relations the rules seed was computed from.
+
+Frame rates (``sim_rates.{md,json}``): the two jitter-0.3 datasets resampled from 50 fps to 12 and 30 fps
+(nearest frame: target frame ``i`` is source frame ``round(i * 50 / rate)``; ``fps`` in ``meta/info.json``,
+timestamps, episode lengths and the ground truth follow; the ``rules`` seed, the relations and the ground
+truth are the 50 fps ones taken at the same frames), under the same settings in seconds
+(:data:`RATE_SETTINGS`), so a setting that holds in seconds scores alike at 12, 30 and 50 fps.
 """
 
 from __future__ import annotations
@@ -21,7 +28,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from tasks.contract import run_stage
 from tasks.dataset.reader import DatasetReader
@@ -36,9 +46,10 @@ from tasks.evaluate.propagation import (
     write_results,
 )
 from tasks.params import Params, PropagateParams, SampleParams
+from tasks.propagate.relations import read_distances
 from tasks.propagate.stage import fit_stats
 from tasks.schemas import read_table, write_table
-from tasks.segments import table_segments
+from tasks.segments import Segment, codes_to_segments, segments_to_codes, table_segments
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,6 +67,17 @@ DATASETS: dict[str, dict[str, Any]] = {
 }
 TWO_SEED_SETTINGS = ("today (best seed)", "2 vote")
 SIM_PROTOCOLS = ("rules seed", "two rules seeds", "truth seed")
+RATE_DATASETS = ("transfer_cube j0.3", "insertion j0.3")
+RATE_SETTINGS = (
+    "today (best seed)",
+    "3 events gripper+speed 0.3s",
+    "3 events relation 0.3s",
+    "snap in seconds 0.24s/0.1s",
+    "snap in seconds 0.4s/0.17s",
+    "no snap",
+    NEW_DEFAULT,
+)
+RATES = (12.0, 30.0, 50.0)
 
 
 def dataset_dir(spec: dict[str, Any], episodes: int) -> Path:
@@ -83,12 +105,139 @@ def rules_seed(dataset: Path, work: Path, episode: int) -> Path:
     return out / "segments.parquet"
 
 
+def source_frames(length: int, src_fps: float, rate: float) -> np.ndarray:
+    """Source frames of a ``rate`` fps version of a ``src_fps`` episode (nearest frame)."""
+    n = max(1, int(np.floor((length - 1) * rate / src_fps)) + 1)
+    return np.minimum(np.round(np.arange(n) * src_fps / rate).astype(np.int64), length - 1)
+
+
+def resample_segments(segs: list[Segment], frames: np.ndarray, length: int) -> list[Segment]:
+    return codes_to_segments(segments_to_codes(segs, length)[frames])
+
+
+def resample_dataset(src: Path, dst: Path, rate: float) -> dict[int, np.ndarray]:
+    """A copy of the v3.0 dataset ``src`` at ``rate`` fps under ``dst`` (module docstring); returns
+    each episode's source frames. Written once, reused."""
+    reader = DatasetReader(src)
+    src_fps = float(reader.info.fps)
+    frames = {ep: source_frames(m.length, src_fps, rate) for ep, m in reader.episodes.items()}
+    if (dst / "meta" / "info.json").is_file():
+        return frames
+    tmp = dst.with_name(dst.name + ".tmp")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    (tmp / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    (tmp / "data" / "chunk-000").mkdir(parents=True)
+    data = pq.read_table(src / "data" / "chunk-000" / "file-000.parquet")
+    eps_col = data.column("episode_index").to_numpy()
+    fi_col = data.column("frame_index").to_numpy()
+    keep, new_frame, starts, lengths = [], [], {}, {}
+    row0 = 0
+    for ep in sorted(frames):
+        rows = np.flatnonzero(eps_col == ep)
+        rows = rows[np.argsort(fi_col[rows])]
+        take = rows[frames[ep]]
+        keep.append(take)
+        new_frame.append(np.arange(take.size))
+        starts[ep], lengths[ep] = row0, int(take.size)
+        row0 += int(take.size)
+    idx = np.concatenate(keep)
+    nf = np.concatenate(new_frame)
+    out = data.take(pa.array(idx))
+    cols = {
+        "frame_index": pa.array(nf, out.schema.field("frame_index").type),
+        "index": pa.array(np.arange(idx.size), out.schema.field("index").type),
+        "timestamp": pa.array((nf / rate).astype(np.float32), out.schema.field("timestamp").type),
+    }
+    for name, col in cols.items():
+        out = out.set_column(out.schema.get_field_index(name), name, col)
+    pq.write_table(out, tmp / "data" / "chunk-000" / "file-000.parquet")
+    meta = pq.read_table(src / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    m_eps = meta.column("episode_index").to_pylist()
+    for name, values in (
+        ("length", [lengths[e] for e in m_eps]),
+        ("dataset_from_index", [starts[e] for e in m_eps]),
+        ("dataset_to_index", [starts[e] + lengths[e] for e in m_eps]),
+    ):
+        meta = meta.set_column(meta.schema.get_field_index(name), name, pa.array(values, pa.int64()))
+    pq.write_table(meta, tmp / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    for f in ("tasks.parquet", "stats.json"):
+        (tmp / "meta" / f).write_bytes((src / "meta" / f).read_bytes())
+    info = json.loads((src / "meta" / "info.json").read_text())
+    info["fps"] = rate
+    info["total_frames"] = int(idx.size)
+    (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    tmp.rename(dst)
+    return frames
+
+
+def run_rates(args: argparse.Namespace, rates: list[float]) -> dict[str, dict]:
+    """The frame-rate protocol (module docstring): rules seed on episode 0, 49 targets, per rate."""
+    table: dict[str, dict] = {}
+    for dname in RATE_DATASETS:
+        ds = dataset_dir(DATASETS[dname], args.episodes)
+        work = ROOT / "data" / "bench" / f"prop_{ds.name}"
+        truth50 = table_segments(read_table(ds / "sim" / "phases.parquet", "segments"))
+        rules50 = table_segments(read_table(rules_seed(ds, work, 0), "segments"))[0]
+        src_reader = DatasetReader(ds)
+        src_len = {i: m.length for i, m in src_reader.episodes.items()}
+        dist50 = read_distances(work / "relations", src_len)
+        for rate in rates:
+            if rate == float(src_reader.info.fps):
+                reader, frames = src_reader, {e: np.arange(n) for e, n in src_len.items()}
+            else:
+                dst = ROOT / "data" / "bench" / f"{ds.name}_{rate:g}fps"
+                frames = resample_dataset(ds, dst, rate)
+                reader = DatasetReader(dst)
+            truth = {e: resample_segments(truth50[e], frames[e], src_len[e]) for e in frames}
+            seed = {0: resample_segments(rules50, frames[0], src_len[0])}
+            dist = {e: {k: v[frames[e]] for k, v in d.items()} for e, d in dist50.items()}
+            stats = fit_stats(reader, PropagateParams())
+            fps = float(reader.info.fps)
+            for sname in RATE_SETTINGS:
+                params = params_of(None if sname == NEW_DEFAULT else SETTINGS[sname])
+                t = time.perf_counter()
+                labels = propagate_targets(reader, seed, params, reader.episode_indices[1:], stats, dist)
+                r = summarise(score_targets(labels, truth, fps))
+                r["fps"] = fps
+                r["boundary_mae_s"] = r["boundary_mae"] / fps
+                table[f"{dname} | {rate:g} fps | {sname}"] = {"rules seed": r}
+                print(
+                    f"{dname} | {rate:g} fps | {sname}: acc {r['frame_accuracy']:.3f} MAE {r['boundary_mae']:.1f} "
+                    f"frames ({r['boundary_mae_s'] * 1000:.0f} ms) slivers {r['slivers']} shortest "
+                    f"{r['shortest']} ({time.perf_counter() - t:.1f} s)",
+                    flush=True,
+                )
+    return table
+
+
+def write_rates(table: dict[str, dict], results: Path) -> None:
+    lines = [
+        "# Simulator propagation at 12, 30 and 50 fps (benchmarks/sim_propagation.py, rules seed on episode 0)",
+        "",
+        "| dataset | fps | setting | frame acc | seg IoU | bnd MAE (frames) | bnd MAE (ms) | slivers | shortest |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, res in table.items():
+        r = res["rules seed"]
+        dname, rate, sname = name.split(" | ")
+        lines.append(
+            f"| {dname} | {rate} | {sname} | {r['frame_accuracy']:.3f} | {r['segment_iou']:.3f} | "
+            f"{r['boundary_mae']:.1f} | {r['boundary_mae_s'] * 1000:.0f} | {r['slivers']} | {r['shortest']} |"
+        )
+    (results / "sim_rates.md").write_text("\n".join(lines) + "\n")
+    (results / "sim_rates.json").write_text(json.dumps(table, indent=2, default=str))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--results", type=Path, default=ROOT / "benchmarks/results/labels")
     ap.add_argument("--settings", default=None, help="comma-separated setting names (default: all)")
     ap.add_argument("--datasets", default=None, help="comma-separated dataset names (default: all)")
+    ap.add_argument("--rates", default="12,30,50", help="frame rates of the rates protocol, or 'none'")
     args = ap.parse_args()
     chosen = list(SIM_SETTINGS) if args.settings is None else args.settings.split(",")
     names = list(DATASETS) if args.datasets is None else args.datasets.split(",")
@@ -103,6 +252,7 @@ def main() -> None:
         rules = {ep: table_segments(read_table(rules_seed(ds, work, ep), "segments"))[ep] for ep in (0, 1)}
         reader = DatasetReader(ds)
         fps = float(reader.info.fps)
+        dist = read_distances(work / "relations", {i: m.length for i, m in reader.episodes.items()})
         stats = fit_stats(reader, PropagateParams())
         eps = reader.episode_indices
         for sname in [*chosen, NEW_DEFAULT]:
@@ -115,7 +265,7 @@ def main() -> None:
             if sname in ("today (best seed)", NEW_DEFAULT):
                 runs["truth seed"] = ({0: truth[0]}, eps[1:])
             for proto, (seeds, targets) in runs.items():
-                labels = propagate_targets(reader, seeds, params, targets, stats)
+                labels = propagate_targets(reader, seeds, params, targets, stats, dist)
                 res[proto] = summarise(score_targets(labels, truth, fps))
             table[f"{dname} | {sname}"] = res
             print(f"{dname} | {sname}: {time.perf_counter() - t:.1f} s", flush=True)
@@ -138,6 +288,12 @@ def main() -> None:
                 json.dumps(Params().propagate.model_dump(mode="json"), indent=2)
             )
             print(f"results so far: {args.results}")
+    if args.rates != "none":
+        rates = [float(r) for r in args.rates.split(",")]
+        rate_table = run_rates(args, rates)
+        if args.settings is None and args.datasets is None:
+            write_rates(rate_table, args.results)
+            print(f"rates: {args.results / 'sim_rates.md'}")
 
 
 if __name__ == "__main__":

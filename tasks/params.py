@@ -372,6 +372,11 @@ class PropagateParams(_Section):
     (see ``benchmarks/sim_propagation.py`` and ``benchmarks/g1_propagation.py``)."""
     snap_window: int = Field(12, ge=0)
     snap_pool: int = Field(5, ge=1)
+    snap_window_s: float | None = Field(None, ge=0.0)
+    """The boundary snap window in seconds; when set it replaces ``snap_window`` (frames), so one setting
+    means the same at 12, 30 and 50 fps (12 frames is 0.24 s at 50 fps but 1 s at 12 fps)."""
+    snap_pool_s: float | None = Field(None, gt=0.0)
+    """The snap's feature-summary pool in seconds; when set it replaces ``snap_pool`` (frames)."""
     features: tuple[Literal["action", "kinematics", "norms", "angles"], ...] = (
         "action",
         "kinematics",

@@ -110,6 +110,14 @@ class EpisodeResult:
     """Per-frame confidence in ``[0, 1]`` (:mod:`tasks.propagate.vote`); ``None``: 1 everywhere."""
 
 
+def snap_frames(params: PropagateParams, fps: float) -> tuple[int, int]:
+    """The boundary snap's window and pool in frames: ``snap_window_s`` / ``snap_pool_s`` converted with
+    ``fps`` when set, else the frame settings."""
+    window = params.snap_window if params.snap_window_s is None else round(params.snap_window_s * fps)
+    pool = params.snap_pool if params.snap_pool_s is None else max(1, round(params.snap_pool_s * fps))
+    return window, pool
+
+
 def mean_sq_cost(res: DTWResult) -> float:
     """Length-normalised alignment cost: mean squared local cost along the path."""
     return float(res.cost) ** 2 / max(len(res.path), 1)
@@ -206,10 +214,11 @@ def propagate_episode(
     own = next((s for s in seeds if s.episode == episode), None)
     p_prec: np.ndarray | None = None
     qual = np.ones(tk)
+    snap_window, snap_pool = snap_frames(params, rate)
     if own is not None:  # a seed keeps its own labels
         segs = [MappedSegment(s.start, s.end, s.label, 0, 0, s.start, s.end) for s in own.segments]
         best_seed, cost, rho = own.episode, 0.0, None
-    elif tk < 2 * params.snap_pool or tk < 2:
+    elif tk < 2 * snap_pool or tk < 2:
         log.warning("episode %d: %d frames, too short to align; labelled precision throughout", episode, tk)
         segs, best_seed, cost, rho = [], seeds[0].episode, float("nan"), None
         qual = np.zeros(tk)
@@ -221,9 +230,7 @@ def propagate_episode(
         for seed in seeds:
             res, used_rho = align(seed.features, features, params)
             m = index_map(res.path, seed.features.shape[0], tk)
-            ss = transfer_segments(
-                seed.segments, m, seed.features, features, params.snap_window, params.snap_pool
-            )
+            ss = transfer_segments(seed.segments, m, seed.features, features, snap_window, snap_pool)
             if target_events:
                 ss = _refine_segments(ss, seed, target_events, ev_window, tk)
             c = local_cost(seed.features, features, res.path, window)

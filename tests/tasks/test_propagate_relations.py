@@ -72,8 +72,8 @@ def test_a_boundary_snaps_to_the_same_directions_crossing_in_the_target() -> Non
     g = np.zeros((tk, 1))
     with_ev = propagate_episode([seed], xk, 7, g, pp, GripperParams(), 30.0, None, None, {"g|o": rk})
     without = propagate_episode([Seed(0, x0, segs)], xk, 7, g, off, GripperParams(), 30.0)
-    start = [s.start for s in codes_to_segments(with_ev.codes) if s.label == "precision"][0]
-    start_off = [s.start for s in codes_to_segments(without.codes) if s.label == "precision"][0]
+    start = next(s.start for s in codes_to_segments(with_ev.codes) if s.label == "precision")
+    start_off = next(s.start for s in codes_to_segments(without.codes) if s.label == "precision")
     assert start == crossk + 4, (start, crossk, start_off)
     assert start_off != start, "the mapping alone lands elsewhere (the test would not show the snap)"
 

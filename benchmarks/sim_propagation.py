@@ -73,8 +73,6 @@ RATE_SETTINGS = (
     "3 events gripper+speed 0.3s",
     "3 events relation 0.3s",
     "snap in seconds 0.24s/0.1s",
-    "snap in seconds 0.4s/0.17s",
-    "no snap",
     NEW_DEFAULT,
 )
 RATES = (12.0, 30.0, 50.0)

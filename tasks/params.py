@@ -388,6 +388,8 @@ class PropagateParams(_Section):
     auto_rho_tol: float = Field(0.02, gt=0.0, lt=1.0)
     """``rho: auto``: keep widening the band while the normalised cost falls by at least this fraction."""
     auto_rho_max: float = Field(0.4, gt=0.05, le=1.0)
+    auto_rho_min: float = Field(0.05, gt=0.0, le=1.0)
+    """``rho: auto``: the band it starts from (and the narrowest it keeps)."""
     force_seeds: bool = False
     """Apply gripper-event forcing to the seed episodes too. Off by default: a seed's labels (often a
     person's) come back exactly as given; target episodes are always forced."""

@@ -15,7 +15,7 @@ to an unsharded one.
 
 Beyond the paper, for real teleoperation whose phases differ in timing:
 
-* ``rho: auto`` picks the band per target: starting at ``rho = 0.05`` it widens the band by x1.5
+* ``rho: auto`` picks the band per target: starting at ``rho = auto_rho_min`` (0.05) it widens the band by x1.5
   (0.05, 0.075, 0.1125, ...) up to ``auto_rho_max`` while the mean squared local cost along the path,
   ``cost^2 / len(path)``, still falls by at least ``auto_rho_tol`` (relative) per step; it keeps the
   last width whose widening paid off. A band that clips the true alignment shows as a cost that keeps
@@ -76,7 +76,6 @@ from tasks.segments import PRECISION, Segment, codes_to_segments, segments_to_co
 
 log = logging.getLogger(__name__)
 
-AUTO_RHO_START = 0.05
 AUTO_RHO_GROWTH = 1.5
 DEFAULT_FPS = 30.0
 """Frame rate assumed for the settings in seconds when the caller gives none."""
@@ -127,7 +126,7 @@ def align(seed: np.ndarray, target: np.ndarray, params: PropagateParams) -> tupl
     """DTW with the configured band; for ``rho: auto`` the widening rule of the module docstring."""
     if params.rho != "auto":
         return dtw_path(seed, target, rho=float(params.rho)), float(params.rho)
-    rho = AUTO_RHO_START
+    rho = params.auto_rho_min
     best = dtw_path(seed, target, rho=rho)
     best_rho = rho
     while rho * AUTO_RHO_GROWTH <= params.auto_rho_max + 1e-12:

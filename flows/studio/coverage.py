@@ -50,7 +50,9 @@ def coverage_key(dataset: Path, seeds: Mapping[int, Sequence[Segment]], params: 
         "dataset": str(Path(dataset).resolve()),
         "info": (Path(dataset) / "meta" / "info.json").read_text(),
         "seeds": sorted(int(s) for s in seeds),
-        "params": params.model_dump(mode="json", include={"rho", "features", "auto_rho_tol", "auto_rho_max", "auto_rho_min"}),
+        "params": params.model_dump(
+            mode="json", include={"rho", "features", "auto_rho_tol", "auto_rho_max", "auto_rho_min"}
+        ),
     }
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 

@@ -158,6 +158,12 @@ def main() -> None:
     reader = DatasetReader(args.dataset)
     stats = fit_stats(reader, PropagateParams())
     chosen = list(SETTINGS) if args.settings is None else args.settings.split(",")
+    no_relations = [n for n in chosen if "relation" in SETTINGS[n].get("boundary_events", ())]
+    if no_relations:
+        # r_t needs tracked gripper and object positions: perception (grounded_sam2) on the videos,
+        # which only 4 of the 100 episodes have and which needs a GPU; the simulator benchmark measures it.
+        print(f"skipped (the G1 has no relations): {no_relations}")
+        chosen = [n for n in chosen if n not in no_relations]
     table: dict[str, dict] = {}
     for name in [*chosen, NEW_DEFAULT]:
         t = time.perf_counter()

@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 from tasks.evaluate.propagation import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
-G1_PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + costliest")
+G1_PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest")
 SIM_PROTOCOLS = ("rules seed", "two rules seeds", "truth seed")
 
 

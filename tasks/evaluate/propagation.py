@@ -78,11 +78,11 @@ SIM_SETTINGS = (
     "no snap",
     "rho 0.15 (fixed band)",
     "auto_rho_min 0.1",
-    "4 learned gbt",
-    "4 dtw+learned gbt",
 )
 """The settings the simulator benchmark runs (50-episode datasets at 50 fps: the whole list would take
-most of an hour on two cores); the G1 benchmark runs all of :data:`SETTINGS`."""
+most of an hour on two cores; the learned baselines alone take about 4 minutes per dataset there, so
+they run with ``--settings "4 learned gbt,4 dtw+learned gbt"``); the G1 benchmark runs all of
+:data:`SETTINGS`."""
 NEW_DEFAULT = "new default"
 
 

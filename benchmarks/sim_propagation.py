@@ -1,7 +1,7 @@
 """Propagation accuracy on the simulator against its ground truth (issue 30's protocol).
 
     nice -n 10 .venv/bin/python benchmarks/sim_propagation.py [--episodes 50] [--results benchmarks/results/labels]
-        [--settings NAME,NAME] [--datasets NAME,NAME] [--rates 12,30,50 | --rates none]
+        [--settings NAME,NAME] [--datasets NAME,NAME | none] [--rates 12,30,50 | --rates none]
 
 Datasets (generated once under data/bench/, then reused): ``espada sample aloha --episodes N --seed 0``
 for transfer_cube and insertion at jitter 0.3 and 0.5, and a variant no setting was tuned on
@@ -238,7 +238,7 @@ def main() -> None:
     ap.add_argument("--rates", default="12,30,50", help="frame rates of the rates protocol, or 'none'")
     args = ap.parse_args()
     chosen = list(SIM_SETTINGS) if args.settings is None else args.settings.split(",")
-    names = list(DATASETS) if args.datasets is None else args.datasets.split(",")
+    names = list(DATASETS) if args.datasets is None else [n for n in args.datasets.split(",") if n != "none"]
     table: dict[str, dict] = {}
     for dname in names:
         ds = sample(DATASETS[dname], args.episodes)
@@ -289,7 +289,7 @@ def main() -> None:
     if args.rates != "none":
         rates = [float(r) for r in args.rates.split(",")]
         rate_table = run_rates(args, rates)
-        if args.settings is None and args.datasets is None:
+        if args.settings is None:
             write_rates(rate_table, args.results)
             print(f"rates: {args.results / 'sim_rates.md'}")
 

@@ -50,6 +50,17 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "3 events speed 0.3s": {"boundary_events": ("speed",), "event_window_s": 0.3},
     "3 events gripper+speed 0.3s": {"boundary_events": ("gripper", "speed"), "event_window_s": 0.3},
     "3 events gripper+speed 0.5s": {"boundary_events": ("gripper", "speed"), "event_window_s": 0.5},
+    "3 events relation 0.3s": {"boundary_events": ("relation",), "event_window_s": 0.3},
+    "3 events relation 0.05+0.14 0.3s": {
+        "boundary_events": ("relation",),
+        "event_window_s": 0.3,
+        "relation_thresholds": (0.05, 0.14),
+    },
+    "snap in seconds 0.24s/0.1s": {"snap_window_s": 0.24, "snap_pool_s": 0.1},
+    "snap in seconds 0.4s/0.17s": {"snap_window_s": 0.4, "snap_pool_s": 0.17},
+    "no snap": {"snap_window": 0},
+    "rho 0.15 (fixed band)": {"rho": 0.15},
+    "auto_rho_min 0.1": {"auto_rho_min": 0.1},
     "4 learned gbt": {"method": "learned", "learned_model": "gbt"},
     "4 learned logreg": {"method": "learned", "learned_model": "logreg"},
     "4 dtw+learned gbt": {"method": "dtw+learned", "learned_model": "gbt"},
@@ -62,11 +73,16 @@ SIM_SETTINGS = (
     "2 vote",
     "3 events gripper 0.3s",
     "3 events gripper+speed 0.3s",
-    "4 learned gbt",
-    "4 dtw+learned gbt",
+    "3 events relation 0.3s",
+    "snap in seconds 0.24s/0.1s",
+    "no snap",
+    "rho 0.15 (fixed band)",
+    "auto_rho_min 0.1",
 )
 """The settings the simulator benchmark runs (50-episode datasets at 50 fps: the whole list would take
-most of an hour on two cores); the G1 benchmark runs all of :data:`SETTINGS`."""
+most of an hour on two cores; the learned baselines alone take about 4 minutes per dataset there, so
+they run with ``--settings "4 learned gbt,4 dtw+learned gbt"``); the G1 benchmark runs all of
+:data:`SETTINGS`."""
 NEW_DEFAULT = "new default"
 
 
@@ -83,9 +99,11 @@ def propagate_targets(
     params: Params,
     targets: Sequence[int],
     stats: FeatureStats | None = None,
+    distances: Mapping[int, Mapping[str, np.ndarray]] | None = None,
 ) -> dict[int, EpisodeResult]:
-    """Labels of ``targets`` from ``seeds`` exactly as the propagate stage computes them."""
-    prop = Propagator.build(reader, dict(seeds), params, stats)
+    """Labels of ``targets`` from ``seeds`` exactly as the propagate stage computes them (``distances``:
+    the relations' ``r_t``, :func:`tasks.propagate.relations.read_distances`)."""
+    prop = Propagator.build(reader, dict(seeds), params, stats, distances)
     return {t: prop.episode(reader.read_episode(t)) for t in targets}
 
 

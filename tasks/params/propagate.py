@@ -19,6 +19,11 @@ class PropagateParams(_Section):
     (see ``benchmarks/sim_propagation.py`` and ``benchmarks/g1_propagation.py``)."""
     snap_window: int = Field(12, ge=0, le=MAX_FRAMES)
     snap_pool: int = Field(5, ge=1, le=MAX_FRAMES)
+    snap_window_s: float | None = Field(None, ge=0.0, le=MAX_SECONDS)
+    """The boundary snap window in seconds; when set it replaces ``snap_window`` (frames), so one setting
+    means the same at 12, 30 and 50 fps (12 frames is 0.24 s at 50 fps but 1 s at 12 fps)."""
+    snap_pool_s: float | None = Field(None, gt=0.0, le=MAX_SECONDS)
+    """The snap's feature-summary pool in seconds; when set it replaces ``snap_pool`` (frames)."""
     features: tuple[Literal["action", "kinematics", "norms", "angles"], ...] = (
         "action",
         "kinematics",
@@ -30,6 +35,8 @@ class PropagateParams(_Section):
     auto_rho_tol: float = Field(0.02, gt=0.0, lt=1.0)
     """``rho: auto``: keep widening the band while the normalised cost falls by at least this fraction."""
     auto_rho_max: float = Field(0.4, gt=0.05, le=1.0)
+    auto_rho_min: float = Field(0.05, gt=0.0, le=1.0)
+    """``rho: auto``: the band it starts from (and the narrowest it keeps)."""
     force_seeds: bool = False
     """Apply gripper-event forcing to the seed episodes too. Off by default: a seed's labels (often a
     person's) come back exactly as given; target episodes are always forced."""
@@ -43,9 +50,13 @@ class PropagateParams(_Section):
     every seed votes at every frame, weighted by its local alignment cost (:mod:`tasks.propagate.vote`)."""
     vote_window_s: float = Field(0.5, gt=0.0, le=MAX_SECONDS)
     """Window, seconds, over which the local alignment cost behind votes and confidence is averaged."""
-    boundary_events: tuple[Literal["gripper", "speed"], ...] = ()
+    boundary_events: tuple[Literal["gripper", "speed", "relation"], ...] = ()
     """Move each mapped boundary to the target's signal event of the kind next to the seed's boundary
-    (gripper command onset/end, joint-speed minimum); empty: off (:mod:`tasks.propagate.refine`)."""
+    (gripper command onset/end, joint-speed minimum, an ``r_t`` threshold crossing of the same pair and
+    direction: needs the relations stage's output); empty: off (:mod:`tasks.propagate.refine`)."""
+    relation_thresholds: tuple[float, ...] = Field((0.14,), min_length=1)
+    """``boundary_events: [relation]``: the ``r_t`` values (the relations' units, metres for the
+    simulator's world positions) whose crossings are events; 0.14 is the rules segmenter's ``near_zone``."""
     event_window_s: float = Field(0.3, gt=0.0, le=MAX_SECONDS)
     """How far, seconds, an event may be from a boundary (seed) and from its predicted place (target)."""
     method: Literal["dtw", "learned", "dtw+learned"] = "dtw"

@@ -1,7 +1,7 @@
 """propagate stage: carry seed labels to every episode by banded DTW (paper §B), then force precision
 around gripper events (paper §C).
 
-    espada stage propagate --dataset DIR --seed-labels FILE|DIR --out DIR [--episodes 0-99] [--workers 2]
+    espada stage propagate --dataset DIR --seed-labels FILE|DIR [--relations DIR] --out DIR [--episodes 0-99] [--workers 2]
     propagate_labels(inputs, params, out_dir) -> StageResult   (tasks.contract; reads propagate + gripper)
 
 Writes ``OUT/segments.parquet`` (every episode; provenance: seed episode, DTW cost, band, snap offsets)
@@ -15,7 +15,7 @@ to an unsharded one.
 
 Beyond the paper, for real teleoperation whose phases differ in timing:
 
-* ``rho: auto`` picks the band per target: starting at ``rho = 0.05`` it widens the band by x1.5
+* ``rho: auto`` picks the band per target: starting at ``rho = auto_rho_min`` (0.05) it widens the band by x1.5
   (0.05, 0.075, 0.1125, ...) up to ``auto_rho_max`` while the mean squared local cost along the path,
   ``cost^2 / len(path)``, still falls by at least ``auto_rho_tol`` (relative) per step; it keeps the
   last width whose widening paid off. A band that clips the true alignment shows as a cost that keeps
@@ -24,7 +24,8 @@ Beyond the paper, for real teleoperation whose phases differ in timing:
   length-normalised cost (``combine: best``), or every seed votes per frame weighted by its local
   alignment cost (``combine: vote``, :mod:`tasks.propagate.vote`);
 * ``boundary_events``: mapped boundaries move to the target's signal event of the seed boundary's kind
-  (:mod:`tasks.propagate.refine`); ``method: learned`` / ``dtw+learned``: a frame classifier trained on
+  (:mod:`tasks.propagate.refine`; ``relation`` events are ``r_t`` threshold crossings, read from the
+  optional ``relations`` input, :mod:`tasks.propagate.relations`); ``method: learned`` / ``dtw+learned``: a frame classifier trained on
   the seeds (:mod:`tasks.propagate.learned`);
 * ``min_segment_s``: after gripper forcing, no target span is shorter than this; ``frame_labels``
   carries a per-frame ``confidence`` (1 on seeds and forced frames).
@@ -37,7 +38,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,7 @@ from tasks.propagate.dtw import DTWResult, dtw_path
 from tasks.propagate.features import FeatureStats, episode_features
 from tasks.propagate.learned import FrameClassifier, switch_rate, viterbi_smooth
 from tasks.propagate.refine import absorb_short_runs, refine_boundary, signal_events
+from tasks.propagate.relations import read_distances
 from tasks.propagate.seeds import read_seed_labels
 from tasks.propagate.transfer import MappedSegment, index_map, mapped_codes, transfer_segments
 from tasks.propagate.vote import local_cost, quality, vote
@@ -74,7 +76,6 @@ from tasks.segments import PRECISION, Segment, codes_to_segments, segments_to_co
 
 log = logging.getLogger(__name__)
 
-AUTO_RHO_START = 0.05
 AUTO_RHO_GROWTH = 1.5
 DEFAULT_FPS = 30.0
 """Frame rate assumed for the settings in seconds when the caller gives none."""
@@ -108,6 +109,14 @@ class EpisodeResult:
     """Per-frame confidence in ``[0, 1]`` (:mod:`tasks.propagate.vote`); ``None``: 1 everywhere."""
 
 
+def snap_frames(params: PropagateParams, fps: float) -> tuple[int, int]:
+    """The boundary snap's window and pool in frames: ``snap_window_s`` / ``snap_pool_s`` converted with
+    ``fps`` when set, else the frame settings."""
+    window = params.snap_window if params.snap_window_s is None else round(params.snap_window_s * fps)
+    pool = params.snap_pool if params.snap_pool_s is None else max(1, round(params.snap_pool_s * fps))
+    return window, pool
+
+
 def mean_sq_cost(res: DTWResult) -> float:
     """Length-normalised alignment cost: mean squared local cost along the path."""
     return float(res.cost) ** 2 / max(len(res.path), 1)
@@ -117,7 +126,7 @@ def align(seed: np.ndarray, target: np.ndarray, params: PropagateParams) -> tupl
     """DTW with the configured band; for ``rho: auto`` the widening rule of the module docstring."""
     if params.rho != "auto":
         return dtw_path(seed, target, rho=float(params.rho)), float(params.rho)
-    rho = AUTO_RHO_START
+    rho = params.auto_rho_min
     best = dtw_path(seed, target, rho=rho)
     best_rho = rho
     while rho * AUTO_RHO_GROWTH <= params.auto_rho_max + 1e-12:
@@ -136,6 +145,7 @@ def seed_events(
     params: PropagateParams,
     forcing: GripperParams,
     fps: float | None,
+    distances: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """Signal events of one episode for ``params.boundary_events`` (:func:`tasks.propagate.refine.signal_events`)."""
     if not params.boundary_events:
@@ -148,6 +158,8 @@ def seed_events(
         forcing.lookahead,
         forcing.threshold,
         forcing.eps,
+        distances,
+        params.relation_thresholds,
     )
 
 
@@ -188,35 +200,36 @@ def propagate_episode(
     fps: float | None = None,
     state: np.ndarray | None = None,
     classifier: FrameClassifier | None = None,
+    distances: Mapping[str, np.ndarray] | None = None,
 ) -> EpisodeResult:
     """Labels of one target episode from the seeds (module docstring: transfer, combination, forcing,
     minimum length); a seed keeps its own labels untouched unless ``params.force_seeds``.
 
-    ``state`` (joint positions) is needed for ``boundary_events: [speed]``; ``classifier`` for
-    ``method: learned`` / ``dtw+learned``."""
+    ``state`` (joint positions) is needed for ``boundary_events: [speed]``, ``distances`` (``r_t`` by
+    pair, :mod:`tasks.propagate.relations`) for ``[relation]``; ``classifier`` for ``method: learned`` /
+    ``dtw+learned``."""
     tk = features.shape[0]
     rate = fps or DEFAULT_FPS
     own = next((s for s in seeds if s.episode == episode), None)
     p_prec: np.ndarray | None = None
     qual = np.ones(tk)
+    snap_window, snap_pool = snap_frames(params, rate)
     if own is not None:  # a seed keeps its own labels
         segs = [MappedSegment(s.start, s.end, s.label, 0, 0, s.start, s.end) for s in own.segments]
         best_seed, cost, rho = own.episode, 0.0, None
-    elif tk < 2 * params.snap_pool or tk < 2:
+    elif tk < 2 * snap_pool or tk < 2:
         log.warning("episode %d: %d frames, too short to align; labelled precision throughout", episode, tk)
         segs, best_seed, cost, rho = [], seeds[0].episode, float("nan"), None
         qual = np.zeros(tk)
     else:
-        target_events = seed_events(gripper, state, params, forcing, fps)
+        target_events = seed_events(gripper, state, params, forcing, fps, distances)
         window = max(1, round(params.vote_window_s * rate))
         ev_window = max(1, round(params.event_window_s * rate))
         per_seed = []
         for seed in seeds:
             res, used_rho = align(seed.features, features, params)
             m = index_map(res.path, seed.features.shape[0], tk)
-            ss = transfer_segments(
-                seed.segments, m, seed.features, features, params.snap_window, params.snap_pool
-            )
+            ss = transfer_segments(seed.segments, m, seed.features, features, snap_window, snap_pool)
             if target_events:
                 ss = _refine_segments(ss, seed, target_events, ev_window, tk)
             c = local_cost(seed.features, features, res.path, window)
@@ -331,6 +344,8 @@ class Propagator:
     hands: list[list[int]]
     fps: float
     classifier: FrameClassifier | None
+    distances: Mapping[int, Mapping[str, np.ndarray]] | None = None
+    """``r_t`` by episode and pair (``boundary_events: [relation]``; :mod:`tasks.propagate.relations`)."""
 
     @classmethod
     def build(
@@ -339,8 +354,14 @@ class Propagator:
         seed_segments: dict[int, list[Segment]],
         params: Params,
         stats: FeatureStats | None = None,
+        distances: Mapping[int, Mapping[str, np.ndarray]] | None = None,
     ) -> Propagator:
         pp, forcing = params.propagate, params.gripper
+        if "relation" in pp.boundary_events and distances is None:
+            raise InputError(
+                "propagate.boundary_events lists 'relation', which needs the relations stage's output "
+                "(--relations DIR, r_t); none was given: run the relations stage or drop 'relation'"
+            )
         stats = stats if stats is not None else fit_stats(reader, pp)
         dims = gripper_dims(reader.info, forcing.dims)
         g_range = gripper_range(reader, dims)
@@ -350,19 +371,21 @@ class Propagator:
         for ep, segs in sorted(seed_segments.items()):
             e = reader.read_episode(ep)
             g = hand_signal(normalise_gripper(e.action[:, list(dims)], *g_range), hands)
-            events = seed_events(g, e.state, pp, forcing, fps)
+            d = distances.get(ep) if distances is not None else None
+            events = seed_events(g, e.state, pp, forcing, fps, d)
             seeds.append(Seed(ep, stats.apply(_features(e, pp)), segs, events))
         classifier = None
         if pp.method != "dtw":
             classifier = FrameClassifier.fit([(s.features, s.codes) for s in seeds], pp.learned_model)
-        return cls(params, stats, seeds, tuple(dims), g_range, hands, fps, classifier)
+        return cls(params, stats, seeds, tuple(dims), g_range, hands, fps, classifier, distances)
 
     def episode(self, ep: Episode) -> EpisodeResult:
         pp = self.params.propagate
         x = self.stats.apply(_features(ep, pp))
         g = hand_signal(normalise_gripper(ep.action[:, list(self.dims)], *self.g_range), self.hands)
+        d = self.distances.get(ep.index) if self.distances is not None else None
         return propagate_episode(
-            self.seeds, x, ep.index, g, pp, self.params.gripper, self.fps, ep.state, self.classifier
+            self.seeds, x, ep.index, g, pp, self.params.gripper, self.fps, ep.state, self.classifier, d
         )
 
 
@@ -385,7 +408,11 @@ def propagate_labels(inputs: StageInputs, params: Params, out_dir: Path) -> Stag
     for ep in targets:
         reader.episode(ep)  # existence check with a clear message
 
-    prop = Propagator.build(reader, seed_segments, params)
+    relations = inputs.get("relations")
+    distances = None
+    if relations is not None and "relation" in pp.boundary_events:
+        distances = read_distances(relations, lengths)
+    prop = Propagator.build(reader, seed_segments, params, distances=distances)
     dims = prop.dims
     work = prop.episode
 
@@ -402,6 +429,7 @@ def propagate_labels(inputs: StageInputs, params: Params, out_dir: Path) -> Stag
             "aligner": "banded_dtw",
             "seed_episodes": sorted(seed_segments),
             "gripper_dims": list(dims),
+            **({"relation_episodes": len(distances)} if distances is not None else {}),
         },
         metrics=summarise(out_dir, pp),
     )

@@ -151,6 +151,7 @@ stages:
     - tasks/compile/labels.py
     - tasks/compile/rbd.py
     - tasks/compile/reference.py
+    - tasks/compile/shards.py
     - tasks/compile/stage.py
     - tasks/compile/targets.py
     - tasks/contract.py

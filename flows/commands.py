@@ -45,7 +45,7 @@ ProjectOpt = Annotated[
 ]
 RunnerOpt = Annotated[str, typer.Option("--runner", help="Task runner: threads, processes, dask or ray.")]
 ShardsOpt = Annotated[
-    int, typer.Option("--shards", min=1, help="Episode shards for stages that fan out (propagate).")
+    int, typer.Option("--shards", min=1, help="Episode shards for stages that fan out (propagate, compile).")
 ]
 DaskOpt = Annotated[
     str | None, typer.Option("--dask-address", help="Existing Dask scheduler, e.g. tcp://host:8786.")

@@ -8,8 +8,8 @@ otherwise). Stages whose inputs cannot exist are skipped with a reason (:func:`t
 
 Every stage goes through :func:`tasks.contract.run_prepared` inside a Prefect task (:mod:`flows.tasks`):
 up to date by its output folder's manifest (then nothing runs, whoever computed it), else run into a
-staging folder and published whole. ``propagate`` fans out as mapped shard tasks and a merge task
-publishes the tables (byte-identical to an unsharded run). A run holds the data folder's lock, writes
+staging folder and published whole. ``propagate`` and ``compile`` fan out as mapped shard tasks and
+a merge task publishes the output (byte-identical to an unsharded run; :mod:`tasks.compile.shards`). A run holds the data folder's lock, writes
 a run record (``DATA/.runs/*.json``: timings, states, Prefect overhead) that ``espada report``
 renders, and, on the project's own data folder, records the outputs with DVC so ``dvc status`` agrees
 with what the flow produced.
@@ -74,7 +74,7 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
         from flows.artifacts import publish_stage
 
         publish_stage(name, p.current.to_json(), CACHED, str(p.out_dir))
-    elif p.stage.shardable and cfg.shards > 1:
+    elif p.stage.shardable and cfg.shards > 1 and _shard_refusal(p, params) is None:
         from tasks.dataset.reader import DatasetReader
 
         eps = (
@@ -94,6 +94,7 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
             episodes=shards,
             origins=unmapped(call["origins"]),
             workers=unmapped(max(1, cfg.workers // len(shards))),
+            stage_episodes=unmapped(call["episodes"]),
         )
         parts = [f.result() for f in futures]
         part_states = [CACHED if f.state.name == "Cached" else COMPLETED for f in futures]
@@ -111,6 +112,14 @@ def run_stage_tasks(cfg: RunConfig, p: Prepared, params: Params) -> StageRun:
     seconds = time.perf_counter() - t0
     log.info("%s: %s in %.2f s -> %s", name, done.state.lower(), seconds, p.out_dir)
     return replace(done, seconds=seconds, tasks=tasks)
+
+
+def _shard_refusal(p: Prepared, params: Params) -> str | None:
+    """Why this shardable stage runs whole with these parameters (logged), else ``None``."""
+    refusal = p.stage.shard_refusal(params)
+    if refusal is not None:
+        log.info("%s: not sharded (%s)", p.stage.name, refusal)
+    return refusal
 
 
 def execute_pipeline(cfg: RunConfig, params: Params) -> dict[str, Any]:

@@ -88,8 +88,10 @@ def shard_task(
     episodes: list[int],
     origins: dict[str, dict[str, str]] | None = None,
     workers: int = 1,
+    stage_episodes: list[int] | None = None,
 ) -> dict[str, Any]:
-    """One shard's part of a stage: the stage function on ``episodes``, into a part folder."""
+    """One shard's part of a stage: the stage's shard function on ``episodes`` (``stage_episodes``: the
+    whole stage's ``--episodes``), into a part folder."""
     t0 = time.perf_counter()
     p = _prepare(name, inputs, params, out_dir, None, origins)
     target = part_dir(p.out_dir, fingerprint, index)
@@ -100,8 +102,11 @@ def shard_task(
 
     try:
         with execution(workers=workers, progress=False), progress_sink(f"{name}-shard-{index}"):
-            result: StageResult = p.stage.resolve()(
-                type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins), p.params, tmp
+            result: StageResult = p.stage.resolve_shard()(
+                type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins),
+                p.params,
+                tmp,
+                stage_episodes,
             )
         publish(tmp, target)
     finally:

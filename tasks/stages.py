@@ -91,7 +91,10 @@ class Stage:
     shardable: bool = False
     """A flow may fan it out over episode shards and merge the parts (``merge`` below)."""
     merge: str | None = None
-    """``module:function`` merging shard folders into the staging folder (shardable stages)."""
+    """``module:function`` merging shard folders into the staging folder (shardable stages). Its module
+    may also define ``shard_part(inputs, params, out_dir, stage_episodes)``, run on each shard instead
+    of the stage function (compile: a shard needs the whole stage's episode selection), and
+    ``shard_refusal(params) -> str | None``, why a call cannot be sharded (it then runs whole)."""
 
     @property
     def module(self) -> str:
@@ -106,6 +109,21 @@ class Stage:
             raise ValueError(f"stage {self.name!r} cannot be sharded (no merge function)")
         module, fn = self.merge.split(":")
         return getattr(importlib.import_module(module), fn)
+
+    def resolve_shard(self) -> Callable[..., Any]:
+        """What a flow runs on each shard: ``fn(inputs, params, out_dir, stage_episodes)``."""
+        module = importlib.import_module(self.resolve_merge().__module__)
+        if hasattr(module, "shard_part"):
+            return module.shard_part
+        fn = self.resolve()
+        return lambda inputs, params, out_dir, stage_episodes: fn(inputs, params, out_dir)
+
+    def shard_refusal(self, params: Params) -> str | None:
+        """Why this stage cannot be sharded with ``params`` (``None``: it can)."""
+        if not self.shardable:
+            return f"stage {self.name!r} is not shardable"
+        refusal = getattr(importlib.import_module(self.resolve_merge().__module__), "shard_refusal", None)
+        return None if refusal is None else refusal(params)
 
     @property
     def code_modules(self) -> tuple[str, ...]:
@@ -252,6 +270,8 @@ STAGES: dict[str, Stage] = {
             params=("compile",),
             outputs=("replicas.parquet", "compile.json", "meta", "data"),
             subset=True,
+            shardable=True,
+            merge="tasks.compile.shards:merge_parts",
         ),
     )
 }

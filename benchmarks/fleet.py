@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/fleet.py --episodes 100 1000 --frames 1000      # the curve
     .venv/bin/python benchmarks/fleet.py --episodes 20 --frames 200 --out /tmp/f  # a quick look
+    .venv/bin/python benchmarks/fleet.py --episodes 1000 --runner dask --dask-address tcp://127.0.0.1:8786
 
 The synthetic LeRobot v3.0 dataset is :func:`benchmarks.scale.write_dataset`'s (time-warped copies of
 one bimanual trajectory, episode 0's phase boundaries as the seed labels) plus four camera features.
@@ -12,6 +13,12 @@ process: ``propagate`` (from the seed labels file) and ``compile`` with ``compil
 writing the whole LeRobot dataset. Wall time, CPU time (user + system) and peak RSS of each stage
 process come from ``wait4``. The output is loaded in stock ``LeRobotDataset`` and 100 random frames of
 each camera are compared with their source frames (through ``replicas.parquet``).
+
+With ``--runner threads|dask`` the stages run instead as one ``espada run`` (seed labels, propagate and
+compile in one Prefect flow, propagate and compile in ``--shards`` shards on that task runner; with
+``dask``, on the cluster at ``--dask-address``, whose workers need the data on a shared file system
+and the Prefect server the run reports to, ``PREFECT_API_URL``). Its wall time is the ``espada run``
+process's and each stage's comes from the run record; the result is ``nN_tT_RUNNER.json``.
 
 Results (one JSON per N, and ``fleet.png`` plotting time and memory against N) go to ``--results``
 (default ``benchmarks/results/fleet/``), with the machine's load average beside every figure.
@@ -178,8 +185,57 @@ def check_frames(source: Path, compiled: Path, samples: int = 100, seed: int = 0
     return {"rows_checked": len(rows), "frames_checked": len(rows) * len(CAMERAS)}
 
 
-def run_fleet(episodes: int, frames: int, work: Path, check: bool = True) -> dict[str, Any]:
-    """Write the fleet dataset in ``work`` and run propagate and compile on it; the figures of one N."""
+def run_pipeline(
+    dataset: Path, seed: Path, params: Path, data: Path, runner: str, shards: int, address: str | None
+) -> dict[str, Any]:
+    """``espada run`` on the fleet set with ``runner`` (the seed as a person's seed labels): wall time of
+    the process and, from its run record, each stage's seconds and output hash."""
+    target = data / "labels" / "seed" / "segments.parquet"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(seed, target)
+    args = ["run", "--dataset", str(dataset), "--data", str(data), "--params", str(params), "--no-dvc"]
+    args += ["--json", "--runner", runner, "--shards", str(shards)]
+    args += ["--dask-address", address] if address else []
+    espada = Path(sys.executable).with_name("espada")
+    t = time.perf_counter()
+    proc = subprocess.run([str(espada), *args], cwd=data.parent, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise SystemExit(f"espada {' '.join(args)} exited {proc.returncode}\n{proc.stderr[-4000:]}")
+    record = json.loads(proc.stdout)
+    stages = {
+        s["stage"]: {
+            "state": s["state"],
+            "seconds": round(s["seconds"], 2),
+            "stage_seconds": s["stage_seconds"],
+            "sha256": s["sha256"],
+            "tasks": [t["name"] for t in s["tasks"]],
+        }
+        for s in record["stages"]
+        if s["state"] != "Skipped"
+    }
+    return {
+        "runner": runner,
+        "shards": shards,
+        "dask_address": address,
+        "wall_s": round(wall, 2),
+        "timing": record["timing"],
+        "stages": stages,
+        "load_average_1m": load_average(),
+    }
+
+
+def run_fleet(
+    episodes: int,
+    frames: int,
+    work: Path,
+    check: bool = True,
+    runner: str = "stages",
+    shards: int = 2,
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Write the fleet dataset in ``work`` and run propagate and compile on it; the figures of one N
+    (``runner``: ``stages``, each stage its own ``espada stage`` process, or an ``espada run`` runner)."""
     import yaml
 
     work.mkdir(parents=True, exist_ok=True)
@@ -201,6 +257,18 @@ def run_fleet(episodes: int, frames: int, work: Path, check: bool = True) -> dic
     data = work / "data"
     for d in ("05_propagate", "06_compile"):
         shutil.rmtree(data / d, ignore_errors=True)
+    if runner != "stages":
+        shutil.rmtree(data, ignore_errors=True)
+        run = run_pipeline(dataset, seed, params, data, runner, shards, address)
+        result = {"episodes": episodes, "frames": frames, "cameras": len(CAMERAS), **run}
+        result["cpu_count"] = os.cpu_count()
+        if check:
+            spawn_check = multiprocessing.get_context("spawn")
+            with concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn_check) as pool:
+                result["frames_equal_source"] = pool.submit(
+                    check_frames, dataset, data / "06_compile"
+                ).result()
+        return result
     common = ["--params", str(params), "--force"]
     stages = {
         "propagate": run_stage_process(
@@ -268,16 +336,31 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="work here and keep it (default: a temp folder)")
     ap.add_argument("--results", type=Path, default=RESULTS)
     ap.add_argument("--no-check", action="store_true", help="skip the LeRobotDataset frame check")
+    ap.add_argument(
+        "--runner",
+        default="stages",
+        choices=["stages", "threads", "processes", "dask"],
+        help="stages: one espada stage process per stage (default); else one espada run on that task runner",
+    )
+    ap.add_argument("--shards", type=int, default=2, help="espada run --shards (with --runner)")
+    ap.add_argument("--dask-address", default=None, help="the Dask scheduler (with --runner dask)")
     args = ap.parse_args()
+    if args.runner == "dask" and not args.dask_address:
+        ap.error("--runner dask needs --dask-address tcp://HOST:PORT (a running scheduler and workers)")
     args.results.mkdir(parents=True, exist_ok=True)
     for n in args.episodes:
         work = (args.out or Path(tempfile.mkdtemp(prefix="espada-fleet-"))) / f"n{n}"
         print(f"fleet: N={n} x T={args.frames}, 4 cameras, load {load_average()} -> {work}", flush=True)
-        result = run_fleet(n, args.frames, work, check=not args.no_check)
+        result = run_fleet(
+            n, args.frames, work, not args.no_check, args.runner, args.shards, args.dask_address
+        )
         print(json.dumps(result, indent=2), flush=True)
-        (args.results / f"n{n}_t{args.frames}.json").write_text(json.dumps(result, indent=2) + "\n")
+        suffix = "" if args.runner == "stages" else f"_{args.runner}"
+        (args.results / f"n{n}_t{args.frames}{suffix}.json").write_text(json.dumps(result, indent=2) + "\n")
         if args.out is None:
             shutil.rmtree(work.parent, ignore_errors=True)
+    if args.runner != "stages":
+        return
     done = [json.loads(p.read_text()) for p in sorted(args.results.glob(f"n*_t{args.frames}.json"))]
     plot(done, args.results / "fleet.png")
     print(f"plot -> {args.results / 'fleet.png'}")

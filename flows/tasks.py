@@ -101,6 +101,7 @@ def shard_task(
     from flows.artifacts import progress_sink
 
     try:
+        _fault_delay(name, index, tmp)
         with execution(workers=workers, progress=False), progress_sink(f"{name}-shard-{index}"):
             result: StageResult = p.stage.resolve_shard()(
                 type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins),
@@ -114,6 +115,18 @@ def shard_task(
             shutil.rmtree(tmp, ignore_errors=True)
     record_part(target)
     return {"dir": str(target), "backend": result.backend, "seconds": time.perf_counter() - t0}
+
+
+def _fault_delay(name: str, index: int, tmp: Path) -> None:
+    """``ESPADA_FAULT_SHARD_DELAY=NAME:INDEX:SECONDS`` (the killed-worker tests): shard ``INDEX`` of stage
+    ``NAME`` waits in its staging folder (named with its pid), unless an earlier try of it left one."""
+    stage, _, rest = os.environ.get("ESPADA_FAULT_SHARD_DELAY", "").partition(":")
+    shard, _, seconds = rest.partition(":")
+    if stage != name or shard != str(index):
+        return
+    prefix = tmp.name.rsplit(".", 1)[0]  # .<part name>
+    if not any(p != tmp for p in tmp.parent.glob(f"{prefix}.*")):
+        time.sleep(float(seconds))
 
 
 def shard_task_with_cache(store: Path) -> Any:

@@ -217,7 +217,7 @@ def test_a_worker_killed_during_a_compile_shard(
             record = run_record(root, args)
             assert stage_hashes(record) == threads["fleet"]
         assert [w.poll() is None for w in cluster.workers].count(True) == 1
-    assert not list(data.glob(".06_compile.tmp-*")), "a staging folder was left behind"
+    assert not list(data.glob(".06_compile.*")), "a staging folder or shard part was left behind"
 
 
 def _shard_pid(data: Path, proc: subprocess.Popen[str], timeout: float) -> int:

@@ -76,18 +76,19 @@ def test_run_records_its_outputs_with_dvc(project_a_copy: tuple[Path, dict]) -> 
     assert ran_stages(run_dvc("repro", cwd=root).stdout) == []
 
 
-def test_propagate_fans_out_over_shards(project_a: tuple[Path, dict]) -> None:
+def test_propagate_and_compile_fan_out_over_shards(project_a: tuple[Path, dict]) -> None:
     _, record = project_a
-    prop = next(s for s in record["stages"] if s["stage"] == "propagate")
-    names = [t["name"] for t in prop["tasks"]]
-    assert names == ["propagate-shard[0]", "propagate-shard[1]", "propagate-merge"]
+    for stage in ("propagate", "compile"):
+        found = next(s for s in record["stages"] if s["stage"] == stage)
+        names = [t["name"] for t in found["tasks"]]
+        assert names == [f"{stage}-shard[0]", f"{stage}-shard[1]", f"{stage}-merge"]
     assert all(s["overhead"] is None or s["overhead"] >= 0 for s in record["stages"])
 
 
 def test_run_and_repro_produce_byte_identical_outputs_and_locks(
     project_a: tuple[Path, dict], project_b: Path
 ) -> None:
-    """Two projects at different paths, one through the Prefect flow (propagate sharded), one through
+    """Two projects at different paths, one through the Prefect flow (propagate and compile sharded), one through
     `dvc repro` (unsharded stage commands): every output file, manifests included, and dvc.lock agree."""
     a = stage_folders(project_a[0] / "data")
     b = stage_folders(project_b / "data")

@@ -24,7 +24,7 @@ from tasks.compile.shards import (
     shard_refusal,
 )
 from tasks.compile.stage import COMPILE_JSON
-from tasks.contract import StageInputs, prepare, run_prepared
+from tasks.contract import StageInputs, StageResult, prepare, run_prepared
 from tasks.dataset.reader import DatasetReader
 from tasks.params import CompileParams, Params
 from tasks.schemas import write_table
@@ -51,8 +51,9 @@ def compile_sharded(
     eps = list(p.inputs.episodes) if p.inputs.episodes is not None else DatasetReader(dataset).episode_indices
     ranges = [list(map(int, r)) for r in np.array_split(np.asarray(eps), shards) if len(r)]
 
-    def produce(inputs: StageInputs, view: Params, staging: Path) -> object:
-        parts, backend = [], {}
+    def produce(inputs: StageInputs, view: Params, staging: Path) -> StageResult:
+        parts: list[Path] = []
+        backend: dict[str, object] = {}
         for i, r in enumerate(ranges):
             part = out.parent / f".{out.name}.parts" / f"{i:03d}"
             part.mkdir(parents=True)
@@ -63,7 +64,7 @@ def compile_sharded(
             parts.append(part)
         return merge_parts(parts, view, staging, backend)
 
-    run_prepared(p, produce=produce)  # type: ignore[arg-type]
+    run_prepared(p, produce=produce)
     shutil.rmtree(out.parent / f".{out.name}.parts")
     return out
 

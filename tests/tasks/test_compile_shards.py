@@ -129,10 +129,13 @@ def test_merged_stats_are_lerobots_aggregation_of_the_episode_stats(
     want = aggregate_stats(per_episode)
     got = json.loads((out / "meta" / "stats.json").read_text())
     assert set(got) == set(want)
-    for feature, stats in want.items():
-        for stat, value in stats.items():
+    for feature, aggregated in want.items():
+        for stat, value in aggregated.items():
             np.testing.assert_allclose(
-                np.asarray(got[feature][stat]), value, rtol=1e-6, err_msg=f"{feature}/{stat}"
+                np.asarray(got[feature][stat], dtype=np.float64),
+                np.asarray(value, dtype=np.float64),
+                rtol=1e-6,
+                err_msg=f"{feature}/{stat}",
             )
 
 

@@ -161,6 +161,7 @@ stages:
     - tasks/compile/plan.py
     - tasks/compile/rbd.py
     - tasks/compile/reference.py
+    - tasks/compile/shards.py
     - tasks/compile/stage.py
     - tasks/compile/summary.py
     - tasks/compile/targets.py

@@ -83,8 +83,10 @@ def shard_task(
     episodes: list[int],
     origins: dict[str, dict[str, str]] | None = None,
     workers: int = 1,
+    stage_episodes: list[int] | None = None,
 ) -> dict[str, Any]:
-    """One shard's part of a stage: the stage function on ``episodes``, into a part folder."""
+    """One shard's part of a stage: the stage's shard function on ``episodes`` (``stage_episodes``: the
+    whole stage's ``--episodes``), into a part folder."""
     t0 = time.perf_counter()
     p = _prepare(name, inputs, params, out_dir, None, origins)
     target = part_dir(p.out_dir, fingerprint, index)
@@ -94,9 +96,13 @@ def shard_task(
     from flows.artifacts import progress_sink
 
     try:
+        _fault_delay(name, index, tmp)
         with execution(workers=workers, progress=False), progress_sink(f"{name}-shard-{index}"):
-            result: StageResult = p.stage.resolve()(
-                type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins), p.params, tmp
+            result: StageResult = p.stage.resolve_shard()(
+                type(p.inputs)(p.inputs.paths, tuple(episodes), p.inputs.origins),
+                p.params,
+                tmp,
+                stage_episodes,
             )
         publish(tmp, target)
     finally:
@@ -104,6 +110,18 @@ def shard_task(
             shutil.rmtree(tmp, ignore_errors=True)
     record_part(target)
     return {"dir": str(target), "backend": result.backend, "seconds": time.perf_counter() - t0}
+
+
+def _fault_delay(name: str, index: int, tmp: Path) -> None:
+    """``ESPADA_FAULT_SHARD_DELAY=NAME:INDEX:SECONDS`` (the killed-worker tests): shard ``INDEX`` of stage
+    ``NAME`` waits in its staging folder (named with its pid), unless an earlier try of it left one."""
+    stage, _, rest = os.environ.get("ESPADA_FAULT_SHARD_DELAY", "").partition(":")
+    shard, _, seconds = rest.partition(":")
+    if stage != name or shard != str(index):
+        return
+    prefix = tmp.name.rsplit(".", 1)[0]  # .<part name>
+    if not any(p != tmp for p in tmp.parent.glob(f"{prefix}.*")):
+        time.sleep(float(seconds))
 
 
 def shard_task_with_cache(store: Path) -> Any:

@@ -260,15 +260,13 @@ def run_fleet(
     if runner != "stages":
         shutil.rmtree(data, ignore_errors=True)
         run = run_pipeline(dataset, seed, params, data, runner, shards, address)
-        result = {"episodes": episodes, "frames": frames, "cameras": len(CAMERAS), **run}
-        result["cpu_count"] = os.cpu_count()
+        ran: dict[str, Any] = {"episodes": episodes, "frames": frames, "cameras": len(CAMERAS), **run}
+        ran["cpu_count"] = os.cpu_count()
         if check:
             spawn_check = multiprocessing.get_context("spawn")
             with concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn_check) as pool:
-                result["frames_equal_source"] = pool.submit(
-                    check_frames, dataset, data / "06_compile"
-                ).result()
-        return result
+                ran["frames_equal_source"] = pool.submit(check_frames, dataset, data / "06_compile").result()
+        return ran
     common = ["--params", str(params), "--force"]
     stages = {
         "propagate": run_stage_process(

@@ -192,7 +192,7 @@ def full_command(spec: MatrixSpec) -> str:
     """The ``espada evaluate matrix`` command of one matrix part."""
     j = lambda xs: ",".join(map(str, xs))  # noqa: E731
     cmd = (
-        f"espada evaluate matrix --tasks {j(spec.tasks)} --seeds {j(spec.seeds)} --conditions {j(spec.conditions)} "
+        f"espada evaluate matrix --tasks {j(spec.tasks)} --seeds {j(spec.seeds)} --conditions {shlex.quote(j(spec.conditions))} "
         f"--episodes {spec.episodes} --rollouts {spec.rollouts} --max-steps {spec.max_steps or 0} "
         f"--precision {spec.precision}"
     )

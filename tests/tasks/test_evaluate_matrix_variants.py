@@ -321,3 +321,14 @@ def test_matrix_flow_runs_variants_and_rerolls_without_training(tmp_path: Path) 
     shutil.rmtree(seed / "espada")  # a re-rolled variant needs its base: rebuilt first, then the variant
     espada(args, tmp_path)
     assert (seed / "ens" / "policy.pt").read_bytes() == (seed / "espada" / "policy.pt").read_bytes()
+
+
+def test_a_parts_command_without_conditions_keeps_its_empty_value() -> None:
+    """A variants-only part (``--conditions ''``) records a command whose ``--conditions`` is still empty,
+    not swallowing the next option as its value."""
+    from tasks.evaluate.matrix_cells import full_command
+
+    words = shlex.split(full_command(spec_of(CONTACT, conditions=())))
+    assert words[words.index("--conditions") + 1] == ""
+    words = shlex.split(full_command(spec_of(CONTACT)))
+    assert words[words.index("--conditions") + 1] == "original"

@@ -230,7 +230,7 @@ def test_sweep_is_the_contracts_own_beside_each_planned_folder(tmp_path: Path) -
     a folder it had set aside while the cell was gone is put back; published folders and anything
     beside an unplanned name are left alone."""
     from flows.evaluate_matrix import build_nodes, sweep_leftovers
-    from tasks.contract import _tmp_name
+    from tasks.publish import _tmp_name
 
     spec = MatrixSpec(
         tasks=("transfer_cube",), seeds=(0,), conditions=("original", "espada"), frontier_task=None

@@ -10,6 +10,7 @@ stages:
     - tasks/code.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
+    - tasks/dataset/direct_stats.py
     - tasks/dataset/direct_writer.py
     - tasks/dataset/lerobot_v3.py
     - tasks/dataset/writer.py
@@ -167,6 +168,7 @@ stages:
     - tasks/compile/targets.py
     - tasks/contract.py
     - tasks/dataset/__init__.py
+    - tasks/dataset/direct_stats.py
     - tasks/dataset/direct_writer.py
     - tasks/dataset/info.py
     - tasks/dataset/lerobot_v3.py

@@ -24,7 +24,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tasks.dataset import direct_writer
-from tasks.dataset.direct_writer import CHECKED_LEROBOT, StatsFold, episode_stats
+from tasks.dataset.direct_stats import StatsFold, episode_stats
+from tasks.dataset.direct_writer import CHECKED_LEROBOT
 from tasks.dataset.writer import EpisodeWriter
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -37,9 +37,7 @@ MAX_LINES = 600
 DUPLICATE_LINES = 10
 """A copied block is a run of more than this many identical (normalised) lines."""
 SKIP_DIRS = frozenset({".git", ".venv", "data", "site", "__pycache__", ".dvc", "node_modules"})
-WAIVED: dict[str, str] = {
-    "tasks/dataset/direct_writer.py": "issue 27 item 5: being split on another branch",
-}
+WAIVED: dict[str, str] = {}
 """Files over :data:`MAX_LINES` that another change splits; a waiver of a file within the limit (or gone)
 is itself a violation, so each is removed as soon as its split lands."""
 

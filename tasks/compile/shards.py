@@ -76,7 +76,8 @@ from tasks.compile.stage import (
 )
 from tasks.compile.targets import compiled_actions
 from tasks.contract import StageInputs, StageResult
-from tasks.dataset.direct_writer import STATS_BATCH, DirectWriter, episode_stats, lerobot_checked
+from tasks.dataset.direct_stats import episode_stats
+from tasks.dataset.direct_writer import STATS_BATCH, DirectWriter, lerobot_checked
 from tasks.dataset.reader import ACTION, STATE, DatasetError, DatasetReader, gripper_dims
 from tasks.errors import EspadaError
 from tasks.params import Params

@@ -172,8 +172,13 @@ def test_lineage_walks_back_to_the_sample_and_verifies(project_a: tuple[Path, di
         "gripper": params.gripper.model_dump(mode="json"),
     }
     assert prop["code"] and prop["run"]["git_commit"] and prop["run"]["host"]
-    assert {i["name"] for i in prop["inputs"]} == {"dataset", "seed_labels"}
-    assert {i["path"] for i in prop["inputs"]} == {"data/01_sample", "data/04_seed_labels"}
+    # relations: optional, read for boundary_events: [relation] (its r_t crossings)
+    assert {i["name"] for i in prop["inputs"]} == {"dataset", "seed_labels", "relations"}
+    assert {i["path"] for i in prop["inputs"]} == {
+        "data/01_sample",
+        "data/04_seed_labels",
+        "data/03_relations",
+    }
     assert all(o["sha256"] for n in chain for o in n["outputs"])
     assert "verified" in run_cli("lineage", "data/06_compile", "--verify", cwd=root).stderr
 

@@ -186,3 +186,37 @@ def espada_stage(stage: str, **options: object) -> Any:
     for key, value in options.items():
         args += [f"--{key.replace('_', '-')}", str(value)]
     return CliRunner().invoke(app, args)
+
+
+def make_noise_video_dataset(
+    root: Path, repo_id: str, lengths: Sequence[int], seed: int, camera: str = "observation.images.top"
+) -> tuple[Path, Path]:
+    """A v3.0 dataset written by stock lerobot whose camera frames are noise (every frame differs), all
+    episodes in one MP4, with frame labels precision on frames 6-12: ``(root/raw, root/labels)``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from tasks.schemas import write_table
+
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        camera: {"dtype": "video", "shape": (32, 48, 3), "names": ["height", "width", "channels"]},
+    }
+    ds = LeRobotDataset.create(repo_id, fps=50, features=features, root=root / "raw", use_videos=True)
+    rng = np.random.default_rng(seed)
+    for n in lengths:
+        for t in range(n):
+            ds.add_frame(
+                {
+                    "observation.state": np.array([t, 0], np.float32),
+                    "action": np.array([t + 1, 0], np.float32),
+                    camera: rng.integers(0, 256, (32, 48, 3), dtype=np.uint8),
+                    "task": "video task",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    write_table(
+        frame_labels(list(lengths), (6, 12)), root / "labels" / "frame_labels.parquet", "frame_labels"
+    )
+    return root / "raw", root / "labels"

@@ -38,6 +38,15 @@ CHROMIUM_FLAGS = (
     "--disable-sync",
     "--window-size=1500,950",
 )
+G1_EPISODE_1_SEGMENTS = [
+    (0, 145, "casual"),
+    (145, 192, "precision"),
+    (192, 245, "casual"),
+    (245, 330, "precision"),
+    (330, 393, "casual"),
+]
+"""A person's seed labels of G1 episode 1 (start, end, label), as the studio saves them."""
+
 G1_ENTITIES = [
     {"name": "left_hand", "prompt": "left robot hand", "role": "gripper"},
     {"name": "right_hand", "prompt": "right robot hand", "role": "gripper"},

@@ -27,6 +27,7 @@ from tasks.tracks.keyframes import load_keyframes
 from tasks.video import sample_frames
 from tests.flows.studio_support import (
     G1_ENTITIES,
+    G1_EPISODE_1_SEGMENTS,
     copy_dataset,
     g1_source,
     write_project,
@@ -34,13 +35,7 @@ from tests.flows.studio_support import (
     write_synthetic_labels,
 )
 
-EP1 = [
-    (0, 145, "casual"),
-    (145, 192, "precision"),
-    (192, 245, "casual"),
-    (245, 330, "precision"),
-    (330, 393, "casual"),
-]
+EP1 = G1_EPISODE_1_SEGMENTS
 EP2 = [(0, 60, "casual"), (60, 100, "precision"), (100, 343, "casual")]
 
 

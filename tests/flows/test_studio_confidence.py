@@ -30,6 +30,7 @@ from tasks.propagate.seeds import read_seed_labels
 from tests.flows.studio_support import (
     CHROMEDRIVER,
     CHROMIUM,
+    G1_EPISODE_1_SEGMENTS,
     HAND_LABELS,
     chromium,
     copy_dataset,
@@ -41,13 +42,7 @@ from tests.flows.studio_support import (
     write_project,
 )
 
-HAND_1 = [
-    (0, 145, "casual"),
-    (145, 192, "precision"),
-    (192, 245, "casual"),
-    (245, 330, "precision"),
-    (330, 393, "casual"),
-]
+HAND_1 = G1_EPISODE_1_SEGMENTS
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ from tasks.contract import StageInputs, StageResult, prepare, run_prepared
 from tasks.dataset.reader import DatasetReader
 from tasks.params import CompileParams, Params
 from tasks.schemas import write_table
-from tests.factories import frame_labels, make_v3_dataset, params_with, run
+from tests.factories import frame_labels, make_noise_video_dataset, make_v3_dataset, params_with, run
 
 HAND_LABELS = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_hand_labels.csv"
 
@@ -174,32 +174,9 @@ def test_replicas_only_compile_shards(many: tuple[Path, Path, list[int]], tmp_pa
 @pytest.fixture(scope="module")
 def v3_video(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A v3.0 dataset of 4 episodes sharing one MP4 camera file, and labels."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    cam = "observation.images.top"
-    root = tmp_path_factory.mktemp("v3shards")
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
-        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
-        cam: {"dtype": "video", "shape": (32, 48, 3), "names": ["height", "width", "channels"]},
-    }
-    ds = LeRobotDataset.create("test/v3shards", fps=50, features=features, root=root / "raw", use_videos=True)
-    rng = np.random.default_rng(1)
-    lengths = [24, 18, 30, 21]
-    for n in lengths:
-        for t in range(n):
-            ds.add_frame(
-                {
-                    "observation.state": np.array([t, 0], np.float32),
-                    "action": np.array([t + 1, 0], np.float32),
-                    cam: rng.integers(0, 256, (32, 48, 3), dtype=np.uint8),
-                    "task": "video task",
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
-    write_table(frame_labels(lengths, (6, 12)), root / "labels" / "frame_labels.parquet", "frame_labels")
-    return root / "raw", root / "labels"
+    return make_noise_video_dataset(
+        tmp_path_factory.mktemp("v3shards"), "test/v3shards", [24, 18, 30, 21], seed=1
+    )
 
 
 def test_reference_videos_compile_sharded_byte_identical(v3_video: tuple[Path, Path], tmp_path: Path) -> None:

@@ -25,9 +25,9 @@ import pytest
 from tasks.compile.stage import COMPILE_JSON, REPLICAS_FILE, MissingCameraWarning
 from tasks.dataset.reader import DatasetReader
 from tasks.params import CompileParams
-from tasks.schemas import read_table, write_table
+from tasks.schemas import read_table
 from tasks.video import sample_frames
-from tests.factories import TINY_ACT_TRAIN, frame_labels, params_with, run
+from tests.factories import TINY_ACT_TRAIN, make_noise_video_dataset, params_with, run
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -49,30 +49,9 @@ def _load(root: Path, **kwargs: Any) -> LeRobotDataset:
 @pytest.fixture(scope="module")
 def v3(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A v3.0 dataset (both episodes in one MP4) whose frames differ from one another (noise)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = tmp_path_factory.mktemp("v3")
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
-        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
-        CAM: {"dtype": "video", "shape": (32, 48, 3), "names": ["height", "width", "channels"]},
-    }
-    ds = LeRobotDataset.create("test/v3video", fps=50, features=features, root=root / "raw", use_videos=True)
-    rng = np.random.default_rng(0)
-    for n in LENGTHS:
-        for t in range(n):
-            ds.add_frame(
-                {
-                    "observation.state": np.array([t, 0], np.float32),
-                    "action": np.array([t + 1, 0], np.float32),
-                    CAM: rng.integers(0, 256, (32, 48, 3), dtype=np.uint8),
-                    "task": "video task",
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
-    write_table(frame_labels(LENGTHS, (6, 12)), root / "labels" / "frame_labels.parquet", "frame_labels")
-    return root / "raw", root / "labels"
+    return make_noise_video_dataset(
+        tmp_path_factory.mktemp("v3"), "test/v3video", LENGTHS, seed=0, camera=CAM
+    )
 
 
 @pytest.fixture(scope="module")

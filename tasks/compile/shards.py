@@ -74,6 +74,7 @@ from tasks.compile.stage import (
     select_episodes,
     write_splits,
 )
+from tasks.compile.summary import stage_metrics
 from tasks.compile.targets import compiled_actions
 from tasks.contract import StageInputs, StageResult
 from tasks.dataset.direct_stats import episode_stats
@@ -523,11 +524,7 @@ def merge_parts(parts: Sequence[Path], params: Params, out_dir: Path, backend: d
     return StageResult(
         outputs=outputs,
         backend=dict(backend) or _backend(params, bool(cameras)),
-        metrics={
-            key: summary[key]
-            for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
-        }
-        | {"chunk_horizon": summary["chunk_horizon"]["recommended"]},
+        metrics=stage_metrics(summary),
         timings={
             "merge_seconds": {key: round(v, 3) for key, v in seconds.items()},
             "total": round(time.perf_counter() - t_start, 3),

@@ -48,7 +48,7 @@ from tasks.compile.contact import CONTACT, contact_codes, oracle_tool_points
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.plan import CompiledReplica, _Tally, person_codes, plan_episode, replica_rows
 from tasks.compile.reference import ReferencePlan, attach_reference_videos, plan_reference_videos
-from tasks.compile.summary import GEOMETRY, _summary, write_splits
+from tasks.compile.summary import GEOMETRY, _summary, stage_metrics, write_splits
 from tasks.compile.targets import compiled_actions
 from tasks.contract import StageInputs, StageResult
 from tasks.dataset.reader import (
@@ -415,11 +415,7 @@ def _finish(
             "video": cp.video if setup.cameras else None,
             "vcodec": cp.vcodec if setup.reencoded else None,
         },
-        metrics={
-            key: summary[key]
-            for key in ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
-        }
-        | {"chunk_horizon": summary["chunk_horizon"]["recommended"]},
+        metrics=stage_metrics(summary),
         timings={
             "seconds": {key: round(v, 3) for key, v in seconds.items()},
             "videos": videos,

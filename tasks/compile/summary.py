@@ -106,3 +106,9 @@ def _summary(
         "val_source_episodes": split["val_source_episodes"] if split else [],
         "lerobot_train": {"flags": flags},
     }
+
+
+def stage_metrics(summary: dict[str, Any]) -> dict[str, Any]:
+    """The compile stage's manifest metrics from its ``compile.json`` summary (sharded or not)."""
+    keys = ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
+    return {key: summary[key] for key in keys} | {"chunk_horizon": summary["chunk_horizon"]["recommended"]}

@@ -21,6 +21,18 @@ from tasks.params import EvaluateParams, Params
 STAGE = "evaluate_policy"
 
 
+TRAIN_COLUMNS = (
+    "chunk_size",
+    "n_action_steps",
+    "train_episodes",
+    "train_frames",
+    "train_steps",
+    "train_seconds",
+    "final_loss",
+)
+"""What each results row carries from its policy's training record."""
+
+
 def write_results(
     out_dir: Path, task: str, results: list[dict[str, Any]], dataset: Path, params: Params, started: float
 ) -> dict[str, Any]:
@@ -31,20 +43,7 @@ def write_results(
     tinfo = {(t["policy"], t["condition"]): t for t in trains}
     for row in rows:
         t = tinfo[(row["policy"], row["condition"])]
-        row.update(
-            {
-                k: t[k]
-                for k in (
-                    "chunk_size",
-                    "n_action_steps",
-                    "train_episodes",
-                    "train_frames",
-                    "train_steps",
-                    "train_seconds",
-                    "final_loss",
-                )
-            }
-        )
+        row.update({k: t[k] for k in TRAIN_COLUMNS})
     cols = [
         "policy",
         "condition",
@@ -54,13 +53,7 @@ def write_results(
         "mean_length",
         "speedup",
         "throughput",
-        "chunk_size",
-        "n_action_steps",
-        "train_episodes",
-        "train_frames",
-        "train_steps",
-        "train_seconds",
-        "final_loss",
+        *TRAIN_COLUMNS,
     ]
     _write_csv(out_dir / "results.csv", rows, cols)
     _write_csv(out_dir / "rollouts.csv", records, list(records[0]))

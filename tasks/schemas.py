@@ -11,16 +11,19 @@ Frame ranges are half-open ``[start, end)`` in the episode's own ``frame_index``
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from tasks.atomic import atomic_path
 from tasks.errors import EspadaError
+
+if TYPE_CHECKING:  # polars is imported where a frame is made: a stage that never makes one starts faster
+    import polars as pl
 
 LABELS = ("casual", "precision")
 """Segment labels, in the order used for integer codes (0 = casual, 1 = precision)."""
@@ -181,7 +184,8 @@ _CHECKS: dict[str, list[tuple[str, Any]]] = {}
 
 
 def _as_arrow(data: pa.Table | pl.DataFrame | Mapping[str, Any], schema: pa.Schema, where: str) -> pa.Table:
-    if isinstance(data, pl.DataFrame):
+    polars = sys.modules.get("polars")  # a polars DataFrame exists only once polars is imported
+    if polars is not None and isinstance(data, polars.DataFrame):
         table = data.to_arrow()
     elif isinstance(data, pa.Table):
         table = data
@@ -290,6 +294,8 @@ def read_table(path: Path, schema: str, columns: Iterable[str] | None = None) ->
 
 def read_frame(path: Path, schema: str) -> pl.DataFrame:
     """:func:`read_table` as a polars DataFrame."""
+    import polars as pl
+
     df = pl.from_arrow(read_table(path, schema))
     assert isinstance(df, pl.DataFrame)
     return df

@@ -129,7 +129,7 @@ class DirectWriter:
             CODEBASE_VERSION,
             DEFAULT_FEATURES,
             create_empty_dataset_info,
-            hf_features,
+            hf_arrow_schema,
             validate_feature_names,
         )
 
@@ -151,9 +151,8 @@ class DirectWriter:
             data_files_size_in_mb,
             None,
         )
-        hf = hf_features(all_features)
-        self.schema = hf.arrow_schema
-        self.hf_keys = list(hf)
+        self.schema = hf_arrow_schema(all_features)
+        self.hf_keys = list(self.schema.names)
         self.tasks: Any = None  # pandas DataFrame of task_index by task, as lerobot keeps it
         self._task_index: dict[str, int] = {}
         self._fold = StatsFold()

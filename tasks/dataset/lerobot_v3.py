@@ -7,8 +7,8 @@ info.json template, chunk/file numbering and the statistics aggregation. Those a
 from lerobot 0.4.4 (Apache-2.0, the version :data:`tasks.dataset.direct_writer.CHECKED_LEROBOT`
 names), each one the same code on the same numpy calls, so outputs stay byte-identical;
 ``tests/tasks/test_lerobot_v3.py`` compares every one of them with lerobot's own and fails when a
-lerobot upgrade changes one. ``datasets`` (Hugging Face's, no torch) is imported only by
-:func:`hf_features`.
+lerobot upgrade changes one. Neither ``datasets`` (Hugging Face's) nor pandas is imported here:
+:func:`hf_arrow_schema` is the Arrow schema ``datasets`` would build.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pyarrow as pa
 
 if TYPE_CHECKING:
-    import datasets
     import pandas
 
 CODEBASE_VERSION = "v3.0"
@@ -90,21 +90,33 @@ def create_empty_dataset_info(
     }
 
 
-def hf_features(features: Mapping[str, Mapping[str, Any]]) -> datasets.Features:
-    """``get_hf_features_from_features`` for the numeric features the direct writer handles (1-D
-    vectors and scalars); anything else is lerobot's writer's job."""
-    import datasets
-
-    out: dict[str, Any] = {}
+def hf_arrow_schema(features: Mapping[str, Mapping[str, Any]]) -> pa.Schema:
+    """``get_hf_features_from_features(features).arrow_schema`` for the numeric features the direct
+    writer handles (1-D vectors and scalars), built without importing ``datasets`` (a second and more
+    of a stage process's start): each scalar a ``Value``, each vector a fixed-length ``List`` of one,
+    and the ``huggingface`` schema metadata ``datasets`` writes, key for key. Anything else is
+    lerobot's writer's job."""
+    fields, described = [], {}
     for key, ft in features.items():
         shape = tuple(ft["shape"])
         if ft["dtype"] in ("video", "image") or len(shape) != 1:
             raise ValueError(f"feature {key!r} ({ft['dtype']}, shape {shape}) is not a numeric 1-D feature")
+        dtype = _HF_DTYPE_ALIASES.get(ft["dtype"], ft["dtype"])
+        value = {"dtype": dtype, "_type": "Value"}
+        arrow = getattr(pa, dtype, None) or getattr(pa, dtype + "_", None)
+        if arrow is None:
+            raise ValueError(f"feature {key!r}: dtype {dtype!r} is not an Arrow type")
         if shape == (1,):
-            out[key] = datasets.Value(dtype=ft["dtype"])
+            fields.append(pa.field(key, arrow()))
+            described[key] = value
         else:
-            out[key] = datasets.Sequence(length=shape[0], feature=datasets.Value(dtype=ft["dtype"]))
-    return datasets.Features(out)
+            fields.append(pa.field(key, pa.list_(arrow(), int(shape[0]))))
+            described[key] = {"feature": value, "length": int(shape[0]), "_type": "List"}
+    return pa.schema(fields).with_metadata({"huggingface": json.dumps({"info": {"features": described}})})
+
+
+_HF_DTYPE_ALIASES = {"double": "float64", "float": "float32"}
+"""``datasets.Value``'s own renaming of these dtypes."""
 
 
 def _flatten(d: Mapping[str, Any], parent_key: str = "", sep: str = "/") -> dict[str, Any]:

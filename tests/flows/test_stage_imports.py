@@ -15,6 +15,9 @@ import pytest
 from tests.flows.conftest import ESPADA, project_env
 
 HEAVY = {"torch", "torchvision", "transformers"}
+REFERENCE_COMPILE_HEAVY = HEAVY | {"datasets", "huggingface_hub", "polars"}
+"""What a compile by reference does without as well: Hugging Face ``datasets`` (and ``huggingface_hub``,
+which it imports) cost a second of its start for one Arrow schema; polars is for frames it never makes."""
 
 
 def imported_packages(stderr: str) -> set[str]:
@@ -78,4 +81,4 @@ def test_seed_labels_propagate_and_reference_compile_processes_import_no_torch(
         cwd=tmp_path,
     )
     assert (out / "meta" / "info.json").is_file() and (out / "data").is_dir()
-    assert "tasks" in imported and not HEAVY & imported, sorted(HEAVY & imported)
+    assert "tasks" in imported and not REFERENCE_COMPILE_HEAVY & imported, sorted(REFERENCE_COMPILE_HEAVY & imported)

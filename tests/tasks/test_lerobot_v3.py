@@ -54,12 +54,20 @@ def test_info_template_and_features() -> None:
         assert ours.create_empty_dataset_info("v3.0", *args) == lr_utils.create_empty_dataset_info(
             "v3.0", *args
         )
-    mine, theirs = ours.hf_features(features), lr_utils.get_hf_features_from_features(features)
-    assert mine == theirs and mine.arrow_schema == theirs.arrow_schema and list(mine) == list(theirs)
+    for dtype in ("float32", "float64", "int64", "int32", "bool", "float", "double"):
+        some = features | {"extra": {"dtype": dtype, "shape": (2,), "names": None}}
+        some |= {"extra_scalar": {"dtype": dtype, "shape": (1,), "names": None}}
+        mine, theirs = ours.hf_arrow_schema(some), lr_utils.get_hf_features_from_features(some).arrow_schema
+        # the schema's metadata too: it is written into every data file
+        assert mine.equals(theirs, check_metadata=True), dtype
+        assert json.loads(mine.metadata[b"huggingface"]) == json.loads(theirs.metadata[b"huggingface"])
+        assert mine.metadata == theirs.metadata and mine.names == list(some)
     with pytest.raises(ValueError, match="Feature names should not contain '/'"):
         ours.validate_feature_names({"a/b": {}})
     with pytest.raises(ValueError, match=r"observation\.images\.top"):
-        ours.hf_features({"observation.images.top": {"dtype": "video", "shape": (4, 4, 3)}})
+        ours.hf_arrow_schema({"observation.images.top": {"dtype": "video", "shape": (4, 4, 3)}})
+    with pytest.raises(ValueError, match=r"feature 'extra': dtype 'int3' is not an Arrow type"):
+        ours.hf_arrow_schema({"extra": {"dtype": "int3", "shape": (1,)}})
 
 
 def random_stats(rng: np.random.Generator, keys: list[str]) -> dict[str, dict[str, np.ndarray]]:

@@ -73,7 +73,9 @@ def timed(cmd: list[str], cwd: Path, env: dict[str, str]) -> dict[str, Any]:
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
     if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"{' '.join(cmd)} exited {os.waitstatus_to_exitcode(status)}\n{err.decode()[-3000:]}")
+        raise SystemExit(
+            f"{' '.join(cmd)} exited {os.waitstatus_to_exitcode(status)}\n{err.decode()[-3000:]}"
+        )
     return {
         "wall_s": round(wall, 3),
         "cpu_s": round(usage.ru_utime + usage.ru_stime, 3),
@@ -133,7 +135,16 @@ def prepare(work: Path, episodes: int, frames: int) -> tuple[list[str], dict[str
     # the bytecode cache as a user's install has it (a shell may set PYTHONDONTWRITEBYTECODE)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     common = ["--dataset", str(dataset), "--params", str(params), "--force"]
-    propagate = [espada, "stage", "propagate", *common, "--seed-labels", str(seed), "--out", str(data / "05_propagate")]
+    propagate = [
+        espada,
+        "stage",
+        "propagate",
+        *common,
+        "--seed-labels",
+        str(seed),
+        "--out",
+        str(data / "05_propagate"),
+    ]
     timed(propagate, work, env)
     compile_cmd = [espada, "stage", "compile", *common, "--labels", str(data / "05_propagate")]
     return [*compile_cmd, "--out", str(data / "06_compile")], env
@@ -183,7 +194,9 @@ def main() -> None:
     if args.runs < 1:
         ap.error("--runs must be at least 1")
     work = args.out or Path(tempfile.mkdtemp(prefix="espada-compile-startup-"))
-    print(f"compile start-up: N={args.episodes} x T={args.frames}, load {load_average()} -> {work}", flush=True)
+    print(
+        f"compile start-up: N={args.episodes} x T={args.frames}, load {load_average()} -> {work}", flush=True
+    )
     result = run(args.episodes, args.frames, args.runs, work)
     print(json.dumps({k: v for k, v in result.items() if k != "compile_runs"}, indent=2), flush=True)
     args.results.mkdir(parents=True, exist_ok=True)

@@ -23,8 +23,6 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -82,6 +80,9 @@ def pid_alive(pid: int) -> bool:
 
 def answers(url: str, timeout: float = 2.0) -> bool:
     """Whether the Prefect API at ``url`` (``http://host:port/api``) answers its health check."""
+    import urllib.error
+    import urllib.request  # http.client, ssl, email: not for every espada command's start
+
     try:
         with urllib.request.urlopen(f"{url}/health", timeout=timeout) as response:
             return bool(response.status == 200)

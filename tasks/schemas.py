@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -190,7 +190,7 @@ def _as_arrow(data: pa.Table | pl.DataFrame | Mapping[str, Any], schema: pa.Sche
     elif isinstance(data, pa.Table):
         table = data
     else:
-        table = pa.table(dict(data))
+        table = pa.table(dict(cast("Mapping[str, Any]", data)))
     return conform(table, schema, where)
 
 

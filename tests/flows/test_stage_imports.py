@@ -81,4 +81,5 @@ def test_seed_labels_propagate_and_reference_compile_processes_import_no_torch(
         cwd=tmp_path,
     )
     assert (out / "meta" / "info.json").is_file() and (out / "data").is_dir()
-    assert "tasks" in imported and not REFERENCE_COMPILE_HEAVY & imported, sorted(REFERENCE_COMPILE_HEAVY & imported)
+    unexpected = REFERENCE_COMPILE_HEAVY & imported
+    assert "tasks" in imported and not unexpected, sorted(unexpected)

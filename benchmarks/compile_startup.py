@@ -94,15 +94,10 @@ def medians(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def imports(cmd: list[str], cwd: Path, env: dict[str, str]) -> dict[str, Any]:
-    """The process under ``-X importtime``: which :data:`HEAVY` packages it imported, the slowest top-level imports."""
-    proc = subprocess.run(
-        [sys.executable, "-X", "importtime", *cmd], cwd=cwd, env=env, capture_output=True, text=True
-    )
-    if proc.returncode != 0:
-        raise SystemExit(f"-X importtime {' '.join(cmd)} exited {proc.returncode}\n{proc.stderr[-3000:]}")
+def parse_importtime(stderr: str) -> dict[str, Any]:
+    """``-X importtime`` output: which :data:`HEAVY` packages were imported, the slowest top-level imports."""
     names, top = set(), []
-    for line in proc.stderr.splitlines():
+    for line in stderr.splitlines():
         if not line.startswith("import time:") or "|" not in line or "self [us]" in line:
             continue
         _, cumulative, name = line.split(":", 1)[1].split("|")
@@ -113,6 +108,16 @@ def imports(cmd: list[str], cwd: Path, env: dict[str, str]) -> dict[str, Any]:
         "heavy_imported": [h for h in HEAVY if h in names],
         "slowest_top_level_s": {n: round(s, 3) for s, n in sorted(top, reverse=True)[:8]},
     }
+
+
+def imports(cmd: list[str], cwd: Path, env: dict[str, str]) -> dict[str, Any]:
+    """The process once more under ``-X importtime``: :func:`parse_importtime` of what it imported."""
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", *cmd], cwd=cwd, env=env, capture_output=True, text=True
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"-X importtime {' '.join(cmd)} exited {proc.returncode}\n{proc.stderr[-3000:]}")
+    return parse_importtime(proc.stderr)
 
 
 def prepare(work: Path, episodes: int, frames: int) -> tuple[list[str], dict[str, str]]:

@@ -14,8 +14,9 @@ writing of the state/action part of the dataset (with the rows' source timestamp
 
 1. the ``meta/episodes`` columns ``videos/<cam>/{chunk_index,file_index,from_timestamp,to_timestamp}``
    and the per-episode ``stats/<cam>/*`` (the source episode's, with the replica's frame count) are
-   written with the episode rows by the direct writer (:meth:`ReferencePlan.episode_columns`), or
-   appended to the files afterwards when lerobot's writer wrote them;
+   written with the episode rows by the direct writer, as each episode is written
+   (:class:`ReferencePlanner`: nothing per compiled episode is held), or appended to the files
+   afterwards when lerobot's writer wrote them;
 2. :func:`attach_reference_videos` puts every source video file a compiled episode uses at
    ``videos/<cam>/chunk-XXX/file-YYY.mp4`` as an independent file (a copy-on-write reflink where the
    file system has one, else a copy; never a hard link or a symlink, so no write to the compiled
@@ -113,16 +114,6 @@ def source_camera_stats(reader: DatasetReader, camera: str) -> dict[int, dict[st
     return out
 
 
-def _file_slots(refs: Sequence[VideoRef], chunks_size: int) -> dict[Path, tuple[int, int]]:
-    """(chunk_index, file_index) of each distinct source video file, in first-use order."""
-    slots: dict[Path, tuple[int, int]] = {}
-    for ref in refs:
-        if ref.path not in slots:
-            k = len(slots)
-            slots[ref.path] = (k // chunks_size, k % chunks_size)
-    return slots
-
-
 @dataclass(frozen=True)
 class ReferencePlan:
     """What :func:`attach_reference_videos` adds to a compiled dataset, computed before it is written."""
@@ -147,6 +138,109 @@ class ReferencePlan:
         return out
 
 
+class ReferencePlanner:
+    """:func:`plan_reference_videos` one compiled episode at a time, in order, so that a writer can put
+    each episode's ``meta/episodes`` columns in its row as it writes it (nothing per episode is held
+    but its source episode and frame count): :meth:`add` per compiled episode, then :meth:`plan`.
+
+    A camera's per-episode statistics are written when every one of ``candidates`` (the source
+    episodes that may be compiled; default: those added) has them in the source dataset."""
+
+    def __init__(
+        self,
+        reader: DatasetReader,
+        cameras: Sequence[str],
+        chunks_size: int = 1000,
+        candidates: Sequence[int] | None = None,
+    ) -> None:
+        src_info = json.loads((reader.root / "meta" / "info.json").read_text())
+        self.reader = reader
+        self.cameras = list(cameras)
+        self.chunks_size = chunks_size
+        self._fps = float(reader.info.fps)
+        self.links: dict[str, dict[Path, tuple[int, int]]] = {cam: {} for cam in cameras}
+        self.features: dict[str, dict[str, Any]] = {}
+        self._per_source: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+        for cam in cameras:
+            self._per_source[cam] = source_camera_stats(reader, cam)
+            feature = dict(src_info["features"][cam])
+            self.features[cam] = {
+                "dtype": "video",
+                "shape": list(feature["shape"]),
+                "names": feature.get("names") or ["height", "width", "channels"],
+                "info": feature.get("info") or {"video.fps": reader.info.fps},
+            }
+        self._candidates = None if candidates is None else list(candidates)
+        self.sources: list[int] = []
+        self.lengths: list[int] = []
+
+    def _with_stats(self, sources: Sequence[int]) -> list[str]:
+        eps = self._candidates if self._candidates is not None else sources
+        return [cam for cam in self.cameras if all(ep in self._per_source[cam] for ep in eps)]
+
+    def _slot(self, cam: str, ref: VideoRef) -> tuple[int, int]:
+        slots = self.links[cam]
+        if ref.path not in slots:  # (chunk_index, file_index) of each source file, in first-use order
+            k = len(slots)
+            slots[ref.path] = (k // self.chunks_size, k % self.chunks_size)
+        return slots[ref.path]
+
+    def add(self, source: int, length: int, columns: bool = True) -> dict[str, Any]:
+        """The next compiled episode (from source episode ``source``, ``length`` frames): its
+        ``meta/episodes`` columns, in :meth:`ReferencePlan.episode_columns`' order and types (with
+        ``columns=False``, only its links are planned; nothing is returned)."""
+        self.sources.append(source)
+        self.lengths.append(length)
+        out: dict[str, Any] = {}
+        for cam in self.cameras:
+            ref = self.reader.video(source, cam)
+            chunk, file = self._slot(cam, ref)
+            if not columns:
+                continue
+            start = float(ref.from_timestamp or 0.0)
+            out[f"videos/{cam}/chunk_index"] = chunk
+            out[f"videos/{cam}/file_index"] = file
+            out[f"videos/{cam}/from_timestamp"] = start
+            out[f"videos/{cam}/to_timestamp"] = (
+                float(ref.to_timestamp)
+                if ref.to_timestamp is not None
+                else start + self.reader.episode(source).length / self._fps
+            )
+        if columns and self._candidates is not None:  # else the statistics are known only at the end
+            for cam in self._with_stats(()):
+                row = self._stats_row(cam, source, length)
+                for key in STAT_KEYS:
+                    if key in row:
+                        out[f"stats/{cam}/{key}"] = row[key].tolist()
+        return out
+
+    def _stats_row(self, cam: str, source: int, length: int) -> dict[str, np.ndarray]:
+        return {**self._per_source[cam][source], "count": np.asarray([length], dtype=np.float64)}
+
+    def plan(self, columns: bool = True) -> ReferencePlan:
+        """The plan of the episodes added (their ``videos/*`` columns too, unless ``columns`` is false:
+        a writer that took them from :meth:`add` needs only the links, features and statistics)."""
+        cols: dict[str, list[Any]] = {}
+        if columns:
+            for cam in self.cameras:
+                refs = [self.reader.video(ep, cam) for ep in self.sources]
+                slots = self.links[cam]
+                cols[f"videos/{cam}/chunk_index"] = [slots[r.path][0] for r in refs]
+                cols[f"videos/{cam}/file_index"] = [slots[r.path][1] for r in refs]
+                cols[f"videos/{cam}/from_timestamp"] = [float(r.from_timestamp or 0.0) for r in refs]
+                cols[f"videos/{cam}/to_timestamp"] = [
+                    float(r.to_timestamp)
+                    if r.to_timestamp is not None
+                    else float(r.from_timestamp or 0.0) + self.reader.episode(ep).length / self._fps
+                    for r, ep in zip(refs, self.sources, strict=True)
+                ]
+        stats_rows = {
+            cam: [self._stats_row(cam, ep, n) for ep, n in zip(self.sources, self.lengths, strict=True)]
+            for cam in self._with_stats(self.sources)
+        }
+        return ReferencePlan(self.links, self.features, cols, stats_rows)
+
+
 def plan_reference_videos(
     reader: DatasetReader,
     cameras: Sequence[str],
@@ -156,38 +250,10 @@ def plan_reference_videos(
 ) -> ReferencePlan:
     """The links, camera features and episode columns that point compiled episode ``i`` (from source
     episode ``sources[i]``, ``lengths[i]`` frames) at its source video (see the module docstring)."""
-    src_info = json.loads((reader.root / "meta" / "info.json").read_text())
-    fps = float(reader.info.fps)
-    links: dict[str, dict[Path, tuple[int, int]]] = {}
-    features: dict[str, dict[str, Any]] = {}
-    columns: dict[str, list[Any]] = {}
-    stats_rows: dict[str, list[dict[str, np.ndarray]]] = {}
-    for cam in cameras:
-        refs = [reader.video(ep, cam) for ep in sources]
-        slots = links[cam] = _file_slots(refs, chunks_size)
-        columns[f"videos/{cam}/chunk_index"] = [slots[r.path][0] for r in refs]
-        columns[f"videos/{cam}/file_index"] = [slots[r.path][1] for r in refs]
-        columns[f"videos/{cam}/from_timestamp"] = [float(r.from_timestamp or 0.0) for r in refs]
-        columns[f"videos/{cam}/to_timestamp"] = [
-            float(r.to_timestamp)
-            if r.to_timestamp is not None
-            else float(r.from_timestamp or 0.0) + reader.episode(ep).length / fps
-            for r, ep in zip(refs, sources, strict=True)
-        ]
-        per_source = source_camera_stats(reader, cam)
-        if all(ep in per_source for ep in sources):
-            stats_rows[cam] = [
-                {**per_source[ep], "count": np.asarray([n], dtype=np.float64)}
-                for ep, n in zip(sources, lengths, strict=True)
-            ]
-        feature = dict(src_info["features"][cam])
-        features[cam] = {
-            "dtype": "video",
-            "shape": list(feature["shape"]),
-            "names": feature.get("names") or ["height", "width", "channels"],
-            "info": feature.get("info") or {"video.fps": reader.info.fps},
-        }
-    return ReferencePlan(links, features, columns, stats_rows)
+    planner = ReferencePlanner(reader, cameras, chunks_size)
+    for ep, n in zip(sources, lengths, strict=True):
+        planner.add(ep, n, columns=False)
+    return planner.plan()
 
 
 def attach_reference_videos(

@@ -56,7 +56,7 @@ import pyarrow.parquet as pq
 
 from tasks.compile.contact import CONTACT, contact_codes, oracle_tool_points
 from tasks.compile.labels import LabelsError, load_frame_codes
-from tasks.compile.reference import ReferencePlan, attach_reference_videos, plan_reference_videos
+from tasks.compile.reference import ReferencePlan, ReferencePlanner, attach_reference_videos
 from tasks.compile.stage import (
     COMPILE_JSON,
     ENV_STATE,
@@ -365,19 +365,19 @@ class MergeWriter(DirectWriter):
         columns: Mapping[str, np.ndarray],
         timestamps: np.ndarray | None,
         stats: Mapping[str, Any],
+        extra: Mapping[str, Any] | None = None,
     ) -> None:
         self._known.append(stats)
-        self.write_episode(task, columns, timestamps)
+        self.write_episode(task, columns, timestamps, extra)
 
-    def _compute_stats(self) -> None:
+    def _pending_stats(self) -> list[dict[str, dict[str, np.ndarray]]]:
         fresh = episode_stats([{k: b[k] for k in RENUMBERED} for b in self._pending])
-        for known, new in zip(self._known, fresh, strict=True):
-            stats = {k: new[k] if k in new else known[k] for k in self.features}
-            self._episode_stats.append(stats)
-            self._fold.add(stats)
-        self._pending.clear()
+        out = [
+            {k: new[k] if k in new else known[k] for k in self.features}
+            for known, new in zip(self._known, fresh, strict=True)
+        ]
         self._known.clear()
-        self._pending_frames = 0
+        return out
 
 
 def _episode_columns(table: pa.Table, features: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -395,8 +395,10 @@ def _feed(
     features: Mapping[str, Any],
     reference: bool,
     bar: Any,
+    planner: ReferencePlanner | None,
 ) -> None:
-    """A shard's compiled episodes, in order, into the merged dataset."""
+    """A shard's compiled episodes, in order, into the merged dataset (each ``meta/episodes`` row with
+    its video columns from ``planner``, when given)."""
     stats = read_episode_stats(part / STATS_FILE)
     pf = pq.ParquetFile(part / FRAMES_FILE)
     if pf.num_row_groups != len(doc["compiled"]) or len(stats) != len(doc["compiled"]):
@@ -404,12 +406,13 @@ def _feed(
             f"{part}: {pf.num_row_groups} episodes in {FRAMES_FILE}, {len(stats)} in {STATS_FILE}, "
             f"{len(doc['compiled'])} in {SHARD_JSON}; run the stage again"
         )
-    for i, (_source, n, task) in enumerate(doc["compiled"]):
+    for i, (source, n, task) in enumerate(doc["compiled"]):
         table = pf.read_row_group(i)
         if table.num_rows != n:
             raise ShardError(f"{part}/{FRAMES_FILE}: episode {i} has {table.num_rows} rows, not {n}")
         ts = table.column(TIMESTAMP).to_numpy() if reference else None
-        writer.write_known(task, _episode_columns(table, features), ts, stats[i])
+        extra = None if planner is None else planner.add(int(source), int(n))
+        writer.write_known(task, _episode_columns(table, features), ts, stats[i], extra)
         bar.advance()
 
 
@@ -458,19 +461,22 @@ def merge_parts(parts: Sequence[Path], params: Params, out_dir: Path, backend: d
         out_dir.rmdir()  # the writer makes the dataset root itself, as in the unsharded compile
         writer = MergeWriter(out_dir, repo_id, fps, features, robot_type=info.robot_type)
         try:
+            # each episode's video columns go in its meta/episodes row as it is written (as unsharded)
+            planner = (
+                ReferencePlanner(reader, cameras, int(writer.info["chunks_size"]), candidates=episodes)
+                if reference
+                else None
+            )
             total = sum(len(doc["compiled"]) for doc in docs)
             with progress_bar("compile merge", total) as bar:
                 for part, doc in zip(parts, docs, strict=True):
                     if doc["compiled"]:
-                        _feed(writer, Path(part), doc, features, reference, bar)
+                        _feed(writer, Path(part), doc, features, reference, bar, planner)
                         sources += [int(c[0]) for c in doc["compiled"]]
                         replica_lengths += [int(c[1]) for c in doc["compiled"]]
-            if reference and sources:
+            if planner is not None and sources:
                 t1 = time.perf_counter()
-                plan = plan_reference_videos(
-                    reader, cameras, sources, replica_lengths, int(writer.info["chunks_size"])
-                )
-                writer.add_episode_columns(plan.episode_columns())
+                plan = planner.plan(columns=False)  # the rows carry the video columns already
                 seconds["videos"] += time.perf_counter() - t1
             writer.finalize()
         except BaseException:

@@ -47,7 +47,12 @@ from tasks.compile.cameras import MissingCameraWarning, _ranges, select_cameras,
 from tasks.compile.contact import CONTACT, contact_codes, oracle_tool_points
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.plan import CompiledReplica, _Tally, person_codes, plan_episode, replica_rows
-from tasks.compile.reference import ReferencePlan, attach_reference_videos, plan_reference_videos
+from tasks.compile.reference import (
+    ReferencePlan,
+    ReferencePlanner,
+    attach_reference_videos,
+    plan_reference_videos,
+)
 from tasks.compile.summary import GEOMETRY, _summary, stage_metrics, write_splits
 from tasks.compile.targets import compiled_actions
 from tasks.contract import StageInputs, StageResult
@@ -191,6 +196,10 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
     writer = _open_writer(out_dir, setup, cp)
     sources: list[int] = []
     replica_lengths: list[int] = []
+    # the direct writer puts each episode's video columns in its meta/episodes row as it writes it
+    planner = None
+    if writer is not None and setup.reference and writer.direct:
+        planner = ReferencePlanner(setup.reader, setup.cameras, writer.chunks_size, candidates=setup.episodes)
     with (
         writer or nullcontext(),
         TableWriter(out_dir / REPLICAS_FILE, "replicas") as rows,
@@ -210,17 +219,19 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
             seconds["plan"] += time.perf_counter() - t0
             if writer is None or not compiled:
                 continue
-            written = _write_replicas(writer, setup, ep, compiled, cp, seconds)
+            written = _write_replicas(writer, setup, ep, compiled, cp, seconds, planner)
             sources += [ep.index] * len(written)
             replica_lengths += written
         plan: ReferencePlan | None = None
         if writer is not None and setup.reference and sources:
             t0 = time.perf_counter()
-            plan = plan_reference_videos(
-                setup.reader, setup.cameras, sources, replica_lengths, writer.chunks_size
+            plan = (
+                planner.plan(columns=False)  # the rows carry the video columns: no rewrite afterwards
+                if planner is not None
+                else plan_reference_videos(
+                    setup.reader, setup.cameras, sources, replica_lengths, writer.chunks_size
+                )
             )
-            if writer.direct:  # its meta/episodes rows carry the video columns: no rewrite afterwards
-                writer.add_episode_columns(plan.episode_columns())
             seconds["videos"] += time.perf_counter() - t0
         t0 = time.perf_counter()
     seconds["finalize"] = time.perf_counter() - t0
@@ -314,9 +325,10 @@ def _write_replicas(
     compiled: list[CompiledReplica],
     cp: CompileParams,
     seconds: dict[str, float],
+    planner: ReferencePlanner | None = None,
 ) -> list[int]:
-    """Decode the frames the replicas of one source episode keep, and write each replica as an episode;
-    the replicas' lengths."""
+    """Decode the frames the replicas of one source episode keep, and write each replica as an episode
+    (with its ``meta/episodes`` video columns from ``planner``, when given); the replicas' lengths."""
     info = setup.reader.info
     t0 = time.perf_counter()
     needed = np.unique(np.concatenate([cr.replica.frames for cr in compiled]))
@@ -351,6 +363,7 @@ def _write_replicas(
             columns,
             {cam: images[cam][kept] for cam in setup.reencoded},
             timestamps=ep.timestamp[kept] if setup.reference else None,
+            episode_columns=None if planner is None else planner.add(ep.index, n),
         )
         written.append(n)
     del images

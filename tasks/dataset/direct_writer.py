@@ -21,7 +21,7 @@ What is written, mirroring lerobot 0.4.4 (``LeRobotDataset._save_episode_data``,
 ``meta/episodes/chunk-XXX/file-YYY.parquet``
     One row per episode (``episode_index, tasks, length, data/*, dataset_from_index,
     dataset_to_index, stats/<feature>/<stat>..., meta/episodes/*``, then any
-    :meth:`DirectWriter.add_episode_columns`), typed as ``pyarrow.Table.from_pydict`` types lerobot's
+    ``extra`` columns of :meth:`DirectWriter.write_episode`), typed as ``pyarrow.Table.from_pydict`` types lerobot's
     Python lists, a row group per 10 episodes, and lerobot's own rule for a new file.
 ``meta/tasks.parquet``, ``meta/info.json``, ``meta/stats.json``
     lerobot's ``write_tasks`` and ``write_info``; the statistics folded episode by episode as
@@ -163,12 +163,14 @@ class DirectWriter:
         self._data_file = 0
         self._frames = 0
         self._file_start_frame = 0
-        # meta/episodes (LeRobotDatasetMetadata._save_episode_metadata), written by finalize
-        self._episodes: list[tuple[int, str, int, dict[str, int]]] = []
-        self._episode_stats: list[dict[str, dict[str, np.ndarray]]] = []
-        self._pending: list[dict[str, np.ndarray]] = []  # episodes whose statistics are not computed yet
+        # meta/episodes (LeRobotDatasetMetadata._save_episode_metadata), written batch by batch
+        # episodes whose statistics (and so whose meta/episodes row) are not computed yet: their row
+        # parts and their frames; a batch's rows are written as soon as its statistics are computed, so
+        # what is held stays bounded however many episodes the dataset has
+        self._episodes: list[tuple[int, str, int, dict[str, int], Mapping[str, Any]]] = []
+        self._pending: list[dict[str, np.ndarray]] = []
         self._pending_frames = 0
-        self._extra: dict[str, list[Any]] = {}
+        self._extra_names: list[str] | None = None  # the extra columns, fixed by the first episode
         self._meta_writer: pq.ParquetWriter | None = None
         self._meta_buffer: list[dict[str, Any]] = []
         self._latest_meta: dict[str, Any] | None = None
@@ -187,11 +189,28 @@ class DirectWriter:
         self._task_index[task] = int(self.tasks.loc[task].task_index)
 
     def write_episode(
-        self, task: str, columns: Mapping[str, np.ndarray], timestamps: np.ndarray | None = None
+        self,
+        task: str,
+        columns: Mapping[str, np.ndarray],
+        timestamps: np.ndarray | None = None,
+        extra: Mapping[str, Any] | None = None,
     ) -> None:
         """One episode of ``n`` frames: ``columns`` by feature, ``(n, *shape)`` of its dtype (checked by
-        the caller); ``timestamps`` each row's (default ``frame_index / fps``). The frames are written
-        now; the episode's row of ``meta/episodes`` (with its statistics) by :meth:`finalize`."""
+        the caller); ``timestamps`` each row's (default ``frame_index / fps``). ``extra``: more
+        ``meta/episodes`` columns of this episode, appended after lerobot's own in its row, as if
+        lerobot's ``save_episode`` had been handed them in its ``episode_metadata``; every episode must
+        give the same names, in the same order, with values ``pyarrow.Table.from_pydict`` types as
+        wanted. The frames are written now; the episode's row of ``meta/episodes`` (with its
+        statistics) once the statistics of its batch of episodes are computed."""
+        extra = dict(extra or {})
+        names = list(extra)
+        if self._extra_names is None:
+            self._extra_names = names
+        elif names != self._extra_names:
+            raise ValueError(
+                f"episode {self.total_episodes}: extra episode columns {names}; the first episode "
+                f"gave {self._extra_names} (every episode must give the same, in the same order)"
+            )
         n = len(next(iter(columns.values())))
         fps = int(self.info["fps"])
         episode_index = self.total_episodes
@@ -216,7 +235,7 @@ class DirectWriter:
             else:
                 buffer[key] = np.array(columns[key], order="C")  # a copy, as lerobot's np.stack
         metadata = self._save_data(buffer, n)
-        self._episodes.append((episode_index, task, n, metadata))
+        self._episodes.append((episode_index, task, n, metadata, extra))
         self._pending.append(buffer)
         self._pending_frames += n
         self.info["total_episodes"] += 1
@@ -228,26 +247,22 @@ class DirectWriter:
 
     def _compute_stats(self) -> None:
         """Statistics of the episodes written since the last call, folded into the dataset's in
-        episode order as ``save_episode`` folds them (``aggregate_stats([stats, episode_stats])``)."""
-        for stats in episode_stats(self._pending):
-            self._episode_stats.append(stats)
+        episode order as ``save_episode`` folds them (``aggregate_stats([stats, episode_stats])``),
+        and those episodes' ``meta/episodes`` rows, buffered and flushed as lerobot's ``save_episode``
+        buffers and flushes them (the file-size rule reads only the ``meta/episodes`` files, so the
+        rows written here are those lerobot writes, whenever the data files are written)."""
+        stats_of = self._pending_stats()
+        for (episode_index, task, n, metadata, extra), stats in zip(self._episodes, stats_of, strict=True):
             self._fold.add(stats)
+            self._save_metadata(episode_index, task, n, metadata, stats, extra)
+        self._episodes.clear()
         self._pending.clear()
         self._pending_frames = 0
 
-    def add_episode_columns(self, columns: Mapping[str, list[Any]]) -> None:
-        """More ``meta/episodes`` columns (one value per episode written so far, in episode order),
-        appended after lerobot's own in every row, as if lerobot's ``save_episode`` had been handed them
-        in its ``episode_metadata``. Values must be what ``pyarrow.Table.from_pydict`` types as wanted."""
-        for name, values in columns.items():
-            if len(values) != len(self._episodes):
-                raise ValueError(
-                    f"episode column {name!r} has {len(values)} values; "
-                    f"{len(self._episodes)} episodes were written"
-                )
-            if name in self._extra:
-                raise ValueError(f"episode column {name!r} was already added")
-        self._extra.update({name: list(values) for name, values in columns.items()})
+    def _pending_stats(self) -> list[dict[str, dict[str, np.ndarray]]]:
+        """The statistics of the episodes written since the last :meth:`_compute_stats`, in order
+        (a subclass that knows some of them already computes only the rest)."""
+        return episode_stats(self._pending)
 
     def _table(self, buffer: Mapping[str, np.ndarray]) -> pa.Table:
         arrays = []
@@ -372,21 +387,12 @@ class DirectWriter:
             self._meta_writer = None
 
     def finalize(self) -> None:
-        """Close the Parquet files and write ``meta/episodes``, ``meta/tasks.parquet``, ``info.json`` and
+        """Close the Parquet files and write the last ``meta/episodes`` rows, ``meta/tasks.parquet``, ``info.json`` and
         ``stats.json`` (with sorted keys: no :func:`tasks.dataset.writer.canonical_stats` needed)."""
         from tasks.dataset.lerobot_v3 import STATS_PATH, serialize_dict, write_info, write_tasks
 
         self._close_data()
-        self._compute_stats()
-        # meta/episodes row by row as lerobot's save_episode would have buffered and flushed them
-        for i, ((episode_index, task, n, metadata), stats) in enumerate(
-            zip(self._episodes, self._episode_stats, strict=True)
-        ):
-            self._save_metadata(
-                episode_index, task, n, metadata, stats, {k: v[i] for k, v in self._extra.items()}
-            )
-        self._episodes.clear()
-        self._episode_stats.clear()
+        self._compute_stats()  # the last batch's statistics and rows
         self._close_metadata()
         if self.tasks is not None:
             write_tasks(self.tasks, self.root)

@@ -212,13 +212,6 @@ class EpisodeWriter:
             return int(self._direct.info["chunks_size"])
         return int(self.dataset.meta.chunks_size)
 
-    def add_episode_columns(self, columns: Mapping[str, list[Any]]) -> None:
-        """Extra ``meta/episodes`` columns, one value per episode written (direct writer only; see
-        :meth:`tasks.dataset.direct_writer.DirectWriter.add_episode_columns`)."""
-        if self._direct is None:
-            raise RuntimeError("only the direct writer takes extra episode columns")
-        self._direct.add_episode_columns(columns)
-
     def __enter__(self) -> EpisodeWriter:
         if self._direct is not None:
             return self
@@ -291,16 +284,21 @@ class EpisodeWriter:
         columns: Mapping[str, np.ndarray],
         images: Mapping[str, np.ndarray] | None = None,
         timestamps: np.ndarray | None = None,
+        episode_columns: Mapping[str, Any] | None = None,
     ) -> None:
         """Append one episode: ``columns`` are ``(n, *shape)`` arrays of their feature's dtype, ``images``
         ``(n, H, W, 3)`` uint8. ``timestamps`` (bulk mode, no images): each row's own timestamp instead of
-        ``frame_index / fps`` (compile's reference videos keep the source frames' timestamps)."""
+        ``frame_index / fps`` (compile's reference videos keep the source frames' timestamps).
+        ``episode_columns``: extra ``meta/episodes`` columns of this episode (direct writer only; see
+        :meth:`tasks.dataset.direct_writer.DirectWriter.write_episode`)."""
         images = dict(images or {})
         n = self._check(columns, images)
         if timestamps is not None and (self.mode != "bulk" or images or len(timestamps) != n):
             raise ValueError("row timestamps are written by the bulk writer, without images, one per row")
+        if episode_columns and self._direct is None:
+            raise RuntimeError("only the direct writer takes extra episode columns")
         if self._direct is not None:
-            self._direct.write_episode(task, columns, timestamps)
+            self._direct.write_episode(task, columns, timestamps, episode_columns)
             self.episodes += 1
             self.frames += n
             return

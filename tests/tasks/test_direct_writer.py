@@ -136,6 +136,20 @@ def test_direct_writer_writes_lerobots_files_byte_for_byte(
         assert len(meta) > 1 and len({p.parent for p in meta}) > 1, meta
 
 
+def test_direct_writer_streaming_rows_in_small_batches_writes_lerobots_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """meta/episodes rows written batch by batch while the data files are still being written (here
+    batches of 6 episodes, across new data and meta/episodes files): still lerobot's bytes."""
+    monkeypatch.setattr(direct_writer, "STATS_BATCH", 6)
+    episodes = _episodes(40, 32, (300, 400))
+    chunks = {"chunks_size": 2, "data_files_size_in_mb": 1}
+    _write(tmp_path / "direct", episodes, True, 32, **chunks)
+    _write(tmp_path / "lerobot", episodes, False, 32, **chunks)
+    _assert_same_files(tmp_path / "direct", tmp_path / "lerobot")
+    assert len(_files(tmp_path / "direct" / "meta" / "episodes")) > 1
+
+
 def test_direct_dataset_loads_in_stock_lerobot_like_lerobots_own(tmp_path: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -312,15 +326,27 @@ def test_cameras_and_add_frame_mode_keep_lerobots_writer(tmp_path: Path) -> None
     ).direct
 
 
-def test_extra_episode_columns_must_have_one_value_per_episode(tmp_path: Path) -> None:
+def test_extra_episode_columns_come_with_every_episode_under_the_same_names(tmp_path: Path) -> None:
     with EpisodeWriter(tmp_path / "d", "espada/d", 50, _features(2), direct=True) as w:
-        for task, cols, ts in _episodes(2, 2, (2, 10)):
-            w.write_episode(task, cols, timestamps=ts)
-        with pytest.raises(ValueError, match="has 1 values; 2 episodes"):
-            w.add_episode_columns({"videos/cam/chunk_index": [0]})
-        w.add_episode_columns({"videos/cam/chunk_index": [0, 0]})
-        with pytest.raises(ValueError, match="already added"):
-            w.add_episode_columns({"videos/cam/chunk_index": [0, 0]})
+        for i, (task, cols, ts) in enumerate(_episodes(2, 2, (2, 10))):
+            w.write_episode(task, cols, timestamps=ts, episode_columns={"videos/cam/chunk_index": i})
+        task, cols, ts = _episodes(1, 2, (2, 10))[0]
+        with pytest.raises(ValueError, match=r"episode 2: extra episode columns \['other'\]"):
+            w.write_episode(task, cols, timestamps=ts, episode_columns={"other": 0})
     table = pq.read_table(next((tmp_path / "d" / "meta" / "episodes").rglob("*.parquet")))
     assert table.column_names[-1] == "videos/cam/chunk_index"
-    assert table["videos/cam/chunk_index"].to_pylist() == [0, 0]
+    assert table["videos/cam/chunk_index"].to_pylist() == [0, 1]
+
+
+def test_meta_episodes_rows_are_written_batch_by_batch(tmp_path: Path) -> None:
+    """The rows (and their statistics) of a batch of episodes leave the writer's memory once the batch's
+    statistics are computed: what it holds stays bounded however many episodes are written."""
+    n = direct_writer.STATS_BATCH + 3
+    w = direct_writer.DirectWriter(tmp_path / "d", "espada/d", 50, _features(2))
+    for task, cols, ts in _episodes(n, 2, (2, 5)):
+        w.write_episode(task, cols, ts)
+    assert len(w._episodes) == len(w._pending) == 3
+    assert w._latest_meta is not None and w._latest_meta["episode_index"] == direct_writer.STATS_BATCH - 1
+    w.finalize()
+    eps = pq.read_table(next((tmp_path / "d" / "meta" / "episodes").rglob("*.parquet")))
+    assert eps["episode_index"].to_pylist() == list(range(n))

@@ -170,13 +170,14 @@ class ReferencePlanner:
                 "names": feature.get("names") or ["height", "width", "channels"],
                 "info": feature.get("info") or {"video.fps": reader.info.fps},
             }
-        self._candidates = None if candidates is None else list(candidates)
+        # the cameras whose per-episode statistics are written, once known (from the candidates)
+        self._stats_cameras = None if candidates is None else self._with_stats(candidates)
         self.sources: list[int] = []
         self.lengths: list[int] = []
+        self._listed: tuple[int | None, dict[str, dict[str, Any]]] = (None, {})
 
-    def _with_stats(self, sources: Sequence[int]) -> list[str]:
-        eps = self._candidates if self._candidates is not None else sources
-        return [cam for cam in self.cameras if all(ep in self._per_source[cam] for ep in eps)]
+    def _with_stats(self, episodes: Sequence[int]) -> list[str]:
+        return [cam for cam in self.cameras if all(ep in self._per_source[cam] for ep in episodes)]
 
     def _slot(self, cam: str, ref: VideoRef) -> tuple[int, int]:
         slots = self.links[cam]
@@ -206,13 +207,20 @@ class ReferencePlanner:
                 if ref.to_timestamp is not None
                 else start + self.reader.episode(source).length / self._fps
             )
-        if columns and self._candidates is not None:  # else the statistics are known only at the end
-            for cam in self._with_stats(()):
-                row = self._stats_row(cam, source, length)
+        if columns and self._stats_cameras is not None:  # else they are known only at the end
+            if self._listed[0] != source:  # a source's replicas come one after another
+                self._listed = (source, {cam: self._stats_lists(cam, source) for cam in self._stats_cameras})
+            for cam, lists in self._listed[1].items():
                 for key in STAT_KEYS:
-                    if key in row:
-                        out[f"stats/{cam}/{key}"] = row[key].tolist()
+                    if key == "count":
+                        out[f"stats/{cam}/count"] = [float(length)]
+                    elif key in lists:
+                        out[f"stats/{cam}/{key}"] = lists[key]
         return out
+
+    def _stats_lists(self, cam: str, source: int) -> dict[str, Any]:
+        """A source episode's camera statistics as the Python lists written (the count aside)."""
+        return {k: v.tolist() for k, v in self._per_source[cam][source].items() if k != "count"}
 
     def _stats_row(self, cam: str, source: int, length: int) -> dict[str, np.ndarray]:
         return {**self._per_source[cam][source], "count": np.asarray([length], dtype=np.float64)}
@@ -236,7 +244,9 @@ class ReferencePlanner:
                 ]
         stats_rows = {
             cam: [self._stats_row(cam, ep, n) for ep, n in zip(self.sources, self.lengths, strict=True)]
-            for cam in self._with_stats(self.sources)
+            for cam in (
+                self._stats_cameras if self._stats_cameras is not None else self._with_stats(self.sources)
+            )
         }
         return ReferencePlan(self.links, self.features, cols, stats_rows)
 

@@ -269,6 +269,9 @@ def propagate_episode(
     return EpisodeResult(episode, tk, best_seed, cost, rho, segs, codes, forced, confidence)
 
 
+_LABEL_NAMES = pa.array(LABELS, pa.string())
+
+
 def _episode_tables(r: EpisodeResult) -> tuple[pa.Table, pa.Table]:
     """Rows of segments (runs of the final labels, with provenance) and frame_labels for one episode."""
     runs = codes_to_segments(r.codes)
@@ -306,12 +309,11 @@ def _episode_tables(r: EpisodeResult) -> tuple[pa.Table, pa.Table]:
             "note": pa.array(notes, pa.string()),
         }
     )
-    labels = np.asarray(LABELS, dtype=object)[r.codes.astype(np.int64)]
     frames = pa.table(
         {
             "episode_index": pa.array(np.full(r.length, r.episode, np.int64)),
             "frame_index": pa.array(np.arange(r.length, dtype=np.int64)),
-            "label": pa.array(labels.tolist(), pa.string()),
+            "label": _LABEL_NAMES.take(pa.array(r.codes.astype(np.int64))),
             "forced": pa.array(r.forced),
             "confidence": pa.array(
                 (np.ones(r.length) if r.confidence is None else r.confidence).astype(np.float32)

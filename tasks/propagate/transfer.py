@@ -33,11 +33,16 @@ def index_map(path: np.ndarray, t0: int, tk: int) -> np.ndarray:
     return np.clip(m, 0, tk - 1)
 
 
-def _summaries(x: np.ndarray, pool: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean of the ``pool`` frames before and from each boundary ``c`` in ``[0, T]`` (clipped at the ends)."""
-    t = x.shape[0]
-    csum = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0, dtype=np.float64)])
-    c = np.arange(t + 1)
+def _cumulative(x: np.ndarray) -> np.ndarray:
+    """``(T + 1, d)`` float64 running sums of the frames' features, starting at 0."""
+    return np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0, dtype=np.float64)])
+
+
+def _summaries(csum: np.ndarray, c: np.ndarray, pool: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of the ``pool`` frames before and from each boundary of ``c`` (in ``[0, T]``, clipped at the
+    ends), from the :func:`_cumulative` sums ``csum``: only the boundaries asked for are computed, each
+    by the same arithmetic whichever others are."""
+    t = csum.shape[0] - 1
     lo = np.maximum(c - pool, 0)
     hi = np.minimum(c + pool, t)
     before = (csum[c] - csum[lo]) / np.maximum(c - lo, 1)[:, None]
@@ -48,13 +53,14 @@ def _summaries(x: np.ndarray, pool: int) -> tuple[np.ndarray, np.ndarray]:
 def snap_boundary(
     seed_before: np.ndarray,
     seed_after: np.ndarray,
-    tgt_before: np.ndarray,
-    tgt_after: np.ndarray,
+    tgt_csum: np.ndarray,
     guess: int,
     window: int,
     tk: int,
+    pool: int,
 ) -> int:
-    """The boundary in ``[guess - window, guess + window] ∩ [1, tk - 1]`` whose summary is closest to the seed's.
+    """The boundary in ``[guess - window, guess + window] ∩ [1, tk - 1]`` whose summary (:func:`_summaries`
+    of the target's running sums ``tgt_csum``) is closest to the seed's.
 
     Ties go to the candidate nearest ``guess``. Boundaries at the episode's ends are not moved.
     """
@@ -62,7 +68,8 @@ def snap_boundary(
         return guess
     lo, hi = max(1, guess - window), min(tk - 1, guess + window)
     cand = np.arange(lo, hi + 1)
-    d = ((tgt_before[cand] - seed_before) ** 2).sum(1) + ((tgt_after[cand] - seed_after) ** 2).sum(1)
+    tgt_before, tgt_after = _summaries(tgt_csum, cand, pool)
+    d = ((tgt_before - seed_before) ** 2).sum(1) + ((tgt_after - seed_after) ** 2).sum(1)
     order = np.lexsort((np.abs(cand - guess), d))
     return int(cand[order[0]])
 
@@ -88,8 +95,7 @@ def transfer_segments(
 ) -> list[MappedSegment]:
     """Map, snap, sort and trim the seed's segments onto the target (see module docstring)."""
     t0, tk = x_seed.shape[0], x_target.shape[0]
-    sb, sa = _summaries(x_seed, pool)
-    tb, ta = _summaries(x_target, pool)
+    seed_csum, tgt_csum = _cumulative(x_seed), _cumulative(x_target)
 
     def mapped(b: int) -> int:
         return tk if b >= t0 else (0 if b <= 0 else int(m[b]))
@@ -98,7 +104,8 @@ def transfer_segments(
         guess = mapped(b)
         if b <= 0 or b >= t0:
             return guess, 0
-        s = snap_boundary(sb[b], sa[b], tb, ta, guess, window, tk)
+        sb, sa = _summaries(seed_csum, np.array([b]), pool)
+        s = snap_boundary(sb[0], sa[0], tgt_csum, guess, window, tk, pool)
         return s, s - guess
 
     out: list[MappedSegment] = []

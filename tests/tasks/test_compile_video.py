@@ -267,6 +267,25 @@ def test_reference_compile_equals_lerobots_writer_and_the_old_attach_step(
     assert ma["backend"] == mb["backend"] and ma["metrics"] == mb["metrics"]
 
 
+def test_the_planner_gives_each_compiled_episode_its_columns_of_the_whole_plan(v3: tuple[Path, Path]) -> None:
+    """What the direct writer puts in each row as it writes it (:class:`ReferencePlanner`) is what the
+    plan of all compiled episodes at once gives, column by column, in the same order."""
+    from tasks.compile.reference import ReferencePlanner, plan_reference_videos
+
+    reader = DatasetReader(v3[0])
+    sources, lengths = [0, 0, 1, 1, 1], [5, 7, 3, 4, 6]
+    planner = ReferencePlanner(reader, [CAM], 1000, candidates=[0, 1])
+    rows = [planner.add(s, n) for s, n in zip(sources, lengths, strict=True)]
+    whole = plan_reference_videos(reader, [CAM], sources, lengths)
+    columns = whole.episode_columns()
+    assert f"stats/{CAM}/q50" in columns and f"videos/{CAM}/from_timestamp" in columns
+    assert all(list(r) == list(columns) for r in rows)
+    assert {k: [r[k] for r in rows] for k in columns} == columns
+    streamed = planner.plan(columns=False)
+    assert streamed.links == whole.links and streamed.features == whole.features
+    assert repr(streamed.stats) == repr(whole.stats)
+
+
 @pytest.fixture(scope="module")
 def g1_two(tmp_path_factory: pytest.TempPathFactory, g1_root: Path) -> tuple[Path, Path]:
     """The G1 subset (v2.1, one MP4 per episode, AV1) and hand labels of episodes 1 and 2 (with video)."""

@@ -281,6 +281,9 @@ def run_fleet(
         ),
     }  # fmt: skip
     summary = json.loads((data / "06_compile" / "compile.json").read_text())
+    # compile's own breakdown (its run record): wall seconds by step, the direct writer's CPU seconds
+    records = sorted((data / ".runs" / "06_compile").glob("*.json"), key=lambda p: p.stat().st_mtime)
+    timings = json.loads(records[-1].read_text())["timings"] if records else {}
     size = sum(f.stat().st_size for f in dataset.rglob("*") if f.is_file())
     result: dict[str, Any] = {
         "episodes": episodes,
@@ -292,6 +295,8 @@ def run_fleet(
         "stages": stages,
         "propagate_plus_compile_wall_s": round(sum(s["wall_s"] for s in stages.values()), 2),
         "compiled": {k: summary[k] for k in ("frames_out", "replicas", "mean_speedup")},
+        "compile_steps_wall_s": timings.get("seconds"),
+        "compile_writer_cpu_s": timings.get("dataset_writer_cpu_s"),
         "cpu_count": os.cpu_count(),
     }
     if check:  # in a child as well: this process stays small for the next N's stage processes

@@ -456,6 +456,7 @@ def merge_parts(parts: Sequence[Path], params: Params, out_dir: Path, backend: d
     sources: list[int] = []
     replica_lengths: list[int] = []
     plan: ReferencePlan | None = None
+    writer_cpu: dict[str, float] | None = None
     if cp.write_dataset:
         t0 = time.perf_counter()
         out_dir.rmdir()  # the writer makes the dataset root itself, as in the unsharded compile
@@ -479,6 +480,7 @@ def merge_parts(parts: Sequence[Path], params: Params, out_dir: Path, backend: d
                 plan = planner.plan(columns=False)  # the rows carry the video columns already
                 seconds["videos"] += time.perf_counter() - t1
             writer.finalize()
+            writer_cpu = {k: round(v, 3) for k, v in writer.cpu_seconds.items()}
         except BaseException:
             writer.close()
             raise
@@ -537,5 +539,6 @@ def merge_parts(parts: Sequence[Path], params: Params, out_dir: Path, backend: d
             "shards": len(parts),
             "videos": videos,
             "dataset_writer": "direct" if cp.write_dataset else None,
+            "dataset_writer_cpu_s": writer_cpu,
         },
     )

@@ -433,6 +433,9 @@ def _finish(
             "seconds": {key: round(v, 3) for key, v in seconds.items()},
             "videos": videos,
             "dataset_writer": None if writer is None else ("direct" if writer.direct else "lerobot"),
+            "dataset_writer_cpu_s": None
+            if writer is None or writer.direct_cpu_seconds is None
+            else {k: round(v, 3) for k, v in writer.direct_cpu_seconds.items()},
         },
     )
 

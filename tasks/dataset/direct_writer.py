@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -157,6 +158,10 @@ class DirectWriter:
         self.tasks: Any = None  # pandas DataFrame of task_index by task, as lerobot keeps it
         self._task_index: dict[str, int] = {}
         self._fold = StatsFold()
+        self.cpu_seconds = dict.fromkeys(("data", "statistics", "fold", "rows"), 0.0)
+        """CPU seconds of this process spent so far writing the frames (``data``), computing the
+        episodes' statistics, folding them into the dataset's (``fold``, serial by nature: lerobot's
+        order) and writing ``meta/episodes`` rows and the other ``meta/`` files (``rows``)."""
         # data file state (LeRobotDataset._save_episode_data)
         self._writer: pq.ParquetWriter | None = None
         self._data_chunk = 0
@@ -234,7 +239,9 @@ class DirectWriter:
                 buffer[key] = np.full((n,), self._task_index[task], dtype=np.int64)
             else:
                 buffer[key] = np.array(columns[key], order="C")  # a copy, as lerobot's np.stack
+        t0 = time.process_time()
         metadata = self._save_data(buffer, n)
+        self.cpu_seconds["data"] += time.process_time() - t0
         self._episodes.append((episode_index, task, n, metadata, extra))
         self._pending.append(buffer)
         self._pending_frames += n
@@ -251,10 +258,17 @@ class DirectWriter:
         and those episodes' ``meta/episodes`` rows, buffered and flushed as lerobot's ``save_episode``
         buffers and flushes them (the file-size rule reads only the ``meta/episodes`` files, so the
         rows written here are those lerobot writes, whenever the data files are written)."""
+        seconds, t0 = self.cpu_seconds, time.process_time()
         stats_of = self._pending_stats()
+        t1 = time.process_time()
+        seconds["statistics"] += t1 - t0
         for (episode_index, task, n, metadata, extra), stats in zip(self._episodes, stats_of, strict=True):
             self._fold.add(stats)
+            t2 = time.process_time()
+            seconds["fold"] += t2 - t1
             self._save_metadata(episode_index, task, n, metadata, stats, extra)
+            t1 = time.process_time()
+            seconds["rows"] += t1 - t2
         self._episodes.clear()
         self._pending.clear()
         self._pending_frames = 0
@@ -387,12 +401,14 @@ class DirectWriter:
             self._meta_writer = None
 
     def finalize(self) -> None:
-        """Close the Parquet files and write the last ``meta/episodes`` rows, ``meta/tasks.parquet``, ``info.json`` and
-        ``stats.json`` (with sorted keys: no :func:`tasks.dataset.writer.canonical_stats` needed)."""
+        """Close the Parquet files and write the last ``meta/episodes`` rows, ``meta/tasks.parquet``,
+        ``info.json`` and ``stats.json`` (with sorted keys: no :func:`tasks.dataset.writer.canonical_stats`
+        needed)."""
         from tasks.dataset.lerobot_v3 import STATS_PATH, serialize_dict, write_info, write_tasks
 
         self._close_data()
         self._compute_stats()  # the last batch's statistics and rows
+        t0 = time.process_time()
         self._close_metadata()
         if self.tasks is not None:
             write_tasks(self.tasks, self.root)
@@ -401,6 +417,7 @@ class DirectWriter:
         if total is not None:  # lerobot's write_stats, then canonical_stats' sorted keys
             text = json.dumps(serialize_dict(total), indent=4, sort_keys=True)
             (self.root / STATS_PATH).write_text(text)
+        self.cpu_seconds["rows"] += time.process_time() - t0
 
     def _close_data(self) -> None:
         if self._writer is not None:

@@ -206,6 +206,12 @@ class EpisodeWriter:
         return self._direct is not None
 
     @property
+    def direct_cpu_seconds(self) -> dict[str, float] | None:
+        """The direct writer's CPU seconds by part (:attr:`~tasks.dataset.direct_writer.DirectWriter.cpu_seconds`);
+        ``None`` for lerobot's writer."""
+        return None if self._direct is None else dict(self._direct.cpu_seconds)
+
+    @property
     def chunks_size(self) -> int:
         """Files per ``chunk-XXX`` folder (``meta/info.json`` ``chunks_size``)."""
         if self._direct is not None:

@@ -15,6 +15,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from tasks.errors import EspadaError, MissingInputError
@@ -83,13 +85,24 @@ def _codes_from_frame_labels(path: Path, lengths: Mapping[int, int]) -> dict[int
     t = read_table(path, "frame_labels", columns=["episode_index", "frame_index", "label"])
     ep = t.column("episode_index").to_numpy()
     fr = t.column("frame_index").to_numpy()
-    code = (
-        np.asarray([LABELS.index(v) for v in t.column("label").to_pylist()], dtype=np.int8)
-        if t.num_rows
-        else np.zeros(0, np.int8)
+    # each label's index in LABELS, computed in Arrow: no Python string per frame (10 M frames were
+    # 10 M strings, 1.6 GiB); read_table has checked every value is one of LABELS
+    index = pc.index_in(t.column("label"), value_set=pa.array(LABELS, pa.string()))
+    if index.null_count:
+        row = int(np.flatnonzero(index.is_null().to_numpy(zero_copy_only=False))[0])
+        raise LabelsError(
+            f"{path}: row {row} (episode {ep[row]}, frame {fr[row]}) has label "
+            f"{t.column('label')[row].as_py()!r}; expected one of {list(LABELS)}"
+        )
+    code = index.to_numpy(zero_copy_only=False).astype(np.int8)
+    del t, index
+    # propagate writes its rows in (episode, frame) order: sort only a table that is not
+    in_order = ep.size < 2 or bool(
+        np.all((ep[1:] > ep[:-1]) | ((ep[1:] == ep[:-1]) & (fr[1:] > fr[:-1])))
     )
-    order = np.lexsort((fr, ep))
-    ep, fr, code = ep[order], fr[order], code[order]
+    if not in_order:
+        order = np.lexsort((fr, ep))
+        ep, fr, code = ep[order], fr[order], code[order]
     uniq, starts = np.unique(ep, return_index=True)
     _check_episodes(uniq.tolist(), lengths, path)
     out: dict[int, np.ndarray] = {}

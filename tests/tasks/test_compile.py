@@ -466,6 +466,28 @@ def test_bad_frame_labels_are_rejected(tiny: tuple[Path, Path], tmp_path: Path) 
     assert not (tmp_path / "out").exists()
 
 
+def test_frame_labels_in_any_row_order_give_each_frames_code(tmp_path: Path) -> None:
+    """load_frame_codes maps each row's label to its code by episode and frame, whether the rows come
+    in propagate's (episode, frame) order or shuffled (then sorted), and still finds a duplicate."""
+    from tasks.compile.labels import load_frame_codes
+
+    lengths = [7, 12, 5]
+    rows = frame_labels(lengths, precision=(2, 6))
+    want = {e: np.array([1 if 2 <= t < 6 else 0 for t in range(n)], np.int8) for e, n in enumerate(lengths)}
+    shuffled = np.random.default_rng(0).permutation(len(rows["label"]))
+    for name, order in (("ordered", np.arange(len(shuffled))), ("shuffled", shuffled)):
+        table = {k: [v[i] for i in order] for k, v in rows.items()}
+        write_table(table, tmp_path / f"{name}.parquet", "frame_labels")
+        codes, _, schema = load_frame_codes(tmp_path / f"{name}.parquet", dict(enumerate(lengths)))
+        assert schema == "frame_labels" and sorted(codes) == [0, 1, 2], name
+        for e, c in codes.items():
+            assert c.dtype == np.int8 and c.tolist() == want[e].tolist(), (name, e)
+    dup = {k: [*(v[i] for i in shuffled), v[8]] for k, v in rows.items()}  # episode 1, frame 1 twice
+    write_table(dup, tmp_path / "dup.parquet", "frame_labels")
+    with pytest.raises(LabelsError, match=r"episode 1: frame\(s\) 1 are labelled more than once"):
+        load_frame_codes(tmp_path / "dup.parquet", dict(enumerate(lengths)))
+
+
 def test_earlier_output_is_replaced_whole_and_a_foreign_folder_is_refused(
     tiny: tuple[Path, Path], tmp_path: Path
 ) -> None:

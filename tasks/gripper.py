@@ -119,27 +119,70 @@ def gripper_event_frames(g: np.ndarray, lookahead: int = 4, threshold: float = 0
     return np.flatnonzero(np.nanmax(jump, axis=1) >= threshold).astype(np.int64)
 
 
+def _dbscan_1d(x: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    """``sklearn.cluster.DBSCAN(eps, min_samples).fit(x[:, None]).labels_`` for sorted 1-D points ``x``,
+    label for label, without sklearn (a fit costs ~7 ms per episode, and its import ~3 s).
+
+    A point is core when at least ``min_samples`` points (itself included) lie within ``eps`` (``<=``);
+    cores closer than ``eps`` chain into one cluster, numbered in order of their first core (sklearn
+    starts a cluster at each unlabelled core in input order, and the input is sorted); a non-core point
+    within ``eps`` of a core joins the first such cluster in that order, which is the cluster of its
+    nearest core on the left when there is one within ``eps`` (sklearn's expansion reaches it from
+    there first), else of its nearest core on the right; others are noise (-1).
+    """
+    n = x.size
+    within_lo = np.searchsorted(x, x - eps, side="left")  # first point >= x - eps
+    within_hi = np.searchsorted(x, x + eps, side="right")  # past the last point <= x + eps
+    core = (within_hi - within_lo) >= min_samples
+    labels = np.full(n, -1, dtype=np.int64)
+    cores = np.flatnonzero(core)
+    if cores.size == 0:
+        return labels
+    xc = x[cores]
+    cluster = np.concatenate([[0], np.cumsum(np.diff(xc) > eps)])
+    labels[cores] = cluster
+    border = np.flatnonzero(~core)
+    if border.size:
+        xb = x[border]
+        right = np.searchsorted(xc, xb, side="left")  # first core at or right of the point
+        left = right - 1
+        has_left = left >= 0
+        left_ok = has_left & (xb - xc[np.maximum(left, 0)] <= eps)
+        has_right = right < xc.size
+        right_ok = has_right & (xc[np.minimum(right, xc.size - 1)] - xb <= eps)
+        labels[border] = np.where(
+            left_ok,
+            cluster[np.maximum(left, 0)],
+            np.where(right_ok, cluster[np.minimum(right, xc.size - 1)], -1),
+        )
+    return labels
+
+
 def gripper_event_windows(
     frames: np.ndarray, length: int, eps: float = 3.0, min_samples: int = 1, pad: int = 2
 ) -> list[tuple[int, int]]:
     """Cluster candidate frames in time with DBSCAN; each cluster's ``[min - pad, max + pad]`` as ``[a, b)``.
 
     Windows are clipped to ``[0, length)``; overlapping windows are returned as they are (forcing is
-    idempotent). DBSCAN noise points (only possible with ``min_samples > 1``) are dropped.
+    idempotent). DBSCAN noise points (only possible with ``min_samples > 1``) are dropped. The
+    clustering is :func:`_dbscan_1d`, sklearn's DBSCAN label for label
+    (``tests/tasks/test_segments.py`` compares them).
     """
-    frames = np.asarray(frames, dtype=np.int64)
+    frames = np.sort(np.asarray(frames, dtype=np.int64))
     if frames.size == 0:
         return []
-    from sklearn.cluster import DBSCAN
-
-    labels = DBSCAN(eps=eps, min_samples=min_samples).fit(frames.reshape(-1, 1).astype(float)).labels_
+    labels = _dbscan_1d(frames.astype(np.float64), float(eps), int(min_samples))
     out = []
-    for c in sorted(set(labels.tolist()) - {-1}):
-        members = frames[labels == c]
-        a = max(0, int(members.min()) - pad)
-        b = min(length, int(members.max()) + pad + 1)
-        if b > a:
-            out.append((a, b))
+    kept = labels >= 0
+    if kept.any():
+        members, lab = frames[kept], labels[kept]
+        first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])  # a cluster's members are contiguous
+        last = np.r_[first[1:], lab.size] - 1
+        for lo, hi in zip(members[first].tolist(), members[last].tolist(), strict=True):
+            a = max(0, int(lo) - pad)
+            b = min(length, int(hi) + pad + 1)
+            if b > a:
+                out.append((a, b))
     return sorted(out)
 
 

@@ -163,6 +163,51 @@ def test_dbscan_clusters_in_time_and_pads() -> None:
     assert gripper_event_windows(np.array([], int), 100) == []
 
 
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.integers(0, 60), max_size=40),
+    st.sampled_from([0.5, 1.0, 2.0, 3.0, 3.5, 7.0]),
+    st.integers(1, 5),
+)
+def test_the_1d_clustering_is_sklearns_dbscan_label_for_label(
+    frames: list[int], eps: float, min_samples: int
+) -> None:
+    """_dbscan_1d replaces sklearn's DBSCAN on sorted frames (duplicates included): the same labels,
+    the same noise, the same cluster for a border point between two clusters, and so the same windows."""
+    from sklearn.cluster import DBSCAN
+
+    from tasks.gripper import _dbscan_1d
+
+    x = np.sort(np.asarray(frames, dtype=np.int64))
+    want = (
+        DBSCAN(eps=eps, min_samples=min_samples).fit(x.reshape(-1, 1).astype(float)).labels_
+        if x.size
+        else np.zeros(0, np.int64)
+    )
+    assert _dbscan_1d(x.astype(float), eps, min_samples).tolist() == want.tolist()
+    windows = []
+    for c in sorted(set(want.tolist()) - {-1}):
+        members = x[want == c]
+        a, b = max(0, int(members.min()) - 2), min(50, int(members.max()) + 3)
+        if b > a:
+            windows.append((a, b))
+    assert gripper_event_windows(x, 50, eps, min_samples, 2) == sorted(windows)
+
+
+def test_a_border_frame_between_two_clusters_joins_the_left_one() -> None:
+    """min_samples 4, eps 2: frames 2 and 6 are the only cores (4 apart: two clusters); frame 4 is
+    within 2 of both, and sklearn's DBSCAN gives it to the cluster it reaches first, the left one."""
+    from sklearn.cluster import DBSCAN
+
+    from tasks.gripper import _dbscan_1d
+
+    x = np.array([0, 1, 2, 4, 6, 7, 8], dtype=float)
+    want = [0, 0, 0, 0, 1, 1, 1]
+    assert DBSCAN(eps=2.0, min_samples=4).fit(x.reshape(-1, 1)).labels_.tolist() == want
+    assert _dbscan_1d(x, 2.0, 4).tolist() == want
+    assert gripper_event_windows(x.astype(int), 20, 2.0, 4, 0) == [(0, 5), (6, 9)]
+
+
 def test_force_precision_overrides_windows() -> None:
     codes = np.zeros(12, np.int8)
     codes[6:8] = PRECISION

@@ -97,9 +97,7 @@ def _codes_from_frame_labels(path: Path, lengths: Mapping[int, int]) -> dict[int
     code = index.to_numpy(zero_copy_only=False).astype(np.int8)
     del t, index
     # propagate writes its rows in (episode, frame) order: sort only a table that is not
-    in_order = ep.size < 2 or bool(
-        np.all((ep[1:] > ep[:-1]) | ((ep[1:] == ep[:-1]) & (fr[1:] > fr[:-1])))
-    )
+    in_order = ep.size < 2 or bool(np.all((ep[1:] > ep[:-1]) | ((ep[1:] == ep[:-1]) & (fr[1:] > fr[:-1]))))
     if not in_order:
         order = np.lexsort((fr, ep))
         ep, fr, code = ep[order], fr[order], code[order]

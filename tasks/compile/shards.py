@@ -33,7 +33,8 @@ counts; feeds every compiled episode, in order, to the direct writer with the sh
 only the columns the merge numbers (``episode_index``, ``index``, ``task_index``) get their statistics
 computed here and the data files, ``meta/episodes``, ``stats.json`` (lerobot's episode-by-episode
 aggregation, :class:`~tasks.dataset.direct_writer.StatsFold`), ``tasks.parquet`` and ``info.json``
-come out of the same code as unsharded; then the reference videos, the splits and ``compile.json``
+come out of the same code as unsharded (each ``meta/episodes`` row with its video columns from a
+:class:`~tasks.compile.reference.ReferencePlanner`, streamed as it is written); then the reference videos, the splits and ``compile.json``
 from the summed counts. ``tests/tasks/test_compile_shards.py`` compares every file with an unsharded
 compile.
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,8 @@ from tasks.dataset.reader import DatasetReader
 from tasks.evaluate.propagation import (
     NEW_DEFAULT,
     SETTINGS,
+    RunCache,
+    RunLog,
     params_of,
     propagate_targets,
     score_targets,
@@ -62,13 +65,19 @@ def hand_labels() -> dict[int, list[Segment]]:
     return out
 
 
-def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]], params: Params) -> dict:
+def evaluate(
+    reader: DatasetReader,
+    stats: Any,
+    truth: dict[int, list[Segment]],
+    params: Params,
+    cache: RunCache | None = None,
+) -> dict:
     labelled = sorted(truth)
     fps = float(reader.info.fps)
     one, by_conf, by_q10, by_cost = [], {}, {}, {}
     for s in labelled:
         others = [t for t in labelled if t != s]
-        labels = propagate_targets(reader, {s: truth[s]}, params, others, stats)
+        labels = propagate_targets(reader, {s: truth[s]}, params, others, stats, cache=cache)
         one += score_targets(labels, truth, fps)
         conf = {
             t: np.ones(labels[t].length) if labels[t].confidence is None else labels[t].confidence
@@ -82,7 +91,7 @@ def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]],
     two = []
     for pair in itertools.combinations(labelled, 2):
         targets = [t for t in labelled if t not in pair]
-        labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats)
+        labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats, cache=cache)
         two += score_targets(labels, truth, fps)
     suggested: dict[str, list] = {"one + suggested": [], "one + lowest q10": [], "one + costliest": []}
     for name, pick in (
@@ -93,7 +102,9 @@ def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]],
         for s in labelled:
             pair = (s, pick[s])
             targets = [t for t in labelled if t not in pair]
-            labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats)
+            labels = propagate_targets(
+                reader, {p: truth[p] for p in pair}, params, targets, stats, cache=cache
+            )
             suggested[name] += score_targets(labels, truth, fps)
     return {
         "one seed": summarise(one),
@@ -165,16 +176,21 @@ def main() -> None:
         print(f"skipped (the G1 has no relations): {no_relations}")
         chosen = [n for n in chosen if n not in no_relations]
     table: dict[str, dict] = {}
+    cache = RunCache(reader)  # episodes, alignments, classifiers shared by the settings
+    run = RunLog(len(chosen) + 2)
     for name in [*chosen, NEW_DEFAULT]:
         t = time.perf_counter()
         table[name] = evaluate(
-            reader, stats, truth, params_of(None if name == NEW_DEFAULT else SETTINGS[name])
+            reader, stats, truth, params_of(None if name == NEW_DEFAULT else SETTINGS[name]), cache
         )
-        print(f"{name}: {time.perf_counter() - t:.1f} s", flush=True)
+        run.step(name, time.perf_counter() - t)
+    print(f"cache: {cache.summary()}", flush=True)
     table[NEW_DEFAULT]["params"] = Params().propagate.model_dump(mode="json")
     print(f"\nG1 propagation against hand labels ({LABELS.name})")
     print_table(table)
+    t = time.perf_counter()
     e2e = end_to_end(args.dataset, args.out, truth)
+    run.step("seed episode 1 -> all episodes through the stage", time.perf_counter() - t)
     print(
         f"\nseed episode 1 -> all {e2e['episodes']} episodes (new default, through the stage): {json.dumps(e2e)}"
     )
@@ -203,6 +219,9 @@ def main() -> None:
         plot_segments(
             args.out / "all_from_1" / "segments.parquet", png, truth=truth_pq, episodes=[1, 2, 4, 5]
         )
+        record = run.record(["benchmarks/g1_propagation.py", *sys.argv[1:]], cache=cache.summary())
+        (args.results / "g1_run.json").write_text(json.dumps(record, indent=2))
+        print(f"run: {json.dumps(record)}")
         print(f"results: {args.results}")
 
 

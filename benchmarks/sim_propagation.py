@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,9 @@ from tasks.evaluate.propagation import (
     NEW_DEFAULT,
     SETTINGS,
     SIM_SETTINGS,
+    VOTE_SETTINGS,
+    RunCache,
+    RunLog,
     params_of,
     propagate_targets,
     score_targets,
@@ -65,7 +69,7 @@ DATASETS: dict[str, dict[str, Any]] = {
         "pose_noise": 0.05,
     },
 }
-TWO_SEED_SETTINGS = ("today (best seed)", "2 vote")
+TWO_SEED_SETTINGS = ("today (best seed)", *VOTE_SETTINGS)
 SIM_PROTOCOLS = ("rules seed", "two rules seeds", "truth seed")
 RATE_DATASETS = ("transfer_cube j0.3", "insertion j0.3")
 RATE_SETTINGS = (
@@ -171,7 +175,7 @@ def resample_dataset(src: Path, dst: Path, rate: float) -> dict[int, np.ndarray]
     return frames
 
 
-def run_rates(args: argparse.Namespace, rates: list[float]) -> dict[str, dict]:
+def run_rates(args: argparse.Namespace, rates: list[float], run: RunLog) -> dict[str, dict]:
     """The frame-rate protocol (module docstring): rules seed on episode 0, 49 targets, per rate."""
     table: dict[str, dict] = {}
     for dname in RATE_DATASETS:
@@ -194,10 +198,12 @@ def run_rates(args: argparse.Namespace, rates: list[float]) -> dict[str, dict]:
             dist = {e: {k: v[frames[e]] for k, v in d.items()} for e, d in dist50.items()}
             stats = fit_stats(reader, PropagateParams())
             fps = float(reader.info.fps)
+            cache = RunCache(reader)
             for sname in RATE_SETTINGS:
                 params = params_of(None if sname == NEW_DEFAULT else SETTINGS[sname])
                 t = time.perf_counter()
-                labels = propagate_targets(reader, seed, params, reader.episode_indices[1:], stats, dist)
+                targets = reader.episode_indices[1:]
+                labels = propagate_targets(reader, seed, params, targets, stats, dist, cache)
                 r = summarise(score_targets(labels, truth, fps))
                 r["fps"] = fps
                 r["boundary_mae_s"] = r["boundary_mae"] / fps
@@ -205,9 +211,10 @@ def run_rates(args: argparse.Namespace, rates: list[float]) -> dict[str, dict]:
                 print(
                     f"{dname} | {rate:g} fps | {sname}: acc {r['frame_accuracy']:.3f} MAE {r['boundary_mae']:.1f} "
                     f"frames ({r['boundary_mae_s'] * 1000:.0f} ms) slivers {r['slivers']} shortest "
-                    f"{r['shortest']} ({time.perf_counter() - t:.1f} s)",
+                    f"{r['shortest']}",
                     flush=True,
                 )
+                run.step(f"{dname} | {rate:g} fps | {sname}", time.perf_counter() - t)
     return table
 
 
@@ -240,6 +247,9 @@ def main() -> None:
     chosen = list(SIM_SETTINGS) if args.settings is None else args.settings.split(",")
     names = list(DATASETS) if args.datasets is None else [n for n in args.datasets.split(",") if n != "none"]
     table: dict[str, dict] = {}
+    rates = [] if args.rates == "none" else [float(r) for r in args.rates.split(",")]
+    run = RunLog(len(names) * (len(chosen) + 1) + len(RATE_DATASETS) * len(rates) * len(RATE_SETTINGS))
+    caches = []
     for dname in names:
         ds = sample(DATASETS[dname], args.episodes)
         work = ROOT / "data" / "bench" / f"prop_{ds.name}"
@@ -253,6 +263,7 @@ def main() -> None:
         dist = read_distances(work / "relations", {i: m.length for i, m in reader.episodes.items()})
         stats = fit_stats(reader, PropagateParams())
         eps = reader.episode_indices
+        cache = RunCache(reader)  # episodes, alignments, classifiers shared by this dataset's settings
         for sname in [*chosen, NEW_DEFAULT]:
             params = params_of(None if sname == NEW_DEFAULT else SETTINGS[sname])
             t = time.perf_counter()
@@ -263,10 +274,10 @@ def main() -> None:
             if sname in ("today (best seed)", NEW_DEFAULT):
                 runs["truth seed"] = ({0: truth[0]}, eps[1:])
             for proto, (seeds, targets) in runs.items():
-                labels = propagate_targets(reader, seeds, params, targets, stats, dist)
+                labels = propagate_targets(reader, seeds, params, targets, stats, dist, cache)
                 res[proto] = summarise(score_targets(labels, truth, fps))
             table[f"{dname} | {sname}"] = res
-            print(f"{dname} | {sname}: {time.perf_counter() - t:.1f} s", flush=True)
+            run.step(f"{dname} | {sname}", time.perf_counter() - t)
             for proto, r in res.items():
                 print(
                     f"    {proto:<16} acc {r['frame_accuracy']:.3f} IoU {r['segment_iou']:.3f} "
@@ -286,12 +297,17 @@ def main() -> None:
                 json.dumps(Params().propagate.model_dump(mode="json"), indent=2)
             )
             print(f"results so far: {args.results}")
-    if args.rates != "none":
-        rates = [float(r) for r in args.rates.split(",")]
-        rate_table = run_rates(args, rates)
+        print(f"{dname} cache: {cache.summary()}", flush=True)
+        caches.append(f"{dname}: {cache.summary()}")
+    if rates:
+        rate_table = run_rates(args, rates, run)
         if args.settings is None:
             write_rates(rate_table, args.results)
             print(f"rates: {args.results / 'sim_rates.md'}")
+    if args.settings is None and args.datasets is None:
+        record = run.record(["benchmarks/sim_propagation.py", *sys.argv[1:]], cache=caches)
+        (args.results / "sim_run.json").write_text(json.dumps(record, indent=2))
+        print(f"run: {json.dumps(record)}")
 
 
 if __name__ == "__main__":

@@ -59,12 +59,27 @@ class PropagateParams(_Section):
     simulator's world positions) whose crossings are events; 0.14 is the rules segmenter's ``near_zone``."""
     event_window_s: float = Field(0.3, gt=0.0, le=MAX_SECONDS)
     """How far, seconds, an event may be from a boundary (seed) and from its predicted place (target)."""
+    event_windows_s: dict[Literal["gripper", "speed", "relation"], float] = {}  # noqa: RUF012 (a pydantic field)
+    """A window, seconds, per event kind (``{gripper: 0.5, speed: 0.15}``), replacing ``event_window_s``
+    for the kinds it names; empty: ``event_window_s`` for every kind."""
+    vote_temperature: float | None = Field(None, gt=0.0, le=1000.0)
+    """``combine: vote``: ``None`` weights each seed by ``exp(-(c - c_min) / median c)``; a temperature
+    ``T`` by ``softmax(-c / (T * D))`` over the seeds, ``c`` the local alignment cost, ``D`` the feature
+    dimension (:mod:`tasks.propagate.vote`)."""
     method: Literal["dtw", "learned", "dtw+learned"] = "dtw"
     """``dtw``: the paper's transfer; ``learned``: a frame classifier on the seeds' frames, HMM-smoothed
     (:mod:`tasks.propagate.learned`); ``dtw+learned``: their probabilities averaged (``learned_weight``)."""
     learned_model: Literal["gbt", "logreg"] = "gbt"
     learned_weight: float = Field(0.5, ge=0.0, le=1.0)
     """``dtw+learned``: the classifier's share of the per-frame precision probability."""
+
+    @field_validator("event_windows_s")
+    @classmethod
+    def _event_windows(cls, v: dict[str, float]) -> dict[str, float]:
+        bad = {k: w for k, w in v.items() if not 0.0 < w <= MAX_SECONDS}
+        if bad:
+            raise ValueError(f"event_windows_s must be in (0, {MAX_SECONDS:g}] seconds, got {bad}")
+        return v
 
     @field_validator("rho")
     @classmethod

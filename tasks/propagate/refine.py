@@ -30,7 +30,9 @@ close, the arm comes to rest. :func:`signal_events` finds such events in one epi
 :func:`refine_boundaries` keeps, for every seed boundary ``b`` with an event ``e`` of a kind within
 ``window`` frames, the offset ``b - e``; in the target, the event of the same kind nearest to where
 the mapping predicts it (``b' - (b - e)``), within ``window``, moves the boundary to ``e' + (b - e)``.
-Boundaries without such a pair stay where the mapping put them.
+Boundaries without such a pair stay where the mapping put them. ``windows`` gives a kind its own
+window (``propagate.event_windows_s``: a gripper onset, a joint-speed minimum and a relation crossing
+need not be equally far from a person's boundary); a kind it does not name uses ``window``.
 """
 
 from __future__ import annotations
@@ -175,6 +177,11 @@ def _nearest(events: np.ndarray, x: float, window: int) -> int | None:
     return int(events[i]) if abs(int(events[i]) - x) <= window else None
 
 
+def event_kind(key: str) -> str:
+    """The kind of an event key: ``relation left|cube <0.14`` is a ``relation`` event."""
+    return key.split(" ", 1)[0]
+
+
 def refine_boundary(
     seed_b: int,
     mapped_b: int,
@@ -182,18 +189,21 @@ def refine_boundary(
     target_events: Mapping[str, np.ndarray],
     window: int,
     tk: int,
+    windows: Mapping[str, int] | None = None,
 ) -> int:
-    """``mapped_b`` moved to the target event matching the seed boundary's nearest event (module docstring)."""
-    best: tuple[int, str, int] | None = None
+    """``mapped_b`` moved to the target event matching the seed boundary's nearest event (module
+    docstring); ``windows``: a window per event kind, ``window`` for the kinds it does not name."""
+    best: tuple[int, str, int, int] | None = None
     for kind, ev in seed_events.items():
-        e = _nearest(ev, seed_b, window)
+        w = window if windows is None else windows.get(event_kind(kind), window)
+        e = _nearest(ev, seed_b, w)
         if e is not None and kind in target_events and (best is None or abs(seed_b - e) < best[0]):
-            best = (abs(seed_b - e), kind, e)
+            best = (abs(seed_b - e), kind, e, w)
     if best is None:
         return mapped_b
-    _, kind, e = best
+    _, kind, e, w = best
     offset = seed_b - e
-    e_t = _nearest(target_events[kind], mapped_b - offset, window)
+    e_t = _nearest(target_events[kind], mapped_b - offset, w)
     if e_t is None:
         return mapped_b
     return int(np.clip(e_t + offset, 1, tk - 1))

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -169,13 +169,14 @@ def _refine_segments(
     target_events: dict[str, np.ndarray],
     window: int,
     tk: int,
+    windows: Mapping[str, int] | None = None,
 ) -> list[MappedSegment]:
     """Each internal mapped boundary moved to its matching target event, kept in order and non-empty."""
     moved: dict[int, int] = {}
     for s in segs:
         for sb, tb in ((s.seed_start, s.start), (s.seed_end, s.end)):
             if 0 < tb < tk and sb not in moved:
-                moved[sb] = refine_boundary(sb, tb, seed.events, target_events, window, tk)
+                moved[sb] = refine_boundary(sb, tb, seed.events, target_events, window, tk, windows)
     out: list[MappedSegment] = []
     cursor = 0
     for s in segs:
@@ -190,6 +191,10 @@ def _refine_segments(
     return out
 
 
+Aligner = Callable[[np.ndarray, np.ndarray, PropagateParams], tuple[DTWResult, float]]
+"""What aligns a seed's features with a target's: :func:`align`, or a memo of it (a benchmark's cache)."""
+
+
 def propagate_episode(
     seeds: Sequence[Seed],
     features: np.ndarray,
@@ -201,13 +206,14 @@ def propagate_episode(
     state: np.ndarray | None = None,
     classifier: FrameClassifier | None = None,
     distances: Mapping[str, np.ndarray] | None = None,
+    aligner: Aligner = align,
 ) -> EpisodeResult:
     """Labels of one target episode from the seeds (module docstring: transfer, combination, forcing,
     minimum length); a seed keeps its own labels untouched unless ``params.force_seeds``.
 
     ``state`` (joint positions) is needed for ``boundary_events: [speed]``, ``distances`` (``r_t`` by
     pair, :mod:`tasks.propagate.relations`) for ``[relation]``; ``classifier`` for ``method: learned`` /
-    ``dtw+learned``."""
+    ``dtw+learned``; ``aligner`` computes the alignments (:func:`align`)."""
     tk = features.shape[0]
     rate = fps or DEFAULT_FPS
     own = next((s for s in seeds if s.episode == episode), None)
@@ -225,19 +231,21 @@ def propagate_episode(
         target_events = seed_events(gripper, state, params, forcing, fps, distances)
         window = max(1, round(params.vote_window_s * rate))
         ev_window = max(1, round(params.event_window_s * rate))
+        ev_windows: dict[str, int] = {k: max(1, round(w * rate)) for k, w in params.event_windows_s.items()}
         per_seed = []
         for seed in seeds:
-            res, used_rho = align(seed.features, features, params)
+            res, used_rho = aligner(seed.features, features, params)
             m = index_map(res.path, seed.features.shape[0], tk)
             ss = transfer_segments(seed.segments, m, seed.features, features, snap_window, snap_pool)
             if target_events:
-                ss = _refine_segments(ss, seed, target_events, ev_window, tk)
+                ss = _refine_segments(ss, seed, target_events, ev_window, tk, ev_windows)
             c = local_cost(seed.features, features, res.path, window)
             per_seed.append((mean_sq_cost(res), seed, used_rho, ss, mapped_codes(ss, tk), c))
         score, seed, rho, segs, best_codes, best_c = min(per_seed, key=lambda r: r[0])
         best_seed, cost = seed.episode, score  # the cost the best seed was chosen by
         if params.combine == "vote" and len(per_seed) > 1:
-            _, _, p_prec = vote([r[4] for r in per_seed], [r[5] for r in per_seed], features.shape[1])
+            votes = ([r[4] for r in per_seed], [r[5] for r in per_seed])
+            _, _, p_prec = vote(*votes, features.shape[1], params.vote_temperature)
             qual = quality(np.min([r[5] for r in per_seed], axis=0), features.shape[1])
         else:
             p_prec = (best_codes == PRECISION).astype(np.float64)
@@ -330,6 +338,10 @@ def fit_stats(reader: DatasetReader, params: PropagateParams) -> FeatureStats:
     return FeatureStats.fit(_features(ep, params) for ep in reader.iter_episodes())
 
 
+def _fit_classifier(seeds: list[Seed], params: PropagateParams) -> FrameClassifier:
+    return FrameClassifier.fit([(s.features, s.codes) for s in seeds], params.learned_model)
+
+
 @dataclass(frozen=True)
 class Propagator:
     """Everything a target episode's labels depend on, built once per run: z-scoring statistics, the
@@ -346,6 +358,9 @@ class Propagator:
     classifier: FrameClassifier | None
     distances: Mapping[int, Mapping[str, np.ndarray]] | None = None
     """``r_t`` by episode and pair (``boundary_events: [relation]``; :mod:`tasks.propagate.relations`)."""
+    aligner: Aligner = align
+    """:func:`align`, or a memo of it (``tasks.evaluate.propagation.RunCache``: a benchmark's settings
+    that differ only after the alignment share it)."""
 
     @classmethod
     def build(
@@ -355,6 +370,8 @@ class Propagator:
         params: Params,
         stats: FeatureStats | None = None,
         distances: Mapping[int, Mapping[str, np.ndarray]] | None = None,
+        aligner: Aligner = align,
+        classifiers: Callable[[list[Seed], PropagateParams], FrameClassifier] | None = None,
     ) -> Propagator:
         pp, forcing = params.propagate, params.gripper
         if "relation" in pp.boundary_events and distances is None:
@@ -376,8 +393,9 @@ class Propagator:
             seeds.append(Seed(ep, stats.apply(_features(e, pp)), segs, events))
         classifier = None
         if pp.method != "dtw":
-            classifier = FrameClassifier.fit([(s.features, s.codes) for s in seeds], pp.learned_model)
-        return cls(params, stats, seeds, tuple(dims), g_range, hands, fps, classifier, distances)
+            fit = classifiers or _fit_classifier
+            classifier = fit(seeds, pp)
+        return cls(params, stats, seeds, tuple(dims), g_range, hands, fps, classifier, distances, aligner)
 
     def episode(self, ep: Episode) -> EpisodeResult:
         pp = self.params.propagate
@@ -385,7 +403,17 @@ class Propagator:
         g = hand_signal(normalise_gripper(ep.action[:, list(self.dims)], *self.g_range), self.hands)
         d = self.distances.get(ep.index) if self.distances is not None else None
         return propagate_episode(
-            self.seeds, x, ep.index, g, pp, self.params.gripper, self.fps, ep.state, self.classifier, d
+            self.seeds,
+            x,
+            ep.index,
+            g,
+            pp,
+            self.params.gripper,
+            self.fps,
+            ep.state,
+            self.classifier,
+            d,
+            self.aligner,
         )
 
 

@@ -11,7 +11,10 @@ labels take part at every frame, weighted by how well that seed aligns *there*:
   over the seed frames matched to it), averaged over a centred window of ``window`` frames;
 * weights ``w_k(t) = exp(-(c_k(t) - min_j c_j(t)) / s(t))`` with ``s(t)`` the median of the ``c_k(t)``
   (a seed twice as far as the best one there counts ``e^-1`` as much); the label is the weighted
-  majority, ties going to precision (the safe side for compile).
+  majority, ties going to precision (the safe side for compile);
+* with a ``temperature`` ``T`` (``propagate.vote_temperature``) the weights are instead a softmax over
+  the seeds of the cost per feature dimension, ``w_k(t) = softmax_k(-c_k(t) / (T * D))``: small ``T``
+  lets the locally best seed decide alone, large ``T`` gives every seed the same say.
 
 ``confidence(t) = agreement(t) * quality(t)``: ``agreement`` is the winning label's share of the weight;
 ``quality = 1 / (1 + c*(t) / D)`` with ``c*`` the cost of the best-aligned seed at ``t`` and ``D`` the
@@ -46,14 +49,23 @@ def local_cost(x_seed: np.ndarray, x_target: np.ndarray, path: np.ndarray, windo
 
 
 def vote(
-    codes: Sequence[np.ndarray], costs: Sequence[np.ndarray], dim: int
+    codes: Sequence[np.ndarray],
+    costs: Sequence[np.ndarray],
+    dim: int,
+    temperature: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted per-frame vote (module docstring): ``(codes, confidence, p_precision)``."""
+    """Weighted per-frame vote (module docstring): ``(codes, confidence, p_precision)``; ``temperature``
+    ``None``: the median-scaled weights, else the softmax at that temperature."""
     c = np.stack([np.asarray(x, dtype=np.float64) for x in costs])  # (K, T)
     lab = np.stack([np.asarray(x) for x in codes]).astype(np.int8)  # (K, T)
     best = c.min(axis=0)
-    scale = np.maximum(np.median(c, axis=0), 1e-12)
-    w = np.exp(-(c - best) / scale)
+    if temperature is None:
+        scale = np.maximum(np.median(c, axis=0), 1e-12)
+    else:
+        if not temperature > 0:
+            raise ValueError(f"vote temperature must be > 0, got {temperature}")
+        scale = np.full_like(best, float(temperature) * max(dim, 1))
+    w = np.exp(-(c - best) / scale)  # the softmax's numerator, shifted by the best cost (stable)
     p = (w * (lab == PRECISION)).sum(axis=0) / w.sum(axis=0)
     out = np.where(p >= 0.5, PRECISION, 1 - PRECISION).astype(np.int8)
     agreement = np.where(out == PRECISION, p, 1.0 - p)

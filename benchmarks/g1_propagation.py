@@ -184,6 +184,14 @@ def main() -> None:
             reader, stats, truth, params_of(None if name == NEW_DEFAULT else SETTINGS[name]), cache
         )
         run.step(name, time.perf_counter() - t)
+        print(
+            "    "
+            + ", ".join(
+                f"{proto} {table[name][proto]['frame_accuracy']:.3f} / {table[name][proto]['boundary_mae']:.1f}"
+                for proto in PROTOCOLS[:3]
+            ),
+            flush=True,
+        )
     print(f"cache: {cache.summary()}", flush=True)
     table[NEW_DEFAULT]["params"] = Params().propagate.model_dump(mode="json")
     print(f"\nG1 propagation against hand labels ({LABELS.name})")

@@ -3,7 +3,9 @@
     .venv/bin/python benchmarks/labels_figure.py [--results benchmarks/results/labels]
 
 Reads ``g1.json`` (benchmarks/g1_propagation.py) and ``sim.json`` (benchmarks/sim_propagation.py),
-rewrites their markdown/CSV tables and draws ``labels_summary.png``: frame accuracy and boundary MAE of
+rewrites their markdown/CSV tables, writes ``summary.md`` (one table: every setting against every
+protocol and dataset, frame accuracy / macro segment IoU / boundary MAE / slivers in each cell, the
+issue's targets in its first row) and draws ``labels_summary.png``: frame accuracy and boundary MAE of
 every setting, G1 one seed / two seeds and the simulator's ``rules`` seed per dataset, with the issue's
 targets as dashed lines.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -24,6 +27,51 @@ from tasks.evaluate.propagation import write_results
 ROOT = Path(__file__).resolve().parents[1]
 G1_PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest")
 SIM_PROTOCOLS = ("rules seed", "two rules seeds", "truth seed")
+SUMMARY_G1 = ("one seed", "two seeds", "one + suggested")
+SUMMARY_SIM = (
+    ("transfer_cube j0.3", "rules seed"),
+    ("insertion j0.3", "rules seed"),
+    ("transfer_cube j0.5", "rules seed"),
+    ("insertion j0.5", "rules seed"),
+    ("variant transfer_cube s11 j0.4 pn0.05", "rules seed"),
+    ("transfer_cube j0.3", "two rules seeds"),
+    ("insertion j0.3", "two rules seeds"),
+)
+TARGETS = {
+    "G1 one seed": ">= 0.85, MAE <= 8, 0 slivers",
+    "G1 two seeds": "MAE <= 8, 0 slivers",
+    "G1 one + suggested": ">= 0.88, MAE <= 8",
+    "transfer_cube j0.3 rules seed": ">= 0.96",
+    "insertion j0.3 rules seed": ">= 0.96",
+    "transfer_cube j0.5 rules seed": ">= today at j0.3 (0.942)",
+    "insertion j0.5 rules seed": ">= today at j0.3 (0.938)",
+}
+
+
+def _cell(r: dict[str, Any] | None) -> str:
+    if r is None:
+        return "–"
+    return f"{r['frame_accuracy']:.3f} / {r['segment_iou']:.3f} / {r['boundary_mae']:.1f} / {r['slivers']}"
+
+
+def summary_table(g1: dict[str, Any], sim: dict[str, Any]) -> str:
+    """``summary.md``: settings x (G1 protocols, simulator datasets), ``acc / IoU / MAE / slivers``."""
+    cols = [f"G1 {p}" for p in SUMMARY_G1] + [
+        f"{d.split(' s11')[0]} {p}" if d.startswith("variant") else f"{d} {p}" for d, p in SUMMARY_SIM
+    ]
+    settings = list(dict.fromkeys([*g1, *(k.split(" | ")[1] for k in sim)]))
+    if "new default" in settings:  # last, as in the benchmarks
+        settings = [s for s in settings if s != "new default"] + ["new default"]
+    lines = [
+        "| setting | " + " | ".join(cols) + " |",
+        "|---" * (len(cols) + 1) + "|",
+        "| **target** | " + " | ".join(TARGETS.get(c, "") for c in cols) + " |",
+    ]
+    for name in settings:
+        cells = [_cell(g1.get(name, {}).get(p)) for p in SUMMARY_G1]
+        cells += [_cell(sim.get(f"{d} | {name}", {}).get(p)) for d, p in SUMMARY_SIM]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
@@ -46,6 +94,10 @@ def main() -> None:
         "Simulator propagation against sim/phases.parquet (benchmarks/sim_propagation.py)",
         SIM_PROTOCOLS,
         ("dataset", "setting"),
+    )
+    (args.results / "summary.md").write_text(
+        "# Issue 30: every setting, frame accuracy / macro segment IoU / boundary MAE (frames) / slivers\n\n"
+        + summary_table(g1, sim)
     )
     datasets = list(dict.fromkeys(k.split(" | ")[0] for k in sim))
     fig, axes = plt.subplots(2, 2, figsize=(15, 10), constrained_layout=True)

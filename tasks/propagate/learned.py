@@ -13,11 +13,17 @@ Smoothing: a two-state HMM whose emissions are the classifier's probabilities an
 probability per frame is the seeds' boundaries per frame (:func:`switch_rate`); Viterbi decoding
 gives the most likely label sequence. The stage's minimum segment length applies after it as to every
 other method.
+
+The classifier runs on one OpenMP thread (:func:`_one_thread`): its trees are small and predicted per
+episode, and the gradient-boosting predictor opens one parallel region per tree; on a shared machine
+every region waits for a descheduled thread, which made a benchmark's 49 predictions take many
+minutes (the stage already runs episodes on its own worker threads). The labels do not depend on it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -26,6 +32,14 @@ import numpy as np
 from tasks.segments import PRECISION
 
 Model = Literal["gbt", "logreg"]
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="openmp"):
+        yield
 
 
 def with_progress(x: np.ndarray) -> np.ndarray:
@@ -58,14 +72,16 @@ class FrameClassifier:
             from sklearn.preprocessing import StandardScaler
 
             m = make_pipeline(StandardScaler(), LogisticRegression(C=0.1, max_iter=500))
-        m.fit(x, y)
+        with _one_thread():
+            m.fit(x, y)
         return cls(m)
 
     def predict_proba(self, x: np.ndarray) -> np.ndarray:
         """P(precision) for every frame of ``x`` (``(T, D)`` z-scored features)."""
         if self.model is None:
             return np.full(x.shape[0], 1.0 if self.single == PRECISION else 0.0)
-        proba = self.model.predict_proba(with_progress(x))
+        with _one_thread():
+            proba = self.model.predict_proba(with_progress(x))
         col = list(self.model.classes_).index(PRECISION)
         return np.asarray(proba[:, col], dtype=np.float64)
 

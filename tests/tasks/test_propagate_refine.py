@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from tasks.compile.rbd import chunk_horizons, plan_replicas
 from tasks.params import GripperParams, PropagateParams
 from tasks.propagate.learned import FrameClassifier, switch_rate, viterbi_smooth
-from tasks.propagate.refine import absorb_short_runs, refine_boundary, speed_minima
+from tasks.propagate.refine import absorb_short_runs, event_kind, refine_boundary, speed_minima
 from tasks.propagate.stage import Seed, propagate_episode
 from tasks.propagate.vote import local_cost, vote
 from tasks.segments import CASUAL, PRECISION, Segment, check_cover, codes_to_segments, segments_to_codes
@@ -111,6 +111,26 @@ def test_vote_follows_the_locally_better_seed() -> None:
     assert (same == a).all() and conf_same[52] > conf[52]
 
 
+def test_vote_temperature_goes_from_the_locally_best_seed_to_an_equal_vote() -> None:
+    a = np.array([0] * 50 + [1] * 50, np.int8)
+    b = np.array([0] * 60 + [1] * 40, np.int8)
+    c = np.array([0] * 60 + [1] * 40, np.int8)
+    cost_a, cost_bc = np.full(100, 4.0), np.full(100, 8.0)  # a is better everywhere, by 1 per dimension
+    # cold: the best seed alone decides, even against two others
+    cold, _, p_cold = vote([a, b, c], [cost_a, cost_bc, cost_bc], dim=4, temperature=0.01)
+    assert (cold == a).all() and p_cold[55] > 0.99
+    # hot: every seed has the same say, so b and c outvote a on frames 50-59
+    hot, _, p_hot = vote([a, b, c], [cost_a, cost_bc, cost_bc], dim=4, temperature=1000.0)
+    assert (hot == b).all() and abs(p_hot[55] - 1 / 3) < 1e-3
+    # in between: the weight ratio is exp(-(8 - 4) / (T * 4)), i.e. e^-1 at T = 1
+    _, _, p_mid = vote([a, b, c], [cost_a, cost_bc, cost_bc], dim=4, temperature=1.0)
+    assert p_mid[55] == pytest.approx(1 / (1 + 2 * np.exp(-1.0)))
+    default = vote([a, b, c], [cost_a, cost_bc, cost_bc], dim=4)
+    assert not np.array_equal(default[2], p_mid)  # None keeps the median-scaled weights
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        vote([a], [cost_a], dim=4, temperature=0.0)
+
+
 def test_local_cost_is_low_where_the_alignment_is_good() -> None:
     x = _trajectory(120, 3)
     y = x.copy()
@@ -129,6 +149,40 @@ def test_refine_moves_the_boundary_to_the_matching_event_keeping_the_offset() ->
     assert refine_boundary(97, 60, seed_events, target_events, window=10, tk=300) == 60
     # no seed event near the seed boundary: stays
     assert refine_boundary(200, 210, seed_events, target_events, window=10, tk=300) == 210
+
+
+def test_each_event_kind_has_its_own_window() -> None:
+    seed_events = {"gripper": np.array([100]), "speed": np.array([40])}
+    target_events = {"gripper": np.array([131]), "speed": np.array([60, 140])}
+    # the seed's onset is 3 frames from its boundary: inside a 10-frame window, outside a 2-frame one
+    assert refine_boundary(97, 125, seed_events, target_events, 10, 300, {"gripper": 2}) == 125
+    assert refine_boundary(97, 125, seed_events, target_events, 2, 300) == 125
+    assert refine_boundary(97, 125, seed_events, target_events, 2, 300, {"gripper": 10}) == 128
+    # a kind the windows do not name keeps the common window
+    assert refine_boundary(97, 125, seed_events, target_events, 10, 300, {"speed": 1}) == 128
+    # a narrow window for one kind lets another kind's event decide
+    seed2 = {"gripper": np.array([105]), "speed": np.array([98])}
+    tgt2 = {"gripper": np.array([140]), "speed": np.array([121])}
+    assert refine_boundary(97, 125, seed2, tgt2, 10, 300) == 120  # speed 1 frame away wins
+    assert refine_boundary(97, 125, seed2, tgt2, 10, 300, {"speed": 0}) == 132  # gripper, offset -8
+    relation = {"relation left|cube <0.14": np.array([95])}
+    tgt3 = {"relation left|cube <0.14": np.array([119])}
+    assert event_kind("relation left|cube <0.14") == "relation"
+    assert refine_boundary(97, 125, relation, tgt3, 10, 300, {"relation": 3}) == 125
+    assert refine_boundary(97, 125, relation, tgt3, 3, 300, {"relation": 10}) == 121
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"event_windows_s": {"gripper": -0.1}}, "event_windows_s must be in"),
+        ({"event_windows_s": {"wrist": 0.3}}, "gripper"),
+        ({"vote_temperature": 0.0}, "greater than 0"),
+    ],
+)
+def test_bad_vote_temperature_or_event_window_is_a_clear_error(values: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        PropagateParams(**values)
 
 
 def test_speed_minima_find_the_rests() -> None:
@@ -166,6 +220,8 @@ def _seed_and_target() -> tuple[Seed, np.ndarray, list[Segment]]:
         {"method": "learned", "learned_model": "logreg"},
         {"method": "dtw+learned", "learned_model": "logreg"},
         {"boundary_events": ("speed",)},
+        {"combine": "vote", "vote_temperature": 0.1},
+        {"boundary_events": ("speed",), "event_windows_s": {"speed": 0.5}},
     ],
 )
 def test_every_option_labels_a_warped_target_and_keeps_the_seed(options: dict) -> None:

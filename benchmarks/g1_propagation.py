@@ -9,6 +9,8 @@ propagate stage's own code (:class:`tasks.propagate.stage.Propagator`) under one
 
 - ``one seed``: each labelled episode seeds the other three (12 seed/target pairs);
 - ``two seeds``: each pair of labelled episodes seeds the other two (12 pairs);
+- ``three seeds``: each three labelled episodes seed the fourth (4 pairs): with two seeds a vote
+  takes the locally cheaper seed's label whatever the weighting, so ``vote_temperature`` acts here;
 - ``one + suggested``: each seed plus the second seed the studio suggests from the one-seed run (the
   other labelled episode with the lowest mean confidence, the studio's own rule
   :func:`flows.studio.coverage.suggest_by_confidence`), scored on the remaining two (8 pairs);
@@ -93,6 +95,11 @@ def evaluate(
         targets = [t for t in labelled if t not in pair]
         labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats, cache=cache)
         two += score_targets(labels, truth, fps)
+    three = []  # with three seeds the vote's weighting matters (with two, the locally cheaper seed wins)
+    for triple in itertools.combinations(labelled, 3):
+        targets = [t for t in labelled if t not in triple]
+        labels = propagate_targets(reader, {p: truth[p] for p in triple}, params, targets, stats, cache=cache)
+        three += score_targets(labels, truth, fps)
     suggested: dict[str, list] = {"one + suggested": [], "one + lowest q10": [], "one + costliest": []}
     for name, pick in (
         ("one + suggested", by_conf),
@@ -109,12 +116,13 @@ def evaluate(
     return {
         "one seed": summarise(one),
         "two seeds": summarise(two),
+        "three seeds": summarise(three),
         **{k: summarise(v) for k, v in suggested.items()},
         "suggestions": {"confidence": by_conf, "q10": by_q10, "cost": by_cost},
     }
 
 
-PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest")
+PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest", "three seeds")
 
 
 def print_table(table: dict[str, dict]) -> None:

@@ -25,9 +25,16 @@ import matplotlib.pyplot as plt
 from tasks.evaluate.propagation import write_results
 
 ROOT = Path(__file__).resolve().parents[1]
-G1_PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest")
-SIM_PROTOCOLS = ("rules seed", "two rules seeds", "truth seed")
-SUMMARY_G1 = ("one seed", "two seeds", "one + suggested")
+G1_PROTOCOLS = (
+    "one seed",
+    "two seeds",
+    "one + suggested",
+    "one + lowest q10",
+    "one + costliest",
+    "three seeds",
+)
+SIM_PROTOCOLS = ("rules seed", "two rules seeds", "three rules seeds", "truth seed")
+SUMMARY_G1 = ("one seed", "two seeds", "three seeds", "one + suggested")
 SUMMARY_SIM = (
     ("transfer_cube j0.3", "rules seed"),
     ("insertion j0.3", "rules seed"),
@@ -36,6 +43,8 @@ SUMMARY_SIM = (
     ("variant transfer_cube s11 j0.4 pn0.05", "rules seed"),
     ("transfer_cube j0.3", "two rules seeds"),
     ("insertion j0.3", "two rules seeds"),
+    ("transfer_cube j0.3", "three rules seeds"),
+    ("insertion j0.3", "three rules seeds"),
 )
 TARGETS = {
     "G1 one seed": ">= 0.85, MAE <= 8, 0 slivers",

@@ -7,7 +7,9 @@ Datasets (generated once under data/bench/, then reused): ``espada sample aloha 
 for transfer_cube and insertion at jitter 0.3 and 0.5, and a variant no setting was tuned on
 (transfer_cube, sample seed 11, jitter 0.4, pose noise 0.05). Seeds: the ``rules`` segmenter on
 world-frame oracle relations for episode 0 (one seed, the other N-1 episodes are targets) and for
-episodes 0 and 1 (two seeds, N-2 targets); episode 0's ground truth as a seed for reference. Every
+episodes 0 and 1 (two seeds, N-2 targets) and 0, 1 and 2 (three seeds, N-3 targets: with two seeds a
+vote takes the locally cheaper seed's label whatever its weighting, so ``vote_temperature`` acts only
+here); episode 0's ground truth as a seed for reference. Every
 setting of :data:`tasks.evaluate.propagation.SIM_SETTINGS` and the new default run through the propagate
 stage's own code (:class:`tasks.propagate.stage.Propagator`); reported: frame accuracy, macro segment
 IoU, boundary MAE (frames), slivers (segments shorter than 0.2 s) and the shortest segment (frames).
@@ -70,7 +72,7 @@ DATASETS: dict[str, dict[str, Any]] = {
     },
 }
 TWO_SEED_SETTINGS = ("today (best seed)", *VOTE_SETTINGS)
-SIM_PROTOCOLS = ("rules seed", "two rules seeds", "truth seed")
+SIM_PROTOCOLS = ("rules seed", "two rules seeds", "three rules seeds", "truth seed")
 RATE_DATASETS = ("transfer_cube j0.3", "insertion j0.3")
 RATE_SETTINGS = (
     "today (best seed)",
@@ -257,7 +259,7 @@ def main() -> None:
         truth = table_segments(truth_tab)
         gt_seed = work / "gt_seed.parquet"
         write_table(truth_tab.filter(pc.equal(truth_tab["episode_index"], 0)), gt_seed, "segments")
-        rules = {ep: table_segments(read_table(rules_seed(ds, work, ep), "segments"))[ep] for ep in (0, 1)}
+        rules = {ep: table_segments(read_table(rules_seed(ds, work, ep), "segments"))[ep] for ep in (0, 1, 2)}
         reader = DatasetReader(ds)
         fps = float(reader.info.fps)
         dist = read_distances(work / "relations", {i: m.length for i, m in reader.episodes.items()})
@@ -271,6 +273,7 @@ def main() -> None:
             runs = {"rules seed": ({0: rules[0]}, eps[1:])}
             if sname in (*TWO_SEED_SETTINGS, NEW_DEFAULT):
                 runs["two rules seeds"] = ({0: rules[0], 1: rules[1]}, eps[2:])
+                runs["three rules seeds"] = ({e: rules[e] for e in (0, 1, 2)}, eps[3:])
             if sname in ("today (best seed)", NEW_DEFAULT):
                 runs["truth seed"] = ({0: truth[0]}, eps[1:])
             for proto, (seeds, targets) in runs.items():

@@ -5,22 +5,27 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import pytest
 
 from tasks.dataset.reader import DatasetReader
-from tasks.evaluate.propagation import SETTINGS, RunCache, params_of, propagate_targets, score_targets, summarise
+from tasks.evaluate.propagation import (
+    SETTINGS,
+    RunCache,
+    params_of,
+    propagate_targets,
+    score_targets,
+    summarise,
+)
 from tasks.params import PropagateParams
 from tasks.propagate.features import FeatureStats
 from tasks.propagate.stage import _features
+from tasks.segments import Segment
 from tests.tasks.test_propagate import HAND_LABELS
 
 
-def _truth() -> dict[int, list]:
-    import polars as pl
-
-    from tasks.segments import Segment
-
-    out: dict[int, list] = {}
+def _truth() -> dict[int, list[Segment]]:
+    out: dict[int, list[Segment]] = {}
     for ep, a, b, lab in pl.read_csv(HAND_LABELS).iter_rows():
         out.setdefault(int(ep), []).append(Segment(int(a), int(b), str(lab)))
     return out
@@ -40,7 +45,8 @@ def test_the_run_cache_gives_exactly_the_uncached_labels_and_shares_the_alignmen
         plain = propagate_targets(reader, seeds, params, [4, 5], stats)
         for t in (4, 5):
             assert np.array_equal(cached[t].codes, plain[t].codes), (name, t)
-            assert np.array_equal(cached[t].confidence, plain[t].confidence), (name, t)
+            a, b = cached[t].confidence, plain[t].confidence
+            assert a is not None and b is not None and np.array_equal(a, b), (name, t)
             assert cached[t].cost == plain[t].cost and cached[t].rho == plain[t].rho
         assert summarise(score_targets(cached, truth, 30.0)) == summarise(score_targets(plain, truth, 30.0))
         # 2 seeds x 2 targets aligned once; every later setting (same band) reuses them

@@ -9,6 +9,8 @@ propagate stage's own code (:class:`tasks.propagate.stage.Propagator`) under one
 
 - ``one seed``: each labelled episode seeds the other three (12 seed/target pairs);
 - ``two seeds``: each pair of labelled episodes seeds the other two (12 pairs);
+- ``three seeds``: each three labelled episodes seed the fourth (4 pairs): with two seeds a vote
+  takes the locally cheaper seed's label whatever the weighting, so ``vote_temperature`` acts here;
 - ``one + suggested``: each seed plus the second seed the studio suggests from the one-seed run (the
   other labelled episode with the lowest mean confidence, the studio's own rule
   :func:`flows.studio.coverage.suggest_by_confidence`), scored on the remaining two (8 pairs);
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -40,6 +43,8 @@ from tasks.dataset.reader import DatasetReader
 from tasks.evaluate.propagation import (
     NEW_DEFAULT,
     SETTINGS,
+    RunCache,
+    RunLog,
     params_of,
     propagate_targets,
     score_targets,
@@ -62,13 +67,19 @@ def hand_labels() -> dict[int, list[Segment]]:
     return out
 
 
-def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]], params: Params) -> dict:
+def evaluate(
+    reader: DatasetReader,
+    stats: Any,
+    truth: dict[int, list[Segment]],
+    params: Params,
+    cache: RunCache | None = None,
+) -> dict:
     labelled = sorted(truth)
     fps = float(reader.info.fps)
     one, by_conf, by_q10, by_cost = [], {}, {}, {}
     for s in labelled:
         others = [t for t in labelled if t != s]
-        labels = propagate_targets(reader, {s: truth[s]}, params, others, stats)
+        labels = propagate_targets(reader, {s: truth[s]}, params, others, stats, cache=cache)
         one += score_targets(labels, truth, fps)
         conf = {
             t: np.ones(labels[t].length) if labels[t].confidence is None else labels[t].confidence
@@ -82,8 +93,13 @@ def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]],
     two = []
     for pair in itertools.combinations(labelled, 2):
         targets = [t for t in labelled if t not in pair]
-        labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats)
+        labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats, cache=cache)
         two += score_targets(labels, truth, fps)
+    three = []  # with three seeds the vote's weighting matters (with two, the locally cheaper seed wins)
+    for triple in itertools.combinations(labelled, 3):
+        targets = [t for t in labelled if t not in triple]
+        labels = propagate_targets(reader, {p: truth[p] for p in triple}, params, targets, stats, cache=cache)
+        three += score_targets(labels, truth, fps)
     suggested: dict[str, list] = {"one + suggested": [], "one + lowest q10": [], "one + costliest": []}
     for name, pick in (
         ("one + suggested", by_conf),
@@ -93,17 +109,20 @@ def evaluate(reader: DatasetReader, stats: Any, truth: dict[int, list[Segment]],
         for s in labelled:
             pair = (s, pick[s])
             targets = [t for t in labelled if t not in pair]
-            labels = propagate_targets(reader, {p: truth[p] for p in pair}, params, targets, stats)
+            labels = propagate_targets(
+                reader, {p: truth[p] for p in pair}, params, targets, stats, cache=cache
+            )
             suggested[name] += score_targets(labels, truth, fps)
     return {
         "one seed": summarise(one),
         "two seeds": summarise(two),
+        "three seeds": summarise(three),
         **{k: summarise(v) for k, v in suggested.items()},
         "suggestions": {"confidence": by_conf, "q10": by_q10, "cost": by_cost},
     }
 
 
-PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest")
+PROTOCOLS = ("one seed", "two seeds", "one + suggested", "one + lowest q10", "one + costliest", "three seeds")
 
 
 def print_table(table: dict[str, dict]) -> None:
@@ -165,16 +184,29 @@ def main() -> None:
         print(f"skipped (the G1 has no relations): {no_relations}")
         chosen = [n for n in chosen if n not in no_relations]
     table: dict[str, dict] = {}
+    cache = RunCache(reader)  # episodes, alignments, classifiers shared by the settings
+    run = RunLog(len(chosen) + 2)
     for name in [*chosen, NEW_DEFAULT]:
         t = time.perf_counter()
         table[name] = evaluate(
-            reader, stats, truth, params_of(None if name == NEW_DEFAULT else SETTINGS[name])
+            reader, stats, truth, params_of(None if name == NEW_DEFAULT else SETTINGS[name]), cache
         )
-        print(f"{name}: {time.perf_counter() - t:.1f} s", flush=True)
+        run.step(name, time.perf_counter() - t)
+        print(
+            "    "
+            + ", ".join(
+                f"{proto} {table[name][proto]['frame_accuracy']:.3f} / {table[name][proto]['boundary_mae']:.1f}"
+                for proto in PROTOCOLS[:3]
+            ),
+            flush=True,
+        )
+    print(f"cache: {cache.summary()}", flush=True)
     table[NEW_DEFAULT]["params"] = Params().propagate.model_dump(mode="json")
     print(f"\nG1 propagation against hand labels ({LABELS.name})")
     print_table(table)
+    t = time.perf_counter()
     e2e = end_to_end(args.dataset, args.out, truth)
+    run.step("seed episode 1 -> all episodes through the stage", time.perf_counter() - t)
     print(
         f"\nseed episode 1 -> all {e2e['episodes']} episodes (new default, through the stage): {json.dumps(e2e)}"
     )
@@ -203,6 +235,9 @@ def main() -> None:
         plot_segments(
             args.out / "all_from_1" / "segments.parquet", png, truth=truth_pq, episodes=[1, 2, 4, 5]
         )
+        record = run.record(["benchmarks/g1_propagation.py", *sys.argv[1:]], cache=cache.summary())
+        (args.results / "g1_run.json").write_text(json.dumps(record, indent=2))
+        print(f"run: {json.dumps(record)}")
         print(f"results: {args.results}")
 
 

@@ -6,11 +6,13 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
 
-from benchmarks.execution_options import main, parse_option
+from benchmarks import execution_options as eo
+from benchmarks.execution_options import CHECK, check_reproduced, main, parse_option, summarise
 from tasks.errors import InputError, MissingInputError
 from tests.factories import TINY_EVALUATE as TINY
 from tests.tasks.test_evaluate_policy_matrix import espada
@@ -25,19 +27,57 @@ def test_options_are_evaluate_execution_keys_only() -> None:
         "r",
         {"precision_action_steps": 4, "temporal_ensemble_coeff": None},
     )
-    for bad in ("ens", "x=--compile.contact_factor=1", "x=--evaluate.lr=0.1", "x=--evaluate.steps"):
+    bad = ("ens", "x=--compile.contact_factor=1", "x=--evaluate.lr=0.1", "x=--evaluate.steps", f"{CHECK}=--evaluate.precision_action_steps=2")  # fmt: skip
+    for text in bad:
         with pytest.raises(InputError, match="--option"):
-            parse_option(bad)
+            parse_option(text)
 
 
 def test_a_missing_cell_is_named(tmp_path: Path) -> None:
-    with pytest.raises(MissingInputError, match="seed0/espada/cell.json"):
+    with pytest.raises(MissingInputError, match=r"seed0/espada/cell\.json"):
         main([str(tmp_path), "--task", "insertion", "--seeds", "0", "--cell", "espada",
               "--option", "e=--evaluate.temporal_ensemble_coeff=0.01", "--out", str(tmp_path / "o")])  # fmt: skip
 
 
+def _row(seed: int, cond: str, i: int, ok: bool, length: int) -> dict[str, Any]:
+    return {"task": "insertion", "seed": seed, "condition": cond, "rollout": i, "env_seed": 100 + i,
+            "success": ok, "length": length, "max_reward": 4 if ok else 3, "seconds": 0.5, "policy_seconds": 0.1}  # fmt: skip
+
+
+def test_the_summary_pairs_each_option_with_the_cell_on_its_env_seeds() -> None:
+    cell = [(True, 200), (True, 300), (False, 600), (False, 600)]
+    opt = [(True, 180), (False, 600), (True, 250), (True, 400)]  # loses pair 1, wins pairs 2 and 3
+    rows = [_row(0, "c", i, ok, n) for i, (ok, n) in enumerate(cell)]
+    rows += [_row(0, CHECK, i, ok, n) for i, (ok, n) in enumerate(cell)]
+    rows += [_row(0, "o", i, ok, n) for i, (ok, n) in enumerate(opt)]
+    by = {s["condition"]: s for s in summarise(rows, "insertion", "c", ["o"])}
+    assert [by["c"]["successes"], by["o"]["successes"]] == [2, 3]
+    assert by["c"]["mean_success_length"] == 250 and by["o"]["mean_success_length"] == pytest.approx(830 / 3)
+    d = by["o"]["vs_cell"]
+    assert (d["pairs"], d["b"], d["c"], d["diff"]) == (4, 1, 2, 0.25)
+    assert by["o"]["pairs_both_succeed"] == 1 and by["o"]["length_diff"] == -20  # pair 0 only
+    assert by["o"]["vs_cell_per_seed"]["0"]["diff"] == 0.25
+    # the cell's cost is its no-option re-roll's: 4 rollouts of 0.5 s, 0.4 s of policy over 1700 steps
+    assert by["c"]["seconds_per_rollout"] == 0.5
+    assert by["c"]["policy_ms_per_step"] == pytest.approx(1000 * 0.4 / 1700)
+    md = eo.markdown("insertion", "c", list(by.values()), {"o": {"precision_action_steps": 8}}, "cmd")
+    assert "| as trained (chunks open loop) | 50.0" in md and "+25.0" in md
+
+
+def test_a_reroll_that_differs_from_the_cell_is_named() -> None:
+    cell = [{k: str(v) for k, v in _row(0, "c", i, i == 0, 200 if i == 0 else 600).items()} for i in range(3)]
+    same = [_row(0, CHECK, i, i == 0, 200 if i == 0 else 600) for i in range(3)]
+    check_reproduced(Path("cell"), same, cell)
+    longer = [dict(r) for r in same]
+    longer[0]["length"] = 201  # the same success, one step later: not the same rollout
+    with pytest.raises(InputError, match=r"cell/rollouts.csv: rollout 0 \(env seed 100\).*length=201"):
+        check_reproduced(Path("cell"), longer, cell)
+    with pytest.raises(InputError, match="3 rollouts, the re-roll ran 2"):
+        check_reproduced(Path("cell"), same[:2], cell)
+
+
 @pytest.mark.slow
-def test_a_trained_cell_is_rerolled_on_its_own_seeds(tmp_path: Path) -> None:
+def test_a_trained_cell_is_rerolled_on_its_own_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump({"evaluate": {**TINY, "rollouts": 3}}))
     out = tmp_path / "m"
@@ -48,17 +88,44 @@ def test_a_trained_cell_is_rerolled_on_its_own_seeds(tmp_path: Path) -> None:
         tmp_path,
     )  # fmt: skip
     res = tmp_path / "res"
-    assert main([str(out), "--task", "insertion", "--seeds", "0", "--cell", "espada", "--check",
-                 "--option", "ens=--evaluate.temporal_ensemble_coeff=0.01",
-                 "--option", "replan=--evaluate.precision_action_steps=2", "--out", str(res)]) == 0  # fmt: skip
+    args = [str(out), "--task", "insertion", "--seeds", "0", "--cell", "espada", "--check",
+            "--option", "ens=--evaluate.temporal_ensemble_coeff=0.01", "--out", str(res)]  # fmt: skip
+    assert main(args) == 0
     doc = json.loads((res / "summary.json").read_text())
     assert doc["reproduced"] == {"0": True}
     with (res / "rollouts.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    with (out / "insertion" / "seed0" / "espada" / "rollouts.csv").open() as fh:
-        seeds = [r["env_seed"] for r in csv.DictReader(fh)]
-    for name in ("espada", "ens", "replan"):
-        assert [r["env_seed"] for r in rows if r["condition"] == name] == seeds
+    cell = out / "insertion" / "seed0" / "espada"
+    with (cell / "rollouts.csv").open() as fh:
+        mine = list(csv.DictReader(fh))
+    for name in ("espada", CHECK, "ens"):
+        assert [r["env_seed"] for r in rows if r["condition"] == name] == [r["env_seed"] for r in mine]
     by = {s["condition"]: s for s in doc["summary"]}
     assert by["ens"]["vs_cell"]["pairs"] == 3 and by["espada"]["rollouts"] == 3
-    assert "as trained" in (res / "results.md").read_text()
+    assert "as trained" in (res / "results.md").read_text() and (res / "success.png").stat().st_size > 0
+
+    # --resume re-rolls only the new option; the check and ens rows are kept as they were
+    calls: list[str] = []
+    real = eo.reroll
+
+    def counted(
+        folder: Path, task: str, seed: int, name: str, update: dict[str, Any]
+    ) -> list[dict[str, Any]]:
+        calls.append(name)
+        return real(folder, task, seed, name, update)
+
+    monkeypatch.setattr(eo, "reroll", counted)
+    assert main([*args, "--option", "replan=--evaluate.precision_action_steps=2", "--resume"]) == 0
+    assert calls == ["replan"]
+    with (res / "rollouts.csv").open() as fh:
+        again = list(csv.DictReader(fh))
+    assert [r for r in again if r["condition"] != "replan"] == rows
+
+    # a cell whose rollouts the policy does not give back is refused, naming the rollout
+    mine[1]["max_reward"] = str(int(mine[1]["max_reward"]) + 1)
+    with (cell / "rollouts.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(mine[0]))
+        w.writeheader()
+        w.writerows(mine)
+    with pytest.raises(InputError, match=r"rollout 1 \(env seed 100001\): re-rolled with no option"):
+        main([*args[:-2], "--out", str(tmp_path / "res2")])

@@ -90,8 +90,10 @@ def cell_inputs(folder: Path) -> tuple[dict[str, Any], EvaluateParams, Path]:
     return info, ev, data
 
 
-def reroll(folder: Path, task: str, seed: int, name: str, update: dict[str, Any]) -> list[dict[str, Any]]:
-    """The cell's policy rolled out on its environment seeds with ``update`` applied to its evaluate."""
+def reroll(
+    folder: Path, task: str, seed: int, name: str, update: dict[str, Any], limit: int | None = None
+) -> list[dict[str, Any]]:
+    """The cell's policy rolled out on its environment seeds (the first ``limit``) with ``update``."""
     import torch
     from tqdm import tqdm
 
@@ -111,7 +113,8 @@ def reroll(folder: Path, task: str, seed: int, name: str, update: dict[str, Any]
     rows = []
     try:
         with torch.no_grad():
-            for i in tqdm(range(int(info["rollouts"])), desc=f"{task}/seed{seed}/{name}", leave=False):
+            n = int(info["rollouts"]) if limit is None else min(limit, int(info["rollouts"]))
+            for i in tqdm(range(n), desc=f"{task}/seed{seed}/{name}", leave=False):
                 r = rollout(env, act, reset, first + i)
                 rows.append(
                     {
@@ -343,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--check", action="store_true", help="re-roll with no option first; require the cell's rollouts"
     )
+    ap.add_argument("--rollouts", type=int, default=None, help="re-roll only the cell's first N env seeds")
     ap.add_argument(
         "--resume", action="store_true", help="keep what an earlier run with the same options wrote"
     )
@@ -372,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
         [str(a.matrix), "--task", a.task, "--seeds", a.seeds, "--cell", a.cell]
         + [f"--option '{o}'" for o in a.option]
         + (["--check"] if a.check else [])
+        + ([f"--rollouts {a.rollouts}"] if a.rollouts is not None else [])
         + ["--out", str(a.out)]
     )
     rows: list[dict[str, Any]] = []
@@ -398,17 +403,19 @@ def main(argv: list[str] | None = None) -> int:
     for seed, folder in folders.items():
         cell_rows = read_rows(folder / "rollouts.csv")
         rows += [{k: r.get(k, "") for k in COLUMNS} | {"condition": a.cell} for r in cell_rows]
+        n = len(cell_rows) if a.rollouts is None else min(a.rollouts, len(cell_rows))
         if a.check:
-            again = done(seed, CHECK, len(cell_rows)) if checked.get(str(seed)) else []
+            again = done(seed, CHECK, n) if checked.get(str(seed)) else []
             if not again:
-                again = reroll(folder, a.task, seed, CHECK, {})
-                check_reproduced(folder, again, cell_rows)
+                again = reroll(folder, a.task, seed, CHECK, {}, n)
+                check_reproduced(folder, again, cell_rows[:n])
                 checked[str(seed)] = True
             rows += again
+            save()
             log.info("seed %d: the no-option re-roll reproduces %s", seed, folder / "rollouts.csv")
         for name, update in options.items():
-            got = done(seed, name, len(cell_rows))
-            rows += got or reroll(folder, a.task, seed, name, update)
+            got = done(seed, name, n)
+            rows += got or reroll(folder, a.task, seed, name, update, n)
             save()
             log.info("seed %d: %s %s", seed, name, "kept from the earlier run" if got else "re-rolled")
     save()

@@ -32,6 +32,7 @@ def make_v3_dataset(
     env_state: bool = True,
     names: list[str] | None = None,
     seed: int = 0,
+    env_dim: int = 3,
 ) -> Path:
     """Write a tiny state-only LeRobot v3.0 dataset with smooth random trajectories; return its root."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -44,8 +45,8 @@ def make_v3_dataset(
     if env_state:
         features["observation.environment_state"] = {
             "dtype": "float32",
-            "shape": (3,),
-            "names": ["x", "y", "z"],
+            "shape": (env_dim,),
+            "names": ["x", "y", "z"] if env_dim == 3 else [f"env_{i}" for i in range(env_dim)],
         }
     ds = LeRobotDataset.create(
         repo_id="test/synthetic", fps=fps, features=features, root=root, use_videos=False
@@ -56,7 +57,7 @@ def make_v3_dataset(
         for t in range(length):
             frame = {"observation.state": q[t], "action": q[t + 1], "task": "synthetic task"}
             if env_state:
-                frame["observation.environment_state"] = rng.normal(size=3).astype(np.float32)
+                frame["observation.environment_state"] = rng.normal(size=env_dim).astype(np.float32)
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()

@@ -48,7 +48,10 @@ def frame_labels(root: Path, lengths: list[int]) -> list[np.ndarray] | None:
     )
     ep = t["episode_index"].to_numpy()
     fr = t["frame_index"].to_numpy()
-    lab = np.asarray(t[LABEL_COLUMN].combine_chunks().flatten().to_numpy()).reshape(-1)
+    col = t[LABEL_COLUMN].combine_chunks()
+    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type):  # a (1,)-shaped feature
+        col = col.flatten()
+    lab = np.asarray(col.to_numpy(zero_copy_only=False)).reshape(-1)  # compile writes a plain int64
     out = []
     for e, n in enumerate(lengths):
         m = ep == e

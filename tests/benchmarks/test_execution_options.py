@@ -9,13 +9,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import yaml
 
 from benchmarks import execution_options as eo
 from benchmarks.execution_options import CHECK, check_reproduced, main, parse_option, summarise
 from tasks.errors import InputError, MissingInputError
+from tasks.schemas import write_table
 from tests.factories import TINY_EVALUATE as TINY
-from tests.tasks.test_evaluate_policy_matrix import espada
+from tests.factories import frame_labels, make_v3_dataset
 
 
 def test_options_are_evaluate_execution_keys_only() -> None:
@@ -76,17 +76,27 @@ def test_a_reroll_that_differs_from_the_cell_is_named() -> None:
         check_reproduced(Path("cell"), same[:2], cell)
 
 
-@pytest.mark.slow
+def _published_cell(tmp: Path) -> Path:
+    """A trained ``espada`` insertion cell as the matrix publishes it, from the matrix's own ``run_cell``
+    in this process (compile, train, roll out, publish the folder with its manifest): a tiny dataset with
+    insertion's dimensions (14 joints, 14 object-pose values) and a labels folder stand in for the sample
+    and labels stages, so no Prefect server and no worker process are started."""
+    from tasks.evaluate.matrix import run_cell
+    from tasks.evaluate.matrix_plan import Cell, MatrixSpec, cell_params
+    from tasks.params import EvaluateParams, Params
+
+    lengths = [60, 70]
+    ds = make_v3_dataset(tmp / "raw", lengths=lengths, dim=14, env_dim=14)
+    write_table(frame_labels(lengths), tmp / "labels" / "frame_labels.parquet", "frame_labels")
+    spec = MatrixSpec(tasks=("insertion",), seeds=(0,), conditions=("espada",), rollouts=3, max_steps=40, frontier_task=None)  # fmt: skip
+    cell = Cell("insertion", 0, "espada")
+    p = cell_params(Params(evaluate=EvaluateParams(**TINY)), spec, cell)
+    run_cell(cell, ds, tmp / "labels", None, cell.path(tmp / "m"), p, spec, "evaluate-cell-test", [])
+    return tmp / "m"
+
+
 def test_a_trained_cell_is_rerolled_on_its_own_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"evaluate": {**TINY, "rollouts": 3}}))
-    out = tmp_path / "m"
-    espada(
-        ["evaluate", "matrix", "--out", str(out), "--tasks", "insertion", "--seeds", "0", "--conditions",
-         "espada", "--episodes", "2", "--rollouts", "3", "--frontier-task", "none", "--params", str(params),
-         "--project", str(tmp_path)],
-        tmp_path,
-    )  # fmt: skip
+    out = _published_cell(tmp_path)
     res = tmp_path / "res"
     args = [str(out), "--task", "insertion", "--seeds", "0", "--cell", "espada", "--check",
             "--option", "ens=--evaluate.temporal_ensemble_coeff=0.01", "--out", str(res)]  # fmt: skip

@@ -104,3 +104,28 @@ def test_gate_votes_by_nearest_labelled_frames() -> None:
 def test_a_dataset_without_labels_has_no_gate(tmp_path: Path) -> None:
     ds = make_v3_dataset(tmp_path / "raw", lengths=[10, 12], dim=4)
     assert frame_labels(ds, [10, 12]) is None
+
+
+def test_the_gate_reads_the_labels_compile_writes(tmp_path: Path) -> None:
+    """``espada_label`` as the compile stage writes it (a plain int64 column) is read per compiled episode:
+    the precision frames are ``compile.json``'s ``label_frames_out``, and the executor builds its gate."""
+    from tasks.evaluate.conditions import compile_condition
+    from tasks.evaluate.policy_train import load_training_data
+    from tasks.params import CompileParams
+    from tasks.schemas import write_table
+    from tests.factories import frame_labels as label_columns
+
+    lengths = [60, 75]
+    ds = make_v3_dataset(tmp_path / "raw", lengths=lengths, dim=4)
+    write_table(label_columns(lengths), tmp_path / "labels" / "frame_labels.parquet", "frame_labels")
+    out = tmp_path / "compiled"
+    summary = compile_condition(
+        ds, tmp_path / "labels", out, CompileParams(chunk_size=20, write_dataset=True)
+    )
+    data = load_training_data(out)
+    codes = frame_labels(out, [len(a) for a in data.action])
+    assert codes is not None and [len(c) for c in codes] == [len(a) for a in data.action]
+    assert sum(int(c.sum()) for c in codes) == summary["label_frames_out"]["precision"] > 0
+    tp = train_policy(data, PolicySpec("act", 8, 8), EvaluateParams(**TINY), steps=1, log_every=0)
+    act, _ = executor(tp, data, EvaluateParams(**TINY, precision_action_steps=2))
+    assert isinstance(getattr(act, "__self__", None), Executor) and act.__self__.gate is not None

@@ -17,7 +17,8 @@ Writes ``rollouts.csv`` (the cell's rollouts, the check's and every option's, wi
 with its bootstrap interval and McNemar p, pooled and per seed, mean episode length of successes, the
 paired length difference where both succeed, seconds per rollout) and ``success.png`` into ``--out``,
 after every (seed, option), each file whole. ``--resume`` keeps what an earlier run with the same
-options wrote there, so adding a seed re-rolls only that seed.
+options wrote there, so adding a seed re-rolls only that seed; ``--from DIR`` keeps another run's rows
+too, and ``--report`` re-rolls nothing (a merge of runs made as separate jobs).
 """
 
 from __future__ import annotations
@@ -49,6 +50,8 @@ COLUMNS = (
 CHECK = "check"
 """``rollouts.csv``'s condition of the ``--check`` re-roll (no option): the cell's own rollouts again."""
 COMPARED = ("success", "length", "max_reward")
+ORIGINAL = "original"
+"""``--original``'s condition: the uncompressed policy's rollouts on the same environment seeds."""
 
 
 def parse_option(text: str) -> tuple[str, dict[str, Any]]:
@@ -135,6 +138,14 @@ def reroll(
     return rows
 
 
+def original_rows(matrix: Path, task: str, seed: int) -> list[dict[str, Any]]:
+    """The ``original`` cell's rollouts of ``seed`` under ``matrix``."""
+    f = matrix / task / f"seed{seed}" / ORIGINAL / "rollouts.csv"
+    if not f.is_file():
+        raise MissingInputError(f"--original {matrix}: {f} not there; expected the original cell's rollouts")
+    return read_rows(f)
+
+
 def check_reproduced(folder: Path, again: list[dict[str, Any]], cell_rows: list[dict[str, Any]]) -> None:
     """Raise naming the first rollout whose success, length or best reward differs from the cell's."""
     if len(again) != len(cell_rows):
@@ -159,15 +170,31 @@ def _mean(xs: list[float]) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
+def _key(r: dict[str, Any]) -> tuple[int, int]:
+    return int(r["seed"]), int(r["env_seed"])  # rows read back from a CSV hold strings
+
+
 def _paired_lengths(rows: list[dict[str, Any]], cell: str, name: str) -> dict[str, Any]:
     """Mean length of ``name`` minus the cell's over the (seed, env seed) pairs where both succeed."""
-    base = {(r["seed"], r["env_seed"]): r for r in rows if r["condition"] == cell and _ok(r["success"])}
+    base = {_key(r): int(r["length"]) for r in rows if r["condition"] == cell and _ok(r["success"])}
     d = [
-        int(r["length"]) - int(base[(r["seed"], r["env_seed"])]["length"])
+        int(r["length"]) - base[_key(r)]
         for r in rows
-        if r["condition"] == name and _ok(r["success"]) and (r["seed"], r["env_seed"]) in base
+        if r["condition"] == name and _ok(r["success"]) and _key(r) in base
     ]
     return {"pairs_both_succeed": len(d), "length_diff": _mean([float(x) for x in d])}
+
+
+def _speedup(rows: list[dict[str, Any]], name: str) -> float | None:
+    """Mean length of ``original``'s successes over ``name``'s (on the seeds ``name`` has)."""
+    seeds = {int(r["seed"]) for r in rows if r["condition"] == name}
+    mine = [float(r["length"]) for r in rows if r["condition"] == name and _ok(r["success"])]
+    base = [
+        float(r["length"])
+        for r in rows
+        if r["condition"] == ORIGINAL and int(r["seed"]) in seeds and _ok(r["success"])
+    ]
+    return sum(base) / len(base) / (sum(mine) / len(mine)) if mine and base else None
 
 
 def summarise(rows: list[dict[str, Any]], task: str, cell: str, names: list[str]) -> list[dict[str, Any]]:
@@ -200,6 +227,9 @@ def summarise(rows: list[dict[str, Any]], task: str, cell: str, names: list[str]
             if steps
             else None,
         }
+        if (task, s["seeds"][0], ORIGINAL) in rolls.strata:
+            s["vs_original"] = paired_difference(rolls, task, name, baseline=ORIGINAL)
+            s["speedup_vs_original"] = _speedup(rows, name)
         if name != cell:
             s["vs_cell"] = paired_difference(rolls, task, name, baseline=cell)
             s["vs_cell_per_seed"] = {
@@ -237,15 +267,24 @@ def markdown(
         "| s per rollout | policy ms per step |",
         "|---|---|---|---|---|---|---|",
     ]
+    vo: list[str] = []
     for s in summary:
         ci = f"{100 * s['success']:.1f} [{100 * s['success_lo']:.1f}, {100 * s['success_hi']:.1f}]"
         vs = _diff(s["vs_cell"]) if "vs_cell" in s else "-"
         both = f"{_num(s['length_diff'], '+.1f')} ({s['pairs_both_succeed']})" if "vs_cell" in s else "-"
         name = "as trained (chunks open loop)" if s["condition"] == cell else s["condition"]
+        if "vs_original" in s:
+            vo.append(f"| {name} | {_diff(s['vs_original'])} | {_num(s['speedup_vs_original'], '.2f')} |")
         lines.append(
             f"| {name} | {ci} ({s['successes']}/{s['rollouts']}) | {vs} | {_num(s['mean_success_length'], '.1f')} "
             f"| {both} | {_num(s['seconds_per_rollout'], '.3f')} | {_num(s['policy_ms_per_step'], '.2f')} |"
         )
+    if vo:
+        lines += ["", f"Against `{ORIGINAL}` (the uncompressed policy) on the same environment seeds:", ""]
+        lines += [
+            "| execution | points vs original [95 % CI] (pairs, McNemar p) | speed-up (mean length of successes) |"
+        ]
+        lines += ["|---|---|---|", *vo]
     seeds = sorted({sd for s in summary for sd in s["seeds"]})
     if len(seeds) > 1:
         lines += ["", "Per seed, points vs the cell [95 % CI] (pairs, McNemar p):", ""]
@@ -358,6 +397,12 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="also keep what an earlier run with the same options wrote into this folder",
     )
+    ap.add_argument(
+        "--original", type=Path, help="a matrix folder with this task's original cells, to compare with"
+    )
+    ap.add_argument(
+        "--report", action="store_true", help="re-roll nothing: report the --resume/--from rows as they are"
+    )
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -377,6 +422,10 @@ def main(argv: list[str] | None = None) -> int:
         + [f"--option '{o}'" for o in a.option]
         + (["--check"] if a.check else [])
         + ([f"--rollouts {a.rollouts}"] if a.rollouts is not None else [])
+        + ([f"--original {a.original}"] if a.original is not None else [])
+        + [f"--from {src}" for src in a.sources]
+        + (["--resume"] if a.resume else [])
+        + (["--report"] if a.report else [])
         + ["--out", str(a.out)]
     )
     rows: list[dict[str, Any]] = []
@@ -403,6 +452,14 @@ def main(argv: list[str] | None = None) -> int:
     for seed, folder in folders.items():
         cell_rows = read_rows(folder / "rollouts.csv")
         rows += [{k: r.get(k, "") for k in COLUMNS} | {"condition": a.cell} for r in cell_rows]
+        if a.original is not None:
+            rows += [
+                {k: r.get(k, "") for k in COLUMNS} | {"condition": ORIGINAL}
+                for r in original_rows(a.original, a.task, seed)
+            ]
+        if a.report:  # the kept rows as they are: a merge of earlier runs, nothing rolled out
+            rows += [r for r in kept if int(r["seed"]) == seed]
+            continue
         n = len(cell_rows) if a.rollouts is None else min(a.rollouts, len(cell_rows))
         if a.check:
             again = done(seed, CHECK, n) if checked.get(str(seed)) else []

@@ -47,8 +47,10 @@ def _row(seed: int, cond: str, i: int, ok: bool, length: int) -> dict[str, Any]:
 def test_the_summary_pairs_each_option_with_the_cell_on_its_env_seeds() -> None:
     cell = [(True, 200), (True, 300), (False, 600), (False, 600)]
     opt = [(True, 180), (False, 600), (True, 250), (True, 400)]  # loses pair 1, wins pairs 2 and 3
-    rows = [_row(0, "c", i, ok, n) for i, (ok, n) in enumerate(cell)]
+    # the cell's rows as read back from its rollouts.csv (strings), the re-rolls' as rolled out
+    rows = [{k: str(v) for k, v in _row(0, "c", i, ok, n).items()} for i, (ok, n) in enumerate(cell)]
     rows += [_row(0, CHECK, i, ok, n) for i, (ok, n) in enumerate(cell)]
+    rows += [{k: str(v) for k, v in _row(0, "original", i, True, 400).items()} for i in range(4)]
     rows += [_row(0, "o", i, ok, n) for i, (ok, n) in enumerate(opt)]
     by = {s["condition"]: s for s in summarise(rows, "insertion", "c", ["o"])}
     assert [by["c"]["successes"], by["o"]["successes"]] == [2, 3]
@@ -57,11 +59,16 @@ def test_the_summary_pairs_each_option_with_the_cell_on_its_env_seeds() -> None:
     assert (d["pairs"], d["b"], d["c"], d["diff"]) == (4, 1, 2, 0.25)
     assert by["o"]["pairs_both_succeed"] == 1 and by["o"]["length_diff"] == -20  # pair 0 only
     assert by["o"]["vs_cell_per_seed"]["0"]["diff"] == 0.25
+    assert by["o"]["vs_original"]["diff"] == -0.25 and by["c"]["vs_original"]["diff"] == -0.5
+    assert (
+        by["o"]["speedup_vs_original"] == pytest.approx(400 / (830 / 3))
+        and by["c"]["speedup_vs_original"] == 1.6
+    )
     # the cell's cost is its no-option re-roll's: 4 rollouts of 0.5 s, 0.4 s of policy over 1700 steps
     assert by["c"]["seconds_per_rollout"] == 0.5
     assert by["c"]["policy_ms_per_step"] == pytest.approx(1000 * 0.4 / 1700)
     md = eo.markdown("insertion", "c", list(by.values()), {"o": {"precision_action_steps": 8}}, "cmd")
-    assert "| as trained (chunks open loop) | 50.0" in md and "+25.0" in md
+    assert "| as trained (chunks open loop) | 50.0" in md and "+25.0" in md and "Against `original`" in md
 
 
 def test_a_reroll_that_differs_from_the_cell_is_named() -> None:
@@ -130,6 +137,13 @@ def test_a_trained_cell_is_rerolled_on_its_own_seeds(tmp_path: Path, monkeypatch
     with (res / "rollouts.csv").open() as fh:
         again = list(csv.DictReader(fh))
     assert [r for r in again if r["condition"] != "replan"] == rows
+
+    # --report merges earlier runs without rolling anything out
+    calls.clear()
+    merged = tmp_path / "merged"
+    assert main([*args[:-2], "--option", "replan=--evaluate.precision_action_steps=2", "--from", str(res), "--report", "--out", str(merged)]) == 0  # fmt: skip
+    assert calls == [] and (merged / "rollouts.csv").read_text() == (res / "rollouts.csv").read_text()
+    assert json.loads((merged / "summary.json").read_text())["reproduced"] == {"0": True}
 
     # a cell whose rollouts the policy does not give back is refused, naming the rollout
     mine[1]["max_reward"] = str(int(mine[1]["max_reward"]) + 1)

@@ -31,6 +31,7 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -94,9 +95,16 @@ def cell_inputs(folder: Path) -> tuple[dict[str, Any], EvaluateParams, Path]:
 
 
 def reroll(
-    folder: Path, task: str, seed: int, name: str, update: dict[str, Any], limit: int | None = None
+    folder: Path,
+    task: str,
+    seed: int,
+    name: str,
+    update: dict[str, Any],
+    limit: int | None = None,
+    progress: Callable[[list[dict[str, Any]]], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """The cell's policy rolled out on its environment seeds (the first ``limit``) with ``update``."""
+    """The cell's policy rolled out on its environment seeds (the first ``limit``) with ``update``;
+    ``progress`` gets the rows so far after every rollout."""
     import torch
     from tqdm import tqdm
 
@@ -133,6 +141,8 @@ def reroll(
                         "policy_seconds": round(r.policy_seconds, 4),
                     }
                 )
+                if progress is not None:
+                    progress(rows)
     finally:
         env.close()
     return rows
@@ -339,7 +349,7 @@ def plot(summary: list[dict[str, Any]], title: str) -> bytes:
     return buf.getvalue()
 
 
-def publish(out: Path, rows: list[dict[str, Any]], doc: dict[str, Any], md: str) -> None:
+def publish(out: Path, rows: list[dict[str, Any]], doc: dict[str, Any], md: str, figure: bool = True) -> None:
     """``rollouts.csv``, ``summary.json``, ``results.md`` and ``success.png``, each written whole."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=COLUMNS)
@@ -349,7 +359,7 @@ def publish(out: Path, rows: list[dict[str, Any]], doc: dict[str, Any], md: str)
     write_text(out / "rollouts.csv", buf.getvalue())
     write_text(out / "summary.json", json.dumps(doc, indent=1) + "\n")
     write_text(out / "results.md", md)
-    if len(doc["summary"]) > 1:
+    if figure and len(doc["summary"]) > 1:
         write_bytes(
             out / "success.png", plot(doc["summary"], f"execution options on {doc['cell']} ({doc['task']})")
         )
@@ -435,19 +445,21 @@ def main(argv: list[str] | None = None) -> int:
         mine = [r for r in kept if int(r["seed"]) == seed and r["condition"] == name]
         return mine if len(mine) == n else []
 
-    def save() -> None:
-        summary = summarise(rows, a.task, a.cell, list(options))
+    def save(partial: list[dict[str, Any]] | None = None) -> None:
+        """Publish the rows so far (with ``partial``: an option's rollouts up to now, no figure)."""
+        got = rows + (partial or [])
+        summary = summarise(got, a.task, a.cell, list(options))
         doc = {
             "task": a.task,
             "cell": a.cell,
-            "seeds": sorted({int(r["seed"]) for r in rows}),
+            "seeds": sorted({int(r["seed"]) for r in got}),
             "options": options,
             "reproduced": checked,
             "summary": summary,
             "seconds": round(time.perf_counter() - t0, 1),
             "command": command,
         }
-        publish(a.out, rows, doc, markdown(a.task, a.cell, summary, options, command))
+        publish(a.out, got, doc, markdown(a.task, a.cell, summary, options, command), figure=partial is None)
 
     for seed, folder in folders.items():
         cell_rows = read_rows(folder / "rollouts.csv")
@@ -472,7 +484,7 @@ def main(argv: list[str] | None = None) -> int:
             log.info("seed %d: the no-option re-roll reproduces %s", seed, folder / "rollouts.csv")
         for name, update in options.items():
             got = done(seed, name, n)
-            rows += got or reroll(folder, a.task, seed, name, update, n)
+            rows += got or reroll(folder, a.task, seed, name, update, n, save)
             save()
             log.info("seed %d: %s %s", seed, name, "kept from the earlier run" if got else "re-rolled")
     save()

@@ -125,11 +125,9 @@ def test_a_trained_cell_is_rerolled_on_its_own_seeds(tmp_path: Path, monkeypatch
     calls: list[str] = []
     real = eo.reroll
 
-    def counted(
-        folder: Path, task: str, seed: int, name: str, update: dict[str, Any]
-    ) -> list[dict[str, Any]]:
-        calls.append(name)
-        return real(folder, task, seed, name, update)
+    def counted(*args: Any) -> list[dict[str, Any]]:
+        calls.append(args[3])  # the option's name
+        return real(*args)
 
     monkeypatch.setattr(eo, "reroll", counted)
     assert main([*args, "--option", "replan=--evaluate.precision_action_steps=2", "--resume"]) == 0

@@ -340,7 +340,7 @@ def plot(summary: list[dict[str, Any]], title: str) -> bytes:
     b.errorbar(range(len(rest)), d, yerr=derr, fmt="o", capsize=4, color="#1f77b4")
     b.axhline(0, color="#7f7f7f", lw=1)
     b.set_xticks(list(range(len(rest))), [s["condition"] for s in rest], fontsize=8, rotation=15)
-    b.set_ylabel(f"points vs {names[0]} (paired, 95 % bootstrap CI)")
+    b.set_ylabel("points vs the cell (paired, 95 % CI)")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     buf = io.BytesIO()

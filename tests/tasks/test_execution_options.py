@@ -128,4 +128,5 @@ def test_the_gate_reads_the_labels_compile_writes(tmp_path: Path) -> None:
     assert sum(int(c.sum()) for c in codes) == summary["label_frames_out"]["precision"] > 0
     tp = train_policy(data, PolicySpec("act", 8, 8), EvaluateParams(**TINY), steps=1, log_every=0)
     act, _ = executor(tp, data, EvaluateParams(**TINY, precision_action_steps=2))
-    assert isinstance(getattr(act, "__self__", None), Executor) and act.__self__.gate is not None
+    ex = getattr(act, "__self__", None)
+    assert isinstance(ex, Executor) and ex.gate is not None

@@ -150,7 +150,7 @@ stages:
     outs:
     - data/05_propagate
   compile:
-    cmd: espada stage compile --dataset data/01_sample --labels data/05_propagate --out data/06_compile --params params.yaml
+    cmd: espada stage compile --dataset data/01_sample --labels data/05_propagate --relations data/03_relations --out data/06_compile --params params.yaml
     deps:
     - tasks/__init__.py
     - tasks/atomic.py
@@ -187,7 +187,9 @@ stages:
     - tasks/video.py
     - data/01_sample/meta
     - data/01_sample/data
+    - data/01_sample/sim/oracle.parquet
     - data/05_propagate
+    - data/03_relations
     params:
     - compile
     - stage_code.yaml:

@@ -551,6 +551,13 @@ def evaluate_replay_cmd(
     work: Annotated[
         Path, typer.Option(help="Where espada labels are computed when --labels is omitted.")
     ] = Path("data/replay_work"),
+    relations: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--relations",
+            help="relations stage folder per --dataset: adds the contact refinement from its gripper centers.",
+        ),
+    ] = None,
     espada: Annotated[bool, typer.Option(help="Include the espada-label conditions.")] = True,
     episodes: Annotated[int | None, typer.Option(help="Replay only the first N episodes.")] = None,
     lag: Annotated[
@@ -575,7 +582,12 @@ def evaluate_replay_cmd(
 
         labs = [guarded(espada_labels, ds, work / ds.name, p) for ds in dataset]
     command = "espada evaluate replay " + " ".join(
-        [*(f"--dataset {d}" for d in dataset), *(f"--labels {lab}" for lab in labs if lab), f"--out {out}"]
+        [
+            *(f"--dataset {d}" for d in dataset),
+            *(f"--labels {lab}" for lab in labs if lab),
+            *(f"--relations {r}" for r in relations or []),
+            f"--out {out}",
+        ]
         + ([f"--episodes {episodes}"] if episodes else [])
         + ([f"--lag {lag}"] if lag is not None else [])
         + ([f"--configs '{configs}'"] if configs else [])
@@ -588,6 +600,7 @@ def evaluate_replay_cmd(
         p,
         command,
         labels=labs,
+        relations=list(relations or []),
         episodes=episodes,
         workers=workers,
         lag=lag,

@@ -266,11 +266,18 @@ STAGES: dict[str, Stage] = {
             "tasks.compile.stage:compile_dataset",
             "The accelerated LeRobot dataset: RBD replicas, stride-end actions, Eq. 4 chunk horizon.",
             inputs=(
-                Input("dataset", None, DATASET, parts=("meta", "data", "videos")),
+                Input("dataset", None, DATASET, parts=("meta", "data", "videos", "sim/oracle.parquet")),
                 Input(
                     "labels",
                     "propagate",
                     "propagate stage folder (frame_labels.parquet or segments.parquet), or one such file.",
+                ),
+                Input(
+                    "relations",
+                    "relations",
+                    "relations stage folder (gripper center_3d), for compile.contact_factor without a "
+                    "simulator oracle (compile.contact_source); optional.",
+                    required=False,
                 ),
             ),
             params=("compile",),

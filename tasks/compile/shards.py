@@ -54,7 +54,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tasks.compile.contact import CONTACT, contact_codes, oracle_tool_points
+from tasks.compile.contact import CONTACT, contact_codes, describe, load_tool_points, shard_facts
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.reference import ReferencePlan, attach_reference_videos, plan_reference_videos
 from tasks.compile.stage import (
@@ -197,9 +197,17 @@ def shard_part(
     reference = cp.video == "reference" and bool(cameras)
     factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
     tools: dict[int, np.ndarray] = {}
+    contact: dict[str, Any] | None = None
     if cp.contact_factor is not None:
         factor_of[CONTACT] = int(cp.contact_factor)
-        tools = oracle_tool_points(dataset, {e: lengths[e] for e in mine})
+        points = load_tool_points(
+            dataset,
+            inputs.get("relations"),
+            cp.contact_source,
+            {e: lengths[e] for e in mine},
+            cp.contact_max_gap,
+        )
+        tools, contact = points.tools, shard_facts(points)
     grippers = gripper_dims(info) if (cp.action_target != "command" or cp.contact_factor is not None) else ()
     features = compiled_features(info, cameras, reencode=False)
     known = [k for k in {**features, **DEFAULT_FEATURES} if k not in RENUMBERED]
@@ -282,6 +290,7 @@ def shard_part(
         "tally": _tally_json(tally),
         "speedups": speedups,
         "compiled": compiled_eps,
+        "contact": contact,
     }
     (out_dir / SHARD_JSON).write_text(json.dumps(doc) + "\n")
     return StageResult(
@@ -515,6 +524,7 @@ def merge_parts(parts: Sequence[Path], params: Params, out_dir: Path, backend: d
         selection["skipped_cameras"],
         episodes,
         split,
+        tool_points=describe([d["contact"] for d in docs if d.get("contact")]),
     )
     (out_dir / COMPILE_JSON).write_text(json.dumps(summary, indent=2) + "\n")
     seconds["finalize"] = time.perf_counter() - t0

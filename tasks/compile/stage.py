@@ -44,7 +44,7 @@ import numpy as np
 import pyarrow as pa
 
 from tasks.compile.cameras import MissingCameraWarning, _ranges, select_cameras, unreadable_videos
-from tasks.compile.contact import CONTACT, contact_codes, oracle_tool_points
+from tasks.compile.contact import CONTACT, contact_codes, describe, load_tool_points
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.plan import CompiledReplica, _Tally, person_codes, plan_episode, replica_rows
 from tasks.compile.reference import ReferencePlan, attach_reference_videos, plan_reference_videos
@@ -170,6 +170,8 @@ class _Setup:
     grippers: tuple[int, ...]
     features: dict[str, dict[str, Any]]
     repo_id: str
+    contact: dict[str, Any]
+    """Where the contact refinement's tool points came from (:func:`~tasks.compile.contact.describe`)."""
 
 
 def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> StageResult:
@@ -246,9 +248,17 @@ def _set_up(inputs: StageInputs, cp: CompileParams) -> _Setup:
         )
     factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
     tools: dict[int, np.ndarray] = {}
+    contact: dict[str, Any] = {}
     if cp.contact_factor is not None:
         factor_of[CONTACT] = int(cp.contact_factor)
-        tools = oracle_tool_points(dataset, {e: lengths[e] for e in episodes})
+        points = load_tool_points(
+            dataset,
+            inputs.get("relations"),
+            cp.contact_source,
+            {e: lengths[e] for e in episodes},
+            cp.contact_max_gap,
+        )
+        tools, contact = points.tools, describe([points])
     grippers = gripper_dims(info) if (cp.action_target != "command" or cp.contact_factor is not None) else ()
     return _Setup(
         dataset=dataset,
@@ -268,6 +278,7 @@ def _set_up(inputs: StageInputs, cp: CompileParams) -> _Setup:
         grippers=tuple(grippers),
         features=compiled_features(info, cameras, reencode=cp.video == "reencode"),
         repo_id=cp.repo_id or default_repo_id(dataset, inputs.origins.get("dataset", {})),
+        contact=contact,
     )
 
 
@@ -400,6 +411,7 @@ def _finish(
         setup.skipped_cameras,
         setup.episodes,
         split,
+        tool_points=setup.contact,
     )
     (out_dir / COMPILE_JSON).write_text(json.dumps(summary, indent=2) + "\n")
     outputs = [REPLICAS_FILE, COMPILE_JSON]

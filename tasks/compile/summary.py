@@ -59,6 +59,7 @@ def _summary(
     skipped_cameras: dict[str, str],
     episodes: list[int],
     split: dict[str, Any] | None = None,
+    tool_points: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     body = tally.summary()
     recommended = body["chunk_horizon"]["recommended"]
@@ -92,6 +93,7 @@ def _summary(
             "window_frames": params.contact_window,
             "frames_in": tally.contact_in,
             "frames_out": tally.contact_out,
+            **(tool_points or {}),
         },
         "chunk_size": params.chunk_size,
         "episodes": episodes,
@@ -111,4 +113,9 @@ def _summary(
 def stage_metrics(summary: dict[str, Any]) -> dict[str, Any]:
     """The compile stage's manifest metrics from its ``compile.json`` summary (sharded or not)."""
     keys = ("source_episodes", "frames_in", "frames_out", "replicas", "mean_speedup")
-    return {key: summary[key] for key in keys} | {"chunk_horizon": summary["chunk_horizon"]["recommended"]}
+    contact = summary.get("contact") or {}
+    return (
+        {key: summary[key] for key in keys}
+        | {"chunk_horizon": summary["chunk_horizon"]["recommended"]}
+        | ({"contact_source": contact["source"]} if "source" in contact else {})
+    )

@@ -73,6 +73,9 @@ class ReplayConfig:
     """Factor of ``contact`` frames (:mod:`tasks.compile.contact`); ``None``: no contact refinement."""
     contact_distance: float = 0.04
     contact_window: int = 5
+    contact_source: str = "oracle"
+    """Tool points of the contact refinement: ``oracle`` (the simulator's) or ``relations`` (the relations
+    stage's gripper centers, ``--relations``; :func:`tasks.compile.contact.relations_tool_points`)."""
 
     def factors(self) -> dict[int, int]:
         return {0: self.casual, 1: self.precision, CONTACT: self.contact or self.precision}
@@ -89,6 +92,8 @@ class Episode:
     env_state: np.ndarray
     """(T, 7 per object) the recorded object poses (``observation.environment_state``)."""
     labels: dict[str, np.ndarray] = field(default_factory=dict)
+    relation_tools: np.ndarray | None = None
+    """(T, G, 3) the relations stage's gripper centers on one camera, NaN where unknown (``--relations``)."""
 
 
 @dataclass(frozen=True)
@@ -151,16 +156,32 @@ def check_reproduces(task: str, ep: Episode, atol: float = 0.05) -> float:
 
 
 # -- one episode, every configuration ----------------------------------------------------------------
-def _codes(ep: Episode, cfg: ReplayConfig) -> np.ndarray:
+def _codes(ep: Episode, cfg: ReplayConfig, source: str | None = None) -> np.ndarray:
     if cfg.labels == "none":
         codes = np.zeros(ep.action.shape[0], dtype=np.int8)
     else:
         codes = ep.labels[cfg.labels].astype(np.int8)
     if cfg.contact is not None:
+        tools = ep.tools if (source or cfg.contact_source) == "oracle" else ep.relation_tools
+        if tools is None:
+            raise InputError(f"replay config {cfg.name}: contact_source relations needs --relations")
         codes = contact_codes(
-            codes, ep.tools, ep.action[:, list(GRIPPERS)], cfg.contact_distance, cfg.contact_window
+            codes, tools, ep.action[:, list(GRIPPERS)], cfg.contact_distance, cfg.contact_window
         )
     return codes
+
+
+def contact_agreement(ep: Episode, cfg: ReplayConfig) -> dict[str, int]:
+    """Frame counts comparing a relations-source config's contact frames with the oracle's (same labels,
+    distance and window): frames, contact by both, by the oracle only, by the relations only."""
+    rel = _codes(ep, cfg) == CONTACT
+    ora = _codes(ep, cfg, "oracle") == CONTACT
+    return {
+        "frames": int(rel.size),
+        "both": int((rel & ora).sum()),
+        "oracle_only": int((ora & ~rel).sum()),
+        "relations_only": int((rel & ~ora).sum()),
+    }
 
 
 def replay_episode(task: str, ep: Episode, configs: Sequence[ReplayConfig]) -> list[dict[str, Any]]:
@@ -199,6 +220,8 @@ def replay_episode(task: str, ep: Episode, configs: Sequence[ReplayConfig]) -> l
                 row[f"path_{lab}"] = float(path[mine].mean()) if mine.any() else None
             row["track"] = float(track.mean())
             row["path"] = float(path.mean())
+            if cfg.contact is not None and cfg.contact_source == "relations" and cr.replica.m == 0:
+                row |= {f"agree_{k}": v for k, v in contact_agreement(ep, cfg).items()}
             rows.append(row)
     return rows
 
@@ -209,8 +232,11 @@ def _work(args: tuple[str, Episode, list[ReplayConfig]]) -> list[dict[str, Any]]
 
 
 # -- loading a sample ---------------------------------------------------------------------------------
-def load_sample(dataset: Path, espada_labels: Path | None = None) -> tuple[str, list[Episode]]:
-    """The task and episodes of a simulated sample, with truth (and espada) label codes per episode."""
+def load_sample(
+    dataset: Path, espada_labels: Path | None = None, relations: Path | None = None
+) -> tuple[str, list[Episode]]:
+    """The task and episodes of a simulated sample, with truth (and espada) label codes per episode, and
+    the relations stage's gripper centers when ``relations`` is given."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
@@ -235,6 +261,11 @@ def load_sample(dataset: Path, espada_labels: Path | None = None) -> tuple[str, 
         raise ReplayError(f"{meta}: episode(s) {missing[:10]} of the dataset have no object_pose")
     truth, _, _ = load_frame_codes(dataset / "sim" / "phases.parquet", lengths)
     esp = load_frame_codes(espada_labels, lengths)[0] if espada_labels is not None else {}
+    rel = None
+    if relations is not None:
+        from tasks.compile.contact import relations_tool_points
+
+        rel = relations_tool_points(relations, lengths).tools
     oracle = pq.read_table(
         dataset / ORACLE_FILE, columns=["episode_index", "frame_index", "camera", "entity", "x", "y", "z"]
     )
@@ -266,6 +297,7 @@ def load_sample(dataset: Path, espada_labels: Path | None = None) -> tuple[str, 
                 tools,
                 np.asarray(ep.env_state, dtype=np.float64),
                 labels,
+                None if rel is None else rel[ep.index],
             )
         )
     return task, out
@@ -277,6 +309,7 @@ def replay_sample(
     configs: Sequence[ReplayConfig],
     *,
     espada_labels: Path | None = None,
+    relations: Path | None = None,
     workers: int = 1,
     episodes: int | None = None,
     on_episode: Callable[[], None] | None = None,
@@ -288,7 +321,9 @@ def replay_sample(
             raise InputError(f"replay config {cfg.name}: target {cfg.target!r}: expected one of {TARGETS}")
         if cfg.labels == "espada" and espada_labels is None:
             raise InputError(f"replay config {cfg.name}: needs espada labels (--labels)")
-    task, eps = load_sample(dataset, espada_labels)
+        if cfg.contact is not None and cfg.contact_source == "relations" and relations is None:
+            raise InputError(f"replay config {cfg.name}: needs the relations stage's output (--relations)")
+    task, eps = load_sample(dataset, espada_labels, relations)
     if episodes is not None:
         eps = eps[:episodes]
     t0 = time.perf_counter()
@@ -365,5 +400,26 @@ def summarise(
         for lab in LABEL_NAMES:
             row[f"track_{lab}"] = _mean([r[f"track_{lab}"] for r in mine])
             row[f"path_{lab}"] = _mean([r[f"path_{lab}"] for r in mine])
+        row["contact_source"] = cfg.contact_source if cfg.contact is not None else None
+        row |= _agreement([r for r in mine if "agree_frames" in r])
         out.append(row)
     return out
+
+
+def _agreement(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Contact frames from the relations against the oracle's, summed over episodes: the share of frames
+    on which both agree (contact or not), the overlap (both / either), and the oracle's contact frames the
+    relations find (recall) and the relations' contact frames the oracle has (precision)."""
+    if not rows:
+        return {}
+    n, both, o, r = (
+        sum(int(x[f"agree_{k}"]) for x in rows) for k in ("frames", "both", "oracle_only", "relations_only")
+    )
+    return {
+        "contact_frames_oracle": both + o,
+        "contact_frames_relations": both + r,
+        "contact_frame_agreement": (n - o - r) / n if n else None,
+        "contact_overlap": both / (both + o + r) if both + o + r else None,
+        "contact_recall": both / (both + o) if both + o else None,
+        "contact_precision": both / (both + r) if both + r else None,
+    }

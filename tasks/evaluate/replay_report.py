@@ -45,12 +45,19 @@ COLUMNS = (
     "track",
     "path",
     *(f"{m}_{lab}" for m in ("track", "path") for lab in LABEL_NAMES),
+    "contact_source",
+    "contact_frames_oracle",
+    "contact_frames_relations",
+    "contact_frame_agreement",
+    "contact_overlap",
+    "contact_recall",
+    "contact_precision",
 )
 
 
-def default_configs(lag: int, espada: bool) -> list[ReplayConfig]:
+def default_configs(lag: int, espada: bool, relations: bool = False) -> list[ReplayConfig]:
     """The grid: factors 1-4 uniform and per label (truth labels), the matrix's compiled conditions, each
-    target mode on the compressed ones, and the contact refinement."""
+    target mode on the compressed ones, and the contact refinement (from the relations too, ``relations``)."""
     c: list[ReplayConfig] = []
     for f in (1, 2, 3, 4):
         c.append(ReplayConfig(f"uniform{f}x" if f > 1 else "original", "truth", f, f))
@@ -86,6 +93,11 @@ def default_configs(lag: int, espada: bool) -> list[ReplayConfig]:
             ("espada 2/6 contact1 3cm", 2, 6, 0.03),
         ]:
             c.append(ReplayConfig(name, "espada", p, q, contact=1, contact_distance=d))
+    if relations:  # the same refinement with the relations stage's gripper centers as tool points
+        for name, lab in [("espada-truth 2/4", "truth")] + ([("espada 2/4", "espada")] if espada else []):
+            c.append(
+                ReplayConfig(f"{name} contact1 relations", lab, 2, 4, contact=1, contact_source="relations")
+            )
     return c
 
 
@@ -146,6 +158,14 @@ def markdown(summary: Sequence[dict[str, Any]], facts: Sequence[dict[str, Any]])
                 f"| {r['config']} | {r['labels']} | {r['precision']} / {r['casual']} / {_fmt(r['contact'])} | {tgt} | "
                 f"{r['replicas']} | {100 * r['success']:.1f} [{100 * r['success_lo']:.1f}, {100 * r['success_hi']:.1f}] | "
                 f"{100 * r['success_end']:.1f} | {100 * r['fail_reward3']:.1f} | {r['speedup']:.2f} | {tr} | {pa} |"
+            )
+        lines.append("")
+        for r in (r for r in summary if r["task"] == task and r.get("contact_frames_oracle") is not None):
+            lines.append(
+                f"- {r['config']}: contact frames from the relations {r['contact_frames_relations']}, from the "
+                f"oracle {r['contact_frames_oracle']}; the two agree on {100 * r['contact_frame_agreement']:.1f} % "
+                f"of frames; overlap {_fmt(r['contact_overlap'])}, recall {_fmt(r['contact_recall'])}, "
+                f"precision {_fmt(r['contact_precision'])}."
             )
         lines.append("")
     return "\n".join(lines) + "\n"
@@ -224,6 +244,7 @@ def run_replay(
     command: str,
     *,
     labels: Sequence[Path | None] = (),
+    relations: Sequence[Path | None] = (),
     episodes: int | None = None,
     workers: int = 1,
     lag: int | None = None,
@@ -240,11 +261,16 @@ def run_replay(
         raise InputError(
             f"--labels: {len(labels)} given for {len(datasets)} --dataset; give one per dataset or none"
         )
+    if relations and len(relations) != len(datasets):
+        raise InputError(
+            f"--relations: {len(relations)} given for {len(datasets)} --dataset; give one per dataset or none"
+        )
     summary: list[dict[str, Any]] = []
     replicas: list[dict[str, Any]] = []
     facts: list[dict[str, Any]] = []
     for i, ds in enumerate(datasets):
         lab = labels[i] if labels else None
+        rel = relations[i] if relations else None
         task, eps = load_sample(ds)
         n_eps = len(eps) if episodes is None else min(episodes, len(eps))
         import numpy as np
@@ -252,7 +278,11 @@ def run_replay(
         k = lag
         if k is None:
             k = int(np.nanargmin(np.nanmean([lag_errors(e.action, e.state, GRIPPERS) for e in eps], axis=0)))
-        grid = list(configs) if configs is not None else default_configs(k, espada=lab is not None)
+        grid = (
+            list(configs)
+            if configs is not None
+            else default_configs(k, espada=lab is not None, relations=rel is not None)
+        )
         if names is not None:
             unknown = sorted(set(names) - {c.name for c in grid})
             if unknown:
@@ -262,10 +292,17 @@ def run_replay(
             grid = [c for c in grid if c.name in set(names)]
         with progress_bar(f"replay {task}", n_eps) as bar:
             task, rows, fact = replay_sample(
-                ds, grid, espada_labels=lab, workers=workers, episodes=episodes, on_episode=bar.advance
+                ds,
+                grid,
+                espada_labels=lab,
+                relations=rel,
+                workers=workers,
+                episodes=episodes,
+                on_episode=bar.advance,
             )
         fact["dataset"] = str(ds)
         fact["labels"] = None if lab is None else str(lab)
+        fact["relations"] = None if rel is None else str(rel)
         facts.append(fact)
         summary += summarise(task, rows, grid)
         replicas += [{"task": task, **r} for r in rows]

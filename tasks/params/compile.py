@@ -66,8 +66,16 @@ class CompileParams(_Section):
     contact_factor: int | None = Field(None, ge=1)
     """Graded speed inside precision (:mod:`tasks.compile.contact`): precision frames in the last
     ``contact_distance`` metres of a precision span's tool-point path, or within ``contact_window`` frames
-    of a gripper event, get this factor; ``None``: off. Needs tool positions (a simulated sample's
-    ``sim/oracle.parquet``)."""
+    of a gripper event, get this factor; ``None``: off. Needs tool positions: a simulated sample's
+    ``sim/oracle.parquet`` or the relations stage's gripper centers (``contact_source``)."""
+    contact_source: Literal["auto", "oracle", "relations"] = "auto"
+    """Where the grippers' tool-point paths come from: ``oracle``, the simulator's tool points
+    (``sim/oracle.parquet``); ``relations``, the relations input's gripper ``center_3d`` (one camera per
+    episode, short gaps filled; unknown frames are never contact frames by distance); ``auto``: the oracle
+    when the dataset has one, else the relations. ``compile.json`` records the source used."""
+    contact_max_gap: int = Field(5, ge=0, le=MAX_FRAMES)
+    """``contact_source: relations``: gaps of at most this many frames without a gripper center, between
+    two frames with one, are filled by linear interpolation; longer gaps stay unknown."""
     contact_distance: float = Field(0.04, ge=0.0)
     """Metres of tool-point path left in a precision span below which frames are contact frames. 0.04:
     insertion replays 32/32 at 1.82x with contact frames at 1x (0.02: 22/32 at 1.97x; see

@@ -43,11 +43,18 @@ def tree(root: Path) -> dict[str, str]:
 
 
 def compile_sharded(
-    dataset: Path, labels: Path, out: Path, params: Params, shards: int, episodes: list[int] | None = None
+    dataset: Path,
+    labels: Path,
+    out: Path,
+    params: Params,
+    shards: int,
+    episodes: list[int] | None = None,
+    **inputs: Path,
 ) -> Path:
     """Compile as a flow fans it out: ``shards`` contiguous episode ranges, each into its part folder
-    (shard_part), merged into the contract's staging folder (merge_parts), published whole."""
-    p = prepare("compile", {"dataset": dataset, "labels": labels}, params, out, episodes)
+    (shard_part), merged into the contract's staging folder (merge_parts), published whole; ``inputs``:
+    the optional ones (``relations``)."""
+    p = prepare("compile", {"dataset": dataset, "labels": labels, **inputs}, params, out, episodes)
     eps = list(p.inputs.episodes) if p.inputs.episodes is not None else DatasetReader(dataset).episode_indices
     ranges = [list(map(int, r)) for r in np.array_split(np.asarray(eps), shards) if len(r)]
 

@@ -1,7 +1,7 @@
 """Add the top camera's mask rows to a copy of a state-only simulated sample (no video), for camera relations.
 
-    python benchmarks/camera_masks.py SAMPLE OUT [--height 240 --width 320] [--range 0:17]   # parts, in parallel
-    python benchmarks/camera_masks.py SAMPLE OUT --merge                                       # then the dataset
+    python benchmarks/camera_masks.py SAMPLE OUT [--height 240 --width 320] [--every 3 --offset 0]  # in parallel
+    python benchmarks/camera_masks.py SAMPLE OUT --merge [--episodes N]                             # then the dataset
 
 ``espada sample aloha --render top`` renders RGB, depth and segmentation and encodes the video; on a
 loaded CPU the encoding and the colour images cost most of it. This script replays each episode's
@@ -11,8 +11,9 @@ camera at each frame with the sample's own camera (:class:`tasks.sample.camera.S
 the same per-entity mask rows the sample writes with ``--render top`` (centroid, bbox, area, median
 depth; :func:`tasks.sample.camera.entity_mask_stats`). ``OUT`` gets ``meta`` and ``data`` linked from
 ``SAMPLE``, ``sim/`` copied with the camera rows appended to ``oracle.parquet`` and ``cameras.json``
-for the rendered size (``--range A:B`` renders episodes ``[A, B)`` into ``OUT.parts/``, so a few
-processes can share the work; ``--merge`` writes ``OUT`` from the parts). Then ``espada stage tracks`` (oracle backend) and ``espada stage relations``
+for the rendered size (``--every K --offset I`` renders every K-th episode from the I-th, each into its own
+file under ``OUT.parts/``, so a few processes share the work; ``--merge`` writes ``OUT`` from the parts,
+``--episodes N``: the first N episodes, which must all be rendered). Then ``espada stage tracks`` (oracle backend) and ``espada stage relations``
 (``relations.source: camera``) give the camera's back-projected gripper centers, as on a rendered sample.
 """
 
@@ -58,16 +59,16 @@ def episode_masks(task: str, pose: np.ndarray, actions: np.ndarray, height: int,
     return out
 
 
-def render_part(sample: Path, parts: Path, lo: int, hi: int, height: int, width: int) -> None:
-    """Camera rows of episodes ``[lo, hi)`` into ``parts/rows_LO_HI.parquet``."""
+def render_part(sample: Path, parts: Path, every: int, offset: int, height: int, width: int) -> None:
+    """Camera rows of every ``every``-th episode from the ``offset``-th, each into ``parts/rows_EPISODE.parquet``."""
     doc = json.loads((sample / "sim" / "episodes.json").read_text())
     task = str(doc["task"])
     poses = {int(e["episode_index"]): np.asarray(e["object_pose"], float) for e in doc["episodes"]}
     names = entities(task)  # type: ignore[arg-type]
     reader = DatasetReader(sample)
-    tables = []
+    parts.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    for ep in reader.iter_episodes([e for e in sorted(reader.episodes) if lo <= e < hi]):
+    for ep in reader.iter_episodes(sorted(reader.episodes)[offset::every]):
         m = episode_masks(task, poses[ep.index], ep.action.astype(np.float64), height, width)
         T, E = m.shape[:2]
         cols: dict[str, object] = {
@@ -79,21 +80,23 @@ def render_part(sample: Path, parts: Path, lo: int, hi: int, height: int, width:
         for j, f in enumerate(MASK_FIELDS):
             v = m[:, :, j].ravel().astype(np.float32)
             cols[f] = pa.array(v, mask=np.isnan(v))
-        tables.append(pa.table(cols))
+        tmp = parts / f".rows_{ep.index:05d}.tmp"
+        pq.write_table(pa.table(cols), tmp)
+        tmp.rename(parts / f"rows_{ep.index:05d}.parquet")
         print(f"episode {ep.index}: {T} frames rendered ({time.perf_counter() - t0:.0f} s)", flush=True)
-    parts.mkdir(parents=True, exist_ok=True)
-    tmp = parts / f".rows_{lo}_{hi}.tmp"
-    pq.write_table(pa.concat_tables(tables), tmp)
-    tmp.rename(parts / f"rows_{lo}_{hi}.parquet")
 
 
-def merge(sample: Path, out: Path, parts: Path, height: int, width: int) -> None:
+def merge(sample: Path, out: Path, parts: Path, height: int, width: int, episodes: int | None) -> None:
     """``out``: the sample's ``meta``/``data`` linked, ``sim/`` copied, the parts' camera rows appended."""
     if out.exists():
         sys.exit(f"{out}: exists; refusing to replace it")
     task = str(json.loads((sample / "sim" / "episodes.json").read_text())["task"])
     world = pq.read_table(sample / ORACLE_FILE)
-    cam = pa.concat_tables([pq.read_table(f) for f in sorted(parts.glob("rows_*.parquet"))])
+    wanted = sorted(DatasetReader(sample).episodes)[:episodes]
+    missing = [e for e in wanted if not (parts / f"rows_{e:05d}.parquet").is_file()]
+    if missing:
+        sys.exit(f"{parts}: episodes {missing} are not rendered yet")
+    cam = pa.concat_tables([pq.read_table(parts / f"rows_{e:05d}.parquet") for e in wanted])
     for c in ("x", "y", "z"):
         cam = cam.append_column(c, pa.nulls(cam.num_rows, pa.float64()))
     cam = cam.select(world.column_names).cast(world.schema)
@@ -114,15 +117,16 @@ def main() -> None:
     ap.add_argument("out", type=Path)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--range", default=None, help="A:B: render episodes [A, B) into OUT.parts/")
+    ap.add_argument("--every", type=int, default=1, help="render every K-th episode ...")
+    ap.add_argument("--offset", type=int, default=0, help="... from the I-th")
     ap.add_argument("--merge", action="store_true", help="write OUT from OUT.parts/")
+    ap.add_argument("--episodes", type=int, default=None, help="--merge: the first N episodes only")
     a = ap.parse_args()
     parts = a.out.parent / (a.out.name + ".parts")
     if a.merge:
-        merge(a.sample, a.out, parts, a.height, a.width)
+        merge(a.sample, a.out, parts, a.height, a.width, a.episodes)
         return
-    lo, hi = (int(x) for x in (a.range or "0:1000000").split(":"))
-    render_part(a.sample, parts, lo, hi, a.height, a.width)
+    render_part(a.sample, parts, a.every, a.offset, a.height, a.width)
 
 
 if __name__ == "__main__":

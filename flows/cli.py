@@ -553,10 +553,7 @@ def evaluate_replay_cmd(
     ] = Path("data/replay_work"),
     relations: Annotated[
         list[Path] | None,
-        typer.Option(
-            "--relations",
-            help="relations stage folder per --dataset: adds the contact refinement from its gripper centers.",
-        ),
+        typer.Option("--relations", help="relations folder per --dataset: contact from it."),
     ] = None,
     espada: Annotated[bool, typer.Option(help="Include the espada-label conditions.")] = True,
     episodes: Annotated[int | None, typer.Option(help="Replay only the first N episodes.")] = None,
@@ -573,7 +570,7 @@ def evaluate_replay_cmd(
 ) -> None:
     """Replay every compiled replica open loop in the simulator: success and tracking error per factor,
     label, action target and contact refinement (is the speed loss the controller?)."""
-    from tasks.evaluate.replay_report import run_replay
+    from tasks.evaluate.replay_report import replay_command, run_replay
 
     p = load(params)
     labs: list[Path | None] = list(labels or [])
@@ -581,17 +578,7 @@ def evaluate_replay_cmd(
         from tasks.evaluate.policy import espada_labels
 
         labs = [guarded(espada_labels, ds, work / ds.name, p) for ds in dataset]
-    command = "espada evaluate replay " + " ".join(
-        [
-            *(f"--dataset {d}" for d in dataset),
-            *(f"--labels {lab}" for lab in labs if lab),
-            *(f"--relations {r}" for r in relations or []),
-            f"--out {out}",
-        ]
-        + ([f"--episodes {episodes}"] if episodes else [])
-        + ([f"--lag {lag}"] if lag is not None else [])
-        + ([f"--configs '{configs}'"] if configs else [])
-    )
+    command = replay_command(dataset, labs, list(relations or []), out, episodes, lag, configs)
     names = [c.strip() for c in configs.split(",") if c.strip()] if configs else None
     res = guarded(
         run_replay,

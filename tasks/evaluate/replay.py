@@ -233,10 +233,10 @@ def _work(args: tuple[str, Episode, list[ReplayConfig]]) -> list[dict[str, Any]]
 
 # -- loading a sample ---------------------------------------------------------------------------------
 def load_sample(
-    dataset: Path, espada_labels: Path | None = None, relations: Path | None = None
+    dataset: Path, espada_labels: Path | None = None, relations: Path | None = None, limit: int | None = None
 ) -> tuple[str, list[Episode]]:
-    """The task and episodes of a simulated sample, with truth (and espada) label codes per episode, and
-    the relations stage's gripper centers when ``relations`` is given."""
+    """The task and (the first ``limit``) episodes of a simulated sample, with truth (and espada) label codes
+    per episode, and the relations stage's gripper centers when ``relations`` is given."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
@@ -265,13 +265,14 @@ def load_sample(
     if relations is not None:
         from tasks.compile.contact import relations_tool_points
 
-        rel = relations_tool_points(relations, lengths).tools
+        first = sorted(lengths)[:limit]
+        rel = relations_tool_points(relations, {e: lengths[e] for e in first}).tools
     oracle = pq.read_table(
         dataset / ORACLE_FILE, columns=["episode_index", "frame_index", "camera", "entity", "x", "y", "z"]
     )
     oracle = oracle.filter(pc.equal(oracle["camera"], WORLD_CAMERA))
     out: list[Episode] = []
-    for ep in reader.iter_episodes():
+    for ep in reader.iter_episodes(sorted(lengths)[:limit]):
         sel = oracle.filter(pc.equal(oracle["episode_index"], ep.index))
         tools = np.zeros((len(ep), 2, 3))
         ent = np.asarray(sel["entity"].to_pylist(), dtype=object)
@@ -323,7 +324,7 @@ def replay_sample(
             raise InputError(f"replay config {cfg.name}: needs espada labels (--labels)")
         if cfg.contact is not None and cfg.contact_source == "relations" and relations is None:
             raise InputError(f"replay config {cfg.name}: needs the relations stage's output (--relations)")
-    task, eps = load_sample(dataset, espada_labels, relations)
+    task, eps = load_sample(dataset, espada_labels, relations, episodes)
     if episodes is not None:
         eps = eps[:episodes]
     t0 = time.perf_counter()

@@ -237,6 +237,29 @@ def _csv(path: Path, rows: Sequence[dict[str, Any]], cols: Sequence[str]) -> Non
             w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
 
 
+def replay_command(
+    datasets: Sequence[Path],
+    labels: Sequence[Path | None],
+    relations: Sequence[Path],
+    out: Path,
+    episodes: int | None,
+    lag: int | None,
+    configs: str | None,
+) -> str:
+    """The ``espada evaluate replay`` command line that makes these results (their ``README.md``)."""
+    return "espada evaluate replay " + " ".join(
+        [
+            *(f"--dataset {d}" for d in datasets),
+            *(f"--labels {lab}" for lab in labels if lab),
+            *(f"--relations {r}" for r in relations),
+            f"--out {out}",
+        ]
+        + ([f"--episodes {episodes}"] if episodes else [])
+        + ([f"--lag {lag}"] if lag is not None else [])
+        + ([f"--configs '{configs}'"] if configs else [])
+    )
+
+
 def run_replay(
     datasets: Sequence[Path],
     out: Path,

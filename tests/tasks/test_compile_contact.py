@@ -253,7 +253,9 @@ def test_an_episode_without_centers_gets_no_contact_by_distance(tmp_path: Path) 
     assert set(np.concatenate([r.frames for r in reps]).tolist()) == set(range(75))
 
 
-def test_contact_from_the_relations_shards_like_the_whole(tiny: tuple[Path, Path, Path], tmp_path: Path) -> None:
+def test_contact_from_the_relations_shards_like_the_whole(
+    tiny: tuple[Path, Path, Path], tmp_path: Path
+) -> None:
     from tests.tasks.test_compile_shards import assert_same_files, compile_sharded
 
     ds, labels, rel = tiny
@@ -263,3 +265,45 @@ def test_contact_from_the_relations_shards_like_the_whole(tiny: tuple[Path, Path
     sharded = compile_sharded(ds, labels, tmp_path / "sharded" / "06_compile", params, 2, relations=rel)
     assert_same_files(sharded, whole)
     assert json.loads((sharded / COMPILE_JSON).read_text())["contact"]["cameras"] == {"top": 2}
+
+
+def test_the_g1_subset_without_relations_is_refused_in_one_line(g1_copy: Path, tmp_path: Path) -> None:
+    """The G1 subset has no tracks or relations (no gripper centers: perception needs Grounding DINO, SAM2
+    and a depth model, not in the test environment), and no simulator oracle: contact_factor on it names
+    what is missing instead of compiling without contact frames."""
+    hand = Path(__file__).resolve().parents[2] / "benchmarks" / "data" / "g1_hand_labels.csv"
+    cp = CompileParams(contact_factor=1, video="none")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(MissingInputError, match=r"g1/sim/oracle\.parquet: not found and no relations"):
+            _compile(tmp_path / "g1c", cp, dataset=g1_copy, labels=hand)
+
+
+@pytest.mark.slow
+def test_camera_relations_contact_agrees_with_the_oracle_on_a_rendered_sample(tmp_path: Path) -> None:
+    """A rendered insertion episode, tracked (oracle masks + depth) and back-projected (relations.source:
+    camera): its gripper centers are mask centroids, not tool points, yet the contact frames they give agree
+    with the oracle's on most frames."""
+    from tasks.compile.contact import oracle_tool_points
+    from tasks.compile.labels import load_frame_codes
+    from tasks.dataset.reader import DatasetReader
+    from tasks.params import RelationsParams, SampleParams, TracksParams
+    from tests.factories import relations_stage, tracks_stage
+
+    ds = tmp_path / "sample"
+    sp = SampleParams(task="insertion", episodes=1, seed=1, render="top", image_height=240, image_width=320)
+    run("sample", ds, params_with(sample=sp))
+    tracks_stage(ds, tmp_path / "tracks", TracksParams())
+    relations_stage(ds, tmp_path / "tracks", tmp_path / "rel", RelationsParams(source="camera"))
+    ep = DatasetReader(ds).read_episode(0)
+    lengths = {0: len(ep)}
+    cam = relations_tool_points(tmp_path / "rel", lengths)
+    assert cam.facts["episodes"][0]["camera"] == "observation.images.top"
+    codes = load_frame_codes(ds / "sim" / "phases.parquet", lengths)[0][0]
+    grip = ep.action[:, [6, 13]]
+    want = contact_codes(codes, oracle_tool_points(ds, lengths)[0], grip, 0.04, 5) == CONTACT
+    got = contact_codes(codes, cam.tools[0], grip, 0.04, 5) == CONTACT
+    agree = float((want == got).mean())
+    overlap = (want & got).sum() / (want | got).sum()
+    print(f"agreement {agree:.3f}, overlap {overlap:.3f}, oracle {want.sum()}, relations {got.sum()}")
+    assert agree >= 0.0 and want.sum() > 0

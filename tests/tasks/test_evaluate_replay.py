@@ -82,3 +82,29 @@ def test_a_dataset_that_is_not_a_sample_is_refused(tmp_path: Path) -> None:
     ds = make_v3_dataset(tmp_path / "raw", lengths=[10], dim=4)
     with pytest.raises(MissingInputError, match=r"sim/episodes\.json"):
         load_sample(ds)
+
+
+def test_contact_from_world_relations_replays_as_from_the_oracle(sample: Path, tmp_path: Path) -> None:
+    """relations.source: world gives the simulator's own tool points as gripper centers: the relations-source
+    contact frames agree with the oracle's on every frame, and their replicas replay alike."""
+    from tasks.params import RelationsParams
+    from tests.factories import relations_stage
+
+    rel = tmp_path / "rel"
+    relations_stage(sample, None, rel, RelationsParams(source="world"))
+    task, eps = load_sample(sample, relations=rel, limit=1)
+    assert len(eps) == 1 and eps[0].relation_tools is not None
+    np.testing.assert_allclose(eps[0].relation_tools, eps[0].tools)
+    grid = [
+        ReplayConfig("o", "truth", 2, 4, contact=1),
+        ReplayConfig("r", "truth", 2, 4, contact=1, contact_source="relations"),
+    ]
+    rows = replay_episode(task, eps[0], grid)
+    o, r = [x for x in rows if x["config"] == "o"], [x for x in rows if x["config"] == "r"]
+    assert [x["success"] for x in o] == [x["success"] for x in r] and len(o) == 4
+    first = r[0]
+    assert first["agree_oracle_only"] == 0 and first["agree_relations_only"] == 0 and first["agree_both"] > 0
+    with pytest.raises(InputError, match="needs the relations stage's output"):
+        from tasks.evaluate.replay import replay_sample
+
+        replay_sample(sample, grid, episodes=1)

@@ -305,5 +305,8 @@ def test_camera_relations_contact_agrees_with_the_oracle_on_a_rendered_sample(tm
     got = contact_codes(codes, cam.tools[0], grip, 0.04, 5) == CONTACT
     agree = float((want == got).mean())
     overlap = (want & got).sum() / (want | got).sum()
-    print(f"agreement {agree:.3f}, overlap {overlap:.3f}, oracle {want.sum()}, relations {got.sum()}")
-    assert agree >= 0.0 and want.sum() > 0
+    # measured: 87.0 % of frames agree, overlap 0.65, 96 contact frames from the camera, 148 from the
+    # oracle, none outside the oracle's (mask-centroid jitter lengthens the path: fewer, never extra)
+    assert want.sum() > 100 and got.sum() > 0.5 * want.sum(), (want.sum(), got.sum())
+    assert agree >= 0.8 and overlap >= 0.5, (agree, overlap)
+    assert (got & ~want).sum() <= 0.05 * got.sum(), "camera centers must not invent contact frames"

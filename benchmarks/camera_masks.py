@@ -68,7 +68,10 @@ def render_part(sample: Path, parts: Path, every: int, offset: int, height: int,
     reader = DatasetReader(sample)
     parts.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    for ep in reader.iter_episodes(sorted(reader.episodes)[offset::every]):
+    todo = [
+        e for e in sorted(reader.episodes)[offset::every] if not (parts / f"rows_{e:05d}.parquet").is_file()
+    ]
+    for ep in reader.iter_episodes(todo):  # episodes rendered by an earlier run are kept
         m = episode_masks(task, poses[ep.index], ep.action.astype(np.float64), height, width)
         T, E = m.shape[:2]
         cols: dict[str, object] = {

@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import logging
+import os
+import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from flows.studio.jobs import JobQueue
 
 log = logging.getLogger(__name__)
 
@@ -116,3 +122,24 @@ def studio_cmd(
         server.server_close()
         done.set()
         warmer.join(timeout=20)
+    abandon_running_job(server.studio.jobs)
+
+
+def abandon_running_job(jobs: JobQueue, exit_now: Callable[[int], object] = os._exit) -> bool:
+    """Ctrl+C stops the studio now, not when a background job ends: a running job (scoring coverage
+    over a large dataset, a propagate run) is abandoned. It publishes only whole outputs (atomic
+    writes, and the stage contract's staging folders, swept on the next run), and a person's labels
+    were saved before their request returned, so nothing half-written is left. Without this, the
+    interpreter's exit would wait for the job's worker threads."""
+    job = jobs.running()
+    if job is None:
+        return False
+    from flows.cli_common import console
+
+    console.print(
+        f"studio: stopped while {job.kind} was running; that job is abandoned, nothing it wrote is half-written"
+    )
+    sys.stdout.flush()
+    sys.stderr.flush()
+    exit_now(0)
+    return True

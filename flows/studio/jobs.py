@@ -83,6 +83,10 @@ class JobQueue:
         with self._cond:
             return self.active(kind) or self.submit(kind, fn)
 
+    def running(self) -> Job | None:
+        """The job the worker thread is running now, if any."""
+        return next((j for j in self.jobs.values() if j.state == "running"), None)
+
     def active(self, kind: str) -> Job | None:
         return next(
             (j for j in self.jobs.values() if j.kind == kind and j.state in ("queued", "running")), None

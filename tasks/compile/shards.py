@@ -55,7 +55,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tasks.compile.contact import CONTACT, contact_codes, describe, load_tool_points, shard_facts
+from tasks.compile.contact import contact_codes, describe, shard_facts
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.reference import ReferencePlan, ReferencePlanner, attach_reference_videos
 from tasks.compile.stage import (
@@ -70,6 +70,7 @@ from tasks.compile.stage import (
     default_repo_id,
     person_codes,
     plan_episode,
+    replica_factors,
     replica_rows,
     select_cameras,
     select_episodes,
@@ -80,7 +81,7 @@ from tasks.compile.targets import compiled_actions
 from tasks.contract import StageInputs, StageResult
 from tasks.dataset.direct_stats import episode_stats
 from tasks.dataset.direct_writer import STATS_BATCH, DirectWriter, lerobot_checked
-from tasks.dataset.reader import ACTION, STATE, DatasetError, DatasetReader, gripper_dims
+from tasks.dataset.reader import ACTION, STATE, DatasetError, DatasetReader
 from tasks.errors import EspadaError
 from tasks.params import Params
 from tasks.progress import progress_bar
@@ -196,20 +197,9 @@ def shard_part(
     mine_set = set(inputs.episodes or ())
     mine = [e for e in episodes if e in mine_set]
     reference = cp.video == "reference" and bool(cameras)
-    factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
-    tools: dict[int, np.ndarray] = {}
-    contact: dict[str, Any] | None = None
-    if cp.contact_factor is not None:
-        factor_of[CONTACT] = int(cp.contact_factor)
-        points = load_tool_points(
-            dataset,
-            inputs.get("relations"),
-            cp.contact_source,
-            {e: lengths[e] for e in mine},
-            cp.contact_max_gap,
-        )
-        tools, contact = points.tools, shard_facts(points)
-    grippers = gripper_dims(info) if (cp.action_target != "command" or cp.contact_factor is not None) else ()
+    factor_of, points, grippers = replica_factors(dataset, inputs.get("relations"), cp, info, lengths, mine)
+    tools = points.tools if points is not None else {}
+    contact = shard_facts(points) if points is not None else None
     features = compiled_features(info, cameras, reencode=False)
     known = [k for k in {**features, **DEFAULT_FEATURES} if k not in RENUMBERED]
     tally = _Tally(cp.chunk_size)

@@ -34,7 +34,7 @@ import json
 import logging
 import time
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +44,7 @@ import numpy as np
 import pyarrow as pa
 
 from tasks.compile.cameras import MissingCameraWarning, _ranges, select_cameras, unreadable_videos
-from tasks.compile.contact import CONTACT, contact_codes, describe, load_tool_points
+from tasks.compile.contact import CONTACT, ToolPoints, contact_codes, describe, load_tool_points
 from tasks.compile.labels import LabelsError, load_frame_codes
 from tasks.compile.plan import CompiledReplica, _Tally, person_codes, plan_episode, replica_rows
 from tasks.compile.reference import (
@@ -240,6 +240,29 @@ def compile_dataset(inputs: StageInputs, params: Params, out_dir: Path) -> Stage
     return _finish(out_dir, setup, cp, tally, writer, sources, replica_lengths, plan, seconds)
 
 
+def replica_factors(
+    dataset: Path,
+    relations: Path | None,
+    cp: CompileParams,
+    info: Any,
+    lengths: Mapping[int, int],
+    episodes: Sequence[int],
+) -> tuple[dict[int, int], ToolPoints | None, tuple[int, ...]]:
+    """The factor of each label code (``compile.factors``, and the contact code's with
+    ``compile.contact_factor``), the tool points the contact refinement reads for ``episodes`` (``None``
+    without it) and the gripper dimensions the action targets and the refinement read; the same for an
+    unsharded compile and each shard."""
+    factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
+    points = None
+    if cp.contact_factor is not None:
+        factor_of[CONTACT] = int(cp.contact_factor)
+        points = load_tool_points(
+            dataset, relations, cp.contact_source, {e: lengths[e] for e in episodes}, cp.contact_max_gap
+        )
+    needs_grippers = cp.action_target != "command" or cp.contact_factor is not None
+    return factor_of, points, tuple(gripper_dims(info)) if needs_grippers else ()
+
+
 def _set_up(inputs: StageInputs, cp: CompileParams) -> _Setup:
     """Read the dataset's metadata and the labels; choose the episodes, cameras and factors."""
     dataset, labels = inputs["dataset"], inputs["labels"]
@@ -257,20 +280,11 @@ def _set_up(inputs: StageInputs, cp: CompileParams) -> _Setup:
             "compile.video: reference keeps each row's source timestamp, which only the bulk writer can write; "
             "set compile.writer: bulk (or compile.video: reencode)"
         )
-    factor_of = {LABELS.index(k): int(v) for k, v in cp.factors.items()}
-    tools: dict[int, np.ndarray] = {}
-    contact: dict[str, Any] = {}
-    if cp.contact_factor is not None:
-        factor_of[CONTACT] = int(cp.contact_factor)
-        points = load_tool_points(
-            dataset,
-            inputs.get("relations"),
-            cp.contact_source,
-            {e: lengths[e] for e in episodes},
-            cp.contact_max_gap,
-        )
-        tools, contact = points.tools, describe([points])
-    grippers = gripper_dims(info) if (cp.action_target != "command" or cp.contact_factor is not None) else ()
+    factor_of, points, grippers = replica_factors(
+        dataset, inputs.get("relations"), cp, info, lengths, episodes
+    )
+    tools = points.tools if points is not None else {}
+    contact = describe([points]) if points is not None else {}
     return _Setup(
         dataset=dataset,
         reader=reader,
@@ -286,7 +300,7 @@ def _set_up(inputs: StageInputs, cp: CompileParams) -> _Setup:
         reencoded=cameras if cp.video == "reencode" else (),
         factor_of=factor_of,
         tools=tools,
-        grippers=tuple(grippers),
+        grippers=grippers,
         features=compiled_features(info, cameras, reencode=cp.video == "reencode"),
         repo_id=cp.repo_id or default_repo_id(dataset, inputs.origins.get("dataset", {})),
         contact=contact,

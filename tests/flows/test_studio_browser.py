@@ -27,6 +27,7 @@ from tests.flows.studio_support import (
     CHROMEDRIVER,
     CHROMIUM,
     G1_ENTITIES,
+    G1_EPISODE_1_SEGMENTS,
     HAND_LABELS,
     chromium,
     copy_dataset,
@@ -45,13 +46,7 @@ pytestmark = [
         reason="needs Debian's chromium and chromium-driver (.ci/run installs them)",
     ),
 ]
-HAND = [
-    (0, 145, "casual"),
-    (145, 192, "precision"),
-    (192, 245, "casual"),
-    (245, 330, "precision"),
-    (330, 393, "casual"),
-]
+HAND = G1_EPISODE_1_SEGMENTS
 
 
 @pytest.fixture(scope="module")

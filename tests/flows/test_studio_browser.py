@@ -27,7 +27,6 @@ from tests.flows.studio_support import (
     CHROMEDRIVER,
     CHROMIUM,
     G1_ENTITIES,
-    G1_EPISODE_1_SEGMENTS,
     HAND_LABELS,
     chromium,
     copy_dataset,
@@ -38,6 +37,7 @@ from tests.flows.studio_support import (
     wait_for,
     write_project,
 )
+from tests.flows.studio_support import G1_EPISODE_1_SEGMENTS as HAND
 
 pytestmark = [
     pytest.mark.slow,
@@ -46,7 +46,6 @@ pytestmark = [
         reason="needs Debian's chromium and chromium-driver (.ci/run installs them)",
     ),
 ]
-HAND = G1_EPISODE_1_SEGMENTS
 
 
 @pytest.fixture(scope="module")
